@@ -1,5 +1,5 @@
 # The two commands of README.md. Both build .venv/ from the project's own files first.
-.PHONY: demo test lint setup bench interop
+.PHONY: demo test lint setup bench interop libero
 
 setup:
 	@scripts/setup_env.sh
@@ -28,3 +28,8 @@ bench: setup
 interop: setup
 	@scripts/setup_interop.sh
 	ERVLA_LEROBOT_PYTHON=.interop/lerobot-venv/bin/python .venv/bin/python -m pytest -q -m interop tests/data/test_lerobot_interop.py
+
+# LIBERO / LIBERO-PRO adapter tests in their own environment (.libero/venv, mujoco 3.17; ~5 min, ~3.5 GB once).
+libero:
+	@scripts/setup_libero.sh
+	LIBERO_CONFIG_PATH=$(CURDIR)/.libero/config .libero/venv/bin/python -m pytest -q -m libero tests/libero
