@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import re
 
 import pytest
 
@@ -73,3 +74,61 @@ def test_cli_args_resolve():
     assert [e.name for e in cfg.data.corpora] == ["x", "y"] and cfg.steps == 3 and not cfg.model.choice
     with pytest.raises(ValueError, match="not divisible"):
         TrainConfig(batch_size=3, grad_accum=2)
+
+
+# ---- typed --set overrides (issue 15 item 2; issue 9: data.corpora JSON, repeated --set) ----
+
+
+def test_set_values_are_parsed_by_field_type():
+    c = apply_overrides(
+        get_train_preset("debug-cpu"),
+        [
+            "model.choice=False",  # was the truthy string 'False'
+            "optim.lr=1e-4",
+            "steps=7",
+            "log.wandb=yes",
+            "model.processor.cot_fields=plan,movement",
+            "optim.betas=[0.8, 0.9]",
+            "val.num_steps=null",
+            "data.sample.truncation=repeat",
+            "output_dir=runs/x",
+        ],
+    )
+    assert c.model.choice is False and c.log.wandb is True
+    assert (c.optim.lr, c.steps, c.optim.betas, c.val.num_steps) == (1e-4, 7, (0.8, 0.9), None)
+    assert c.model.processor.cot_fields == ("plan", "movement") and c.data.sample.truncation == "repeat"
+    assert c.output_dir == "runs/x" and isinstance(c.steps, int) and isinstance(c.optim.lr, float)
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("optim.lr=1e-4x", "--set optim.lr=1e-4x: expected float, got '1e-4x'"),
+        ("steps=1.5", "--set steps=1.5: expected int, got '1.5'"),
+        ("model.choice=maybe", "--set model.choice=maybe: expected bool, got 'maybe' (write true or false)"),
+        ("data.sample.truncation=cut", "--set data.sample.truncation=cut: expected one of 'pad', 'repeat'"),
+        ("optim.betas=[0.9]", "optim.betas=[0.9]: expected tuple[float, float] (a JSON list), got [0.9]"),
+        ("val.num_steps=ten", "--set val.num_steps=ten: expected int | None, got 'ten'"),
+        ('data.corpora=[{"name":"d"}]', "CorpusEntry needs field(s) ['path']"),
+        ("model.dit=3", "names a whole section; set one of its fields instead"),
+    ],
+)
+def test_bad_set_value_names_key_value_and_type(override, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        apply_overrides(get_train_preset("debug-cpu"), [override])
+
+
+def test_set_data_corpora_json_builds_corpus_entries():
+    # documented in train/cli.py; crashed with "'dict' object has no attribute 'path'"
+    args = TrainArgs(set=(('data.corpora=[{"name":"d","path":"runs/c","weight":2}]',),))
+    (entry,) = resolve_config(args).data.corpora
+    assert (entry.name, entry.path, entry.weight) == ("d", "runs/c", 2.0)
+    assert type(entry).__name__ == "CorpusEntry"
+
+
+def test_repeated_set_flags_all_apply():
+    import tyro
+
+    argv = ["--set", "model.choice=false", "optim.lr=1e-4", "--set", "steps=3", "--set", "optim.lr=2e-4"]
+    cfg = resolve_config(tyro.cli(TrainArgs, args=argv))
+    assert (cfg.model.choice, cfg.steps, cfg.optim.lr) == (False, 3, 2e-4)  # later ones win

@@ -19,6 +19,7 @@ from ervla.data.normalize import PAD_WIDTH
 from ervla.data.samples import AugmentConfig, DeltaConfig, SampleConfig
 from ervla.model.config import ERVLAConfig, get_preset
 from ervla.model.packing import PackingConfig
+from ervla.overrides import apply_overrides  # typed dotted overrides (--set); re-exported
 
 TRAIN_CONFIG_FORMAT = "ervla.train_config/1"  # version tag of train_config.json
 Distributed = Literal["auto", "ddp", "fsdp", "deepspeed-zero2", "deepspeed-zero3"]
@@ -185,39 +186,6 @@ def _build(tp: type, d: Any, where: str) -> Any:
         else:
             kwargs[name] = tuple(value) if isinstance(value, list) else value
     return tp(**kwargs)
-
-
-def apply_overrides(cfg: Any, overrides: Sequence[str]) -> Any:
-    """["model.choice=false", "optim.lr=1e-4", "data.sample.delta.wrap_dims=[3,4,5]"] -> a new config.
-    Values are JSON (true/false/null, numbers, lists) or else plain strings."""
-    for item in overrides:
-        if "=" not in item:
-            raise ValueError(
-                f"override {item!r} has no '='; write dotted.field=value (e.g. model.choice=false)"
-            )
-        path, raw = item.split("=", 1)
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        cfg = _set(cfg, path.strip().split("."), value, path)
-    return cfg
-
-
-def _set(obj: Any, parts: list[str], value: Any, full: str) -> Any:
-    names = {f.name for f in dataclasses.fields(obj)}
-    if parts[0] not in names:
-        raise ValueError(
-            f"override {full!r}: {type(obj).__name__} has no field {parts[0]!r}; known {sorted(names)}"
-        )
-    if len(parts) == 1:
-        current = getattr(obj, parts[0])
-        if dataclasses.is_dataclass(current):
-            raise ValueError(f"override {full!r} names a whole section; set one of its fields instead")
-        if isinstance(value, list):
-            value = tuple(value)
-        return replace(obj, **{parts[0]: value})
-    return replace(obj, **{parts[0]: _set(getattr(obj, parts[0]), parts[1:], value, full)})
 
 
 # ---------------------------------------------------------------------------------------------------------
