@@ -22,7 +22,7 @@ class ZeroPolicy:
 
     def infer(self, obs):
         assert set(obs) == {"images", "instruction", "state"}
-        assert obs["instruction"] and np.asarray(obs["state"]).shape == (7,)
+        assert obs["instruction"] and np.asarray(obs["state"]).ndim == 1
         return {"actions": np.zeros((5, 7), np.float32)}
 
 
@@ -43,12 +43,13 @@ def test_expert_succeeds(expert_result):
 
 def test_zero_policy_fails_with_same_seeds(expert_result):
     pol = ZeroPolicy()
-    cfg = EvalConfig(tasks=TASKS, episodes=1, seed=3, render=False, progress=False)
+    cfg = EvalConfig(tasks=TASKS, episodes=1, seed=3, render=False, progress=False, stall_steps=0)
     res = evaluate(pol, cfg)
     assert [(r.task_id, r.seed) for r in res.records] == [(r.task_id, r.seed) for r in expert_result.records]
     assert all(not r.success and r.progress == 0.0 for r in res.records)
     assert [r.steps for r in res.records] == [400, 240]  # the env's budget, not the policy, ends them
     assert [r.queries for r in res.records] == [80, 48]  # chunks of 5 executed whole
+    assert [(r.stop, r.budget) for r in res.records] == [("budget", 400), ("budget", 240)]
     assert pol.resets == 2
     s = res.summary()["overall"]
     assert s["success_rate"] == 0.0 and s["progress_score"] == 0.0

@@ -2,11 +2,28 @@
 
     result = evaluate(ErvlaPolicy.load("runs/policy"), EvalConfig(tasks="drawer/basic", episodes=5))
     result = evaluate(ExpertPolicy, EvalConfig(tasks="clearing"))  # a factory: called with each env
+    result = evaluate(policy, EvalConfig(tasks="drawer", num_envs=8))  # 8 envs, one batched forward
 
 A policy has `reset()` and `infer({"images", "instruction", "state"}) -> {"actions": (T, 7)}`. Each chunk is
 executed open-loop for `execute_steps` (<= T) steps, then the policy is queried again, until the simulator
-reports success (the episode terminates) or the step budget runs out. Success and progress are decided by
-the simulator's goal tracker, never by the policy.
+reports success (the episode terminates), the step budget runs out, or the episode stalls (below). Success
+and progress are decided by the simulator's goal tracker, never by the policy.
+
+Early termination ("stalled"): an episode ends when, for `stall_steps` consecutive steps, the task's
+progress and subtask states did not change, the TCP stayed within `stall_motion_m` of where the window
+began and the jaw closure within `stall_gripper` of it (true simulator state, not the noisy observation).
+Such an episode is a failure: it had not succeeded when it stopped and was not moving towards doing so.
+The record says why each episode ended (`stop`: "success", "budget" or "stalled"). `stall_steps=0` turns
+the rule off and every failing episode runs its whole budget.
+
+Parallel environments: with `num_envs = N`, N episodes run in lockstep, one action each per iteration; the
+episodes that need a new chunk are answered by ONE call of the policy's `infer_batch(observations,
+states)` (`ErvlaPolicy` has it; per-episode states come from `episode_state()`). A policy without it is
+queried one observation at a time; a factory gets one policy per episode. Records come back in job order
+and equal the serial ones for a deterministic policy (each episode draws noise from its own generator).
+
+Cameras: `cameras` names the views the policy receives; only those are rendered, unless videos are asked
+for (then every camera is rendered for the video and the policy still sees only its own).
 
 Determinism: episode j of every task and every perturbation setting uses episode seed `cfg.seed + j`, so the
 same config gives the same records (for a deterministic policy), and settings are paired: a perturbed
@@ -16,9 +33,11 @@ episode shows the same objects and layout as its unperturbed twin (perturbation 
 from __future__ import annotations
 
 import logging
+import threading
 import time
-from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -27,6 +46,8 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 ACTION_DIM = 7
+STOP_REASONS = ("success", "budget", "stalled")
+EXEC_MODES = ("broker", "ensemble", "async")  # `ervla.serve.executor.EXEC_MODES` (imported lazily there)
 
 
 class Policy(Protocol):
@@ -35,7 +56,7 @@ class Policy(Protocol):
     def infer(self, obs: Mapping[str, Any]) -> Mapping[str, Any]: ...
 
 
-PolicyFactory = Callable[[Any], Policy]  # env -> policy (called once per task and perturbation setting)
+PolicyFactory = Callable[[Any], Policy]  # env -> policy (called once per episode, with that episode's env)
 
 
 def parse_perturbation_settings(text: str | tuple[str, ...]) -> tuple[str, ...]:
@@ -56,13 +77,16 @@ def parse_max_steps(text: str) -> int | dict[str, int] | None:
     text = text.strip()
     if not text:
         return None
+    fix = "use a number of steps like 400, or per tier like basic=300,long_horizon=900"
     if "=" not in text:
+        if not text.isdigit():
+            raise ValueError(f"--max-steps {text!r} is not a step count; {fix}")
         return int(text)
     out: dict[str, int] = {}
     for part in filter(None, (p.strip() for p in text.split(","))):
         k, sep, v = part.partition("=")
-        if not sep:
-            raise ValueError(f"max_steps entry {part!r} needs the form tier=steps")
+        if not sep or not v.strip().isdigit():
+            raise ValueError(f"--max-steps entry {part!r} needs the form tier=steps; {fix}")
         out[k.strip()] = int(v)
     return out
 
@@ -78,11 +102,18 @@ class EvalConfig:
     max_steps: int | Mapping[str, int] | None = None  # None = the env's budget; or {tier: steps}
     execute_steps: int | None = None  # actions executed per chunk before re-querying; None = whole chunk
     image_size: tuple[int, int] = (128, 128)  # (H, W) of every rendered camera
-    cameras: tuple[str, ...] | None = None  # views rendered for the policy; None = all
+    cameras: tuple[str, ...] | None = None  # views the policy gets (the only ones rendered); None = all
     render: bool = True  # False skips rendering ("images" is then {}): for privileged/blind policies
-    save_videos: bool = False  # write one mp4 per episode (cameras tiled side by side)
+    save_videos: bool = False  # write one mp4 per episode (every camera tiled side by side)
     video_dir: Path | None = None  # where videos go (required with save_videos)
     progress: bool = True  # show a progress bar
+    layout_spread: float = 1.0  # object placement (`EnvConfig.layout_spread`): 0 fixed layout, 1 random
+    stall_steps: int = 50  # early stop after this many steps without progress or motion; 0 = never
+    stall_motion_m: float = 0.005  # TCP displacement (m) within a stall window that counts as no motion
+    stall_gripper: float = 0.05  # jaw closure change (0..1) within a stall window that counts as none
+    num_envs: int = 1  # episodes run in lockstep; their policy queries share one batched forward
+    executor: str = "broker"  # chunk execution (`ervla.serve.executor`): "broker", "ensemble" or "async"
+    ensemble_decay: float = 0.01  # "ensemble": ACT's m in w_i = exp(-m i) over overlapping chunks
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -93,6 +124,21 @@ class EvalConfig:
             raise ValueError("save_videos needs video_dir (the CLI sets it to <out>/videos)")
         if self.save_videos and not self.render:
             raise ValueError("save_videos needs render=True")
+        if self.stall_steps < 0 or self.stall_motion_m < 0 or self.stall_gripper < 0:
+            raise ValueError(
+                f"stall_steps={self.stall_steps}, stall_motion_m={self.stall_motion_m}, stall_gripper="
+                f"{self.stall_gripper}; use values >= 0 (stall_steps=0 turns early termination off)"
+            )
+        if self.executor not in EXEC_MODES:
+            raise ValueError(f"--executor {self.executor!r} unknown; choose from {', '.join(EXEC_MODES)}")
+        if self.num_envs < 1:
+            raise ValueError(f"num_envs={self.num_envs}; run at least 1 environment")
+        if self.cameras is not None:
+            from ervla.sim.scene import CAMERAS
+
+            bad = [c for c in self.cameras if c not in CAMERAS]
+            if bad or not self.cameras:
+                raise ValueError(f"cameras={self.cameras} has unknown views {bad}; choose from {CAMERAS}")
         ms = self.max_steps
         if isinstance(ms, Mapping):
             from ervla.sim.tasks import TIERS
@@ -126,6 +172,16 @@ class EvalConfig:
             raise ValueError(f"tasks={self.tasks!r} selects no tasks")
         return tuple(seen.values())
 
+    def jobs(self) -> list[tuple[str, Any, int]]:
+        """Every episode in report order: (perturbation setting text, task spec, episode seed)."""
+        specs = self.task_specs()
+        return [
+            (s, spec, self.seed + j)
+            for s in parse_perturbation_settings(self.perturbations)
+            for spec in specs
+            for j in range(self.episodes)
+        ]
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["max_steps"] = dict(self.max_steps) if isinstance(self.max_steps, Mapping) else self.max_steps
@@ -151,6 +207,8 @@ class EpisodeRecord:
     max_progress: float = 0.0  # best progress reached during the episode
     queries: int = 0  # policy.infer calls
     video: str | None = None  # path of the episode's mp4, if saved
+    stop: str = "budget"  # why it ended: "success", "budget" (step limit) or "stalled" (early termination)
+    budget: int = 0  # the episode's step budget
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -180,8 +238,10 @@ class ExpertPolicy:
     """The scripted expert behind the policy interface (it reads privileged simulator state from `env`).
 
     Returns one-action chunks, so the expert stays closed loop whatever `execute_steps` is. `ExpertPolicy`
-    itself is a valid policy factory: `evaluate(ExpertPolicy, cfg)`.
+    itself is a valid policy factory: `evaluate(ExpertPolicy, cfg)`. It needs no images (`views = ()`).
     """
+
+    views: tuple[str, ...] = ()  # cameras it consumes: none, it reads simulator state
 
     def __init__(self, env, config=None):
         self.env, self.config = env, config
@@ -206,10 +266,64 @@ class ExpertPolicy:
         return {"actions": self._expert.act()[None].astype(np.float32)}
 
 
+class RandomPolicy:
+    """Uniform random actions within the env's action limits, seeded by the episode seed (a floor: what
+    SR/PS look like without any skill). A factory like `ExpertPolicy`: `evaluate(RandomPolicy, cfg)`."""
+
+    views: tuple[str, ...] = ()  # cameras it consumes: none
+
+    def __init__(self, env, chunk: int = 1):
+        self.env, self.chunk = env, chunk
+        self._rng = np.random.default_rng(0)
+
+    def reset(self) -> None:
+        from ervla.sim.perturb import stream
+
+        seed = self.env.setup.seed if self.env.setup is not None else 0
+        self._rng = stream(seed, "eval/random-policy")
+
+    def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
+        lo, hi = self.env.action_space.low, self.env.action_space.high
+        return {"actions": self._rng.uniform(lo, hi, (self.chunk, len(lo))).astype(np.float32)}
+
+
+REFERENCE_POLICIES: dict[str, PolicyFactory] = {"expert": ExpertPolicy, "random": RandomPolicy}
+
+
+def evaluate_references(
+    cfg: EvalConfig, names: Sequence[str] = ("expert", "random")
+) -> dict[str, EvalResult]:
+    """The reference policies on the same tasks, seeds, settings, step budget and stop rule as `cfg`
+    (without rendering: neither reads images)."""
+    bad = [n for n in names if n not in REFERENCE_POLICIES]
+    if bad:
+        raise ValueError(f"--references {','.join(bad)} unknown; choose from {','.join(REFERENCE_POLICIES)}")
+    ref_cfg = replace(cfg, render=False, save_videos=False, video_dir=None, cameras=None, progress=False)
+    out = {}
+    for n in names:
+        out[n] = evaluate(REFERENCE_POLICIES[n], ref_cfg)
+        log.info("reference %s: SR %.2f", n, out[n].summary()["overall"]["success_rate"])
+    return out
+
+
 def _is_policy(obj) -> bool:
     if isinstance(obj, type):  # a policy class is a factory: ExpertPolicy(env)
         return False
     return callable(getattr(obj, "infer", None)) and callable(getattr(obj, "reset", None))
+
+
+def _is_batched(obj) -> bool:
+    return (
+        _is_policy(obj)
+        and callable(getattr(obj, "infer_batch", None))
+        and callable(getattr(obj, "episode_state", None))
+    )
+
+
+def policy_views(policy) -> tuple[str, ...] | None:
+    """The camera views a policy (or factory) declares it consumes (`views`), or None when it does not say."""
+    v = getattr(policy, "views", None)
+    return tuple(v) if v is not None else None
 
 
 def _actions(out: Mapping[str, Any]) -> np.ndarray:
@@ -228,20 +342,233 @@ def _frame(obs: Mapping[str, Any]) -> np.ndarray | None:
     return np.concatenate(list(imgs.values()), axis=1) if imgs else None
 
 
+class _StallWatch:
+    """The early-termination rule of the module docstring, fed true simulator state after each step."""
+
+    def __init__(self, cfg: EvalConfig):
+        self.k, self.eps_pos, self.eps_grip = cfg.stall_steps, cfg.stall_motion_m, cfg.stall_gripper
+        self._anchor: tuple | None = None
+
+    def update(self, step: int, env, info: Mapping[str, Any]) -> bool:
+        """True when the episode has stalled for k steps."""
+        if self.k <= 0:
+            return False
+        pos = env.world.ee_pose()[0]
+        grip = env.world.gripper_closure()
+        key = (float(info["progress"]), tuple(sorted(info["subtasks"].items())))
+        a = self._anchor
+        if (
+            a is None
+            or key != a[0]
+            or float(np.linalg.norm(pos - a[1])) > self.eps_pos
+            or abs(grip - a[2]) > self.eps_grip
+        ):
+            self._anchor = (key, pos, grip, step)
+            return False
+        return step - a[3] >= self.k
+
+
+class _Episode:
+    """One running episode in a slot: its env, its action queue, its counters."""
+
+    ex = None  # a ChunkExecutor for the "ensemble"/"async" modes (set by `_Queries.start`)
+
+    def __init__(self, index: int, setting: str, spec, seed: int, cfg: EvalConfig, env_kw: dict):
+        import ervla.sim as sim
+        from ervla.sim.perturb import Perturbations
+
+        pz = Perturbations.parse(setting)
+        self.index, self.spec, self.seed, self.cfg = index, spec, seed, cfg
+        self.label = perturbation_label(pz)
+        self.env = sim.make(
+            spec,
+            perturbations=pz,
+            max_steps=cfg.steps_for(spec.tier),
+            layout_spread=cfg.layout_spread,
+            **env_kw,
+        )
+        self.obs, self.info = self.env.reset(seed=seed)
+        self.steps = self.queries = 0
+        self.best = float(self.info["progress"])
+        self.queue: deque[np.ndarray] = deque()
+        self.stall = _StallWatch(cfg)
+        self.stop: str | None = None
+        self.video_path = None
+        self.frames = None
+        if cfg.save_videos:
+            self.video_path = Path(cfg.video_dir) / _safe(self.label) / spec.task_id / f"seed{seed}.mp4"
+            self.frames = [_frame(self.obs)]
+
+    def policy_obs(self) -> dict[str, Any]:
+        imgs = self.obs.get("images", {})
+        if self.cfg.cameras is not None:
+            imgs = {c: imgs[c] for c in self.cfg.cameras if c in imgs}
+        return {"images": imgs, "instruction": self.info["instruction"], "state": self.obs["state"]}
+
+    def give(self, out: Mapping[str, Any]) -> None:
+        chunk = _actions(out)
+        n = len(chunk) if self.cfg.execute_steps is None else min(self.cfg.execute_steps, len(chunk))
+        self.queue.extend(chunk[:n])
+        self.queries += 1
+
+    def step(self) -> None:
+        action = self.queue.popleft() if self.ex is None else self.ex.step(self.policy_obs())
+        obs, _, terminated, truncated, info = self.env.step(action)
+        self.obs, self.info = obs, info
+        self.steps += 1
+        self.best = max(self.best, float(info["progress"]))
+        if self.frames is not None:
+            self.frames.append(_frame(obs))
+        if terminated:
+            self.stop = "success"
+        elif truncated:
+            self.stop = "success" if info["success"] else "budget"
+        elif self.stall.update(self.steps, self.env, info):
+            self.stop = "stalled"
+
+    def finish(self) -> EpisodeRecord:
+        video = None
+        if self.frames is not None and self.frames[0] is not None:
+            from ervla.data.video import encode_video
+
+            self.video_path.parent.mkdir(parents=True, exist_ok=True)
+            encode_video(np.stack(self.frames), self.video_path, fps=self.env.config.control.control_hz)
+            video = str(self.video_path)
+        budget = int(self.env.max_steps)
+        self.env.close()
+        if self.ex is not None:
+            self.ex.close()
+            self.queries = self.ex.queries
+        return EpisodeRecord(
+            task_id=self.spec.task_id, family=self.spec.family, tier=self.spec.tier, seed=self.seed,
+            success=bool(self.info["success"]), progress=float(self.info["progress"]), steps=self.steps,
+            perturbations=self.label, instruction=self.info["instruction"], max_progress=self.best,
+            queries=self.queries, video=video, stop=self.stop or "budget", budget=budget,
+        )  # fmt: skip
+
+
+class _Queries:
+    """Answers the policy queries of one lockstep iteration: one `infer_batch` for a batched policy,
+    else one `infer` per episode (a factory gets its own policy per episode)."""
+
+    def __init__(self, policy, num_envs: int):
+        self.policy = policy
+        self.batched = _is_batched(policy)
+        self.shared = _is_policy(policy)
+        if self.shared and not self.batched and num_envs > 1:
+            raise ValueError(
+                f"num_envs={num_envs} needs a policy with infer_batch/episode_state (ErvlaPolicy has them) "
+                "or a factory env -> policy; use num_envs=1 for this policy"
+            )
+        self._state: dict[int, Any] = {}
+        self._lock = threading.Lock()
+
+    def start(self, ep: _Episode) -> None:
+        if self.batched:
+            st = self._state[ep.index] = self.policy.episode_state()
+            fn = lambda obs: self.policy.infer_batch([obs], [st])[0]  # noqa: E731
+        else:
+            pol = self.policy if self.shared else self.policy(ep.env)
+            pol.reset()
+            self._state[ep.index] = pol
+            fn = pol.infer
+        cfg = ep.cfg
+        if cfg.executor != "broker":  # broker == the runner's own chunk queue (batched across envs)
+            from ervla.serve.executor import ChunkExecutor
+
+            def chunk_fn(obs, fn=fn):
+                with self._lock:  # "async" requests run in worker threads; the policy runs one at a time
+                    return _actions(fn(obs))
+
+            ep.ex = ChunkExecutor(
+                chunk_fn, cfg.executor, execute_steps=cfg.execute_steps, ensemble_decay=cfg.ensemble_decay
+            )
+
+    def end(self, ep: _Episode) -> None:
+        self._state.pop(ep.index, None)
+
+    def answer(self, eps: list[_Episode]) -> None:
+        if self.batched:
+            outs = self.policy.infer_batch([e.policy_obs() for e in eps], [self._state[e.index] for e in eps])
+            if len(outs) != len(eps):
+                raise ValueError(f"infer_batch returned {len(outs)} results for {len(eps)} observations")
+        else:
+            outs = [self._state[e.index].infer(e.policy_obs()) for e in eps]
+        for e, o in zip(eps, outs, strict=True):
+            e.give(o)
+
+
+def evaluate(policy: Policy | PolicyFactory, cfg: EvalConfig = EvalConfig()) -> EvalResult:
+    """Roll `policy` out on every task x perturbation setting x episode of `cfg`.
+
+    policy: a policy (reused for every episode, `reset()` between them; with `num_envs > 1` it needs
+    `infer_batch` + `episode_state`) or a factory `env -> policy`, called once per episode (for policies
+    that need the env, like `ExpertPolicy`).
+    """
+    from ervla.sim.scene import CAMERAS
+
+    jobs = cfg.jobs()
+    env_kw: dict[str, Any] = {"image_size": tuple(cfg.image_size), "render_images": cfg.render}
+    if cfg.save_videos:
+        env_kw["cameras"] = CAMERAS  # the video shows every camera; the policy still gets cfg.cameras
+    elif cfg.cameras is not None:
+        env_kw["cameras"] = tuple(cfg.cameras)
+    queries = _Queries(policy, cfg.num_envs)
+    records: list[EpisodeRecord | None] = [None] * len(jobs)
+    pending = deque(enumerate(jobs))
+    active: list[_Episode] = []
+    result = EvalResult(cfg)
+    t0 = time.perf_counter()
+    bar = _bar(len(jobs), cfg.progress)
+    n_ok = n_done = 0
+    try:
+        while pending or active:
+            while pending and len(active) < cfg.num_envs:
+                i, (setting, spec, seed) = pending.popleft()
+                ep = _Episode(i, setting, spec, seed, cfg, env_kw)
+                active.append(ep)
+                queries.start(ep)
+            need = [e for e in active if e.ex is None and not e.queue]
+            if need:
+                queries.answer(need)
+            for e in active:
+                e.step()
+            for e in [e for e in active if e.stop is not None]:
+                active.remove(e)
+                queries.end(e)
+                rec = records[e.index] = e.finish()
+                log.debug("%s seed %d [%s]: %s", rec.task_id, rec.seed, rec.perturbations, rec)
+                n_done, n_ok = n_done + 1, n_ok + rec.success
+                if bar is not None:
+                    bar.set_postfix_str(f"SR {n_ok}/{n_done}")
+                    bar.update(1)
+    finally:
+        for e in active:
+            e.env.close()
+            if e.ex is not None:
+                e.ex.close()
+        if bar is not None:
+            bar.close()
+    result.records = [r for r in records if r is not None]
+    result.wall_s = time.perf_counter() - t0
+    return result
+
+
 def run_episode(env, policy: Policy, seed: int, cfg: EvalConfig, video_path: Path | None = None) -> dict:
-    """One closed-loop episode from `env.reset(seed=seed)`; -> outcome dict (see `EpisodeRecord`)."""
+    """One closed-loop episode of `policy` in an existing `env` from `env.reset(seed=seed)` (same stop rules
+    as `evaluate`); -> outcome dict (the fields of `EpisodeRecord` that do not name the task)."""
     obs, info = env.reset(seed=seed)
     policy.reset()
     frames = [_frame(obs)] if video_path is not None else None
     steps = queries = 0
     best = float(info["progress"])
-    done = False
-    while not done:
-        chunk = _actions(policy.infer({
-            "images": obs.get("images", {}),
-            "instruction": info["instruction"],
-            "state": obs["state"],
-        }))  # fmt: skip
+    stall, stop = _StallWatch(cfg), None
+    while stop is None:
+        imgs = obs.get("images", {})
+        if cfg.cameras is not None:
+            imgs = {c: imgs[c] for c in cfg.cameras if c in imgs}
+        obs_p = {"images": imgs, "instruction": info["instruction"], "state": obs["state"]}
+        chunk = _actions(policy.infer(obs_p))
         queries += 1
         n = len(chunk) if cfg.execute_steps is None else min(cfg.execute_steps, len(chunk))
         for a in chunk[:n]:
@@ -250,8 +577,13 @@ def run_episode(env, policy: Policy, seed: int, cfg: EvalConfig, video_path: Pat
             best = max(best, float(info["progress"]))
             if frames is not None:
                 frames.append(_frame(obs))
-            if terminated or truncated:
-                done = True
+            if terminated or (truncated and info["success"]):
+                stop = "success"
+            elif truncated:
+                stop = "budget"
+            elif stall.update(steps, env, info):
+                stop = "stalled"
+            if stop is not None:
                 break
     video = None
     if frames is not None and frames[0] is not None:
@@ -268,57 +600,9 @@ def run_episode(env, policy: Policy, seed: int, cfg: EvalConfig, video_path: Pat
         "queries": queries,
         "instruction": info["instruction"],
         "video": video,
+        "stop": stop,
+        "budget": int(env.max_steps),
     }
-
-
-def evaluate(policy: Policy | PolicyFactory, cfg: EvalConfig = EvalConfig()) -> EvalResult:
-    """Roll `policy` out on every task x perturbation setting x episode of `cfg`.
-
-    policy: a policy (reused for every episode, `reset()` between them) or a factory `env -> policy`,
-    called once per task and setting (for policies that need the env, like `ExpertPolicy`).
-    """
-    import ervla.sim as sim
-    from ervla.sim.perturb import Perturbations
-
-    specs = cfg.task_specs()
-    settings = [Perturbations.parse(s) for s in parse_perturbation_settings(cfg.perturbations)]
-    total = len(specs) * len(settings) * cfg.episodes
-    env_kw: dict[str, Any] = {"image_size": tuple(cfg.image_size), "render_images": cfg.render}
-    if cfg.cameras is not None:
-        env_kw["cameras"] = tuple(cfg.cameras)
-    result = EvalResult(cfg)
-    t0 = time.perf_counter()
-    bar = _bar(total, cfg.progress)
-    try:
-        for pz in settings:
-            label = perturbation_label(pz)
-            for spec in specs:
-                env = sim.make(spec, perturbations=pz, max_steps=cfg.steps_for(spec.tier), **env_kw)
-                try:
-                    pol = policy if _is_policy(policy) else policy(env)
-                    for j in range(cfg.episodes):
-                        seed = cfg.seed + j
-                        vp = None
-                        if cfg.save_videos:
-                            vp = Path(cfg.video_dir) / _safe(label) / spec.task_id / f"seed{seed}.mp4"
-                        out = run_episode(env, pol, seed, cfg, vp)
-                        rec = EpisodeRecord(
-                            task_id=spec.task_id, family=spec.family, tier=spec.tier, seed=seed,
-                            perturbations=label, **out,
-                        )  # fmt: skip
-                        result.records.append(rec)
-                        log.debug("%s seed %d [%s]: %s", spec.task_id, seed, label, rec)
-                        if bar is not None:
-                            n_ok = sum(r.success for r in result.records)
-                            bar.set_postfix_str(f"SR {n_ok}/{len(result.records)}")
-                            bar.update(1)
-                finally:
-                    env.close()
-    finally:
-        if bar is not None:
-            bar.close()
-    result.wall_s = time.perf_counter() - t0
-    return result
 
 
 def _safe(label: str) -> str:
