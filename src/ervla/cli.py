@@ -15,24 +15,13 @@ from typing import Annotated, Literal
 import tyro
 
 from ervla.annotate.cli import AnnotateArgs, AnnotateVizArgs
+from ervla.data.report import InspectArgs  # the argument dataclass lives with its code
 from ervla.eval.cli import EvalArgs
 from ervla.serve.cli import ServeArgs
 from ervla.sim.generate import GenerateArgs
 from ervla.train.cli import TrainArgs
 
 log = logging.getLogger("ervla")
-
-
-@dataclass(frozen=True)
-class InspectArgs:
-    """Print a dataset's episodes, cameras, calibration, state/action layout, fps and validation problems."""
-
-    dataset: tyro.conf.Positional[Path]  # LeRobot folder (v3.0 or v2.1) or HDF5 demo file
-    spec: str | None = None  # embodiment spec: built-in name or YAML/JSON path (ervla datasets need none)
-    episodes: int = 10  # how many episodes to list (all are validated)
-    require_calibration: bool = False  # report static cameras without K / T_world_cam as problems
-    check_frames: bool = True  # decode each video far enough to prove it has as many frames as rows
-    json: bool = False  # print a JSON report instead of tables (for scripts)
 
 
 @dataclass(frozen=True)

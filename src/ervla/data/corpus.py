@@ -191,12 +191,15 @@ def write_corpus(
 def convert_dataset(
     path: str | Path, out: str, name: str, spec: Any = None, skip_invalid: bool = True, **kwargs: Any
 ) -> str:
-    """Any dataset `ervla.data.source.open_source` reads (LeRobot v3/v2.1, HDF5) -> a shard folder."""
-    from ervla.data.source import open_source
+    """Any dataset `ervla.data.source.open_source` reads (LeRobot v3/v2.1, HDF5) -> a shard folder.
 
-    src = open_source(path, spec)
-    eps = src.iter_episodes(skip_invalid=skip_invalid) if hasattr(src, "iter_episodes") else iter(src)
-    return write_corpus(eps, out, name, **kwargs)
+    Built in a temporary folder and swapped in whole; frames are decoded before writing (undecodable
+    episodes are skipped and counted with skip_invalid); outliers stop it unless accept_outliers=True.
+    See `ervla.data.convert.convert` (which returns the full report) for the options.
+    """
+    from ervla.data.convert import convert
+
+    return convert(path, out, name, spec, skip_invalid=skip_invalid, **kwargs).out
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -75,12 +75,32 @@ def _load_json(path: Path) -> Any:
         raise ValueError(f"{path} is not valid JSON ({e}); restore it from the original dataset") from e
 
 
+def _parquet(path: Path, columns: list[str] | None = None, schema_only: bool = False) -> Any:
+    """Read a metadata/data parquet file; an unreadable one is an error that names it."""
+    try:
+        return pq.read_schema(path) if schema_only else pq.read_table(path, columns=columns)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path} is missing; restore it from the original dataset") from None
+    except (pa.ArrowException, OSError) as e:
+        raise ValueError(
+            f"{path} is not a readable parquet file ({e}); it may be truncated: restore it from the "
+            "original dataset"
+        ) from e
+
+
 def _jsonl(path: Path) -> list[dict[str, Any]]:
     if not path.exists():
         raise FileNotFoundError(
             f"{path} is missing; a LeRobot v2.1 dataset needs it (see lerobot's v2.1 format)"
         )
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    out = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{path} line {n} is not valid JSON ({e}); restore it") from e
+    return out
 
 
 def _numpy(col: pa.ChunkedArray | pa.Array, name: str, where: str) -> np.ndarray:
@@ -234,7 +254,7 @@ class LeRobotSource:
         return sorted(cols)
 
     def _load_v3(self) -> tuple[dict[int, str], list[_Record]]:
-        t = pq.read_table(self.path / "meta" / "tasks.parquet")
+        t = _parquet(self.path / "meta" / "tasks.parquet")
         col = "task"
         if col not in t.column_names:  # LeRobot stores the strings as the pandas index
             pmeta = json.loads((t.schema.metadata or {}).get(b"pandas", b"{}"))
@@ -251,13 +271,13 @@ class LeRobotSource:
         need += [f"videos/{k}/{s}" for k in vkeys for s in ("chunk_index", "file_index", "from_timestamp")]
         recs = []
         for f in files:
-            names = pq.read_schema(f).names
+            names = _parquet(f, schema_only=True).names
             missing = [c for c in need if c not in names]
             if missing:
                 raise ValueError(
                     f"{f} lacks column(s) {missing}; regenerate the episode metadata with lerobot"
                 )
-            for r in pq.read_table(f, columns=[c for c in names if not c.startswith("stats/")]).to_pylist():
+            for r in _parquet(f, columns=[c for c in names if not c.startswith("stats/")]).to_pylist():
                 loc = {"chunk_index": r["data/chunk_index"], "file_index": r["data/file_index"]}
                 rec = _Record(
                     int(r["episode_index"]),
@@ -305,14 +325,14 @@ class LeRobotSource:
         if self._table[0] != rec.data:
             if not rec.data.exists():
                 raise FileNotFoundError(f"data file {rec.data} is missing; restore it or drop the episode")
-            names = pq.read_schema(rec.data).names
+            names = _parquet(rec.data, schema_only=True).names
             missing = [c for c in self._columns if c not in names]
             if missing:
                 raise ValueError(
                     f"data file {rec.data} lacks column(s) {missing} that meta/info.json declares "
                     "and the spec reads; re-export the file or fix the spec"
                 )
-            self._table = (rec.data, pq.read_table(rec.data, columns=self._columns))
+            self._table = (rec.data, _parquet(rec.data, columns=self._columns))
         t = self._table[1]
         t = t.filter(pc.equal(t["episode_index"], rec.index))
         return t.take(pc.sort_indices(t["frame_index"]))

@@ -6,19 +6,39 @@ import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
+import tyro
 from rich.console import Console
 from rich.table import Table
 
 from ervla.data.episode import Episode, find_problems
+from ervla.data.outliers import DEFAULT_THRESHOLD, dataset_outliers
 from ervla.data.source import EpisodeSource, open_source
 
 if TYPE_CHECKING:
-    from ervla.cli import InspectArgs, StatsArgs
+    from ervla.cli import StatsArgs
 
 log = logging.getLogger(__name__)
+DECODE_CHUNK = 64  # frames decoded per call by --check-frames all (bounded memory on long episodes)
+# what inspect catches per episode: unreadable files and videos become problems, never tracebacks
+READ_ERRORS: tuple[type[BaseException], ...] = (ValueError, KeyError, OSError, IndexError, RuntimeError)
+
+
+@dataclass(frozen=True)
+class InspectArgs:
+    """Print a dataset's episodes, cameras, calibration, state/action layout, fps and validation problems."""
+
+    dataset: tyro.conf.Positional[Path]  # LeRobot folder (v3.0 or v2.1) or HDF5 demo file
+    spec: str | None = None  # embodiment spec: built-in name or YAML/JSON path (ervla datasets need none)
+    episodes: int = 10  # how many episodes to list (all are validated)
+    require_calibration: bool = False  # report static cameras without K / T_world_cam as problems
+    check_frames: Literal["none", "last", "all"] = "last"  # decode nothing, each video's last frame, or
+    # every frame (finds bit flips anywhere; costs one full decode of the dataset)
+    outlier_threshold: float = DEFAULT_THRESHOLD  # robust z (median/MAD) above which a value is an outlier
+    accept_outliers: bool = False  # report outliers without failing (they are real, e.g. a fast move)
+    json: bool = False  # print a JSON report instead of tables (for scripts); also on errors
 
 
 @dataclass
@@ -32,26 +52,51 @@ class EpisodeReport:
     problems: list[str] = field(default_factory=list)  # validation findings, each naming field and fix
 
 
+def decode_problems(ep: Episode, mode: str | bool = "all") -> list[str]:
+    """Decode each camera's frames ("last": only the last one; "all": every frame, in chunks).
+
+    Returns one finding per camera that fails (the first failing frame range and the decoder's error).
+    """
+    if mode in ("none", False):
+        return []
+    out = []
+    for cam, frames in ep.frames.items():
+        T = len(frames)
+        if mode in ("last", True):
+            ranges = [(T - 1, T)]
+        else:
+            ranges = [(a, min(T, a + DECODE_CHUNK)) for a in range(0, T, DECODE_CHUNK)]
+        for a, b in ranges:
+            try:
+                got = np.asarray(frames[a:b])
+                want = (b - a, *tuple(frames.shape[1:]))
+                if got.shape != want:
+                    out.append(
+                        f"frames.{cam}: frames {a}..{b - 1} decode to shape {got.shape}, expected {want}; "
+                        "re-encode the video or drop the episode"
+                    )
+                    break
+            except READ_ERRORS as e:
+                out.append(
+                    f"frames.{cam}: decoding frames {a}..{b - 1} failed: {e}; re-encode the video "
+                    "or drop the episode"
+                )
+                break
+    return out
+
+
 def check_episode(
-    src: EpisodeSource, index: int, *, require_calibration: bool, check_frames: bool
+    src: EpisodeSource, index: int, *, require_calibration: bool, check_frames: str | bool
 ) -> tuple[Episode | None, EpisodeReport]:
-    """Read episode `index`; collect schema problems; optionally prove each video reaches its last row."""
+    """Read episode `index`; collect schema problems; decode its frames per `check_frames`."""
     try:
         ep = src.episode(index)
-    except (ValueError, KeyError, OSError) as e:
+    except READ_ERRORS as e:
         return None, EpisodeReport(index, "?", 0, "", [f"unreadable: {e}"])
     rep = EpisodeReport(index, ep.episode_id, ep.length, ep.instruction)
     rep.problems += [str(p) for p in find_problems(ep, require_calibration=require_calibration)]
-    if check_frames and not rep.problems:
-        for cam, frames in ep.frames.items():
-            try:
-                last = np.asarray(frames[ep.length - 1])
-                if last.shape != tuple(frames.shape[1:]):
-                    rep.problems.append(
-                        f"frames.{cam}: last frame has shape {last.shape}, expected {frames.shape[1:]}"
-                    )
-            except (ValueError, IndexError, OSError) as e:
-                rep.problems.append(f"frames.{cam}: {e}")
+    if not rep.problems:
+        rep.problems += decode_problems(ep, check_frames)
     return ep, rep
 
 
@@ -93,19 +138,37 @@ def layout(ep: Episode) -> dict[str, Any]:
 
 
 def inspect_dataset(args: InspectArgs, console: Console | None = None) -> int:
-    """Print the report; exit code 0 when every episode is valid, 1 otherwise."""
+    """Print the report; exit code 0 when every episode is valid (and no unaccepted outliers), 1 when not,
+    2 when the dataset cannot be opened at all (with --json, the error is printed as JSON too)."""
     console = console or Console()
-    src = open_source(args.dataset, args.spec)
-    desc = src.describe()
+    try:
+        src = open_source(args.dataset, args.spec)
+        desc = src.describe()
+    except (*READ_ERRORS, FileNotFoundError) as e:
+        if not args.json:
+            raise
+        console.print_json(json.dumps({"dataset": str(args.dataset), "error": str(e), "exit_code": 2}))
+        return 2
     reports: list[EpisodeReport] = []
     first: Episode | None = None
+    arrays: list[tuple[str, np.ndarray, np.ndarray]] = []
     for i in range(len(src)):
         ep, rep = check_episode(
             src, i, require_calibration=args.require_calibration, check_frames=args.check_frames
         )
         first = first or ep
         reports.append(rep)
+        if ep is not None and not rep.problems:
+            arrays.append((ep.episode_id, np.asarray(ep.actions), ep.state_vector("rot6d")))
+    outliers, n_outliers = dataset_outliers(  # rot6d: continuous (axis-angle jumps near half turns)
+        arrays, first.state_names("rot6d") if first else None, threshold=args.outlier_threshold
+    )
+    if outliers and not args.accept_outliers:
+        by_id = {r.episode_id: r for r in reports}
+        for o in outliers:
+            by_id[o.episode].problems.append(f"outlier: {o}")
     bad = [r for r in reports if r.problems]
+    code = 1 if bad or not reports else 0
     if args.json:
         out = {
             "dataset": str(args.dataset),
@@ -114,9 +177,14 @@ def inspect_dataset(args: InspectArgs, console: Console | None = None) -> int:
             "cameras": _camera_rows(first) if first else [],
             "episodes": [r.__dict__ for r in reports],
             "invalid_episodes": len(bad),
+            "outliers": [o.to_dict() for o in outliers],
+            "outliers_total": n_outliers,
+            "outliers_accepted": bool(args.accept_outliers),
+            "check_frames": args.check_frames,
+            "exit_code": code,
         }
         console.print_json(json.dumps(out, default=str))
-        return 1 if bad else 0
+        return code
 
     head = Table(title=f"dataset {args.dataset}", show_header=False)
     for k in ("format", "version", "robot_type", "fps", "num_episodes", "num_frames"):
@@ -151,9 +219,18 @@ def inspect_dataset(args: InspectArgs, console: Console | None = None) -> int:
     for r in bad:
         for p in r.problems:
             console.print(f"[red]problem[/red] episode #{r.index}: {p}", highlight=False, soft_wrap=True)
-    if not bad:
-        console.print(f"[green]all {len(reports)} episodes valid[/green]")
-    return 1 if bad else 0
+    if outliers and args.accept_outliers:
+        console.print(f"[yellow]{n_outliers} outlier value(s) accepted[/yellow] (--accept-outliers)")
+        for o in outliers[:10]:
+            console.print(f"  {o}", highlight=False, soft_wrap=True)
+    if not reports:
+        console.print("[red]the dataset has no episodes[/red]")
+    elif not bad:
+        frames = {"none": "frames not decoded", "last": "last frames decoded", "all": "every frame decoded"}
+        console.print(f"[green]all {len(reports)} episodes valid[/green] ({frames[str(args.check_frames)]})")
+    else:
+        console.print(f"[red]{len(bad)} of {len(reports)} episodes have problems[/red]")
+    return code
 
 
 def default_stats_path(dataset: Path) -> Path:
