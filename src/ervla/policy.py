@@ -10,8 +10,19 @@ A policy folder holds everything inference needs, loaded together by `ErvlaPolic
     ervla_config.json, ervla_heads.safetensors, backbone/   (`ERVLA.save_pretrained`)
     backbone/ also holds the processor (tokenizer, image processor, ervla_processor.json)
     stats.json                                               (`DatasetStats.save`)
-    policy.json                                              normalization modes and the obs/action keys
+    policy.json                                              normalization modes, obs/action keys,
+                                                             action limits, observation spec
 Observations: {"images": {view: (H, W, 3) uint8}, "instruction": str, "state": (D_state,) raw}.
+
+Robot-facing guards (on by default, so also in `ervla serve` and `ervla eval`):
+  - the state is checked finite in float32 and in the model's dtype (1e39 overflows float32 to inf);
+  - every chunk is checked finite in float32, the dtype it is returned in; NaN/Inf raises
+    `NonFiniteActionError`, never returns actions;
+  - chunks are clipped to `ActionLimits` stored in policy.json (default from the training stats, see
+    `ActionLimits.from_stats`); `out["clipped"]` counts the clipped values per action dim;
+  - loading checks the stats' widths against the model config and policy.json before reading weights.
+Episode state (CoT cache, refresh counter, noise generator) lives in an `EpisodeState`; `infer` uses the
+policy's own one unless given another, and `new_session()` gives each client of a server its own.
 """
 
 from __future__ import annotations
@@ -20,7 +31,7 @@ import json
 import logging
 import time
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +39,8 @@ import numpy as np
 import torch
 
 from ervla.data.normalize import Normalizer, NormMode, PaddedNormalizer
-from ervla.data.stats import DatasetStats
+from ervla.data.stats import DatasetStats, FeatureStats
+from ervla.io_utils import atomic_write_json
 from ervla.model.ar import model_class
 from ervla.model.config import ERVLAConfig
 from ervla.model.ervla import BACKBONE_DIR, CONFIG_FILE, ERVLA
@@ -51,6 +63,7 @@ class PolicyConfig:
     min_cot_tokens: int = 0  # force at least this many CoT tokens (benchmarks at the paper's lengths)
     seed: int | None = 0  # noise seed of the policy's generator; None = a random seed
     use_choice: bool = False  # return the best-scored choice candidate instead of the DiT chunk
+    clip_actions: bool = True  # clip chunks to the stored ActionLimits (False = explicitly off)
 
     def __post_init__(self) -> None:
         self.refresh_every  # noqa: B018 -- validates mode
@@ -76,6 +89,195 @@ class PolicyConfig:
         raise ValueError(f"policy.mode={self.mode!r}; use 'no_cot', 'cot' or 'refresh=k' with k >= 1")
 
 
+DEFAULT_LIMIT_MARGIN = 0.25  # action limits: [q01, q99] widened by this fraction of (q99 - q01) each side
+
+
+class NonFiniteActionError(RuntimeError):
+    """The model produced NaN/Inf actions (in the dtype they are sent in); they are never returned."""
+
+
+@dataclass(frozen=True, eq=False)
+class ActionLimits:
+    """Per-dimension bounds of the robot's action space (raw units), applied to every chunk.
+
+    Default (`from_stats`): the training range clipped to a robust band, per dim
+        low  = max(min, q01 - margin * (q99 - q01)),   high = min(max, q99 + margin * (q99 - q01))
+    so a policy never commands beyond what the robot did in training, and one outlier in the data (which
+    moves min/max but not q01/q99) does not open the bounds. A user file (JSON {"low": [...], "high": [...]})
+    replaces them (`from_file`); `PolicyConfig.clip_actions=False` turns clipping off explicitly.
+    """
+
+    low: np.ndarray  # (D,) float64 lower bound per action dim
+    high: np.ndarray  # (D,) float64 upper bound per action dim
+    source: str  # where they came from: "stats" or the user file's name
+    margin: float | None = None  # the quantile margin behind "stats" bounds (None for a user file)
+
+    def __post_init__(self) -> None:
+        low, high = np.asarray(self.low, np.float64), np.asarray(self.high, np.float64)
+        if low.ndim != 1 or low.shape != high.shape or low.size == 0:
+            raise ValueError(
+                f"action_limits ({self.source}): low {low.shape} and high {high.shape} must be (D,) lists"
+            )
+        if not (np.isfinite(low).all() and np.isfinite(high).all()):
+            raise ValueError(f"action_limits ({self.source}): bounds must be finite numbers")
+        bad = np.flatnonzero(low > high)
+        if bad.size:
+            j = int(bad[0])
+            raise ValueError(
+                f"action_limits ({self.source}): low[{j}]={low[j]} > high[{j}]={high[j]}; swap or fix them"
+            )
+        object.__setattr__(self, "low", low)
+        object.__setattr__(self, "high", high)
+
+    @property
+    def width(self) -> int:
+        return int(self.low.shape[0])
+
+    @classmethod
+    def from_stats(cls, fs: FeatureStats, margin: float = DEFAULT_LIMIT_MARGIN) -> ActionLimits:
+        if not 0 <= margin < 1e6:
+            raise ValueError(
+                f"action limit margin={margin}; use a value >= 0 (default {DEFAULT_LIMIT_MARGIN})"
+            )
+        band = fs.q99 - fs.q01
+        low = np.maximum(fs.min, fs.q01 - margin * band)
+        high = np.minimum(fs.max, fs.q99 + margin * band)
+        return cls(low, high, "stats", float(margin))
+
+    @classmethod
+    def from_dict(cls, d: Any, where: str) -> ActionLimits:
+        if not isinstance(d, Mapping) or "low" not in d or "high" not in d:
+            raise ValueError(f"{where}: action limits must be a JSON object with 'low' and 'high' lists")
+        try:
+            low = np.asarray(d["low"], dtype=np.float64)
+            high = np.asarray(d["high"], dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{where}: action limits 'low'/'high' must be lists of numbers ({e})") from None
+        margin = d.get("margin")
+        return cls(low, high, str(d.get("source", where)), None if margin is None else float(margin))
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> ActionLimits:
+        """A user file {"low": [...], "high": [...]} (robot units, one value per action dim)."""
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"action limits file {path}: cannot read JSON ({e})") from None
+        return replace(cls.from_dict(d, str(path)), source=path.name, margin=None)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "low": self.low.tolist(),
+            "high": self.high.tolist(),
+            "source": self.source,
+            "margin": self.margin,
+        }
+
+    def clip(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """actions (T, D) -> (clipped (T, D) same dtype, clipped-value count per dim (D,) int64)."""
+        low, high = self.low.astype(actions.dtype), self.high.astype(actions.dtype)
+        outside = (actions < low) | (actions > high)
+        return np.clip(actions, low, high), outside.sum(axis=0).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class ObservationSpec:
+    """What the policy expects and returns, advertised by `ervla serve` (no filesystem paths)."""
+
+    state_dim: int  # raw state width S (before the model's padding)
+    action_dim: int  # raw action width D of the returned chunk
+    action_names: tuple[str, ...] | None = None  # per-dim names from the stats ("main.pos.x"), if known
+    views: tuple[str, ...] | None = None  # camera views the model was trained with; None = not recorded
+    image_size: tuple[int, int] | None = None  # (H, W) of the training images; None = not recorded
+    control_hz: float | None = None  # control rate the chunks are meant for; None = not recorded
+    embodiment: str | None = None  # embodiment name; None = not recorded
+    instruction_required: bool = True  # the prompt needs a non-empty instruction
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        for k in ("action_names", "views", "image_size"):
+            d[k] = None if d[k] is None else list(d[k])
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Any, where: str) -> ObservationSpec:
+        if not isinstance(d, Mapping):
+            raise ValueError(f"{where}: 'observation' must be a JSON object, got {type(d).__name__}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"{where}: unknown observation field(s) {unknown}; known: {sorted(known)}")
+        try:
+            kw = dict(d)
+            for k in ("action_names", "views", "image_size"):
+                if kw.get(k) is not None:
+                    kw[k] = tuple(kw[k])
+            spec = cls(**kw)
+        except TypeError as e:
+            raise ValueError(f"{where}: observation spec is incomplete or malformed ({e})") from None
+        if spec.image_size is not None and (len(spec.image_size) != 2 or min(spec.image_size) < 1):
+            raise ValueError(f"{where}: observation.image_size={spec.image_size}; expected [H, W] > 0")
+        return spec
+
+
+def default_policy_meta(
+    stats: DatasetStats,
+    norm_mode: NormMode | Mapping[str, NormMode],
+    cfg: PolicyConfig,
+    state_key: str = "observation.state",
+    action_key: str = "action",
+    action_limits: ActionLimits | None = None,
+    observation: ObservationSpec | None = None,
+    views: tuple[str, ...] | None = None,
+) -> dict[str, Any]:
+    """The policy.json content (shared by `ErvlaPolicy.save` and training checkpoints)."""
+    limits = action_limits or ActionLimits.from_stats(stats[action_key])
+    obs = observation or ObservationSpec(
+        state_dim=stats[state_key].width,
+        action_dim=stats[action_key].width,
+        action_names=stats[action_key].names,
+        views=views,
+    )
+    return {
+        "format": POLICY_FORMAT,
+        "norm_mode": norm_mode if isinstance(norm_mode, str) else dict(norm_mode),
+        "state_key": state_key,
+        "action_key": action_key,
+        "policy": asdict(cfg),  # the defaults this policy was saved with
+        "action_limits": limits.to_dict(),
+        "observation": obs.to_dict(),
+    }
+
+
+class EpisodeState:
+    """One episode's inference state: cached CoT, refresh counter, noise generator (one per session)."""
+
+    def __init__(self, seed: int | None) -> None:
+        self.seed = seed  # None = a fresh random seed at every reset
+        self.reset()
+
+    def reset(self) -> None:
+        self.calls = 0  # infer calls since the reset
+        self.cot: str | None = None  # the CoT reused between refreshes
+        seed = self.seed if self.seed is not None else int(torch.randint(0, 2**62, (1,)))
+        self.generator = torch.Generator().manual_seed(seed)
+
+
+class PolicySession:
+    """A per-client view of a shared `ErvlaPolicy`: same model, own `EpisodeState` (`infer`, `reset`)."""
+
+    def __init__(self, policy: ErvlaPolicy) -> None:
+        self.policy = policy
+        self.episode = EpisodeState(policy.cfg.seed)
+
+    def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
+        return self.policy.infer(obs, episode=self.episode)
+
+    def reset(self) -> None:
+        self.episode.reset()
+
+
 class ErvlaPolicy:
     """A loaded ERVLA + processor + normalizer; `infer(obs)` returns {"actions" (T, D_action), "cot"}."""
 
@@ -89,6 +291,8 @@ class ErvlaPolicy:
         state_key: str = "observation.state",
         action_key: str = "action",
         device: torch.device | str | None = None,
+        action_limits: ActionLimits | None = None,
+        observation: ObservationSpec | None = None,
     ):
         self.model = model.eval()  # ERVLA in eval mode
         self.processor = processor  # prompt building; shares the backbone's special tokens
@@ -106,41 +310,147 @@ class ErvlaPolicy:
         self._action_norm = PaddedNormalizer(norm, width=mcfg.action_dim, keys=(action_key,))
         # the embodiment's real action dims: the DiT was trained with the padding masked out
         self._dim_mask = torch.arange(mcfg.action_dim, device=self.device) < norm.width(action_key)
-        self.reset()
+        check_widths(stats, state_key, action_key, mcfg, "stats")
+        # bounds of the robot's action space, applied when cfg.clip_actions
+        self.action_limits = action_limits or ActionLimits.from_stats(stats[action_key])
+        if self.action_limits.width != norm.width(action_key):
+            raise ValueError(
+                f"action_limits ({self.action_limits.source}) have {self.action_limits.width} dims but the "
+                f"action stats have {norm.width(action_key)}; give one bound per action dim"
+            )
+        views = getattr(getattr(processor, "cfg", None), "views", None)
+        # what the policy expects and returns (advertised by the server)
+        self.observation = observation or ObservationSpec(
+            state_dim=norm.width(state_key),
+            action_dim=norm.width(action_key),
+            action_names=stats[action_key].names,
+            views=None if views is None else tuple(views),
+        )
+        self._episode = EpisodeState(cfg.seed)
 
     def reset(self) -> None:
         """Start a new episode: forget the cached CoT and restart the refresh counter and the noise seed."""
-        self._calls = 0
-        self._cot: str | None = None
-        seed = self.cfg.seed if self.cfg.seed is not None else int(torch.randint(0, 2**62, (1,)))
-        self._generator = torch.Generator().manual_seed(seed)
+        self._episode = EpisodeState(self.cfg.seed)
+
+    def new_session(self) -> PolicySession:
+        """A client session sharing this model with its own episode state (what `ervla serve` uses)."""
+        return PolicySession(self)
 
     # ------------------------------------------------------------------------------------------------
 
-    def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
+    def infer(self, obs: Mapping[str, Any], episode: EpisodeState | None = None) -> dict[str, Any]:
         """obs {"images", "instruction", "state"} -> {"actions": (T, D_action) float32 raw units,
-        "cot": CoT text used (None for /no_cot), "timing": seconds per stage}."""
+        "cot": CoT text used (None for /no_cot), "timing": seconds per stage, "clipped": (D_action,)
+        int64 values clipped per dim (all 0 when clipping is off)}.
+
+        episode: whose CoT cache / counter / generator to use (default: this policy's own).
+        Raises ValueError naming 'state' for a state that is not finite in the model's dtypes, and
+        NonFiniteActionError when the model's chunk is not finite.
+        """
+        ep = self._episode if episode is None else episode
         timing: dict[str, float] = {}
         t0 = time.perf_counter()
+        state_t = self._state_tensor(obs["state"])
         sample = {"images": obs["images"], "instruction": obs["instruction"]}
         k = self.cfg.refresh_every
-        if k is not None and (self._cot is None or self._calls % k == 0):
-            self._cot = self.generate_cot(sample)
+        if k is not None and (ep.cot is None or ep.calls % k == 0):
+            ep.cot = self.generate_cot(sample)
             timing["cot"] = time.perf_counter() - t0
-        self._calls += 1
-        if k is not None and self._cot:
-            sample["cot_text"] = self._cot
-        state = self._state_norm.encode({self.state_key: np.asarray(obs["state"], dtype=np.float32)})
-        state_t = torch.as_tensor(state[self.state_key], dtype=torch.float32, device=self.device)[None]
+        ep.calls += 1
+        if k is not None and ep.cot:
+            sample["cot_text"] = ep.cot
         batch = self._to_device(self.processor([sample], train=False))
         t1 = time.perf_counter()
         out = self.model.predict(
-            batch, state_t, dim_mask=self._dim_mask, num_steps=self.cfg.num_steps, generator=self._generator
+            batch, state_t, dim_mask=self._dim_mask, num_steps=self.cfg.num_steps, generator=ep.generator
         )
         chunk = out["choice_actions"] if self.cfg.use_choice and "choice_actions" in out else out["actions"]
-        actions = self._action_norm.decode(self.action_key, chunk[0].float().cpu().numpy())
+        actions, clipped = self._guard_chunk(chunk[0].float().cpu().numpy())
         timing["act"] = time.perf_counter() - t1
-        return {"actions": actions.astype(np.float32), "cot": sample.get("cot_text"), "timing": timing}
+        return {"actions": actions, "cot": sample.get("cot_text"), "timing": timing, "clipped": clipped}
+
+    def _guard_chunk(self, chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """normalized padded chunk (T, 60) -> raw (T, D) float32 checked finite, clipped; + counts (D,)."""
+        actions = self._action_norm.decode(self.action_key, chunk).astype(np.float32)
+        bad = ~np.isfinite(actions)
+        if bad.any():  # checked in float32, the dtype the chunk is returned (and sent) in
+            dims = sorted({int(j) for j in np.argwhere(bad)[:, 1]})
+            raise NonFiniteActionError(
+                f"the model produced non-finite actions ({int(bad.sum())} of {actions.size} values, dims "
+                f"{dims[:8]}); no actions returned - check the observation's units and the checkpoint"
+            )
+        if not self.cfg.clip_actions:
+            return actions, np.zeros(actions.shape[1], dtype=np.int64)
+        return self.action_limits.clip(actions)
+
+    def _state_tensor(self, state: Any) -> torch.Tensor:
+        """raw state (S,) -> normalized, padded (1, 60) float32, checked finite in every dtype it passes."""
+        raw = np.asarray(state)
+        if raw.dtype.kind not in "fiu" or raw.ndim != 1:
+            raise ValueError(f"'state' must be a 1-D numeric array, got dtype {raw.dtype} shape {raw.shape}")
+        with np.errstate(over="ignore", invalid="ignore"):
+            s32 = raw.astype(np.float32)
+        _check_finite("state", s32, "float32 (the dtype the model consumes)")
+        enc = self._state_norm.encode({self.state_key: s32})[self.state_key]
+        _check_finite("state", enc, "float32 after normalization with the training stats")
+        dtype = next(self.model.backbone.parameters()).dtype
+        state_t = torch.as_tensor(enc, dtype=torch.float32, device=self.device)[None]
+        if dtype != torch.float32:
+            _check_finite("state", state_t.to(dtype).float().cpu().numpy()[0], f"{dtype} (the model's dtype)")
+        return state_t
+
+    # batched inference over independent episodes (closed-loop evaluation with N envs, `ervla.eval`)
+
+    @property
+    def views(self) -> tuple[str, ...] | None:
+        """The camera views the processor consumes (None: whichever views each observation has)."""
+        v = self.processor.cfg.views
+        return tuple(v) if v is not None else None
+
+    def episode_state(self) -> EpisodeState:
+        """A fresh episode for `infer_batch`: what `reset()` gives `infer` (CoT cache, counter, noise)."""
+        return EpisodeState(self.cfg.seed)
+
+    def infer_batch(
+        self, observations: list[Mapping[str, Any]], episodes: list[EpisodeState]
+    ) -> list[dict[str, Any]]:
+        """`infer` for B observations of B independent episodes in one backbone + DiT pass.
+
+        episodes[i] (from `episode_state()`) is observation i's episode, updated in place. Each draws its
+        noise from its own generator, so result i is what `infer(obs_i, episode=episodes[i])` gives (up to
+        float rounding of the padded batch). CoT text, when the mode asks for it, is generated per obs.
+        """
+        if len(observations) != len(episodes) or not observations:
+            raise ValueError(f"infer_batch got {len(observations)} observations and {len(episodes)} episodes")
+        t0 = time.perf_counter()
+        state_t = torch.cat([self._state_tensor(o["state"]) for o in observations])
+        k = self.cfg.refresh_every
+        samples = []
+        for obs, ep in zip(observations, episodes, strict=True):
+            sample = {"images": obs["images"], "instruction": obs["instruction"]}
+            if k is not None and (ep.cot is None or ep.calls % k == 0):
+                ep.cot = self.generate_cot(sample)
+            ep.calls += 1
+            if k is not None and ep.cot:
+                sample["cot_text"] = ep.cot
+            samples.append(sample)
+        t1 = time.perf_counter()
+        shape = (1, self.model.cfg.horizon, self.model.cfg.action_dim)
+        noise = torch.cat([torch.randn(*shape, generator=ep.generator) for ep in episodes])
+        batch = self._to_device(self.processor(samples, train=False))
+        out = self.model.predict(
+            batch, state_t, dim_mask=self._dim_mask, noise=noise, num_steps=self.cfg.num_steps
+        )
+        chunk = out["choice_actions"] if self.cfg.use_choice and "choice_actions" in out else out["actions"]
+        chunk = chunk.float().cpu().numpy()
+        n = len(samples)
+        timing = {"act": (time.perf_counter() - t1) / n} | ({"cot": (t1 - t0) / n} if k is not None else {})
+        results = []
+        for i, s in enumerate(samples):
+            actions, clipped = self._guard_chunk(chunk[i])
+            results.append({"actions": actions, "cot": s.get("cot_text"), "timing": dict(timing),
+                            "clipped": clipped})  # fmt: skip
+        return results
 
     def generate_cot(self, sample: Mapping[str, Any]) -> str:
         """Greedy CoT text for one observation (images + instruction)."""
@@ -168,14 +478,16 @@ class ErvlaPolicy:
         self.model.save_pretrained(path)
         self.processor.save_pretrained(path / BACKBONE_DIR)
         self.stats.save(path / STATS_FILE)
-        meta = {
-            "format": POLICY_FORMAT,
-            "norm_mode": self.norm_mode if isinstance(self.norm_mode, str) else dict(self.norm_mode),
-            "state_key": self.state_key,
-            "action_key": self.action_key,
-            "policy": asdict(self.cfg),  # the defaults this policy was saved with
-        }
-        (path / POLICY_FILE).write_text(json.dumps(meta, indent=2))
+        meta = default_policy_meta(
+            self.stats,
+            self.norm_mode,
+            self.cfg,
+            self.state_key,
+            self.action_key,
+            action_limits=self.action_limits,
+            observation=self.observation,
+        )
+        atomic_write_json(path / POLICY_FILE, meta)
 
     @classmethod
     def load(
@@ -184,11 +496,15 @@ class ErvlaPolicy:
         cfg: PolicyConfig | None = None,
         device: torch.device | str = "cpu",
         torch_dtype: str | None = None,
+        action_limits: str | Path | None = None,
         **cfg_overrides: Any,
     ) -> ErvlaPolicy:
         """Config, weights, processor and normalization stats from one folder written by `save`.
 
         cfg: the PolicyConfig (default: the saved one), fields overridden by cfg_overrides (mode="cot").
+        action_limits: a user limits file ({"low": [...], "high": [...]}) replacing the stored bounds.
+        Stats, limits and the observation spec are validated against the model config before the weights
+        are read, so a mismatched stats.json fails fast naming the key and both widths.
         """
         path = Path(path)
         if not (path / POLICY_FILE).is_file():
@@ -200,17 +516,39 @@ class ErvlaPolicy:
             raise ValueError(
                 f"{path / POLICY_FILE}: format {meta.get('format')!r}, expected {POLICY_FORMAT!r}"
             )
-        # ERVLA or the AR CoT+FAST baseline, whichever the checkpoint's config names
-        model = model_class(ERVLAConfig.load(path / CONFIG_FILE)).from_pretrained(
-            path, torch_dtype=torch_dtype
-        )
-        processor = ErvlaProcessor.from_pretrained(path / BACKBONE_DIR)
         keys = (meta["state_key"], meta["action_key"])
         stats = DatasetStats.load(path / STATS_FILE)
         cfg = replace(cfg or PolicyConfig(**meta.get("policy", {})), **cfg_overrides)
         missing = [k for k in keys if k not in stats]
         if missing:
             raise ValueError(f"{path / STATS_FILE} has no stats for {missing}; re-save the policy with them")
+        model_cfg = ERVLAConfig.load(path / CONFIG_FILE)
+        check_widths(stats, *keys, model_cfg, str(path / STATS_FILE))
+        observation = None
+        if meta.get("observation") is not None:
+            observation = ObservationSpec.from_dict(meta["observation"], str(path / POLICY_FILE))
+            for name, key in (("state_dim", keys[0]), ("action_dim", keys[1])):
+                if getattr(observation, name) != stats[key].width:
+                    raise ValueError(
+                        f"{path / STATS_FILE}: {key!r} has width {stats[key].width} but {POLICY_FILE} "
+                        f"observation.{name} = {getattr(observation, name)} (what the model was trained "
+                        "with); use the stats.json saved with this checkpoint"
+                    )
+        if action_limits is not None:
+            limits = ActionLimits.from_file(action_limits)
+        elif meta.get("action_limits") is not None:
+            limits = ActionLimits.from_dict(meta["action_limits"], f"{path / POLICY_FILE} action_limits")
+        else:
+            limits = ActionLimits.from_stats(stats[keys[1]])
+            logger.info("%s has no action_limits; using the training stats' (margin %g)", path, limits.margin)
+        if limits.width != stats[keys[1]].width:
+            raise ValueError(
+                f"action limits ({limits.source}) have {limits.width} dims but {keys[1]!r} has "
+                f"{stats[keys[1]].width}; give one bound per action dim"
+            )
+        # ERVLA or the AR CoT+FAST baseline, whichever the checkpoint's config names
+        model = model_class(model_cfg).from_pretrained(path, torch_dtype=torch_dtype)
+        processor = ErvlaProcessor.from_pretrained(path / BACKBONE_DIR)
         return cls(
             model,
             processor,
@@ -220,6 +558,8 @@ class ErvlaPolicy:
             state_key=meta["state_key"],
             action_key=meta["action_key"],
             device=device,
+            action_limits=limits,
+            observation=observation,
         )
 
 
@@ -229,3 +569,31 @@ def _mode(norm_mode: NormMode | Mapping[str, NormMode], key: str) -> NormMode:
     if key not in norm_mode:
         raise ValueError(f"norm_mode has no entry for {key!r} (has {sorted(norm_mode)}); add it")
     return norm_mode[key]
+
+
+def check_widths(
+    stats: DatasetStats, state_key: str, action_key: str, model_cfg: ERVLAConfig, where: str
+) -> None:
+    """Every stat of the state and action keys fits the model's padded widths (ValueError naming them)."""
+    for key, width, field in (
+        (state_key, model_cfg.backbone.state_dim, "backbone.state_dim"),
+        (action_key, model_cfg.action_dim, "action_dim"),
+    ):
+        fs = stats[key]
+        for name in ("mean", "std", "min", "max", "q01", "q10", "q50", "q90", "q99"):
+            w = int(np.asarray(getattr(fs, name)).shape[0])
+            if w != fs.width or w > width:
+                raise ValueError(
+                    f"{where}: {key!r}.{name} has width {w}, but the model takes at most {field}={width} "
+                    f"(and the key's mean has {fs.width}); use the stats the checkpoint was trained with"
+                )
+
+
+def _check_finite(field: str, x: np.ndarray, dtype_desc: str) -> None:
+    bad = ~np.isfinite(x)
+    if bad.any():
+        dims = np.flatnonzero(bad.reshape(-1))[:8].tolist()
+        raise ValueError(
+            f"{field!r} is not finite in {dtype_desc} at dims {dims}: values too large or NaN; send the "
+            "robot state in the units the policy was trained with"
+        )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from ervla.data.normalize import Normalizer
 from ervla.data.stats import DatasetStats, RunningStats
 from ervla.model.config import tiny
 from ervla.model.ervla import ERVLA
-from ervla.policy import ErvlaPolicy, PolicyConfig
+from ervla.policy import ActionLimits, ErvlaPolicy, NonFiniteActionError, PolicyConfig
 
 ACTION_DIM, STATE_DIM = 7, 8  # a 7-d arm action and an 8-d state inside the 60-wide padding
 
@@ -48,6 +49,7 @@ def obs(seed: int = 0) -> dict:
 
 
 def test_chunk_is_the_denormalized_model_output(policy):
+    policy.cfg = dataclasses.replace(policy.cfg, clip_actions=False)
     out = policy.infer(obs())
     assert out["actions"].shape == (4, ACTION_DIM) and out["actions"].dtype == np.float32
     assert out["cot"] is None
@@ -64,6 +66,15 @@ def test_chunk_is_the_denormalized_model_output(policy):
     )
     expected = norm.unnormalize("action", chunk[0, :, :ACTION_DIM].numpy())
     np.testing.assert_allclose(out["actions"], expected, rtol=1e-5, atol=1e-5)
+    assert out["clipped"].tolist() == [0] * ACTION_DIM
+    # clipping on (the default): the same chunk clipped to the stored limits, counted per dim
+    policy.cfg = dataclasses.replace(policy.cfg, clip_actions=True)
+    policy.reset()
+    clipped = policy.infer(obs())
+    lim = policy.action_limits
+    np.testing.assert_allclose(clipped["actions"], np.clip(expected, lim.low, lim.high), rtol=1e-5, atol=1e-5)
+    outside = (expected < lim.low - 1e-4) | (expected > lim.high + 1e-4)
+    assert (clipped["clipped"] >= outside.sum(0)).all() and clipped["clipped"].sum() <= outside.size
 
 
 def test_save_load_gives_identical_actions(policy, tmp_path):
@@ -121,3 +132,111 @@ def test_refresh_every():
     assert PolicyConfig().refresh_every is None
     assert PolicyConfig(mode="cot").refresh_every == 1
     assert PolicyConfig(mode="refresh=5").refresh_every == 5
+
+
+# ---- robot-facing guards -------------------------------------------------------------------------------
+
+
+def test_action_limits_from_stats_ignore_one_outlier():
+    rng = np.random.default_rng(0)
+    data = rng.normal(0.0, 0.01, (2000, 3))
+    data[17, 2] = 1e6  # one corrupt row: min/max move, q01/q99 do not
+    rs = RunningStats("action", 3)
+    rs.update(data)
+    fs = rs.result()
+    lim = ActionLimits.from_stats(fs, margin=0.25)
+    band = fs.q99 - fs.q01
+    np.testing.assert_allclose(lim.low, np.maximum(fs.min, fs.q01 - 0.25 * band))
+    np.testing.assert_allclose(lim.high, np.minimum(fs.max, fs.q99 + 0.25 * band))
+    assert fs.max[2] == 1e6 and lim.high[2] < 0.1  # the outlier does not open the bound
+    acts, counts = lim.clip(np.array([[0.0, 5.0, -5.0], [1e5, 0.0, 0.0]], np.float32))
+    assert counts.tolist() == [1, 1, 1] and acts.dtype == np.float32
+    assert (acts >= lim.low.astype(np.float32)).all() and (acts <= lim.high.astype(np.float32)).all()
+    with pytest.raises(ValueError, match=r"low\[1\]"):
+        ActionLimits(np.array([0.0, 2.0]), np.array([1.0, 1.0]), "test")
+
+
+def test_limits_and_observation_spec_round_trip_and_a_user_file_overrides(policy, tmp_path):
+    policy.save(tmp_path / "p")
+    meta = json.loads((tmp_path / "p" / "policy.json").read_text())
+    assert meta["observation"]["action_dim"] == ACTION_DIM and meta["observation"]["state_dim"] == STATE_DIM
+    assert meta["action_limits"]["source"] == "stats" and len(meta["action_limits"]["low"]) == ACTION_DIM
+    loaded = ErvlaPolicy.load(tmp_path / "p")
+    np.testing.assert_array_equal(loaded.action_limits.low, policy.action_limits.low)
+    assert loaded.observation == policy.observation
+    user = tmp_path / "limits.json"
+    user.write_text(json.dumps({"low": [-0.1] * ACTION_DIM, "high": [0.1] * ACTION_DIM}))
+    tight = ErvlaPolicy.load(tmp_path / "p", action_limits=user)
+    out = tight.infer(obs())
+    assert tight.action_limits.source == "limits.json" and np.abs(out["actions"]).max() <= np.float32(0.1)
+    assert out["clipped"].sum() > 0
+    user.write_text(json.dumps({"low": [-0.1] * 3, "high": [0.1] * 3}))
+    with pytest.raises(ValueError, match="3 dims"):
+        ErvlaPolicy.load(tmp_path / "p", action_limits=user)
+    off = ErvlaPolicy.load(tmp_path / "p", clip_actions=False)
+    assert off.infer(obs())["clipped"].sum() == 0
+
+
+def test_stats_of_another_width_fail_before_the_weights_load(policy, tmp_path, monkeypatch):
+    policy.save(tmp_path / "p")
+    rng = np.random.default_rng(1)
+    feats = {}
+    for key, d in (("action", 6), ("observation.state", STATE_DIM)):  # a 6-d action stats for a 7-d model
+        rs = RunningStats(key, d)
+        rs.update(rng.normal(size=(100, d)))
+        feats[key] = rs.result()
+    DatasetStats.build(feats).save(tmp_path / "p" / "stats.json")
+
+    def no_weights(*a, **k):
+        raise AssertionError("weights were loaded before the stats were checked")
+
+    monkeypatch.setattr(ERVLA, "from_pretrained", no_weights)
+    with pytest.raises(
+        ValueError, match=r"'action' has width 6 but policy\.json observation\.action_dim = 7"
+    ):
+        ErvlaPolicy.load(tmp_path / "p")
+
+
+def test_non_finite_state_is_refused_in_float32(policy):
+    for bad in (1e39, np.inf, np.nan):
+        o = obs()
+        o["state"] = np.full(STATE_DIM, bad)
+        with pytest.raises(ValueError, match="'state' is not finite in float32"):
+            policy.infer(o)
+
+
+def test_non_finite_model_output_is_an_error_never_actions(policy, monkeypatch):
+    real = policy.model.predict
+
+    def nan_predict(*a, **k):
+        out = real(*a, **k)
+        out["actions"] = out["actions"].clone()
+        out["actions"][0, 1, 2] = float("nan")
+        return out
+
+    monkeypatch.setattr(policy.model, "predict", nan_predict)
+    with pytest.raises(NonFiniteActionError, match="1 of 28 values, dims \\[2\\]"):
+        policy.infer(obs())
+    o = obs()
+    o["state"] = np.full(STATE_DIM, 1e20)  # finite in float32, overflows inside the model or not:
+    monkeypatch.undo()
+    try:
+        out = policy.infer(o)
+    except (ValueError, NonFiniteActionError):
+        return
+    assert np.isfinite(out["actions"]).all()  # never NaN actions
+
+
+def test_sessions_keep_their_own_episode_state(policy):
+    policy.cfg = dataclasses.replace(policy.cfg, mode="refresh=2", max_cot_tokens=4, min_cot_tokens=4)
+    alone = policy.new_session()
+    expected = [alone.infer(obs(i)) for i in range(3)]
+    a, b = policy.new_session(), policy.new_session()
+    got = []
+    for i in range(3):
+        got.append(a.infer(obs(i)))
+        b.infer(obs(100 + i))  # interleaved: another client's calls must not move a's counter or noise
+        b.reset()
+    for e, g in zip(expected, got, strict=True):
+        np.testing.assert_array_equal(e["actions"], g["actions"])
+        assert e["cot"] == g["cot"]

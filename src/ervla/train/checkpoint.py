@@ -25,7 +25,6 @@ import logging
 import random
 import re
 import shutil
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +35,7 @@ from safetensors.torch import load_file, save_file
 from ervla.data.stats import DatasetStats
 from ervla.io_utils import atomic_directory, atomic_write_json, atomic_write_text
 from ervla.model.ervla import BACKBONE_DIR, ERVLA
-from ervla.policy import POLICY_FILE, POLICY_FORMAT, STATS_FILE, PolicyConfig
+from ervla.policy import POLICY_FILE, STATS_FILE, PolicyConfig, default_policy_meta
 
 logger = logging.getLogger(__name__)
 
@@ -114,13 +113,11 @@ def write_policy_folder(path: Path, model: ERVLA, processor: Any, stats: Dataset
     model.save_pretrained(path)
     processor.save_pretrained(path / BACKBONE_DIR)
     stats.save(path / STATS_FILE)
-    meta = {
-        "format": POLICY_FORMAT,
-        "norm_mode": "gaussian",  # the trainer's normalization (paper: Gaussian for actions and states)
-        "state_key": "observation.state",
-        "action_key": "action",
-        "policy": asdict(PolicyConfig()),
-    }
+    # the trainer's normalization (paper: Gaussian for actions and states); action limits and the
+    # observation spec (widths, names, the processor's views) come from the stats, as in ErvlaPolicy.save
+    views = getattr(getattr(processor, "cfg", None), "views", None)
+    views = None if views is None else tuple(views)
+    meta = default_policy_meta(stats, "gaussian", PolicyConfig(), views=views)
     (path / POLICY_FILE).write_text(json.dumps(meta, indent=2))
 
 
