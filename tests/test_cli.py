@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -56,14 +57,15 @@ def test_stats_writes_loadable_json(dataset, tmp_path, capsys):
     assert "stats written to" in capsys.readouterr().out
 
 
-def test_unknown_spec_is_a_clean_error(dataset, caplog):
+def test_unknown_spec_is_a_clean_error(dataset, capsys):
     assert main(["inspect", str(dataset), "--spec", "no_such_robot"]) == 2
-    assert "built-ins" in caplog.text
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "built-ins" in err and "Traceback" not in err
 
 
-def test_missing_dataset_is_a_clean_error(tmp_path, caplog):
+def test_missing_dataset_is_a_clean_error(tmp_path, capsys):
     assert main(["inspect", str(tmp_path / "nope")]) == 2
-    assert "does not exist" in caplog.text
+    assert "does not exist" in capsys.readouterr().err
 
 
 def test_console_script_runs_the_demo_on_the_simulator(tmp_path):
@@ -96,3 +98,205 @@ def test_sim_tasks_lists_the_suite(capsys):
     assert main(["sim", "tasks", "--tasks", "clearing/basic"]) == 0
     out = capsys.readouterr().out
     assert "clearing/basic/" in out and "basket" in out
+
+
+# ---- every user mistake of issue 15: one line on stderr naming the fix, exit code 2, no traceback ----
+
+
+def error_line(capsys) -> str:
+    """The single error line main() wrote to stderr (asserts there is exactly one, and no traceback)."""
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("error: ")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+@pytest.fixture
+def fake_corpus(tmp_path):
+    """A folder that passes the pre-flight check (corpus.json present); nothing loads it."""
+    c = tmp_path / "corpus"
+    c.mkdir()
+    (c / "corpus.json").write_text("{}")
+    return c
+
+
+def test_mistake_bare_train_without_demo_names_make_demo(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["train"]) == 2
+    assert error_line(capsys) == (
+        "error: data.corpora[0] ('demo'): runs/demo/corpus does not exist; run `make demo` first (it writes "
+        "this corpus), or build shards with `ervla corpus build DATASET --out runs/demo/corpus` or pass "
+        "--corpus DIR"
+    )
+
+
+def test_mistake_missing_tiny_backbone_is_not_a_hub_lookup(tmp_path, monkeypatch, fake_corpus, capsys):
+    import huggingface_hub
+
+    def no_hub(*a, **k):
+        raise AssertionError("the hub was contacted")
+
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", no_hub)
+    monkeypatch.chdir(tmp_path)
+    assert main(["train", "--preset", "debug-cpu", "--corpus", str(fake_corpus), "--steps", "20"]) == 2
+    assert error_line(capsys) == (
+        "error: model.backbone.model_id=runs/demo/tiny-backbone does not exist: `make demo` builds this tiny "
+        "random backbone (or --set model.backbone.model_id=FOLDER_OR_HUB_ID)"
+    )
+
+
+def test_debug_preset_and_demo_agree_on_paths():
+    from ervla.cli import DemoArgs
+    from ervla.train.config import get_train_preset
+
+    cfg, demo = get_train_preset("debug-cpu"), DemoArgs()
+    assert Path(cfg.model.backbone.model_id) == demo.out / "tiny-backbone"  # where the demo builds it
+    assert Path(cfg.data.corpora[0].path) == demo.out / "corpus"
+
+
+def test_mistake_resume_uses_the_runs_own_config(tmp_path, capsys):
+    import dataclasses
+
+    from ervla.train.config import CorpusEntry, get_train_preset
+
+    run = tmp_path / "run"
+    ckpt = run / "checkpoints" / "step-00000020"
+    ckpt.mkdir(parents=True)
+    (run / "checkpoints" / "latest").write_text("step-00000020")
+    saved = get_train_preset("debug-cpu")
+    saved = dataclasses.replace(
+        saved,
+        output_dir=str(run),
+        data=dataclasses.replace(saved.data, corpora=(CorpusEntry("mine", "c/mine"),)),
+    )
+    (ckpt / "train_config.json").write_text(saved.to_json())
+    # the preset's corpus would be runs/demo/corpus: the error proves the run's own config was read
+    assert main(["train", "--preset", "debug-cpu", "--resume", "latest", "--output-dir", str(run)]) == 2
+    assert error_line(capsys) == (
+        "error: data.corpora[0] ('mine'): c/mine does not exist; build shards with `ervla corpus build "
+        "DATASET --out c/mine` or pass --corpus DIR"
+    )
+
+
+def test_mistake_resume_without_checkpoint(tmp_path, capsys):
+    assert main(["train", "--resume", "latest", "--output-dir", str(tmp_path)]) == 2
+    assert error_line(capsys) == (
+        f"error: --resume latest: {tmp_path}/checkpoints/latest does not exist; no checkpoint in "
+        f"{tmp_path} yet"
+    )
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        (
+            "model.choice=Flase",
+            "error: --set model.choice=Flase: expected bool, got 'Flase' (write true or false)",
+        ),
+        ("optim.lr=1e-4x", "error: --set optim.lr=1e-4x: expected float, got '1e-4x'"),
+        ("model.choise=false", "error: override 'model.choise': ERVLAConfig has no field 'choise'; known "),
+    ],
+)
+def test_mistake_badly_typed_set(override, message, capsys):
+    assert main(["train", "--set", override]) == 2
+    assert error_line(capsys).startswith(message)
+
+
+def test_mistake_data_is_checked_before_the_backbone_downloads(tmp_path, monkeypatch, capsys):
+    import huggingface_hub
+
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", lambda *a, **k: pytest.fail("hub contacted"))
+    hub_model = "model.backbone.model_id=Qwen/Qwen3-VL-4B-Instruct"
+    assert main(["train", "--corpus", str(tmp_path / "none"), "--set", hub_model]) == 2
+    assert error_line(capsys) == (
+        f"error: data.corpora[0] ('none'): {tmp_path}/none does not exist; build shards with `ervla corpus "
+        f"build DATASET --out {tmp_path}/none` or pass --corpus DIR"
+    )
+
+
+def test_mistake_uncached_hub_backbone_offline(tmp_path, monkeypatch, fake_corpus, capsys):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "empty-cache"))
+    args = ["train", "--corpus", str(fake_corpus), "--set", "model.backbone.model_id=org/not-cached"]
+    assert main(args) == 2
+    assert error_line(capsys) == (
+        "error: model.backbone.model_id=org/not-cached: not in the local Hugging Face cache and "
+        "HF_HUB_OFFLINE=1; "
+        "download it once online (huggingface-cli download org/not-cached --repo-type model) or unset "
+        "HF_HUB_OFFLINE"
+    )
+
+
+def test_mistake_unknown_sim_task(capsys):
+    assert main(["sim", "tasks", "--tasks", "drawer/basics"]) == 2
+    assert error_line(capsys) == (
+        "error: --tasks drawer/basics: unknown task 'drawer/basics'; use a task id such as "
+        "'drawer/basic/blue_car', '<family>/<tier>' (families ('drawer', 'clearing'), tiers ('basic', "
+        "'distractors', 'semantic', 'long_horizon')), a family, or 'all'"
+    )
+
+
+def test_mistake_corpus_build_of_missing_dataset(tmp_path, capsys):
+    assert main(["corpus", "build", str(tmp_path / "ds"), "--out", str(tmp_path / "c")]) == 2
+    assert error_line(capsys) == (
+        f"error: DATASET {tmp_path}/ds does not exist; give a LeRobot folder or HDF5 file"
+    )
+
+
+def test_corpus_build_writes_shards_train_accepts(dataset, tmp_path, capsys):
+    out = tmp_path / "corpus"
+    assert main(["corpus", "build", str(dataset), "--out", str(out), "--image-format", "png"]) == 0
+    meta = json.loads((out / "corpus.json").read_text())
+    assert (meta["num_episodes"], meta["num_frames"]) == (2, 24)
+    assert main(["corpus", "info", str(out)]) == 0
+    assert "24" in capsys.readouterr().out
+    from ervla.train.cli import TrainArgs, check_inputs, resolve_config
+
+    check_inputs(resolve_config(TrainArgs(corpus=(str(out),))), resuming=True)  # the corpus passes
+
+
+@pytest.mark.parametrize(
+    ("argv", "needles"),
+    [
+        (["train"], ["Train ERVLA", "--resume", "repeatable"]),
+        (["demo"], ["closed-loop evaluation", "pinhole-drawn episodes", "backbone"]),
+        (["stats"], ["ervla_norm_stats.json"]),
+        (["annotate"], ["vllm-qwen", "ervla annotate viz DATASET"]),
+        (["sim", "generate"], ["45 s of wall time per episode"]),
+        (["corpus", "build"], ["ervla train --corpus"]),
+    ],
+)
+def test_help_is_current(argv, needles, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([*argv, "--help"])
+    assert e.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())
+    for needle in needles:
+        assert needle in out, needle
+    assert "Command-line arguments of" not in out
+
+
+def test_version(capsys):
+    import ervla
+
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"ervla {ervla.__version__}"
+
+
+def test_quiet_logs_by_default_and_detail_with_v(capsys):
+    import logging
+
+    from ervla.cli import setup_logging
+
+    for verbose in (0, 1):
+        setup_logging(verbose)
+        logging.getLogger("OpenGL.acceleratesupport").info("No OpenGL_accelerate module loaded: x")
+        logging.getLogger("DeepSpeed").warning("Setting accelerator to CPU. If you have GPU ...")
+        logging.getLogger("transformers.x").info("chatter")
+        logging.getLogger("ervla.x").info("progress")
+        err = capsys.readouterr().err
+        assert ("No OpenGL_accelerate" in err, "Setting accelerator" in err, "chatter" in err) == (
+            (bool(verbose),) * 3
+        )
+        assert "progress" in err
+    setup_logging(0)

@@ -52,9 +52,10 @@ def resolve(
     path = Path(s).expanduser()
     if path.exists():
         return path
+    arg = f"{flag}{s}" if flag.endswith("=") else f"{flag} {s}"  # how the user wrote it
     if not is_repo_id(s):
         raise FileNotFoundError(
-            f"{flag} {s}: this {what} does not exist locally (and is not a Hub id org/name); "
+            f"{arg}: this {what} does not exist locally (and is not a Hub id org/name); "
             "check the path, or give a Hugging Face repo id"
         )
     repo_id, _, revision = s.partition("@")
@@ -78,20 +79,20 @@ def resolve(
     except LocalEntryNotFoundError:
         if is_offline:
             raise FileNotFoundError(
-                f"{flag} {s}: not in the local Hugging Face cache and HF_HUB_OFFLINE=1; download it once "
+                f"{arg}: not in the local Hugging Face cache and HF_HUB_OFFLINE=1; download it once "
                 f"online (huggingface-cli download {repo_id} --repo-type {repo_type}) or unset HF_HUB_OFFLINE"
             ) from None
         raise FileNotFoundError(
-            f"{flag} {s}: the Hub cannot be reached and the {what} is not cached; connect, or set HF_HOME "
+            f"{arg}: the Hub cannot be reached and the {what} is not cached; connect, or set HF_HOME "
             "to a cache that has it"
         ) from None
     except (RepositoryNotFoundError, GatedRepoError):
         raise FileNotFoundError(
-            f"{flag} {s}: no {repo_type} repo {repo_id!r} on the Hub (or it is private/gated: "
+            f"{arg}: no {repo_type} repo {repo_id!r} on the Hub (or it is private/gated: "
             "`huggingface-cli login`); a local folder of that name does not exist either"
         ) from None
     except RevisionNotFoundError:
-        raise FileNotFoundError(f"{flag} {s}: repo {repo_id!r} has no revision {revision!r}") from None
+        raise FileNotFoundError(f"{arg}: repo {repo_id!r} has no revision {revision!r}") from None
     logger.info("%s %s -> %s", what, s, local)
     return Path(local)
 

@@ -165,7 +165,8 @@ def pretrain_mixture(**overrides: Any) -> ERVLAConfig:
     return replace(base, **overrides)
 
 
-TINY_BACKBONE_DIR = "runs/tiny-backbone"  # where `ervla.model.tiny.build_tiny_checkpoint` is expected
+# where `make demo` (ervla.demo, out=runs/demo) builds the tiny random backbone the debug-cpu preset uses
+TINY_BACKBONE_DIR = "runs/demo/tiny-backbone"
 
 
 def tiny(**overrides: Any) -> ERVLAConfig:

@@ -27,6 +27,8 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
+DEMO_CORPUS = "runs/demo/corpus"  # what `make demo` writes and the debug-cpu preset trains on
+
 
 @dataclass(frozen=True)
 class TrainArgs:
@@ -123,9 +125,10 @@ def check_inputs(cfg: TrainConfig, resuming: bool = False) -> None:
             p = Path(e.path)
             if not (p / META_FILE).is_file():
                 why = "does not exist" if not p.exists() else f"has no {META_FILE} (no finished shards)"
+                demo = "run `make demo` first (it writes this corpus), or " if p == Path(DEMO_CORPUS) else ""
                 raise FileNotFoundError(
-                    f"{field}[{i}] ({e.name!r}): {p} {why}; build shards with `ervla corpus build DATASET "
-                    f"--out {p}` or pass --corpus DIR"
+                    f"{field}[{i}] ({e.name!r}): {p} {why}; {demo}build shards with `ervla corpus build "
+                    f"DATASET --out {p}` or pass --corpus DIR"
                 )
     if resuming:  # weights come from the checkpoint
         return

@@ -207,7 +207,7 @@ def debug_cpu() -> TrainConfig:
     return TrainConfig(
         model=model,
         data=DataConfig(
-            corpora=(CorpusEntry("debug", "runs/debug-corpus", 1.0),),
+            corpora=(CorpusEntry("demo", "runs/demo/corpus", 1.0),),  # what `make demo` writes
             sample=SampleConfig(horizon=model.horizon, augment=AugmentConfig(max_pixels=32 * 32)),
         ),
         optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=5),

@@ -1,0 +1,130 @@
+"""`ervla corpus build DATASET --out DIR`: training shards (frames joined with their Embodied-CoT
+annotations) from any dataset `ervla.data.source.open_source` reads, ready for `ervla train --corpus DIR`.
+
+The annotations default to the ones `ervla annotate DATASET` writes (`<dataset>/annotations/ecot`); frames
+without one get a null CoT (they still train the action expert, /no_cot).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_ANNOTATIONS = Path("annotations") / "ecot"  # where `ervla annotate` writes, inside the dataset
+
+
+@dataclass(frozen=True)
+class CorpusBuildArgs:
+    """Write training shards from a dataset and its Embodied-CoT annotations (for `ervla train --corpus`)."""
+
+    dataset: tyro.conf.Positional[Path]  # LeRobot folder (v3.0/v2.1), HDF5 demo file, or a Hub dataset id
+    out: Path  # shard folder to write (replaced atomically when it exists)
+    name: str | None = None  # corpus label in logs and metrics; default: the dataset folder's name
+    spec: str | None = None  # embodiment spec: built-in name or YAML/JSON path (ervla datasets need none)
+    annotations: Path | None = None  # annotation folder; default <dataset>/annotations/ecot when present
+    no_annotations: bool = False  # write shards without CoT even if annotations exist
+    views: tuple[str, ...] = ()  # cameras to keep; () = all
+    image_format: Literal["jpeg", "png"] = "jpeg"  # frame encoding in the shards (png: lossless, larger)
+    skip_invalid: bool = True  # skip (and count) invalid episodes instead of stopping at the first one
+
+
+@dataclass(frozen=True)
+class CorpusInfoArgs:
+    """Summarize a shard folder: episodes, frames, views, widths, annotated frames."""
+
+    corpus: tyro.conf.Positional[Path]  # a shard folder written by `ervla corpus build`
+
+
+@dataclass(frozen=True)
+class CorpusArgs:
+    """Training shards: `ervla corpus build DATASET --out DIR`, `ervla corpus info DIR`."""
+
+    command: tyro.conf.OmitArgPrefixes[  # what to do with shards
+        Annotated[CorpusBuildArgs, tyro.conf.subcommand("build")]
+        | Annotated[CorpusInfoArgs, tyro.conf.subcommand("info")]
+    ]
+
+
+def run_corpus(args: CorpusArgs) -> int:
+    """Dispatch `ervla corpus ...`; returns the exit code."""
+    if isinstance(args.command, CorpusInfoArgs):
+        return run_corpus_info(args.command)
+    return run_corpus_build(args.command)
+
+
+def run_corpus_info(args: CorpusInfoArgs) -> int:
+    """Print the corpus summary (stdout); exit code 0."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from ervla.data.corpus import Corpus
+
+    c = Corpus(args.corpus)
+    table = Table(title=f"corpus {c.meta['name']!r} ({args.corpus})", show_header=False)
+    rows = {
+        "episodes": c.meta["num_episodes"],
+        "frames": c.meta["num_frames"],
+        "views": ", ".join(c.meta["views"]),
+        "action / state width": f"{c.meta['action_dim']} / {c.meta['state_dim']}",
+        "state rotation": c.meta.get("state_rotation"),
+        "shards": len(c.meta["shards"]),
+        "image format": c.meta.get("image_format"),
+    }
+    for k, v in rows.items():
+        table.add_row(k, str(v))
+    Console().print(table)
+    return 0
+
+
+def annotations_dir(args: CorpusBuildArgs) -> Path | None:
+    """The annotation folder to join, or None (explicit one must exist)."""
+    if args.no_annotations:
+        return None
+    if args.annotations is not None:
+        if not args.annotations.is_dir():
+            raise FileNotFoundError(
+                f"--annotations {args.annotations} does not exist; run `ervla annotate {args.dataset}` "
+                "first, or pass --no-annotations"
+            )
+        return args.annotations
+    default = args.dataset / DEFAULT_ANNOTATIONS
+    return default if default.is_dir() else None
+
+
+def run_corpus_build(args: CorpusBuildArgs) -> int:
+    """Build the shards; returns the exit code."""
+    from ervla.annotate.schema import load_annotations
+    from ervla.data.corpus import convert_dataset
+
+    if not args.dataset.exists():
+        raise FileNotFoundError(f"DATASET {args.dataset} does not exist; give a LeRobot folder or HDF5 file")
+    ann_dir = annotations_dir(args)
+    annotations = load_annotations(ann_dir, by="id") if ann_dir is not None else None
+    if annotations is None:
+        logger.warning(
+            "no annotations for %s (run `ervla annotate %s` first for CoT); shards carry actions only",
+            args.dataset,
+            args.dataset,
+        )
+    name = args.name or args.dataset.stem
+    kwargs: dict = {"annotations": annotations, "image_format": args.image_format}
+    if args.views:
+        kwargs["views"] = args.views
+    out = convert_dataset(
+        args.dataset, str(args.out), name, spec=args.spec, skip_invalid=args.skip_invalid, **kwargs
+    )
+    n = len(annotations) if annotations else 0
+    logger.info(
+        "corpus %r written to %s (%d annotated frames); train with: ervla train --corpus %s",
+        name,
+        out,
+        n,
+        out,
+    )
+    return 0
