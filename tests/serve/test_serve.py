@@ -155,7 +155,7 @@ def test_round_trip_gives_the_policys_actions_bitwise(served, client):
         (lambda o: o.update(images={}), "images", "non-empty"),
         (lambda o: o.update(state=np.zeros((2, 4))), "state", r"\(2, 4\)"),
         (lambda o: o.update(state=np.array(["a", "b"])), "state", "dtype"),
-        (lambda o: o.update(state=np.array([0.0, np.nan])), "state", "non-finite"),
+        (lambda o: o.update(state=np.array([0.0, np.nan])), "state", "not finite in float32"),
     ],
 )
 def test_bad_request_gets_an_error_naming_the_field_and_the_server_goes_on(client, mutate, field, match):

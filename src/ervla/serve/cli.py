@@ -1,46 +1,126 @@
-"""`ervla serve`: load a policy checkpoint and serve it over websockets (openpi-client compatible)."""
+"""`ervla serve`: load a policy checkpoint and serve it over websockets (openpi-client compatible).
+
+    ervla serve --checkpoint runs/x/checkpoints/step-00001000                 # ws://127.0.0.1:8000
+    ERVLA_SERVE_TOKEN=s3cret ervla serve --checkpoint DIR --host 0.0.0.0      # reachable, with a token
+
+From the robot, with the unmodified openpi-client:
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+    policy = WebsocketClientPolicy("robot-pc", 8000, api_key="s3cret")      # api_key only with a token
+    policy.get_server_metadata()["observation"]                              # views, image size, state dim
+    chunk = policy.infer({"images": {...}, "instruction": "...", "state": state})["actions"]
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 log = logging.getLogger(__name__)
 
+_HASHED = ("ervla_config.json", "ervla_heads.safetensors", "stats.json", "policy.json")
+
 
 @dataclass(frozen=True)
 class ServeArgs:
-    """Serve a policy folder (written by ErvlaPolicy.save) to robots over a websocket."""
+    """Serve a policy folder (written by ErvlaPolicy.save or a training checkpoint) to robots."""
 
-    checkpoint: Path  # a policy folder written by ErvlaPolicy.save (holds policy.json)
-    host: str = "0.0.0.0"  # interface to bind; "127.0.0.1" keeps it on this machine
+    checkpoint: Path  # a policy folder (holds policy.json)
+    host: str = "127.0.0.1"  # interface to bind; "0.0.0.0" exposes it to the network (use a token)
     port: int = 8000  # TCP port (openpi's default); 0 picks a free one
+    token: str | None = (
+        None  # shared secret clients send as "Authorization: Api-Key ..."; else $ERVLA_SERVE_TOKEN
+    )
     mode: str | None = None  # policy mode override: "no_cot", "cot", "refresh=k" (None = the saved one)
     num_steps: int | None = None  # Euler steps override (None = the checkpoint's)
     device: str = "cpu"  # torch device of the policy, e.g. "cuda"
+    action_limits: Path | None = None  # JSON {"low": [...], "high": [...]} replacing the stored bounds
+    clip_actions: bool = True  # clip chunks to the action limits; --no-clip-actions turns it off
+    views: tuple[str, ...] | None = None  # camera views to require when the checkpoint records none
+    image_size: tuple[int, int] | None = None  # training (H, W) when the checkpoint records none
+    control_hz: float | None = None  # control rate to advertise when the checkpoint records none
+    embodiment: str | None = None  # embodiment name to advertise when the checkpoint records none
+    max_connections: int = 8  # concurrent connections (more get HTTP 503)
+    max_message_mb: float | None = None  # frame cap in MiB; None = sized from the views and image size
+    request_timeout_s: float = 60.0  # per-request deadline (an error reply after it)
+
+
+def checkpoint_fingerprint(path: Path) -> str:
+    """sha256 over the policy folder's config, heads, stats, policy.json and backbone weights (names +
+    bytes, sorted), so a robot can tell which checkpoint answers without learning where it lies."""
+    h = hashlib.sha256()
+    files = [path / n for n in _HASHED] + sorted((path / "backbone").glob("*.safetensors"))
+    for f in files:
+        if f.is_file():
+            h.update(f.relative_to(path).as_posix().encode() + b"\0")
+            with open(f, "rb") as fh:
+                for block in iter(lambda fh=fh: fh.read(1 << 22), b""):
+                    h.update(block)
+    return h.hexdigest()
 
 
 def run_serve(args: ServeArgs) -> int:
     """Load the checkpoint and serve until interrupted; returns the exit code (0 after Ctrl-C)."""
     from ervla.policy import ErvlaPolicy
-    from ervla.serve.server import PolicyServer
+    from ervla.serve.server import TOKEN_ENV, PolicyServer, ServerLimits
 
     if not 0 <= args.port <= 65535:
         raise ValueError(f"port={args.port}; use 0..65535 (0 = a free port)")
-    overrides: dict[str, object] = {}
+    if args.max_connections < 1:
+        raise ValueError(f"max_connections={args.max_connections}; use >= 1")
+    overrides: dict[str, object] = {"clip_actions": args.clip_actions}
     if args.mode is not None:
         overrides["mode"] = args.mode
     if args.num_steps is not None:
         overrides["num_steps"] = args.num_steps
-    policy = ErvlaPolicy.load(args.checkpoint, device=args.device, **overrides)
+    policy = ErvlaPolicy.load(
+        args.checkpoint, device=args.device, action_limits=args.action_limits, **overrides
+    )
+    spec = policy.observation
+    fill = {
+        k: v
+        for k, v in (
+            ("views", args.views),
+            ("image_size", args.image_size),
+            ("control_hz", args.control_hz),
+            ("embodiment", args.embodiment),
+        )
+        if v is not None
+    }
+    if fill:
+        spec = dataclasses.replace(spec, **fill)
+        policy.observation = spec
+    if spec.views is None:
+        log.warning(
+            "the checkpoint records no camera views: each session's first request fixes them (--views)"
+        )
+    token = args.token or os.environ.get(TOKEN_ENV) or None
+    if args.host not in ("127.0.0.1", "localhost", "::1") and token is None:
+        log.warning(
+            "serving on %s without a token: anyone who reaches the port can drive the robot", args.host
+        )
+    if not args.clip_actions:
+        log.warning("action clipping is OFF (--no-clip-actions): chunks go out as the model predicts them")
     metadata = {
         "policy": "ervla",
-        "checkpoint": str(args.checkpoint),
+        "checkpoint": {
+            "name": args.checkpoint.resolve().name,
+            "sha256": checkpoint_fingerprint(args.checkpoint),
+        },
         "mode": policy.cfg.mode,
         "action_horizon": int(policy.model.cfg.backbone.action_horizon),
     }
-    server = PolicyServer(policy, host=args.host, port=args.port, metadata=metadata)
+    limits = ServerLimits(
+        max_message_bytes=None if args.max_message_mb is None else int(args.max_message_mb * 2**20),
+        max_connections=args.max_connections,
+        request_timeout_s=args.request_timeout_s,
+    )
+    server = PolicyServer(
+        policy, host=args.host, port=args.port, metadata=metadata, limits=limits, token=token
+    )
     try:
         server.serve_forever()
     except KeyboardInterrupt:

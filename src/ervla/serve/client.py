@@ -3,13 +3,16 @@
     policy = WebsocketClientPolicy("localhost", 8000)
     out = policy.infer({"images": {...}, "instruction": "...", "state": state})   # out["actions"] (T, D)
     policy.reset()          # on an ervla server; a no-op on a server that does not advertise "reset"
-Works against an ervla `PolicyServer` or an openpi `WebsocketPolicyServer`.
+Works against an ervla `PolicyServer` or an openpi `WebsocketPolicyServer`. Each connection is its own
+session on an ervla server: `reset()` restarts only this client's episode. With a server token, pass
+`api_key=` (or set $ERVLA_SERVE_TOKEN). Execute chunks with `ervla.serve.executor.ChunkExecutor`.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 
 from websockets.sync.client import ClientConnection, connect
@@ -37,11 +40,13 @@ class WebsocketClientPolicy:
         host: str = "localhost",
         port: int | None = 8000,
         connect_timeout_s: float | None = 60.0,  # retry a refused connection this long (None = forever)
-        api_key: str | None = None,  # sent as "Authorization: Api-Key ..." (openpi's header)
+        api_key: str
+        | None = None,  # sent as "Authorization: Api-Key ..." (openpi's header); else $ERVLA_SERVE_TOKEN
     ):
         self._uri = host if host.startswith(("ws://", "wss://")) else f"ws://{host}"
         if port is not None:
             self._uri += f":{port}"
+        api_key = api_key or os.environ.get("ERVLA_SERVE_TOKEN") or None
         self._headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
         self._ws, self._metadata = self._connect(connect_timeout_s)
 
@@ -72,7 +77,8 @@ class WebsocketClientPolicy:
         return self._request(obs)
 
     def reset(self) -> None:
-        """Reset the server's policy (CoT cache, noise seed); a no-op if the server has no reset control."""
+        """Reset this session's episode (CoT cache, refresh counter, noise seed) on the server; a no-op if
+        the server has no reset control (an openpi server)."""
         if "reset" in self._metadata.get("controls", ()):
             self._request({CONTROL_KEY: "reset"})
 

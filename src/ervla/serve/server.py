@@ -1,29 +1,51 @@
 """A websocket policy server speaking openpi's protocol (openpi-client's WebsocketClientPolicy works).
 
 Protocol, one connection:
-  1. on connect the server sends the metadata map (msgpack, `msgpack_numpy` encoding);
+  1. on connect the server sends the metadata map (msgpack, `msgpack_numpy` encoding): "protocol",
+     "controls", the observation spec under "observation" (views, image_size and the accepted
+     image_scale_range, state_dim, instruction_required), "action_horizon", "action_dim", "action_names",
+     "control_hz", "embodiment", "checkpoint" {"name", "sha256"}, "action_limits", "max_message_bytes";
   2. each binary frame from the client is a packed observation {"images": {view: (H, W, 3) uint8},
      "instruction": str, "state": (S,) number}; the reply is the packed policy output {"actions": (T, D)
-     float32, "cot", "timing"} plus "server_timing" {"infer_ms", "prev_total_ms"} (as openpi's server);
+     float32, "cot", "timing", "clipped": (D,) values clipped per dim} plus "server_timing" {"infer_ms",
+     "prev_total_ms"} (as openpi's server);
   3. a bad request gets one *text* frame holding JSON {"error": {"type", "field", "message"}} and the
      connection stays open for the next request (an openpi client raises it as RuntimeError, ours as
-     `ServeError` with the field);
-  4. ervla extension: the request {"__control__": "reset"} calls `policy.reset()` and is answered with
-     {"reset": True, "server_timing": ...}; the metadata lists it under "controls", so a client can tell
-     an ervla server from an openpi one (which has no reset).
-One policy is shared by all connections; inference and reset run one at a time under a lock, in a worker
-thread, so the event loop keeps accepting connections and answering health checks (GET /healthz).
+     `ServeError` with the field). Types: "RequestError" (the request is wrong; `field` names it),
+     "NonFiniteActionError" (the model produced NaN/Inf: no actions are ever sent then), "RequestTimeout",
+     and the policy's own exception name. Messages are bounded (`ServerLimits.max_error_chars`) and never
+     quote client content beyond short key names, dtypes and shapes;
+  4. ervla extension: the request {"__control__": "reset"} resets THIS connection's episode (CoT cache,
+     refresh counter, noise generator) and is answered with {"reset": True, "server_timing": ...}; the
+     metadata lists it under "controls", so a client can tell an ervla server from an openpi one.
+
+Sessions: the model is shared; each connection gets its own episode state from `policy.new_session()`
+(an `ErvlaPolicy` has it). A policy without `new_session` is shared as it is (one episode for all).
+Inference runs one at a time under a lock in a worker thread; decoding, validation, error formatting and
+request logging also run off the event loop, so a hostile request cannot delay `GET /healthz`.
+
+Bounds (`ServerLimits`): websocket frame size (default sized for the advertised views and image size at
+the largest accepted scale), a connection cap (HTTP 503 beyond it), per-request and idle timeouts, at most
+2 queued frames per connection, bounded error text. Access: bind 127.0.0.1 by default; with a token,
+the handshake needs "Authorization: Api-Key <token>" (what openpi-client sends for `api_key=`), else 401.
+
+Images: with a recorded training size (H, W), each image side must be within `image_scale_range` times
+it (default 0.5..2); the processor resizes what it accepts (at most `max_image_pixels`), so any size in
+the range is fine. Without a recorded size, sides must be within [min_image_side, max_image_side]. With
+recorded views the request must carry exactly those views; without, a session's first request fixes them.
 """
 
 from __future__ import annotations
 
 import asyncio
+import hmac
 import http
 import json
 import logging
 import threading
 import time
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -37,12 +59,41 @@ logger = logging.getLogger(__name__)
 CONTROL_KEY = "__control__"  # key of a control request ({"__control__": "reset"})
 CONTROLS = ("reset",)  # control requests this server understands (advertised in the metadata)
 PROTOCOL = "openpi-websocket/msgpack-numpy"  # advertised in the metadata
+TOKEN_ENV = "ERVLA_SERVE_TOKEN"  # environment variable holding the shared token (`ervla serve`)
 
 
 class Policy(Protocol):
     def infer(self, obs: Mapping[str, Any]) -> Mapping[str, Any]: ...
 
     def reset(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class ServerLimits:
+    """Resource bounds of one server; defaults fit one robot with a few cameras."""
+
+    max_message_bytes: int | None = None  # frame cap; None = sized from the observation spec (see below)
+    max_connections: int = 8  # concurrent connections; more get HTTP 503
+    request_timeout_s: float = 60.0  # a request not answered in time gets a RequestTimeout error reply
+    idle_timeout_s: float | None = 600.0  # close a connection silent this long (frees its slot)
+    max_error_chars: int = 400  # error replies and log lines are cut to this length
+    max_views: int = 8  # camera views per request when the spec records none
+    min_image_side: int = 16  # image side bounds when the spec records no training size
+    max_image_side: int = 2048
+    image_scale_range: tuple[float, float] = (0.5, 2.0)  # accepted side / training side
+    max_instruction_chars: int = 2000  # instruction length cap
+    max_state_dim: int = 256  # state width cap when the spec records none
+
+    def message_bytes(self, spec: Any) -> int:
+        """The frame cap: explicit, else views x (scaled training image) bytes + 256 KiB, else 8 MiB."""
+        if self.max_message_bytes is not None:
+            return int(self.max_message_bytes)
+        views = getattr(spec, "views", None)
+        size = getattr(spec, "image_size", None)
+        if views and size:
+            hi = self.image_scale_range[1]
+            return int(len(views) * int(size[0] * hi) * int(size[1] * hi) * 3 + 256 * 1024)
+        return 8 * 1024 * 1024
 
 
 class RequestError(ValueError):
@@ -53,91 +104,226 @@ class RequestError(ValueError):
         self.field = field
 
 
-def validate_observation(obs: Any) -> dict[str, Any]:
-    """Check the observation's required fields; returns a dict with `state` as a 1-D array.
+def _name(key: Any) -> str:
+    """A client-supplied key, safe to quote: at most 40 characters of its repr."""
+    text = key if isinstance(key, str) else repr(key)
+    return text if len(text) <= 40 else text[:37] + "..."
 
-    Raises RequestError naming the field, the value seen and what is expected. Extra keys pass through.
+
+def _tname(x: Any) -> str:
+    return type(x).__name__
+
+
+def validate_observation(
+    obs: Any, spec: Any = None, limits: ServerLimits = ServerLimits(), views: tuple[str, ...] | None = None
+) -> dict[str, Any]:
+    """Check an observation against the policy's spec; returns it with `state` as a 1-D array.
+
+    spec: an `ObservationSpec` (or None: only generic checks); views: the views to require when the
+    spec records none (a session's first request fixes them). Raises RequestError naming the field,
+    what was seen (type, dtype, shape; never the content) and what is expected. Extra keys pass through.
     """
     if not isinstance(obs, Mapping):
-        raise RequestError(None, f"the request must be a map (observation dict), got {type(obs).__name__}")
+        raise RequestError(None, f"the request must be a map (observation dict), got {_tname(obs)}")
     missing = [k for k in ("images", "instruction", "state") if k not in obs]
     if missing:
+        have = sorted(_name(k) for k in list(obs)[:10])
         raise RequestError(
             missing[0],
-            f"observation has no {missing[0]!r} (missing {missing}, has {sorted(map(str, obs))}); send "
+            f"observation has no {missing[0]!r} (missing {missing}, has {have}); send "
             '{"images": {view: (H, W, 3) uint8}, "instruction": str, "state": (S,) float}',
         )
     images = obs["images"]
     if not isinstance(images, Mapping) or not images:
-        raise RequestError(
-            "images", f"'images' must be a non-empty map view -> (H, W, 3) uint8, got {images!r:.80}"
-        )
-    for view, img in images.items():
-        field = f"images.{view}"
+        what = "an empty map" if isinstance(images, Mapping) else _tname(images)
+        raise RequestError("images", f"'images' must be a non-empty map view -> (H, W, 3) uint8, got {what}")
+    for view in images:
         if not isinstance(view, str):
-            raise RequestError("images", f"image view names must be strings, got {view!r}")
-        if not isinstance(img, np.ndarray):
+            raise RequestError("images", f"image view names must be strings, got a {_tname(view)}")
+    want = tuple(spec.views) if spec is not None and spec.views else views
+    if want is not None:
+        unknown = [v for v in images if v not in want]
+        if unknown:
             raise RequestError(
-                field, f"{field} must be a numpy (H, W, 3) uint8 array, got {type(img).__name__}"
+                f"images.{_name(unknown[0])}",
+                f"unknown camera view {_name(unknown[0])!r}; this policy takes exactly {list(want)}",
             )
+        absent = [v for v in want if v not in images]
+        if absent:
+            raise RequestError(
+                f"images.{absent[0]}", f"camera view {absent[0]!r} is missing; this policy takes {list(want)}"
+            )
+    elif len(images) > limits.max_views:
+        raise RequestError("images", f"{len(images)} camera views; at most {limits.max_views} are accepted")
+    size = tuple(spec.image_size) if spec is not None and spec.image_size else None
+    lo_s, hi_s = limits.image_scale_range
+    for view, img in images.items():
+        field = f"images.{_name(view)}"
+        if not isinstance(img, np.ndarray):
+            raise RequestError(field, f"{field} must be a numpy (H, W, 3) uint8 array, got {_tname(img)}")
         if img.dtype != np.uint8:
-            raise RequestError(field, f"{field} has dtype {img.dtype}, expected uint8 (0..255 RGB)")
-        if img.ndim != 3 or img.shape[2] != 3 or img.shape[0] == 0 or img.shape[1] == 0:
-            raise RequestError(field, f"{field} has shape {img.shape}, expected (H, W, 3) with H, W > 0")
-    if not isinstance(obs["instruction"], str):
+            raise RequestError(field, f"{field} has dtype {img.dtype.str}, expected uint8 (0..255 RGB)")
+        if img.ndim != 3 or img.shape[2] != 3:
+            raise RequestError(field, f"{field} has shape {img.shape[:4]}, expected (H, W, 3)")
+        h, w = img.shape[:2]
+        if size is not None:
+            if not (lo_s * size[0] <= h <= hi_s * size[0] and lo_s * size[1] <= w <= hi_s * size[1]):
+                raise RequestError(
+                    field,
+                    f"{field} is {h}x{w}; the policy was trained on {size[0]}x{size[1]} and accepts "
+                    f"{lo_s:g}..{hi_s:g} times that per side; resize on the robot",
+                )
+        elif not (limits.min_image_side <= min(h, w) and max(h, w) <= limits.max_image_side):
+            raise RequestError(
+                field,
+                f"{field} is {h}x{w}; image sides must be in [{limits.min_image_side}, "
+                f"{limits.max_image_side}] pixels",
+            )
+    instruction = obs["instruction"]
+    if not isinstance(instruction, str):
+        raise RequestError("instruction", f"'instruction' must be a string, got {_tname(instruction)}")
+    if len(instruction) > limits.max_instruction_chars:
         raise RequestError(
-            "instruction", f"'instruction' must be a string, got {type(obs['instruction']).__name__}"
+            "instruction",
+            f"'instruction' has {len(instruction)} characters; at most {limits.max_instruction_chars}",
         )
+    if (spec is None or spec.instruction_required) and not instruction.strip():
+        raise RequestError("instruction", "'instruction' is empty; this policy needs the task in words")
     state = obs["state"]
     if isinstance(state, list | tuple):
+        if len(state) > limits.max_state_dim:
+            raise RequestError("state", f"'state' list has {len(state)} entries; expected (S,) numbers")
         try:
             state = np.asarray(state, dtype=np.float64)
-        except (TypeError, ValueError) as e:
-            raise RequestError("state", f"'state' list is not numeric: {e}") from None
+        except (TypeError, ValueError, OverflowError):
+            raise RequestError("state", "'state' list is not a flat list of numbers") from None
     if not isinstance(state, np.ndarray):
-        raise RequestError("state", f"'state' must be a 1-D numeric array, got {type(state).__name__}")
+        raise RequestError("state", f"'state' must be a 1-D numeric array, got {_tname(state)}")
     if state.dtype.kind not in "iuf":
-        raise RequestError("state", f"'state' has dtype {state.dtype}, expected a float or integer dtype")
+        raise RequestError("state", f"'state' has dtype {state.dtype.str}, expected a float or integer dtype")
     if state.ndim != 1:
-        raise RequestError("state", f"'state' has shape {state.shape}, expected (S,)")
-    if not np.all(np.isfinite(state)):
+        raise RequestError("state", f"'state' has shape {state.shape[:4]}, expected (S,)")
+    expected = spec.state_dim if spec is not None else None
+    if expected is not None and state.shape[0] != expected:
+        raise RequestError("state", f"'state' has width {state.shape[0]}; this policy takes {expected}")
+    if expected is None and state.shape[0] > limits.max_state_dim:
+        raise RequestError("state", f"'state' has width {state.shape[0]}; at most {limits.max_state_dim}")
+    # finite in float32, the dtype the model consumes (1e39 is finite in float64, inf in float32)
+    with np.errstate(over="ignore", invalid="ignore"):
+        bad = ~np.isfinite(state.astype(np.float32))
+    if bad.any():
+        dims = np.flatnonzero(bad)[:8].tolist()
         raise RequestError(
-            "state", f"'state' has non-finite values at {np.flatnonzero(~np.isfinite(state)).tolist()}"
+            "state",
+            f"'state' is not finite in float32 at {int(bad.sum())} dim(s), first {dims}; send finite values",
         )
     return {**obs, "state": state}
 
 
-def error_reply(exc: BaseException) -> str:
-    """The JSON text frame sent for a failed request."""
+def check_actions(out: Any) -> dict[str, Any]:
+    """The policy's reply: a map whose "actions" is a finite numeric array as it will be sent."""
+    from ervla.policy import NonFiniteActionError
+
+    if not isinstance(out, Mapping) or "actions" not in out:
+        raise RuntimeError(f"the policy returned {_tname(out)} without 'actions'")
+    actions = out["actions"]
+    if not isinstance(actions, np.ndarray) or actions.dtype.kind not in "fiu":
+        raise RuntimeError(f"the policy returned actions of type {_tname(actions)}; expected a float array")
+    if not np.isfinite(actions).all():  # in the dtype it is sent in
+        raise NonFiniteActionError("the policy produced non-finite actions; none are sent")
+    return dict(out)
+
+
+def error_reply(exc: BaseException, max_chars: int = 400) -> str:
+    """The JSON text frame sent for a failed request (message cut to `max_chars`)."""
     field = exc.field if isinstance(exc, RequestError) else None
     kind = "RequestError" if isinstance(exc, RequestError) else type(exc).__name__
-    return json.dumps({"error": {"type": kind, "field": field, "message": str(exc)}})
+    if isinstance(exc, TimeoutError):
+        kind = "RequestTimeout"
+    message = str(exc)
+    if len(message) > max_chars:
+        message = message[: max_chars - 3] + "..."
+    return json.dumps({"error": {"type": kind, "field": field, "message": message}})
+
+
+class _Session:
+    """One connection's state: its policy session, the views it fixed, its last round trip time."""
+
+    def __init__(self, policy: Any, peer: str) -> None:
+        maker = getattr(policy, "new_session", None)
+        self.policy = maker() if callable(maker) else policy  # own episode state when the policy has it
+        self.peer = peer
+        self.views: tuple[str, ...] | None = None
+        self.prev_total_ms: float | None = None
 
 
 class PolicyServer:
     """Serve one policy over websockets: `PolicyServer(policy, host, port, metadata).serve_forever()`.
 
     port=0 binds a free port; `start()` serves from a background thread (tests) and `stop()` ends it.
+    spec: the policy's `ObservationSpec` (default: `policy.observation` when it has one).
+    token: require "Authorization: Api-Key <token>" at the handshake (None = no authentication).
     """
 
     def __init__(
         self,
         policy: Policy,
-        host: str = "0.0.0.0",
+        host: str = "127.0.0.1",
         port: int = 8000,
         metadata: Mapping[str, Any] | None = None,
+        spec: Any = None,
+        limits: ServerLimits = ServerLimits(),
+        token: str | None = None,
     ):
         self.policy = policy
         self.host = host
         self.port = port  # the bound port once serving (differs from the argument for port=0)
-        self.metadata = {"protocol": PROTOCOL, "controls": list(CONTROLS), **(metadata or {})}
+        self.spec = spec if spec is not None else getattr(policy, "observation", None)
+        self.limits = limits
+        self.max_message_bytes = limits.message_bytes(self.spec)
+        self._token = token or None
+        if not callable(getattr(policy, "new_session", None)):
+            logger.warning("%s has no new_session(): all connections share one episode state", _tname(policy))
+        self.metadata = {
+            "protocol": PROTOCOL,
+            "controls": list(CONTROLS),
+            "max_message_bytes": self.max_message_bytes,
+            "auth": "api-key" if self._token else None,
+            **self._spec_metadata(),
+            **(metadata or {}),
+        }
         msgpack_numpy.packb(self.metadata)  # fail now, not at the first connection
-        self._lock = threading.Lock()  # one inference / reset at a time on the shared policy
+        self._lock = threading.Lock()  # one inference / reset at a time on the shared model
+        self._active = 0  # open connections (event-loop thread only)
         self._ready = threading.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._server: ws_server.Server | None = None
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
+
+    def _spec_metadata(self) -> dict[str, Any]:
+        spec = self.spec
+        if spec is None:
+            return {}
+        obs = {
+            "views": None if spec.views is None else list(spec.views),
+            "image_size": None if spec.image_size is None else list(spec.image_size),
+            "image_scale_range": list(self.limits.image_scale_range),
+            "state_dim": spec.state_dim,
+            "instruction_required": spec.instruction_required,
+        }
+        meta: dict[str, Any] = {
+            "observation": obs,
+            "action_dim": spec.action_dim,
+            "action_names": None if spec.action_names is None else list(spec.action_names),
+            "control_hz": spec.control_hz,
+            "embodiment": spec.embodiment,
+        }
+        limits = getattr(self.policy, "action_limits", None)
+        clip = getattr(getattr(self.policy, "cfg", None), "clip_actions", False)
+        if limits is not None:
+            meta["action_limits"] = {**limits.to_dict(), "enabled": bool(clip)}
+        return meta
 
     # ---- running -----------------------------------------------------------------------------------
 
@@ -152,8 +338,10 @@ class PolicyServer:
             self.host,
             self.port,
             compression=None,  # images compress poorly; latency matters more
-            max_size=None,  # observations with several cameras exceed the 1 MiB default
-            process_request=_health_check,
+            max_size=self.max_message_bytes,  # frames beyond it close the connection (code 1009)
+            max_queue=2,  # frames buffered per connection: memory <= connections x 2 x max_size
+            open_timeout=10,
+            process_request=self._process_request,
         ) as server:
             self._server = server
             self.port = next(iter(server.sockets)).getsockname()[1]
@@ -195,63 +383,109 @@ class PolicyServer:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    # ---- handshake -----------------------------------------------------------------------------------
+
+    def _process_request(self, connection: ws_server.ServerConnection, request: Any) -> Any:
+        if request.path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self._token is not None:
+            got = request.headers.get("Authorization", "")
+            if not hmac.compare_digest(got.encode(), f"Api-Key {self._token}".encode()):
+                return connection.respond(
+                    http.HTTPStatus.UNAUTHORIZED, "missing or wrong 'Authorization: Api-Key <token>'\n"
+                )
+        if self._active >= self.limits.max_connections:
+            return connection.respond(
+                http.HTTPStatus.SERVICE_UNAVAILABLE,
+                f"server full ({self.limits.max_connections} connections); retry later\n",
+            )
+        return None  # continue with the websocket handshake
+
     # ---- one connection -------------------------------------------------------------------------------
 
     async def _handler(self, ws: ws_server.ServerConnection) -> None:
-        logger.info("connection from %s", ws.remote_address)
-        await ws.send(msgpack_numpy.packb(self.metadata))
-        prev_total_ms: float | None = None
-        while True:
-            try:
-                message = await ws.recv()
-            except ConnectionClosed:
-                break
-            t0 = time.perf_counter()
-            try:
-                reply = await self._answer(message)
-                reply["server_timing"] = {
-                    "infer_ms": (time.perf_counter() - t0) * 1e3,
-                    **({"prev_total_ms": prev_total_ms} if prev_total_ms is not None else {}),
-                }
-                frame: bytes | str = msgpack_numpy.packb(reply)
-            except Exception as e:  # the request failed, the server does not
-                if isinstance(e, ValueError):  # a bad observation: the message says it all
-                    logger.warning("request from %s refused: %s", ws.remote_address, e)
-                else:
-                    logger.exception("request from %s failed", ws.remote_address)
-                frame = error_reply(e)
-            try:
-                await ws.send(frame)
-            except ConnectionClosed:
-                break
-            prev_total_ms = (time.perf_counter() - t0) * 1e3
-        logger.info("connection from %s closed", ws.remote_address)
+        if self._active >= self.limits.max_connections:  # two handshakes raced past _process_request
+            await ws.close(1013, "server full; retry later")
+            return
+        self._active += 1
+        peer = str(ws.remote_address)
+        try:
+            logger.info("connection from %s", peer)
+            session = await asyncio.to_thread(_Session, self.policy, peer)
+            await ws.send(msgpack_numpy.packb(self.metadata))
+            while True:
+                try:
+                    message = await asyncio.wait_for(ws.recv(), self.limits.idle_timeout_s)
+                except TimeoutError:
+                    await ws.close(1000, "idle timeout")
+                    break
+                except ConnectionClosed:
+                    break
+                t0 = time.perf_counter()
+                cancelled = threading.Event()
+                try:
+                    frame = await asyncio.wait_for(
+                        asyncio.to_thread(self._answer, session, message, t0, cancelled),
+                        self.limits.request_timeout_s,
+                    )
+                except TimeoutError:
+                    cancelled.set()  # the worker skips inference if it has not started yet
+                    frame = error_reply(
+                        TimeoutError(
+                            f"no answer within {self.limits.request_timeout_s:g} s; the server is busy"
+                        )
+                    )
+                try:
+                    await ws.send(frame)
+                except ConnectionClosed:
+                    break
+                session.prev_total_ms = (time.perf_counter() - t0) * 1e3
+        finally:
+            self._active -= 1
+            logger.info("connection from %s closed", peer)
 
-    async def _answer(self, message: bytes | str) -> dict[str, Any]:
+    def _answer(
+        self, session: _Session, message: bytes | str, t0: float, cancelled: threading.Event
+    ) -> bytes | str:
+        """Worker thread: decode, validate, infer, encode; any failure becomes a bounded error frame."""
+        try:
+            reply = self._reply(session, message, cancelled)
+            reply["server_timing"] = {
+                "infer_ms": (time.perf_counter() - t0) * 1e3,
+                **({"prev_total_ms": session.prev_total_ms} if session.prev_total_ms is not None else {}),
+            }
+            return msgpack_numpy.packb(reply)
+        except Exception as e:  # the request failed, the server does not
+            frame = error_reply(e, self.limits.max_error_chars)
+            if isinstance(e, ValueError | TimeoutError):  # a bad observation: the message says it all
+                logger.warning("request from %s refused: %s", session.peer, frame)
+            else:
+                logger.error("request from %s failed: %s", session.peer, frame, exc_info=True)
+            return frame
+
+    def _reply(self, session: _Session, message: bytes | str, cancelled: threading.Event) -> dict[str, Any]:
         if isinstance(message, str):
             raise RequestError(None, "text frames are not requests; send a msgpack-numpy packed binary frame")
         try:
             request = msgpack_numpy.unpackb(message)
         except Exception as e:
-            raise RequestError(None, f"the request is not valid msgpack-numpy: {e}") from None
+            raise RequestError(None, f"the request is not valid msgpack-numpy ({_tname(e)})") from None
         if isinstance(request, Mapping) and CONTROL_KEY in request:
             control = request[CONTROL_KEY]
             if control != "reset":
-                raise RequestError(CONTROL_KEY, f"unknown control {control!r}; supported: {list(CONTROLS)}")
-            await asyncio.to_thread(self._locked, self.policy.reset)
+                raise RequestError(
+                    CONTROL_KEY, f"unknown control {_name(control)}; supported: {list(CONTROLS)}"
+                )
+            self._locked(cancelled, session.policy.reset)
             return {"reset": True}
-        obs = validate_observation(request)
-        out = await asyncio.to_thread(self._locked, self.policy.infer, obs)
-        if not isinstance(out, Mapping) or "actions" not in out:
-            raise RuntimeError(f"the policy returned {type(out).__name__} without 'actions'")
-        return dict(out)
+        obs = validate_observation(request, self.spec, self.limits, session.views)
+        out = check_actions(self._locked(cancelled, session.policy.infer, obs))
+        if session.views is None and (self.spec is None or not self.spec.views):
+            session.views = tuple(obs["images"])  # the first served request fixes this session's cameras
+        return out
 
-    def _locked(self, fn: Any, *args: Any) -> Any:
+    def _locked(self, cancelled: threading.Event, fn: Any, *args: Any) -> Any:
         with self._lock:
+            if cancelled.is_set():
+                raise TimeoutError("the request timed out while waiting for the model")
             return fn(*args)
-
-
-def _health_check(connection: ws_server.ServerConnection, request: Any) -> Any:
-    if request.path == "/healthz":
-        return connection.respond(http.HTTPStatus.OK, "OK\n")
-    return None  # continue with the websocket handshake
