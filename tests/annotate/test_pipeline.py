@@ -83,15 +83,18 @@ def test_injected_failure_then_resume_equals_an_uninterrupted_run(
         return real(ep, idx, *a, **k)
 
     monkeypatch.setattr(pipeline, "annotate_episode", flaky)
-    with pytest.raises(RuntimeError, match="injected"):
-        annotate_dataset(synthetic_dataset, out=out, workers=1, progress=False)
-    assert len((out / "manifest.jsonl").read_text().splitlines()) == 2
+    s = annotate_dataset(synthetic_dataset, out=out, workers=1, progress=False)  # one failure: run goes on
+    assert s.failed == {2: "RuntimeError: injected crash"} and not s.complete and not s.ok
+    assert s.annotated == 3
+    assert len((out / "manifest.jsonl").read_text().splitlines()) == 4
     assert not (out / "frames.parquet").exists()  # incomplete runs publish no index
+    report = json.loads((out / "report.json").read_text())
+    assert report["episodes_failed"] == {"2": "RuntimeError: injected crash"} and report["ok"] is False
     monkeypatch.setattr(pipeline, "annotate_episode", real)
     with open(out / "manifest.jsonl", "a") as f:  # a torn line, as a kill during the append leaves
         f.write('{"episode_index": 3, "sta')
     s = annotate_dataset(synthetic_dataset, out=out, workers=1, progress=False)
-    assert s.resumed == 2 and s.annotated == 2 and s.complete
+    assert s.resumed == 3 and s.annotated == 1 and s.complete and s.ok and not s.failed
     assert _outputs(out) == _outputs(reference[0])
     assert load_annotations(out) == load_annotations(reference[0])
 
@@ -155,14 +158,14 @@ def test_family_one_filters_broken_episodes():
     assert ok.status == "done" and ok.counts["gripper_outside"] == 0
 
 
-def test_unreadable_episodes_come_back_filtered(monkeypatch):
+def test_unreadable_episodes_come_back_invalid(monkeypatch):
     class Broken:
         def episode(self, i):
             raise EpisodeError([Problem("3", "frames.front", "has 10 frames", "re-export")])
 
     monkeypatch.setattr(pipeline, "source_for", lambda *a: Broken())
     res = run_task(Task("x", None, 3, 3, AnnotateConfig(), AxisWords(), None))
-    assert res.status == "filtered" and res.counts == {"invalid_episode": 1} and "re-export" in res.reasons[0]
+    assert res.status == "invalid" and res.counts == {"invalid_episode": 1} and "re-export" in res.reasons[0]
 
 
 def test_bimanual_layout_keys_action_fields_by_arm():

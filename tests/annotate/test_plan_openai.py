@@ -12,8 +12,7 @@ import pytest
 
 from ervla.annotate.config import AnnotateConfig, OpenAIConfig, PlanConfig
 from ervla.annotate.pipeline import annotate_episode
-from ervla.annotate.plan import PlanError
-from ervla.annotate.plan_vlm import _PLANNERS, PlanCache
+from ervla.annotate.plan_vlm import _PLANNERS, PlanCache, PlannerError
 from ervla.annotate.runner import annotate_dataset
 from ervla.data.synthetic import make_episode
 
@@ -126,7 +125,8 @@ def test_invalid_json_is_retried_and_a_rerun_hits_the_cache(server, tmp_path):
 def test_http_errors_are_retried(server, tmp_path):
     server.script = ["error500", "error500"]
     res = annotate_episode(make_episode(seed=2, length=30), 0, _cfg(server.url), cache_dir=tmp_path)
-    assert res.planner_calls == 1 and len(server.requests) == 3
+    assert res.planner_calls == 3 and len(server.requests) == 3  # every HTTP request counts, re-sends too
+    assert res.plan_source == "vlm"
 
 
 def test_bounded_retries_then_rule_fallback_or_error(server, tmp_path):
@@ -137,8 +137,12 @@ def test_bounded_retries_then_rule_fallback_or_error(server, tmp_path):
     assert json.loads(res.document)["frames"][0]["ecot"]["Planning"]["plan"][0]["subtask"].startswith(
         "approach"
     )
+    assert (
+        res.plan_source == "fallback"
+        and "no valid answer in 3 tries" in json.loads(res.document)["plan"]["reason"]
+    )
     server.script = ["invalid"] * 10
-    with pytest.raises(PlanError, match="no valid answer in 2 tries"):
+    with pytest.raises(PlannerError, match="no valid answer in 2 tries"):
         annotate_episode(
             ep, 0, _cfg(server.url, max_retries=1, fallback="error", cache=False), cache_dir=None
         )
@@ -166,6 +170,11 @@ def test_unreachable_endpoint_names_the_fix(tmp_path):
     _PLANNERS.clear()
     cfg = _cfg("http://127.0.0.1:9/v1")  # discard port: nothing listens
     cfg = replace(cfg, plan=replace(cfg.plan, openai=replace(cfg.plan.openai, http_retries=0)))
-    with pytest.raises(RuntimeError, match="base_url"):
+    res = annotate_episode(make_episode(seed=0, length=20), 0, cfg, cache_dir=tmp_path)
+    assert res.plan_source == "fallback" and "base_url" in json.loads(res.document)["plan"]["reason"]
+    _PLANNERS.clear()
+    cfg = replace(cfg, plan=replace(cfg.plan, fallback="error"))
+    with pytest.raises(PlannerError, match="base_url") as e:
         annotate_episode(make_episode(seed=0, length=20), 0, cfg, cache_dir=tmp_path)
+    assert e.value.transient and e.value.requests == 1
     _PLANNERS.clear()

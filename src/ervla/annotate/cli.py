@@ -40,6 +40,7 @@ class AnnotateArgs:
     config_file: Path | None = None  # JSON/YAML config (e.g. a previous run's config.json); beats preset
     config: AnnotateConfig = field(default_factory=AnnotateConfig)  # per-field overrides (--config.x.y)
     progress: bool = True  # show a progress bar
+    require_calibration: bool = False  # uncalibrated static cameras / views without gripper labels: error
 
 
 @dataclass(frozen=True)
@@ -120,7 +121,9 @@ def _overlay(base: Any, over: Any, default: Any) -> Any:
 
 # ========================================================================================= commands =====
 def run_annotate(args: AnnotateArgs) -> int:
-    """`ervla annotate DATASET`: 0 when every selected episode is annotated, 1 when the run is incomplete."""
+    """`ervla annotate DATASET`: 0 when every selected episode is annotated (or filtered) and some frames
+    were; 1 when episodes failed, the run is incomplete, no frame was annotated, or (with
+    --require-calibration) a static view got no gripper labels."""
     from ervla.annotate.runner import annotate_dataset
 
     s = annotate_dataset(
@@ -134,8 +137,14 @@ def run_annotate(args: AnnotateArgs) -> int:
         address=args.address,
         episodes=list(args.episodes) or None,
         progress=args.progress,
+        require_calibration=args.require_calibration,
     )
-    return 0 if s.complete else 1
+    if args.require_calibration and s.views_without_gripper_labels:
+        logger.error(
+            "--require-calibration: views without gripper labels: %s", s.views_without_gripper_labels
+        )
+        return 1
+    return 0 if s.ok else 1
 
 
 def render_episode(ep: Any, doc: dict[str, Any], views: list[str], scale: int) -> np.ndarray:

@@ -46,6 +46,7 @@ from ervla.data.episode import Episode, EpisodeError
 from ervla.io_utils import atomic_write_json
 
 logger = logging.getLogger(__name__)
+RETRY_STATUSES = ("invalid", "failed")  # manifest statuses a rerun tries again
 
 
 @dataclass
@@ -54,14 +55,17 @@ class EpisodeResult:
 
     position: int  # position of the episode in the source
     episode_index: int  # the dataset's episode_index (join key)
-    status: str  # "done" or "filtered"
-    document: bytes | None = None  # UTF-8 JSON of the episode file (None when filtered)
+    status: str  # "done", "filtered" (quality), "invalid" (unreadable episode) or "failed" (a stage raised)
+    document: bytes | None = None  # UTF-8 JSON of the episode file (None unless done)
     frames: int = 0  # annotated frames
     counts: dict[str, int] = field(default_factory=dict)  # quality counters
     planner_calls: int = 0  # model requests made (0 for rule plans and cache hits)
     planner_cached: bool = False  # the plan came from the cache
     planner_fallback: bool = False  # the VLM failed and the rule plan was used
-    reasons: list[str] = field(default_factory=list)  # why it was filtered
+    plan_source: str = ""  # "vlm", "rule" or "fallback" (empty when no plan was made)
+    reasons: list[str] = field(default_factory=list)  # why it was filtered, invalid or failed
+    gripper_labels: dict[str, int] = field(default_factory=dict)  # static view -> frames with a gripper label
+    gripper_missing: dict[str, str] = field(default_factory=dict)  # static view -> why it has none
     seconds: float = 0.0  # wall time in the worker
 
 
@@ -119,6 +123,7 @@ def annotate_episode(
     proj = project_episode(ep, cfg.project.tcp_offset, cfg.project.max_jump)
     counts.update(gripper_counts(proj))
     static = list(proj)
+    labels, missing = gripper_label_counts(ep, proj)
 
     # episode-level planning ----------------------------------------------------------------------------
     clauses = parse_instruction(ep.instruction)
@@ -153,6 +158,11 @@ def annotate_episode(
         episode_key=episode_key(ep),
     )
     plan = get_planner(cfg.plan, cache_dir).plan(req)
+    # the grounding vocabulary also holds the objects the plan names (paper B.4: derived from the plan)
+    plan_clauses = [c for st in plan.subtasks for c in parse_instruction(st.name)]
+    vocab = episode_vocabulary(
+        ep, [*clauses, *plan_clauses], [*vocab, *(c for c in contacts if c)], cfg.ground
+    )
     k, span_end, r = plan.per_frame(T)
     names = [plan.subtasks[i].name for i in k.tolist()]
     texts = [plan.reasoning[j][1] if j >= 0 else None for j in r.tolist()]
@@ -196,7 +206,10 @@ def annotate_episode(
         static_views=static,
         vocabulary=list(vocab),
         segments=[[s.start, s.end, s.cause] for s in seg.segments],
+        plan={"source": plan.source, "backend": plan.backend, "reason": plan.reason},
     )
+    for rec in doc["frames"]:
+        rec["plan_source"] = plan.source  # provenance of Planning.* on every frame: vlm / rule / fallback
     return EpisodeResult(
         pos,
         episode_index,
@@ -207,8 +220,44 @@ def annotate_episode(
         planner_calls=plan.calls,
         planner_cached=plan.cached,
         planner_fallback=plan.fallback,
+        plan_source=plan.source,
+        gripper_labels=labels,
+        gripper_missing=missing,
         seconds=time.perf_counter() - t0,
     )
+
+
+def gripper_label_counts(
+    ep: Episode, proj: dict[str, dict[str, Any]]
+) -> tuple[dict[str, int], dict[str, str]]:
+    """(static view -> frames where some arm has a gripper label, static view -> why it has none)."""
+    labels: dict[str, int] = {}
+    missing: dict[str, str] = {}
+    for v, cam in ep.cameras.items():
+        if cam.is_wrist:
+            continue  # wrist views never get projection labels (paper B.3)
+        if v not in proj:
+            labels[v] = 0
+            what = "intrinsics K" if cam.K is None else "extrinsics T_world_cam"
+            if cam.K is None and cam.T_world_cam is None:
+                what = "calibration (K and T_world_cam)"
+            missing[v] = f"no {what}: add cameras.{v}.K / T_world_cam to the embodiment spec"
+            continue
+        per = proj[v]
+        ok = np.any(np.stack([p.valid for p in per.values()]), axis=0)
+        labels[v] = int(ok.sum())
+        if not labels[v]:
+            behind = np.mean(np.stack([p.behind for p in per.values()]))
+            if behind > 0.5:
+                missing[v] = (
+                    f"the end effector is behind the camera on {behind:.0%} of the steps: is T_world_cam an "
+                    "OpenGL pose? set extrinsics_convention: opengl in the spec"
+                )
+            else:
+                missing[v] = (
+                    "the end effector projects outside the image on every step: check K and T_world_cam"
+                )
+    return labels, missing
 
 
 # ============================================================================================ worker =====
@@ -245,15 +294,32 @@ class Task:
 
 
 def run_task(task: Task) -> EpisodeResult:
-    """Worker entry point: read one episode and annotate it; unreadable episodes come back filtered."""
+    """Worker entry point: read one episode and annotate it. Never raises for one episode's sake: an
+    unreadable episode comes back "invalid", one whose annotation raised (planner endpoint down or
+    rejecting it, an undecodable video ...) comes back "failed" with the reason; the run goes on and a
+    rerun retries both."""
     src = source_for(task.dataset, task.spec)
     try:
         ep = src.episode(task.position)
-    except EpisodeError as e:
+    except (EpisodeError, ValueError, KeyError, OSError) as e:
         return EpisodeResult(
-            task.position, task.episode_index, "filtered", counts={"invalid_episode": 1}, reasons=[str(e)]
+            task.position, task.episode_index, "invalid", counts={"invalid_episode": 1}, reasons=[str(e)]
         )
-    return annotate_episode(ep, task.episode_index, task.config, task.words, task.cache_dir, task.position)
+    try:
+        return annotate_episode(
+            ep, task.episode_index, task.config, task.words, task.cache_dir, task.position
+        )
+    except Exception as e:  # one episode's failure must not take the run down
+        logger.warning("episode %d failed: %s: %s", task.episode_index, type(e).__name__, e)
+        logger.debug("episode %d traceback", task.episode_index, exc_info=True)
+        return EpisodeResult(
+            task.position,
+            task.episode_index,
+            "failed",
+            counts={"failed_episode": 1},
+            planner_calls=int(getattr(e, "requests", 0) or 0),
+            reasons=[f"{type(e).__name__}: {e}"],
+        )
 
 
 # ============================================================================================ driver =====
@@ -300,9 +366,10 @@ def prepare_out(
     atomic_write_json(out / "frame.schema.json", frame_schema())
     (out / "episodes").mkdir(exist_ok=True)
     done = _read_manifest(out / "manifest.jsonl")
-    for i, e in list(done.items()):  # an entry whose file vanished is redone
+    for i, e in list(done.items()):  # an entry whose file vanished is redone, so are failed episodes
         p = episode_path(out, i)
-        if e["status"] == "done" and (not p.exists() or p.stat().st_size != e.get("bytes")):
+        lost = e["status"] == "done" and (not p.exists() or p.stat().st_size != e.get("bytes"))
+        if lost or e["status"] in RETRY_STATUSES:
             del done[i]
     return done
 
@@ -320,6 +387,9 @@ def manifest_entry(res: EpisodeResult) -> dict[str, Any]:
         "planner_calls": res.planner_calls,
         "planner_cached": res.planner_cached,
         "planner_fallback": res.planner_fallback,
-        "reasons": res.reasons[:5],
+        "plan_source": res.plan_source,
+        "gripper_labels": res.gripper_labels,
+        "gripper_missing": res.gripper_missing,
+        "reasons": [r[:1000] for r in res.reasons[:5]],
         "seconds": round(res.seconds, 4),
     }

@@ -87,7 +87,13 @@ class EpisodePlan:
     backend: str  # which planner produced it
     calls: int = 0  # model requests made for this episode (rule and cache hits: 0)
     cached: bool = False  # answered from the content-keyed cache
-    fallback: bool = False  # a VLM failed validation every time and the rule plan was used
+    fallback: bool = False  # a VLM failed (invalid answers or endpoint errors) and the rule plan was used
+    reason: str = ""  # why the fallback happened (empty otherwise)
+
+    @property
+    def source(self) -> str:
+        """Provenance written into every frame: "vlm", "rule" (the rule backend) or "fallback"."""
+        return "fallback" if self.fallback else ("rule" if self.backend == "rule" else "vlm")
 
     def plan_list(self) -> list[dict[str, Any]]:
         """Planning.plan of the frame JSON."""

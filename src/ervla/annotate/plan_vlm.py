@@ -2,16 +2,23 @@
 (`transformers`). Both send the same prompt (instruction, proposed segments, gripper events, candidate
 objects, anchor frames, keyframe images) and expect the JSON answer of `plan.ANSWER_SCHEMA`.
 
-One request per episode; an answer that is not JSON or fails `parse_answer` is sent back with the error
-and asked again, at most `max_retries` times, then the rule plan is used (`fallback="rule"`) or the
-episode fails (`fallback="error"`). Validated answers are cached under a key that hashes the prompt text,
-the keyframe pixels, the backend and the model, so a rerun of the same episode makes no new requests.
+One request per episode; an answer that is not JSON, has no choices, or fails `parse_answer` is sent back
+with the error and asked again, at most `max_retries` times, then the rule plan is used (`fallback="rule"`)
+or the episode fails (`fallback="error"`). Validated answers are cached under a key that hashes the prompt
+text, the keyframe pixels, the backend and the model, so a rerun of the same episode makes no new requests.
+
+Endpoint failures are `PlannerError`s: transient ones (HTTP 429/5xx, timeouts, refused connections) are
+re-sent with exponential backoff (`openai.http_retries`), then fall back to the rule plan or fail the
+episode, by `fallback`; permanent ones (other 4xx) fail the episode at once. Either way only that episode
+fails: the annotator records it and goes on, and a rerun retries it. Every HTTP request counts as a call,
+re-sends included, and a request that times out is abandoned by closing its connection.
 """
 
 from __future__ import annotations
 
 import base64
 import hashlib
+import http.client
 import io
 import json
 import logging
@@ -164,6 +171,16 @@ class PlanCache:
 
 
 # ====================================================================================== shared loop =======
+class PlannerError(RuntimeError):
+    """The planner endpoint failed (not an invalid answer). `transient`: worth retrying later (5xx, 429,
+    timeouts, refused connections); permanent failures (other 4xx) will fail again with the same request.
+    `requests` is set to the HTTP requests this episode made before giving up."""
+
+    def __init__(self, message: str, transient: bool, requests: int = 0):
+        super().__init__(message)
+        self.transient, self.requests = transient, requests
+
+
 def ask_until_valid(
     req: PlanRequest,
     cfg: PlanConfig,
@@ -171,8 +188,13 @@ def ask_until_valid(
     cache: PlanCache,
     backend: str,
     model: str,
+    requests: Callable[[], int] | None = None,
 ) -> EpisodePlan:
-    """One request (plus at most max_retries corrections); cache hit = zero requests."""
+    """One request (plus at most max_retries corrections); cache hit = zero requests.
+
+    requests: a counter of the requests the backend has sent (re-sends included); default: one per ask.
+    Returns a plan whose `source` is "vlm", or "fallback" (rule plan after failures; `reason` says why).
+    """
     messages, pngs = build_messages(req, cfg)
     key = cache_key(backend, model, messages, pngs)
     hit = cache.get(key) if cfg.cache else None
@@ -182,9 +204,25 @@ def ask_until_valid(
         except PlanError:
             logger.warning("planner cache entry %s no longer validates; asking again", key[:12])
     calls, last_error = 0, ""
+    start = requests() if requests is not None else 0
+
+    def made() -> int:
+        return requests() - start if requests is not None else calls
+
     for attempt in range(cfg.max_retries + 1):
-        text = ask(messages)
         calls += 1
+        try:
+            text = ask(messages)
+        except PlanError as e:  # the endpoint answered, but not with a usable message
+            last_error = str(e)
+            logger.info("planner answer %d for episode %s unusable: %s", attempt + 1, req.episode_key[:8], e)
+            continue
+        except PlannerError as e:
+            e.requests = made()
+            if e.transient and cfg.fallback == "rule":
+                logger.warning("planner %s failed (%s); using the rule plan for this episode", backend, e)
+                return replace(rule_plan(req, cfg), calls=made(), fallback=True, reason=str(e)[:500])
+            raise
         try:
             obj = extract_json(text)
             plan = parse_answer(obj, req, backend, calls=calls)
@@ -202,19 +240,17 @@ def ask_until_valid(
             continue
         if cfg.cache:
             cache.put(key, obj)
-        return plan
+        return replace(plan, calls=made())
+    reason = f"planner {backend} gave no valid answer in {calls} tries; last error: {last_error}"
     if cfg.fallback == "rule":
-        logger.warning(
-            "planner %s gave no valid answer in %d tries (%s); using the rule plan",
-            backend,
-            calls,
-            last_error,
-        )
-        return replace(rule_plan(req, cfg), calls=calls, fallback=True)
-    raise PlanError(
-        f"planner {backend} gave no valid answer in {calls} tries; last error: {last_error}. Raise "
-        "plan.max_retries, use a stronger model, or set plan.fallback='rule'"
+        logger.warning("%s; using the rule plan", reason)
+        return replace(rule_plan(req, cfg), calls=made(), fallback=True, reason=reason[:500])
+    err = PlannerError(
+        f"{reason}. Raise plan.max_retries, use a stronger model, or set plan.fallback='rule'",
+        transient=False,
     )
+    err.requests = made()
+    raise err
 
 
 # ============================================================================================ openai ======
@@ -223,6 +259,7 @@ class OpenAIPlanner:
 
     def __init__(self, cfg: PlanConfig, cache: PlanCache):
         self.cfg, self.o, self.cache = cfg, cfg.openai, cache
+        self.requests = 0  # HTTP requests sent by this process (re-sends included)
 
     def _post(self, payload: dict[str, Any]) -> dict[str, Any]:
         url = self.o.base_url.rstrip("/") + "/chat/completions"
@@ -234,28 +271,50 @@ class OpenAIPlanner:
         wait = self.o.backoff_s
         for attempt in range(self.o.http_retries + 1):
             req = urllib.request.Request(url, data=body, headers=headers, method="POST")
+            self.requests += 1
             try:
+                # the with-block closes the connection on every exit: a timed-out request is abandoned,
+                # never left open for the server to finish while we send the next one
                 with urllib.request.urlopen(req, timeout=self.o.timeout_s) as r:
-                    return json.loads(r.read())
+                    raw = r.read()
             except urllib.error.HTTPError as e:
-                retry = e.code == 429 or e.code >= 500
                 detail = e.read()[:300].decode(errors="replace")
-                if not retry or attempt == self.o.http_retries:
+                e.close()
+                if not (e.code == 429 or e.code >= 500):
                     hint = (
                         " (if the server rejects response_format, set plan.openai.json_schema=False)"
                         if e.code == 400
-                        else ""
+                        else " (check plan.openai.model, the API key and the request limits)"
                     )
-                    raise RuntimeError(
-                        f"planner endpoint {url} answered HTTP {e.code}: {detail}{hint}"
+                    raise PlannerError(
+                        f"planner endpoint {url} answered HTTP {e.code}: {detail}{hint}", transient=False
                     ) from e
-            except (urllib.error.URLError, TimeoutError, ConnectionError) as e:
-                if attempt == self.o.http_retries:
-                    raise RuntimeError(
-                        f"planner endpoint {url} is unreachable ({e}); start the server or fix "
-                        "plan.openai.base_url"
-                    ) from e
-            logger.info("planner endpoint busy or unreachable; retrying in %.1f s", wait)
+                problem = f"answered HTTP {e.code}: {detail}"
+            except TimeoutError as e:
+                problem = (
+                    f"did not answer within plan.openai.timeout_s={self.o.timeout_s:g} s ({e}); the server "
+                    "hangs or is overloaded: raise the timeout or lower its load"
+                )
+            except urllib.error.URLError as e:
+                if isinstance(e.reason, TimeoutError):
+                    problem = (
+                        f"did not answer within plan.openai.timeout_s={self.o.timeout_s:g} s; the server "
+                        "hangs or is overloaded: raise the timeout or lower its load"
+                    )
+                else:
+                    problem = f"is unreachable ({e.reason}); start the server or fix plan.openai.base_url"
+            except (ConnectionError, http.client.HTTPException) as e:
+                problem = f"dropped the connection ({type(e).__name__}: {e})"
+            else:
+                try:
+                    return json.loads(raw)
+                except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                    raise PlanError(f"the endpoint's response body is not JSON ({e}): {raw[:200]!r}") from e
+            if attempt == self.o.http_retries:
+                raise PlannerError(
+                    f"planner endpoint {url} {problem} (after {attempt + 1} request(s))", transient=True
+                )
+            logger.info("planner endpoint %s; retrying in %.1f s", problem, wait)
             time.sleep(wait)
             wait *= 2
         raise AssertionError("unreachable")
@@ -276,12 +335,14 @@ class OpenAIPlanner:
         try:
             return out["choices"][0]["message"]["content"] or ""
         except (KeyError, IndexError, TypeError) as e:
-            raise RuntimeError(
+            raise PlanError(
                 f"planner endpoint answered without choices[0].message.content: {str(out)[:300]}"
             ) from e
 
     def plan(self, req: PlanRequest) -> EpisodePlan:
-        return ask_until_valid(req, self.cfg, self.ask, self.cache, "openai", self.o.model)
+        return ask_until_valid(
+            req, self.cfg, self.ask, self.cache, "openai", self.o.model, requests=lambda: self.requests
+        )
 
 
 # ====================================================================================== transformers =====

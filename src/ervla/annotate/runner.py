@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +22,7 @@ from tqdm.auto import tqdm
 from ervla.annotate.config import AnnotateConfig, AxisWords
 from ervla.annotate.executors import make_executor
 from ervla.annotate.pipeline import (
+    RETRY_STATUSES,
     Task,
     _append_manifest,
     episode_indices,
@@ -48,10 +50,17 @@ class RunSummary:
     frames: int  # annotated frames of the selected episodes (all runs)
     planner_calls: int  # planner requests made by this run
     planner_cache_hits: int  # plans answered from the cache by this run
-    planner_fallbacks: int  # episodes whose VLM answers all failed validation (rule plan used), this run
+    planner_fallbacks: int  # episodes whose VLM failed (rule plan used), this run
     quality: dict[str, dict[str, int]] = field(default_factory=dict)  # filter family -> counter -> n
     seconds: float = 0.0  # wall time of this run
-    complete: bool = True  # every selected episode is finished (frames.parquet written)
+    complete: bool = True  # every selected episode is done or filtered (frames.parquet written)
+    failed: dict[int, str] = field(default_factory=dict)  # episode_index -> why it is invalid/failed
+    views_without_gripper_labels: dict[str, str] = field(default_factory=dict)  # static view -> why
+
+    @property
+    def ok(self) -> bool:
+        """The run did what was asked: everything finished, nothing failed, and some frames annotated."""
+        return self.complete and not self.failed and self.frames > 0
 
     @property
     def calls_per_episode(self) -> float:
@@ -86,16 +95,21 @@ def annotate_dataset(
     cache_dir: str | Path | None = None,
     write_frames_index: bool = True,
     progress: bool = True,
+    require_calibration: bool = False,
 ) -> RunSummary:
     """Annotate `dataset` (LeRobot folder or HDF5 file) into `out`; resumes an interrupted run.
 
     episodes: positions to annotate (default all); workers: processes (local) or CPUs (local Ray).
+    require_calibration: every static camera must be calibrated and get gripper labels, else ValueError.
+    One episode's failure (unreadable, planner endpoint down, undecodable video) never stops the run: it
+    is recorded as "invalid"/"failed" with its reason, `RunSummary.ok` is False, and a rerun retries it.
     """
     t0 = time.perf_counter()
     cfg = cfg or AnnotateConfig()
     dataset = str(Path(dataset))
     src = source_for(dataset, spec, fresh=True)  # the driver re-reads the dataset's metadata every run
     n = len(src)
+    check_calibration(src, require_calibration)
     positions = list(range(n)) if episodes is None else [int(i) for i in episodes]
     bad = [i for i in positions if not 0 <= i < n]
     if bad:
@@ -116,7 +130,7 @@ def annotate_dataset(
         logger.info("resuming %s: %d of %d episodes already annotated", out, resumed, len(positions))
     tasks = (Task(dataset, spec, p, indices[p], cfg, words, cache) for p in todo)
     ex = make_executor(executor, workers, address) if todo else None
-    calls = hits = fallbacks = annotated = 0
+    calls = hits = fallbacks = annotated = failed_now = 0
     manifest = out / "manifest.jsonl"
     try:
         with tqdm(total=len(todo), desc="annotate", unit="ep", disable=not progress) as bar:
@@ -126,7 +140,10 @@ def annotate_dataset(
                 entry = manifest_entry(res)
                 _append_manifest(manifest, entry)  # after the file: a crash in between just redoes it
                 done[res.episode_index] = entry
-                annotated += 1
+                if res.status in RETRY_STATUSES:
+                    failed_now += 1
+                else:
+                    annotated += 1
                 calls += res.planner_calls
                 hits += int(res.planner_cached)
                 fallbacks += int(res.planner_fallback)
@@ -135,8 +152,17 @@ def annotate_dataset(
     finally:
         if ex is not None:
             ex.close()
+    selected = {indices[p] for p in positions}
+    failed = {
+        e["episode_index"]: "; ".join(e["reasons"])[:500]
+        for e in done.values()
+        if e["status"] in RETRY_STATUSES and e["episode_index"] in selected
+    }
+    for i in failed:
+        del done[i]  # failed entries stay in the manifest (history) but are not finished episodes
     sel = [done[indices[p]] for p in positions if indices[p] in done]
     complete = len(sel) == len(positions)
+    no_labels = views_without_labels(sel)
     counts = total(e["counts"] for e in sel)
     finished = [e["episode_index"] for e in done.values() if e["status"] == "done"]
     if complete and write_frames_index:
@@ -154,12 +180,19 @@ def annotate_dataset(
         quality=by_family(counts),
         seconds=time.perf_counter() - t0,
         complete=complete,
+        failed=failed,
+        views_without_gripper_labels=no_labels,
     )
     report = {
         "episodes": summary.episodes,
         "episodes_annotated": len(finished),
         "episodes_filtered": summary.filtered,
+        "episodes_failed": {str(k): v for k, v in failed.items()},
+        "complete": complete,
+        "ok": summary.ok,
         "frames": summary.frames,
+        "views_without_gripper_labels": no_labels,
+        "plan_sources": dict(Counter(e.get("plan_source") or "none" for e in sel if e["status"] == "done")),
         "filtered_reasons": {str(e["episode_index"]): e["reasons"] for e in sel if e["status"] == "filtered"},
         "quality": summary.quality,
         "planner_calls_total": sum(e["planner_calls"] for e in sel),
@@ -168,6 +201,7 @@ def annotate_dataset(
         "planner_fallbacks_total": sum(bool(e["planner_fallback"]) for e in sel),
         "last_run": {
             "annotated": annotated,
+            "failed": failed_now,
             "resumed": resumed,
             "planner_calls": calls,
             "seconds": round(summary.seconds, 3),
@@ -176,6 +210,43 @@ def annotate_dataset(
     atomic_write_json(out / "report.json", report)
     log_summary(summary)
     return summary
+
+
+def check_calibration(src: Any, require: bool) -> None:
+    """Warn loudly (or, with `require`, raise) when a static camera of the dataset is uncalibrated."""
+    for i in range(min(len(src), 3)):  # the first readable episode says which cameras the spec gives
+        try:
+            ep = src.episode(i)
+            break
+        except (ValueError, KeyError, OSError):
+            continue
+    else:
+        return
+    bad = [v for v, c in ep.cameras.items() if not c.is_wrist and not c.calibrated]
+    if not bad:
+        return
+    spec = getattr(getattr(src, "spec", None), "name", None)
+    msg = (
+        f"static camera(s) {bad} of {getattr(src, 'path', '?')} have no calibration (spec {spec!r}): "
+        "their frames get no gripper_pose / waypoint_px labels. Add cameras.<view>.K and T_world_cam "
+        "(or per-episode calibration) to the embodiment spec"
+    )
+    if require:
+        raise ValueError(msg + ", or drop --require-calibration")
+    logger.warning("%s; --require-calibration makes this an error", msg)
+
+
+def views_without_labels(entries: Sequence[dict[str, Any]]) -> dict[str, str]:
+    """Static views that got no gripper label in any finished episode -> the most common reason."""
+    total: Counter = Counter()
+    why: dict[str, Counter] = {}
+    for e in entries:
+        if e["status"] != "done":
+            continue
+        total.update({v: int(n) for v, n in (e.get("gripper_labels") or {}).items()})
+        for v, r in (e.get("gripper_missing") or {}).items():
+            why.setdefault(v, Counter())[r] += 1
+    return {v: why.get(v, Counter({"unknown": 1})).most_common(1)[0][0] for v, n in total.items() if n == 0}
 
 
 def log_summary(s: RunSummary) -> None:
@@ -192,5 +263,15 @@ def log_summary(s: RunSummary) -> None:
         nz = {k: v for k, v in c.items() if v}
         if nz:
             logger.info("quality %s: %s", fam, ", ".join(f"{k}={v}" for k, v in nz.items()))
+    for v, why in s.views_without_gripper_labels.items():
+        logger.warning("view %r got NO gripper labels in this run: %s", v, why)
+    if s.failed:
+        first = "; ".join(f"episode {k}: {v[:200]}" for k, v in list(s.failed.items())[:3])
+        logger.error(
+            "%d episode(s) failed (%s); fix the cause and run the same command again: only they are redone",
+            len(s.failed), first,
+        )  # fmt: skip
     if not s.complete:
         logger.warning("the run is incomplete; run the same command again to resume")
+    elif s.frames == 0:
+        logger.error("no frame was annotated (every selected episode was filtered); see report.json")

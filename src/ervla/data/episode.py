@@ -251,6 +251,51 @@ def _first_bad(x: np.ndarray) -> str:
     return f"has NaN/Inf (first at index {tuple(int(i) for i in bad[0])})"
 
 
+def intrinsics_problems(K: np.ndarray, width: int, height: int) -> list[tuple[str, str]]:
+    """(finding, fix) pairs for intrinsics that do not fit a width x height image.
+
+    The principal point of real and rendered cameras lies near the image centre; one outside the middle
+    half of the image almost always means K belongs to another resolution (the frames were resized and K
+    was not). The focal length must give a field of view between 5 and 170 degrees.
+    """
+    out = []
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+    if not (0.25 * width <= cx <= 0.75 * width and 0.25 * height <= cy <= 0.75 * height):
+        sx, sy = 2 * cx / width, 2 * cy / height
+        out.append(
+            (
+                f"has principal point ({cx:g}, {cy:g}) far from the centre of the {width}x{height} image",
+                f"K seems made for a {2 * cx:.0f}x{2 * cy:.0f} image (x{sx:.2g}, x{sy:.2g}); scale fx, fy, "
+                "cx, cy to the stored frame size",
+            )
+        )
+    for name, f, size in (("fx", fx, width), ("fy", fy, height)):
+        fov = 2 * math.degrees(math.atan(size / (2 * f))) if f > 0 else 180.0
+        if not 5.0 <= fov <= 170.0:
+            out.append(
+                (
+                    f"has {name}={f:g}, a {fov:.1f} degree field of view over {size} px",
+                    "give the focal length in pixels of the stored frames",
+                )
+            )
+    return out
+
+
+def fraction_behind(ep: Episode, cam: Camera) -> float:
+    """Share of (step, arm) end-effector positions with z <= 0 in the camera frame (static cameras)."""
+    E = np.asarray(cam.T_world_cam, dtype=np.float64)
+    pts = np.concatenate([np.asarray(a.ee_pos, dtype=np.float64) for a in ep.arms.values()])
+    if not (np.isfinite(E).all() and np.isfinite(pts).all()):
+        return 0.0  # NaN/Inf are reported by their own checks
+    if E.ndim == 3:
+        E = np.concatenate([E] * len(ep.arms))
+        z = np.einsum("ni,ni->n", E[:, :3, 2], pts - E[:, :3, 3])
+    else:
+        z = (pts - E[:3, 3]) @ E[:3, 2]  # camera z axis in world coordinates, dotted with the offset
+    finite = np.isfinite(z)
+    return float(np.mean(z[finite] <= 0)) if finite.any() else 0.0
+
+
 def find_problems(
     ep: Episode, *, require_calibration: bool = False, timestamp_tolerance_s: float = 1e-4
 ) -> list[Problem]:
@@ -383,6 +428,9 @@ def find_problems(
                 or K[2].tolist() != [0, 0, 1]
             ):
                 bad(f"{p}.K", f"is {K.tolist()}", "give [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0")
+            elif cam.width > 0 and cam.height > 0:
+                for fld, why in intrinsics_problems(K, cam.width, cam.height):
+                    bad(f"{p}.K", fld, why)
         if cam.T_world_cam is not None:
             E = np.asarray(cam.T_world_cam, dtype=np.float64)
             if E.shape not in ((4, 4), (T, 4, 4)):
@@ -393,6 +441,17 @@ def find_problems(
             bad(
                 f"{p}.arm", f"is {cam.arm!r}, not one of the arms {sorted(names)}", "name the arm it rides on"
             )
+        shapes_ok = all(np.shape(a.ee_pos) == (T, 3) for a in ep.arms.values())
+        pose_ok = cam.T_world_cam is not None and np.shape(cam.T_world_cam) in ((4, 4), (T, 4, 4))
+        if not cam.is_wrist and cam.K is not None and pose_ok and ep.arms and shapes_ok:
+            behind = fraction_behind(ep, cam)
+            if behind > 0.5:
+                bad(
+                    f"{p}.T_world_cam",
+                    f"puts the end effector behind the camera on {behind:.0%} of the steps",
+                    "is this an OpenGL pose (y up, z backward)? set extrinsics_convention: opengl for "
+                    f"cameras.{key} in the embodiment spec, or check that the pose is camera-to-world",
+                )
         if require_calibration and not cam.is_wrist and not cam.calibrated:
             bad(
                 p,
