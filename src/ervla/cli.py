@@ -26,6 +26,7 @@ from ervla.eval.cli import EvalArgs
 from ervla.serve.cli import ServeArgs
 from ervla.sim.generate import GenerateArgs
 from ervla.train.cli import TrainArgs
+from ervla.view import ViewArgs
 
 log = logging.getLogger("ervla")
 
@@ -113,7 +114,7 @@ class SimArgs:
 ANNOTATE_HELP = (
     "Annotate a dataset with Embodied-CoT frame JSON (paper appendix B); resumable, local or Ray. "
     "Presets: default, vllm-qwen, detector. Pictures of the result: `ervla annotate viz DATASET` "
-    "(contact sheets and MP4s)."
+    "(contact sheets and MP4s), `ervla view DATASET` (an HTML page)."
 )
 
 Command = (
@@ -126,6 +127,7 @@ Command = (
     | Annotated[TrainArgs, tyro.conf.subcommand("train")]
     | Annotated[EvalArgs, tyro.conf.subcommand("eval")]
     | Annotated[ServeArgs, tyro.conf.subcommand("serve")]
+    | Annotated[ViewArgs, tyro.conf.subcommand("view")]
 )
 
 
@@ -214,6 +216,16 @@ def _from_hub(args: object) -> object:
     return dataclasses.replace(args, **changes) if changes else args  # type: ignore[arg-type]
 
 
+def parse(argv: list[str]) -> object:
+    """The command's argument dataclass (tyro prints usage and exits 2 on a bad flag)."""
+    if argv[:2] == ["annotate", "viz"]:
+        # `ervla annotate DATASET` takes a positional dataset, so `viz` cannot be a sibling subcommand in
+        # tyro's grammar; it is dispatched here instead.
+        return tyro.cli(AnnotateVizArgs, args=argv[2:], prog="ervla annotate viz")
+    description = f"ERVLA {_version()}: data, annotation, training, evaluation, serving. -v: more logs."
+    return tyro.cli(Command, args=argv, prog="ervla", description=description)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Console entry point; returns the process exit code."""
     argv, verbose, show_version = _global_flags(list(sys.argv[1:] if argv is None else argv))
@@ -221,13 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ervla {_version()}")
         return 0
     setup_logging(verbose)
-    if argv[:2] == ["annotate", "viz"]:
-        # `ervla annotate DATASET` takes a positional dataset, so `viz` cannot be a sibling subcommand in
-        # tyro's grammar; it is dispatched here instead.
-        args: object = tyro.cli(AnnotateVizArgs, args=argv[2:], prog="ervla annotate viz")
-    else:
-        description = f"ERVLA {_version()}: data, annotation, training, evaluation, serving. -v: more logs."
-        args = tyro.cli(Command, args=argv, prog="ervla", description=description)
+    args = parse(argv)
     try:
         return _dispatch(_from_hub(args))
     except (ValueError, KeyError, OSError) as e:
@@ -287,6 +293,10 @@ def _dispatch(args: object) -> int:
 
         run_train(args)
         return 0
+    if isinstance(args, ViewArgs):
+        from ervla.view import run_view
+
+        return run_view(args)
     if isinstance(args, DemoArgs):
         from ervla.demo import run_demo
 
