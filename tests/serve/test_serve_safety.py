@@ -1,0 +1,388 @@
+"""Robot-facing safety of `ervla serve`: a fuzzer, per-connection sessions, hostile requests vs /healthz,
+the observation spec, access control, action clipping on an outlier-poisoned dataset."""
+
+from __future__ import annotations
+
+import http.client
+import json
+import socket
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.sync.client import connect
+
+from ervla.policy import NonFiniteActionError, ObservationSpec
+from ervla.serve import PolicyServer, ServeError, WebsocketClientPolicy
+from ervla.serve import msgpack_numpy as mnp
+from ervla.serve.server import ServerLimits
+
+STATE_DIM, VIEWS, SIZE = 8, ("cam0", "cam1"), (16, 16)
+SPEC = ObservationSpec(state_dim=STATE_DIM, action_dim=7, views=VIEWS, image_size=SIZE, control_hz=10.0)
+
+
+class Session:
+    def __init__(self, parent: SpecStub) -> None:
+        self.parent, self.calls = parent, 0
+
+    def infer(self, obs):
+        self.calls += 1
+        if obs["instruction"] == "make nan":  # a model that blows up: the server must not send it
+            return {"actions": np.full((4, 7), np.nan, np.float32)}
+        base = np.asarray(obs["state"], np.float64)[:7] * 0.5 + sum(
+            float(v.mean()) for v in obs["images"].values()
+        )
+        return {"actions": (base[None] * np.arange(1, 5)[:, None]).astype(np.float32), "calls": self.calls}
+
+    def reset(self) -> None:
+        self.calls = 0
+
+
+class SpecStub:
+    """A policy with an observation spec and per-session state (a call counter)."""
+
+    observation = SPEC
+
+    def new_session(self) -> Session:
+        return Session(self)
+
+    def infer(self, obs):  # pragma: no cover - the server uses sessions
+        raise AssertionError("the server must use a session")
+
+    def reset(self) -> None:  # pragma: no cover
+        raise AssertionError("the server must reset the session")
+
+
+def good_obs(seed: int = 0, size=SIZE) -> dict:
+    rng = np.random.default_rng(seed)
+    return {
+        "images": {v: rng.integers(0, 256, (*size, 3), dtype=np.uint8) for v in VIEWS},
+        "instruction": "stack the blocks",
+        "state": rng.normal(size=STATE_DIM),
+    }
+
+
+def expected(obs: dict) -> np.ndarray:
+    return Session(SpecStub()).infer(obs)["actions"]
+
+
+@pytest.fixture(scope="module")
+def server():
+    with PolicyServer(SpecStub(), port=0, limits=ServerLimits(max_message_bytes=2 * 2**20)) as s:
+        yield s
+
+
+def healthz_ms(port: int) -> float:
+    t0 = time.perf_counter()
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+    conn.request("GET", "/healthz")
+    assert conn.getresponse().status == 200
+    conn.close()
+    return (time.perf_counter() - t0) * 1e3
+
+
+# ---- the fuzzer ------------------------------------------------------------------------------------------
+
+
+def _nd(data: bytes, dtype: str, shape) -> dict:
+    return {b"__ndarray__": True, b"data": data, b"dtype": dtype, b"shape": shape}
+
+
+def malformed_messages(rng: np.random.Generator, n: int):
+    """(category, frame) pairs: bytes or str frames a careless or hostile client might send."""
+    base = good_obs(1)
+    categories = [
+        "random_bytes", "wrong_types", "missing_keys", "extra_keys", "bad_shapes", "bad_dtypes",
+        "forged_header", "nonfinite_state", "huge_declared", "deep_nesting", "text_frame", "views",
+    ]  # fmt: skip
+    for i in range(n):
+        cat = categories[i % len(categories)]
+        k = int(rng.integers(0, 1 << 30))
+        if cat == "random_bytes":
+            yield cat, rng.bytes(int(rng.integers(0, 2000)))
+        elif cat == "wrong_types":
+            junk = [1, "x", None, True, 2.5, [1, 2], {"a": 1}, b"raw", np.float64(1.0)][k % 9]
+            field = ["images", "instruction", "state", "root"][k % 4]
+            msg = junk if field == "root" else {**base, field: junk}
+            if field == "images" and k % 2:
+                msg = {**base, "images": {"cam0": junk, "cam1": base["images"]["cam1"]}}
+            yield cat, mnp.packb(msg)
+        elif cat == "missing_keys":
+            keep = [key for key in base if rng.random() < 0.5]
+            msg = {key: base[key] for key in keep} if len(keep) < 3 else {}
+            yield cat, mnp.packb(msg)
+        elif cat == "extra_keys":  # extra keys pass; extra *views* do not
+            yield (
+                cat,
+                mnp.packb({**base, "images": {**base["images"], f"cam{2 + k % 5}": base["images"]["cam0"]}}),
+            )
+        elif cat == "bad_shapes":
+            shapes = [(16,), (16, 16), (16, 16, 4), (1, 1, 3), (0, 16, 3), (200, 16, 3), (16, 16, 3, 1)]
+            img = np.zeros(shapes[k % len(shapes)], np.uint8)
+            state = [np.zeros((2, 4)), np.zeros(3), np.zeros(STATE_DIM + 1), np.zeros(0)][k % 4]
+            msg = (
+                {**base, "images": {"cam0": img, "cam1": base["images"]["cam1"]}}
+                if k % 2
+                else {**base, "state": state}
+            )
+            yield cat, mnp.packb(msg)
+        elif cat == "bad_dtypes":
+            dt = ["<f4", "<i8", "|b1", "<c8", "<U3", "|S2", "<M8[s]", "<f2"][k % 8]
+            arr = np.zeros((*SIZE, 3), dtype=dt) if k % 2 else np.zeros(STATE_DIM, dtype=dt)
+            msg = (
+                {**base, "images": {"cam0": arr, "cam1": base["images"]["cam1"]}}
+                if k % 2
+                else {**base, "state": arr}
+            )
+            yield cat, mnp.packb(msg)
+        elif cat == "forged_header":
+            forged = [
+                _nd(b"\x80\x04N.", "|O", [1]),  # pickle
+                _nd(b"\x00" * 7, "<f4", [2]),  # short data
+                _nd(b"\x00" * 8, "<f4", [-2]),  # negative dim
+                _nd(b"\x00" * 8, "not-a-dtype", [2]),
+                _nd(b"\x00" * 8, "<f4", 2),  # shape not a list
+                _nd(b"\x00" * 8, [1, 2], [2]),
+                _nd(b"\x00" * 8, "V8", [1]),  # void
+                {b"__npgeneric__": True, b"data": {"x": 1}, b"dtype": "<f8"},
+                _nd(b"\x00" * 8, "<f4", [2**40, 2**40]),  # product overflows int64
+            ]
+            yield (
+                cat,
+                msgpack.packb(
+                    {"images": base["images"] and {}, "instruction": "x", "state": forged[k % 9]},
+                    default=mnp.pack_array,
+                ),
+            )
+        elif cat == "nonfinite_state":
+            val = [np.nan, np.inf, -np.inf, 1e39, -3.5e38, 1e300][k % 6]
+            state = base["state"].copy()
+            state[k % STATE_DIM] = val
+            yield cat, mnp.packb({**base, "state": state})
+        elif cat == "huge_declared":
+            yield (
+                cat,
+                msgpack.packb(_nd(b"", "<f8", [2**31, 2**31]))[:-1] + b"\xdb\xff\xff\xff\xf0",
+            )  # str32 of 4 GB
+        elif cat == "deep_nesting":
+            depth = int(rng.integers(100, 5000))
+            yield cat, b"\x91" * depth + b"\xc0"
+        elif cat == "text_frame":
+            yield cat, json.dumps({"instruction": "x"}) if k % 2 else "\x00" * int(rng.integers(1, 500))
+        else:  # views: renamed, single, 20 cameras, 1x1 images, far from the training size
+            img = base["images"]["cam0"]
+            variants = [
+                {"front": img, "cam1": img},
+                {"cam0": img},
+                {f"c{j}": img for j in range(20)},
+                {"cam0": np.zeros((1, 1, 3), np.uint8), "cam1": img},
+                {"cam0": np.zeros((64, 64, 3), np.uint8), "cam1": img},
+            ]
+            yield cat, mnp.packb({**base, "images": variants[k % len(variants)]})
+
+
+def test_fuzz_1000_malformed_messages_each_followed_by_a_correct_answer(server):
+    rng = np.random.default_rng(0)
+    good = good_obs(7)
+    good_frame, want = mnp.packb(good), expected(good)
+    seen: dict[str, int] = {}
+    ws = connect(f"ws://127.0.0.1:{server.port}", compression=None, max_size=None, legacy=True)
+    mnp.unpackb(ws.recv())  # metadata
+    for cat, frame in malformed_messages(rng, 1200):
+        try:
+            ws.send(frame)
+            reply = ws.recv(timeout=10)
+        except ConnectionClosed:  # a frame the server may drop the connection for: reconnect
+            ws = connect(f"ws://127.0.0.1:{server.port}", compression=None, max_size=None, legacy=True)
+            mnp.unpackb(ws.recv())
+            reply = None
+        if reply is not None:
+            if isinstance(reply, str):
+                err = json.loads(reply)["error"]
+                assert len(err["message"]) <= 400 and err["type"] in ("RequestError", "NonFiniteActionError")
+            else:  # only "extra keys pass" may succeed; then the actions must be finite
+                out = mnp.unpackb(reply)
+                assert (
+                    cat not in ("nonfinite_state", "forged_header", "views")
+                    and np.isfinite(out["actions"]).all()
+                )
+        seen[cat] = seen.get(cat, 0) + 1
+        ws.send(good_frame)  # after every malformed message a valid one is answered correctly
+        out = mnp.unpackb(ws.recv(timeout=10))
+        assert out["actions"].tobytes() == want.tobytes()
+        if sum(seen.values()) % 100 == 0:  # abrupt disconnects: half a handshake, half a frame
+            raw = socket.create_connection(("127.0.0.1", server.port))
+            raw.sendall(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\n")
+            raw.close()
+            half = connect(f"ws://127.0.0.1:{server.port}", compression=None, legacy=True)
+            half.socket.sendall(b"\x82\xfe\xff\xff")  # a binary frame header promising 65535 bytes, then gone
+            half.socket.close()
+    ws.close()
+    assert sum(seen.values()) >= 1000 and len(seen) == 12
+
+
+def test_nan_in_is_an_error_out_and_a_nan_model_never_sends_actions(server):
+    with WebsocketClientPolicy("127.0.0.1", server.port, connect_timeout_s=5) as c:
+        for bad in (np.nan, 1e39, 1e20 * 1e20):
+            obs = good_obs()
+            obs["state"][3] = bad
+            with pytest.raises(ServeError, match="not finite in float32") as e:
+                c.infer(obs)
+            assert e.value.field == "state"
+        obs = good_obs()
+        obs["instruction"] = "make nan"
+        with pytest.raises(ServeError, match="non-finite") as e:
+            c.infer(obs)
+        assert e.value.kind == NonFiniteActionError.__name__
+        assert np.isfinite(c.infer(good_obs())["actions"]).all()
+
+
+# ---- sessions ----------------------------------------------------------------------------------------
+
+
+def test_two_clients_have_their_own_sessions_and_resets(server):
+    with (
+        WebsocketClientPolicy("127.0.0.1", server.port, connect_timeout_s=5) as a,
+        WebsocketClientPolicy("127.0.0.1", server.port, connect_timeout_s=5) as b,
+    ):
+        assert [a.infer(good_obs())["calls"] for _ in range(3)] == [1, 2, 3]
+        assert b.infer(good_obs())["calls"] == 1  # b does not see a's counter
+        b.reset()
+        assert a.infer(good_obs())["calls"] == 4  # b's reset did not reset a
+        a.reset()
+        assert a.infer(good_obs())["calls"] == 1 and b.infer(good_obs())["calls"] == 1
+
+
+# ---- the spec, bounds and access ------------------------------------------------------------------------
+
+
+def test_metadata_is_the_observation_spec_without_paths(server):
+    with WebsocketClientPolicy("127.0.0.1", server.port, connect_timeout_s=5) as c:
+        meta = c.get_server_metadata()
+    assert meta["observation"] == {
+        "views": ["cam0", "cam1"],
+        "image_size": [16, 16],
+        "image_scale_range": [0.5, 2.0],
+        "state_dim": STATE_DIM,
+        "instruction_required": True,
+    }
+    assert meta["action_dim"] == 7 and meta["control_hz"] == 10.0 and meta["max_message_bytes"] == 2 * 2**20
+    assert "/" not in json.dumps({k: v for k, v in meta.items() if k != "protocol"}, default=str)
+
+
+@pytest.mark.parametrize(
+    ("mutate", "field", "match"),
+    [
+        (lambda o: o["images"].pop("cam1"), "images.cam1", "missing"),
+        (lambda o: o["images"].update(front=o["images"].pop("cam0")), "images.front", "unknown camera view"),
+        (
+            lambda o: o.update(state=np.zeros(STATE_DIM - 1)),
+            "state",
+            f"width {STATE_DIM - 1}.*takes {STATE_DIM}",
+        ),
+        (
+            lambda o: o["images"].update(cam0=np.zeros((4, 16, 3), np.uint8)),
+            "images.cam0",
+            "trained on 16x16",
+        ),
+        (lambda o: o["images"].update(cam0=np.zeros((40, 16, 3), np.uint8)), "images.cam0", "0.5..2 times"),
+        (lambda o: o.update(instruction="  "), "instruction", "empty"),
+        (lambda o: o["images"].update({"x" * 10_000: o["images"]["cam0"]}), "images.xxx", "unknown"),
+    ],
+)
+def test_requests_off_the_spec_are_refused_naming_the_field(server, mutate, field, match):
+    obs = good_obs()
+    mutate(obs)
+    with WebsocketClientPolicy("127.0.0.1", server.port, connect_timeout_s=5) as c:
+        with pytest.raises(ServeError, match=match) as e:
+            c.infer(obs)
+        assert e.value.field.startswith(field) and len(str(e.value)) <= 400
+        assert c.infer(good_obs(size=(24, 12)))["actions"].shape == (4, 7)  # within the scale range: served
+
+
+def test_a_1mb_hostile_request_leaves_healthz_answering_within_a_second():
+    spec_limits = ServerLimits(max_message_bytes=4 * 2**20)
+    with PolicyServer(SpecStub(), port=0, limits=spec_limits) as srv:
+        hostile = [
+            mnp.packb({**good_obs(), "state": np.full(131_072, np.nan)}),  # 1 MiB of NaN state
+            mnp.packb(
+                {**good_obs(), "images": {"v" * 2**20: good_obs()["images"]["cam0"]}}
+            ),  # 1 MiB view name
+            mnp.packb({**good_obs(), "state": [0.5] * 2**17}),  # 131k-entry list
+            mnp.packb({**good_obs(), "instruction": "go " * 350_000}),
+            b"\x91" * 2**20,  # deep nesting
+        ]
+        latencies: list[float] = []
+        stop = threading.Event()
+
+        def probe() -> None:
+            while not stop.is_set():
+                latencies.append(healthz_ms(srv.port))
+
+        t = threading.Thread(target=probe)
+        t.start()
+        try:
+            with connect(f"ws://127.0.0.1:{srv.port}", compression=None, max_size=None, legacy=True) as ws:
+                ws.recv()
+                for _ in range(3):
+                    for frame in hostile:
+                        assert len(frame) >= 2**20
+                        ws.send(frame)
+                        reply = ws.recv(timeout=10)
+                        assert isinstance(reply, str) and len(reply) < 1000  # a bounded error, no echo
+        finally:
+            stop.set()
+            t.join()
+        assert latencies and max(latencies) < 1000.0, f"/healthz took up to {max(latencies):.0f} ms"
+
+
+def test_frames_over_the_cap_close_only_that_connection(server):
+    with WebsocketClientPolicy("127.0.0.1", server.port, connect_timeout_s=5) as other:
+        ws = connect(f"ws://127.0.0.1:{server.port}", compression=None, max_size=None, legacy=True)
+        ws.recv()
+        ws.send(b"\x00" * (3 * 2**20))  # over the 2 MiB cap
+        with pytest.raises(ConnectionClosed) as e:
+            ws.recv(timeout=10)
+        assert e.value.rcvd is not None and e.value.rcvd.code == 1009
+        assert other.infer(good_obs())["actions"].shape == (4, 7)
+
+
+def test_default_frame_cap_is_sized_from_the_spec():
+    assert ServerLimits().message_bytes(SPEC) == 2 * 32 * 32 * 3 + 256 * 1024
+
+
+def test_connection_cap_answers_503():
+    with PolicyServer(SpecStub(), port=0, limits=ServerLimits(max_connections=2)) as srv:
+        held = [WebsocketClientPolicy("127.0.0.1", srv.port, connect_timeout_s=5) for _ in range(2)]
+        with pytest.raises(InvalidStatus) as e:
+            connect(f"ws://127.0.0.1:{srv.port}", legacy=True)
+        assert e.value.response.status_code == 503
+        assert healthz_ms(srv.port) < 1000  # health checks still answer
+        held.pop().close()
+        time.sleep(0.2)
+        with WebsocketClientPolicy("127.0.0.1", srv.port, connect_timeout_s=5) as c:
+            assert c.infer(good_obs())["actions"].shape == (4, 7)
+        for h in held:
+            h.close()
+
+
+def test_token_is_required_when_set_and_binds_loopback_by_default(monkeypatch):
+    srv = PolicyServer(SpecStub(), port=0, token="s3cret")
+    assert srv.host == "127.0.0.1"
+    with srv:
+        monkeypatch.delenv("ERVLA_SERVE_TOKEN", raising=False)
+        with pytest.raises(InvalidStatus) as e:
+            WebsocketClientPolicy("127.0.0.1", srv.port, connect_timeout_s=5)
+        assert e.value.response.status_code == 401
+        with pytest.raises(InvalidStatus):
+            WebsocketClientPolicy("127.0.0.1", srv.port, connect_timeout_s=5, api_key="wrong")
+        with WebsocketClientPolicy("127.0.0.1", srv.port, connect_timeout_s=5, api_key="s3cret") as c:
+            assert c.get_server_metadata()["auth"] == "api-key"
+            assert c.infer(good_obs())["actions"].shape == (4, 7)
+        monkeypatch.setenv("ERVLA_SERVE_TOKEN", "s3cret")
+        with WebsocketClientPolicy("127.0.0.1", srv.port, connect_timeout_s=5) as c:
+            assert c.infer(good_obs())["actions"].shape == (4, 7)
+        assert healthz_ms(srv.port) < 1000  # /healthz needs no token
