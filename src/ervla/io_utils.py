@@ -41,6 +41,17 @@ def atomic_path(target: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
             tmp_path.unlink()
 
 
+def honour_umask(path: str | os.PathLike) -> None:
+    """Give `path` (a file, or a folder and everything below it) the permissions a plain open() / mkdir()
+    would: some writers create owner-only files (safetensors' save_file, mkstemp, mkdtemp)."""
+    mask = _umask()
+    path = Path(path)
+    items = [path, *path.rglob("*")] if path.is_dir() else [path]
+    for p in items:
+        if not p.is_symlink():
+            os.chmod(p, (0o777 if p.is_dir() else 0o666) & ~mask)
+
+
 def atomic_write_bytes(target: str | os.PathLike, data: bytes) -> None:
     """Write `data` to `target` atomically."""
     with atomic_path(target) as tmp:
@@ -73,7 +84,7 @@ def atomic_directory(target: str | os.PathLike, overwrite: bool = False) -> Iter
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
     try:
         yield tmp
-        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp creates 0700 folders; datasets are often shared
+        honour_umask(tmp)  # mkdtemp creates 0700 folders, safetensors 0600 files; datasets are often shared
         if target.exists():
             old = target.with_name(f".{target.name}.old")
             if old.exists():

@@ -26,6 +26,8 @@ from typing import Any, Literal
 import av
 import numpy as np
 
+from ervla.io_utils import honour_umask
+
 logger = logging.getLogger(__name__)
 
 Flip = Literal["none", "vertical", "horizontal", "both"]
@@ -104,6 +106,7 @@ def _temp_sibling(path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp.mp4", dir=path.parent)
     os.close(fd)
+    honour_umask(tmp)  # mkstemp files are 0600; the renamed mp4 must be readable like any other output
     return Path(tmp)
 
 

@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ervla.io_utils import honour_umask
 from ervla.model.backbone import _MODEL_INPUTS, STATE_TOKEN, VLMBackbone, _init_new_token_rows
 from ervla.model.config import ERVLAConfig
 from ervla.model.fast import FastTokenizer, smooth_chunks
@@ -335,6 +336,7 @@ class ARFast(nn.Module):
         self.backbone.save_pretrained(path / BACKBONE_DIR)
         self.fast.save(path / FAST_FILE)
         self.cfg.save(path / CONFIG_FILE)
+        honour_umask(path)  # safetensors' save_file writes 0600 files
 
     @classmethod
     def from_pretrained(cls, path: str | Path, torch_dtype: str | None = None) -> ARFast:

@@ -22,6 +22,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
+from ervla.io_utils import honour_umask
 from ervla.model.backbone import BackboneOutput, VLMBackbone
 from ervla.model.choice import ChoiceHead, candidate_errors, choice_loss, score_loss, select
 from ervla.model.config import ERVLAConfig
@@ -248,6 +249,7 @@ class ERVLA(nn.Module):
         heads = {k: v.detach().cpu().contiguous() for k, v in self.heads_state_dict().items()}
         save_file(heads, path / HEADS_FILE)
         self.cfg.save(path / CONFIG_FILE)
+        honour_umask(path)  # safetensors' save_file writes 0600 files
 
     @classmethod
     def from_pretrained(cls, path: str | Path, torch_dtype: str | None = None) -> ERVLA:

@@ -20,6 +20,7 @@ from typing import Any
 
 import torch
 
+from ervla.io_utils import honour_umask
 from ervla.model.backbone import BackboneConfig
 
 logger = logging.getLogger(__name__)
@@ -174,6 +175,7 @@ def build_tiny_checkpoint(path: str | Path, cfg: TinyVLMConfig = TinyVLMConfig()
     model.save_pretrained(path)
     tok.save_pretrained(path)
     image_processor.save_pretrained(path)
+    honour_umask(path)  # safetensors' save_file writes 0600 files
     n_params = sum(p.numel() for p in model.parameters())
     logger.info("tiny Qwen3-VL (%d params, vocab %d) written to %s", n_params, len(tok), path)
     return path
