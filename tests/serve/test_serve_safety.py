@@ -386,3 +386,97 @@ def test_token_is_required_when_set_and_binds_loopback_by_default(monkeypatch):
         with WebsocketClientPolicy("127.0.0.1", srv.port, connect_timeout_s=5) as c:
             assert c.infer(good_obs())["actions"].shape == (4, 7)
         assert healthz_ms(srv.port) < 1000  # /healthz needs no token
+
+
+# ---- a real tiny ERVLA: outlier-poisoned stats, CoT per session -------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_parts(tiny_backbone_dir):
+    torch = pytest.importorskip("torch")
+    from ervla.model.backbone import VLMBackbone
+    from ervla.model.config import tiny
+    from ervla.model.ervla import ERVLA
+    from ervla.model.processor import ErvlaProcessor, ProcessorConfig
+    from ervla.model.tiny import tiny_backbone_cfg
+
+    bcfg = tiny_backbone_cfg(tiny_backbone_dir, action_horizon=4)
+    torch.manual_seed(0)
+    model = ERVLA(tiny(backbone=bcfg), VLMBackbone.from_pretrained(bcfg).eval())
+    with torch.no_grad():  # lift AdaLN-zero so the chunk depends on the observation
+        for p in model.dit.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    return model, ErvlaProcessor.from_pretrained(tiny_backbone_dir, ProcessorConfig(), bcfg.action_horizon)
+
+
+def poisoned_stats():
+    """Stats of a synthetic dataset whose actions hold ONE corrupt value of 1e6 (z of the 3rd dim): it passes
+    as valid data, and with Gaussian normalization the std of that dim becomes ~1e6 / sqrt(N)."""
+    from ervla.data.stats import DatasetStats, RunningStats
+
+    rng = np.random.default_rng(0)
+    actions = rng.normal(0.0, 0.02, (3000, 7))
+    actions[:, 6] = np.sign(rng.normal(size=3000))  # gripper -1 / +1
+    actions[1234, 2] = 1e6
+    feats = {}
+    for key, x in (("action", actions), ("observation.state", rng.normal(size=(3000, STATE_DIM)))):
+        rs = RunningStats(key, x.shape[1])
+        rs.update(x)
+        feats[key] = rs.result()
+    return DatasetStats.build(feats)
+
+
+def test_served_actions_stay_within_the_stored_bounds_with_an_outlier_poisoned_dataset(tiny_parts, tmp_path):
+    from ervla.policy import ErvlaPolicy, PolicyConfig
+
+    model, processor = tiny_parts
+    stats = poisoned_stats()
+    ErvlaPolicy(model, processor, stats, cfg=PolicyConfig(seed=1)).save(tmp_path / "p")
+    policy = ErvlaPolicy.load(tmp_path / "p")  # the bounds come back from policy.json
+    unclipped = ErvlaPolicy.load(tmp_path / "p", clip_actions=False)
+    lim = policy.action_limits
+    assert stats["action"].max[2] == 1e6 and lim.high[2] < 0.2  # the outlier did not open the bound
+    obs_list = [good_obs(i, size=(32, 32)) for i in range(4)]
+    raw = np.concatenate([unclipped.infer(o)["actions"] for o in obs_list])
+    assert np.abs(raw[:, 2]).max() > 10 * lim.high[2]  # without limits the robot would be sent this
+    with (
+        PolicyServer(policy, port=0) as srv,
+        WebsocketClientPolicy("127.0.0.1", srv.port, connect_timeout_s=5) as c,
+    ):
+        meta = c.get_server_metadata()
+        low, high = np.float32(meta["action_limits"]["low"]), np.float32(meta["action_limits"]["high"])
+        assert meta["action_limits"]["enabled"] and meta["action_limits"]["source"] == "stats"
+        clipped_total = np.zeros(7, np.int64)
+        for o in obs_list:
+            out = c.infer(o)
+            a = out["actions"]
+            assert np.isfinite(a).all() and (a >= low).all() and (a <= high).all()
+            clipped_total += out["clipped"]
+        assert clipped_total[2] > 0 and clipped_total.sum() <= 4 * 4 * 7
+
+
+def test_two_clients_do_not_see_each_others_cot_or_resets(tiny_parts):
+    from ervla.policy import ErvlaPolicy, PolicyConfig
+
+    model, processor = tiny_parts
+    cfg = PolicyConfig(seed=2, mode="refresh=100", max_cot_tokens=4, min_cot_tokens=4)
+    policy = ErvlaPolicy(model, processor, poisoned_stats(), cfg=cfg)
+    oa, ob = good_obs(1, size=(32, 32)), good_obs(2, size=(32, 32))
+    ob["instruction"] = "open the drawer"
+    solo_a = policy.new_session()
+    want_a = [solo_a.infer(oa) for _ in range(2)]  # what client A alone gets on its 1st and 2nd call
+    want_b = policy.new_session().infer(ob)
+    assert want_a[0]["cot"] != want_b["cot"]  # distinguishable, so a leak would show
+    with (
+        PolicyServer(policy, port=0) as srv,
+        WebsocketClientPolicy("127.0.0.1", srv.port, connect_timeout_s=5) as a,
+        WebsocketClientPolicy("127.0.0.1", srv.port, connect_timeout_s=5) as b,
+    ):
+        a1 = a.infer(oa)
+        b1 = b.infer(ob)  # refresh=100: a shared cache would hand B A's CoT
+        b.reset()  # must not reset A's counter, CoT or noise
+        a2 = a.infer(oa)
+    assert a1["cot"] == want_a[0]["cot"] and b1["cot"] == want_b["cot"] and a2["cot"] == a1["cot"]
+    np.testing.assert_array_equal(b1["actions"], want_b["actions"])
+    np.testing.assert_array_equal(a1["actions"], want_a[0]["actions"])
+    np.testing.assert_array_equal(a2["actions"], want_a[1]["actions"])  # A's noise stream went on
