@@ -103,3 +103,14 @@ def test_cheap_commands_run_in_order_and_training_passes_preflight(demo_layout, 
             assert isinstance(parsed, TrainArgs)
             check_inputs(resolve_config(parsed))  # corpus from `corpus build` above, the demo's backbone
     assert ran >= 4
+
+
+def test_setup_script_announces_each_step():
+    """`make setup` used to print nothing for ~14 min while it built .venv/ (pip -q, output filtered)."""
+    import subprocess
+
+    script = (ROOT / "scripts" / "setup_env.sh").read_text()
+    assert subprocess.run(["bash", "-n", str(ROOT / "scripts" / "setup_env.sh")]).returncode == 0
+    assert "pip install -q" not in script
+    steps = re.findall(r'echo "setup: \[(\d)/3\]', script)
+    assert steps == ["1", "2", "3"]
