@@ -32,6 +32,7 @@ class CorpusBuildArgs:
     views: tuple[str, ...] = ()  # cameras to keep; () = all
     image_format: Literal["jpeg", "png"] = "jpeg"  # frame encoding in the shards (png: lossless, larger)
     skip_invalid: bool = True  # skip (and count) invalid episodes instead of stopping at the first one
+    push_to_hub: str | None = None  # then upload the shard folder to this Hub dataset repo (org/name)
 
 
 @dataclass(frozen=True)
@@ -119,6 +120,10 @@ def run_corpus_build(args: CorpusBuildArgs) -> int:
     out = convert_dataset(
         args.dataset, str(args.out), name, spec=args.spec, skip_invalid=args.skip_invalid, **kwargs
     )
+    if args.push_to_hub:
+        from ervla.hub import push
+
+        logger.info("pushed to %s", push(out, args.push_to_hub, "dataset", message=f"ervla corpus {name}"))
     n = len(annotations) if annotations else 0
     logger.info(
         "corpus %r written to %s (%d annotated frames); train with: ervla train --corpus %s",

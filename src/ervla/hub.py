@@ -43,6 +43,15 @@ def offline() -> bool:
     return any(os.environ.get(n, "").strip().lower() in ("1", "true", "yes", "on") for n in names)
 
 
+def cache_dir() -> str | None:
+    """HF_HUB_CACHE, else HF_HOME/hub, read now (huggingface_hub reads them once, at its import)."""
+    if os.environ.get("HF_HUB_CACHE"):
+        return os.environ["HF_HUB_CACHE"]
+    if os.environ.get("HF_HOME"):
+        return str(Path(os.environ["HF_HOME"]) / "hub")
+    return None
+
+
 def resolve(
     ref: str | os.PathLike, repo_type: RepoType = "dataset", what: str = "dataset", flag: str = "DATASET"
 ) -> Path:
@@ -74,6 +83,7 @@ def resolve(
             repo_type=repo_type,
             revision=revision or None,
             local_files_only=is_offline,
+            cache_dir=cache_dir(),
             allow_patterns=MODEL_FILES if repo_type == "model" else None,
         )
     except LocalEntryNotFoundError:
