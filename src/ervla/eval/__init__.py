@@ -2,25 +2,40 @@
 videos, and a JSON + PNG report.
 
     from ervla.eval import EvalConfig, ExpertPolicy, evaluate, write_report
-    result = evaluate(ExpertPolicy, EvalConfig(tasks="drawer/basic", episodes=2))
-    write_report(result, "runs/eval")
+    cfg = EvalConfig(tasks="drawer/basic", episodes=2)
+    result = evaluate(ExpertPolicy, cfg)
+    write_report(result, "runs/eval", references=evaluate_references(cfg))  # expert + random, same seeds
 """
 
 from __future__ import annotations
 
-from ervla.eval.report import aggregate, format_summary, load_report, plot_by_tier, write_report
-from ervla.eval.runner import EpisodeRecord, EvalConfig, EvalResult, ExpertPolicy, evaluate, run_episode
+from ervla.eval.report import aggregate, format_summary, load_report, plot_by_tier, plot_report, write_report
+from ervla.eval.runner import (
+    EpisodeRecord,
+    EvalConfig,
+    EvalResult,
+    ExpertPolicy,
+    RandomPolicy,
+    estimate_cost,
+    evaluate,
+    evaluate_references,
+    run_episode,
+)
 
 __all__ = [
     "EpisodeRecord",
     "EvalConfig",
     "EvalResult",
     "ExpertPolicy",
+    "RandomPolicy",
     "aggregate",
+    "estimate_cost",
     "evaluate",
+    "evaluate_references",
     "format_summary",
     "load_report",
     "plot_by_tier",
+    "plot_report",
     "run_episode",
     "write_report",
 ]

@@ -58,26 +58,48 @@ def aggregate(records: Iterable[Any]) -> dict:
     }
 
 
-def build_report(result) -> dict:
-    """The JSON-ready report of an `EvalResult`."""
-    return {
+def build_report(result, references: Mapping[str, Any] | None = None) -> dict:
+    """The JSON-ready report of an `EvalResult`; `references` {name: EvalResult} (the scripted expert, a
+    random policy) ran on the same tasks, seeds and budget and are reported beside it."""
+    rep = {
         "format": REPORT_FORMAT,
         "config": result.config.to_dict(),
         "summary": aggregate(result.records),
         "records": [_as_dict(r) for r in result.records],
         "wall_s": float(result.wall_s),
+        "stops": _stops(result.records),
     }
+    rep["references"] = {
+        name: {"summary": aggregate(ref.records), "records": [_as_dict(r) for r in ref.records]}
+        for name, ref in (references or {}).items()
+    }
+    return rep
 
 
-def write_report(result, out_dir: str | Path, plot: bool = True) -> dict[str, Path]:
-    """Write report.json (and the tier plot) under `out_dir`; -> {"report": path, "plot": path}."""
+def _stops(records: Iterable[Any]) -> dict[str, int]:
+    """How many episodes ended by success, by the step budget, and by early termination (stalled)."""
+    out = {"success": 0, "budget": 0, "stalled": 0}
+    for r in records:
+        stop = _as_dict(r).get("stop", "budget")
+        out[stop] = out.get(stop, 0) + 1
+    return out
+
+
+def write_report(
+    result,
+    out_dir: str | Path,
+    plot: bool = True,
+    references: Mapping[str, Any] | None = None,
+    title: str = "",
+) -> dict[str, Path]:
+    """Write report.json (and the SR/PS plot) under `out_dir`; -> {"report": path, "plot": path}."""
     out_dir = Path(out_dir)
-    rep = build_report(result)
+    rep = build_report(result, references)
     paths = {"report": out_dir / REPORT_FILE}
     atomic_write_json(paths["report"], rep)
     if plot:
         paths["plot"] = out_dir / PLOT_FILE
-        plot_by_tier(rep["summary"]["by_tier"], paths["plot"])
+        plot_report(rep, paths["plot"], title=title)
     return paths
 
 
@@ -92,77 +114,149 @@ def load_report(path: str | Path) -> dict:
     return rep
 
 
-def format_summary(summary: Mapping[str, Any]) -> str:
-    """A plain-text table of SR/PS per group (for logs and the CLI)."""
-    lines = [f"{'group':<48} {'n':>4} {'SR':>6} {'PS':>6}"]
-    o = summary["overall"]
-    lines.append(f"{'overall':<48} {o['episodes']:>4} {o['success_rate']:>6.3f} {o['progress_score']:>6.3f}")
+def format_summary(
+    summary: Mapping[str, Any], references: Mapping[str, Mapping[str, Any]] | None = None
+) -> str:
+    """A plain-text table of SR/PS per group (for logs and the CLI); `references` {name: summary} adds an
+    SR column per reference policy (the same groups, the same seeds and budget)."""
+    refs = dict(references or {})
+    head = f"{'group':<48} {'n':>4} {'SR':>6} {'PS':>6}" + "".join(f" {'SR ' + n:>10}" for n in refs)
+    lines = [head]
+
+    def row(name: str, part: str | None, key: str, s: Mapping[str, Any]) -> str:
+        line = f"{name:<48} {s['episodes']:>4} {s['success_rate']:>6.3f} {s['progress_score']:>6.3f}"
+        for ref in refs.values():
+            rs = ref["overall"] if part is None else ref.get(part, {}).get(key)
+            line += f" {rs['success_rate']:>10.3f}" if rs else f" {'-':>10}"
+        return line
+
+    lines.append(row("overall", None, "", summary["overall"]))
     for part in ("by_tier", "by_family", "by_perturbation", "by_task"):
         for k, s in summary[part].items():
-            name = f"{part[3:]}:{k}"
-            lines.append(
-                f"{name:<48} {s['episodes']:>4} {s['success_rate']:>6.3f} {s['progress_score']:>6.3f}"
-            )
+            lines.append(row(f"{part[3:]}:{k}", part, k, s))
     return "\n".join(lines)
 
 
 def plot_by_tier(by_tier: Mapping[str, Mapping[str, Any]], path: str | Path) -> Path:
-    """Grouped bars of SR and PS per tier, written atomically as a PNG."""
+    """SR/PS bars per tier alone (no references): `plot_report` of a summary with only `by_tier`."""
+    return plot_report({"summary": {"by_tier": by_tier, "by_perturbation": {}}}, path)
+
+
+SR_COLOR, PS_COLOR = (59, 111, 182), (227, 146, 58)
+REF_STYLE = {"expert": ((20, 20, 20), False), "random": ((150, 150, 150), True)}  # colour, dashed
+
+
+def _budget_text(cfg: Mapping[str, Any], records: list[dict]) -> str:
+    ms = cfg.get("max_steps")
+    if isinstance(ms, Mapping):
+        return "step budget " + ", ".join(f"{k}={v}" for k, v in ms.items()) + " (other tiers: the env's)"
+    if ms:
+        return f"step budget {ms}"
+    budgets = sorted({int(r.get("budget", 0)) for r in records if r.get("budget")})
+    if budgets:
+        span = f"{budgets[0]}" if len(budgets) == 1 else f"{budgets[0]}-{budgets[-1]}"
+        return f"step budget {span} (the env's)"
+    return "step budget: the env's"
+
+
+def plot_report(rep: Mapping[str, Any], path: str | Path, title: str = "") -> Path:
+    """The report as one PNG: SR and PS bars by tier and by perturbation setting, each reference policy's
+    SR as a line across its group, the step budget, episode counts and stop reasons; written atomically."""
+    from PIL import Image, ImageDraw, ImageFont
+
     path = Path(path)
-    tiers = list(by_tier)
-    sr = [float(by_tier[t]["success_rate"]) for t in tiers]
-    ps = [float(by_tier[t]["progress_score"]) for t in tiers]
-    try:
-        import matplotlib
-    except ImportError:
-        matplotlib = None
+    summ = rep["summary"]
+    refs = {n: r["summary"] for n, r in (rep.get("references") or {}).items()}
+    cfg = rep.get("config") or {}
+    records = [dict(r) for r in rep.get("records") or []]
+    panels = [("by tier", "by_tier"), ("by perturbation", "by_perturbation")]
+    panels = [(t, k) for t, k in panels if summ.get(k)]
+    font = ImageFont.load_default(size=15)
+    small = ImageFont.load_default(size=13)
+    big = ImageFont.load_default(size=19)
+    n_groups = max((len(summ[k]) for _, k in panels), default=1)
+    slot, left, right = 150, 60, 20
+    W = max(860, left + right + slot * n_groups)
+    ph, head, foot = 230, 110, 56  # panel plot height, header height, per-panel label space
+    H = head + len(panels) * (ph + foot + 34) + 10
+    img = Image.new("RGB", (W, H), "white")
+    d = ImageDraw.Draw(img)
+    overall = summ.get("overall", {})
+    title = title or "Closed-loop evaluation: success rate (SR) and progress score (PS)"
+    d.text((left, 10), title, fill="black", font=big)
+    sub = [_budget_text(cfg, records)]
+    if overall:
+        sub.insert(0, f"{overall['episodes']} episodes, SR {overall['success_rate']:.2f}, "
+                      f"PS {overall['progress_score']:.2f}")  # fmt: skip
+    if cfg.get("stall_steps"):
+        sub.append(f"early stop after {cfg['stall_steps']} steps without progress or motion")
+    stops = rep.get("stops")
+    if stops:
+        sub.append("ended: " + ", ".join(f"{k} {v}" for k, v in stops.items()))
+    d.text((left, 36), "  |  ".join(sub[:2]), fill=(60, 60, 60), font=small)
+    d.text((left, 54), "  |  ".join(sub[2:]), fill=(60, 60, 60), font=small)
+    # legend
+    x, y = left, 80
+    for label, col in (("SR", SR_COLOR), ("PS", PS_COLOR)):
+        d.rectangle([x, y, x + 16, y + 14], fill=col)
+        d.text((x + 22, y - 1), label, fill="black", font=font)
+        x += 70
+    for name in refs:
+        col, dashed = REF_STYLE.get(name, ((120, 40, 160), False))
+        _hline(d, x, x + 30, y + 7, col, dashed)
+        d.text((x + 36, y - 1), f"{name} SR (same seeds, budget)", fill="black", font=font)
+        x += 60 + int(d.textlength(f"{name} SR (same seeds, budget)", font=font))
+    top = head
+    for ptitle, key in panels:
+        groups = summ[key]
+        d.text((left, top), ptitle, fill="black", font=font)
+        y1 = top + 26 + ph
+        for v in (0.0, 0.25, 0.5, 0.75, 1.0):
+            yy = y1 - ph * v
+            d.line([(left, yy), (W - right, yy)], fill=(225, 225, 225))
+            d.text((8, yy - 8), f"{v:.2f}", fill=(90, 90, 90), font=small)
+        d.line([(left, y1), (W - right, y1)], fill="black")
+        sl = (W - left - right) / max(1, len(groups))
+        for i, (g, st) in enumerate(groups.items()):
+            gx = left + i * sl
+            bw = min(48.0, sl * 0.3)
+            x0 = gx + sl / 2 - bw - 2
+            for j, (v, col) in enumerate(((st["success_rate"], SR_COLOR), (st["progress_score"], PS_COLOR))):
+                xa = x0 + j * (bw + 4)
+                d.rectangle([xa, y1 - ph * v, xa + bw, y1], fill=col)
+                d.text((xa + 2, y1 - ph * v - 17), f"{v:.2f}", fill="black", font=small)
+            for name, rs in refs.items():
+                r = rs.get(key, {}).get(g)
+                if r is None:
+                    continue
+                col, dashed = REF_STYLE.get(name, ((120, 40, 160), False))
+                yy = y1 - ph * r["success_rate"]
+                _hline(d, gx + 8, gx + sl - 8, yy, col, dashed, width=3)
+            label = _fit(d, str(g), font, sl - 6)
+            tw = d.textlength(label, font=font)
+            d.text((gx + (sl - tw) / 2, y1 + 6), label, fill="black", font=font)
+            n = f"n={st['episodes']}"
+            d.text((gx + (sl - d.textlength(n, font=small)) / 2, y1 + 26), n, fill=(90, 90, 90), font=small)
+        top = y1 + foot + 8
     with atomic_path(path, suffix=".png") as tmp:
-        if matplotlib is not None:
-            _plot_matplotlib(tiers, sr, ps, tmp)
-        else:
-            _plot_pil(tiers, sr, ps).save(tmp, format="PNG")
+        img.save(tmp, format="PNG")
     return path
 
 
-def _plot_matplotlib(tiers, sr, ps, out: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(max(4.0, 1.6 * len(tiers) + 1.5), 3.5), dpi=100)
-    x = range(len(tiers))
-    ax.bar([i - 0.2 for i in x], sr, 0.4, label="success rate", color="#3b6fb6")
-    ax.bar([i + 0.2 for i in x], ps, 0.4, label="progress score", color="#e3923a")
-    ax.set_xticks(list(x), tiers)
-    ax.set_ylim(0, 1.05)
-    ax.set_title("SR / PS by tier")
-    ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out, format="png")
-    plt.close(fig)
+def _hline(d, x0: float, x1: float, y: float, col, dashed: bool, width: int = 2) -> None:
+    if not dashed:
+        d.line([(x0, y), (x1, y)], fill=col, width=width)
+        return
+    x = x0
+    while x < x1:
+        d.line([(x, y), (min(x + 7, x1), y)], fill=col, width=width)
+        x += 12
 
 
-def _plot_pil(tiers, sr, ps):
-    from PIL import Image, ImageDraw
-
-    W, H = max(320, 130 * len(tiers) + 80), 300
-    left, right, top, bottom = 40, 10, 30, 40
-    img = Image.new("RGB", (W, H), "white")
-    d = ImageDraw.Draw(img)
-    ph = H - top - bottom
-    d.text((left, 8), "SR (blue) / PS (orange) by tier", fill="black")
-    for v in (0.0, 0.5, 1.0):
-        y = top + ph * (1 - v)
-        d.line([(left, y), (W - right, y)], fill=(200, 200, 200))
-        d.text((5, y - 6), f"{v:.1f}", fill="black")
-    slot = (W - left - right) / max(1, len(tiers))
-    for i, t in enumerate(tiers):
-        x0 = left + i * slot + slot * 0.15
-        bw = slot * 0.35
-        for j, (v, col) in enumerate(((sr[i], (59, 111, 182)), (ps[i], (227, 146, 58)))):
-            xa = x0 + j * bw
-            d.rectangle([xa, top + ph * (1 - v), xa + bw - 2, top + ph], fill=col)
-            d.text((xa + 2, top + ph * (1 - v) - 12), f"{v:.2f}", fill="black")
-        d.text((left + i * slot + 6, H - bottom + 8), t, fill="black")
-    return img
+def _fit(d, text: str, font, width: float) -> str:
+    """`text`, shortened with an ellipsis to fit `width` pixels."""
+    if d.textlength(text, font=font) <= width:
+        return text
+    while len(text) > 1 and d.textlength(text + "...", font=font) > width:
+        text = text[:-1]
+    return text + "..."

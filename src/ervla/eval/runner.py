@@ -554,6 +554,67 @@ def evaluate(policy: Policy | PolicyFactory, cfg: EvalConfig = EvalConfig()) -> 
     return result
 
 
+def estimate_cost(policy: Policy | PolicyFactory, cfg: EvalConfig, probe_steps: int = 5) -> dict[str, float]:
+    """A measured upper bound of what `evaluate(policy, cfg)` costs, for a log line before it starts.
+
+    Probes the first job: one warm-up query, then one timed query and `probe_steps` timed env steps
+    (rendering included), and multiplies by every episode's full step budget. Early termination and
+    success end episodes sooner, so the real cost is usually lower. -> {"episodes", "max_steps",
+    "step_s", "query_s", "max_queries", "max_s"}.
+    """
+    from ervla.sim.env import step_budget
+    from ervla.sim.layout import sample_episode
+    from ervla.sim.perturb import Perturbations
+    from ervla.sim.scene import CAMERAS
+
+    jobs = cfg.jobs()
+    total = 0
+    for setting, spec, seed in jobs:
+        b = cfg.steps_for(spec.tier)
+        total += b if b is not None else step_budget(sample_episode(spec, seed, Perturbations.parse(setting)))
+    env_kw: dict[str, Any] = {"image_size": tuple(cfg.image_size), "render_images": cfg.render}
+    if cfg.save_videos:
+        env_kw["cameras"] = CAMERAS
+    elif cfg.cameras is not None:
+        env_kw["cameras"] = tuple(cfg.cameras)
+    probe_cfg = replace(cfg, save_videos=False, video_dir=None, executor="broker", num_envs=1)
+    q = _Queries(policy, 1)
+    ep = _Episode(0, *jobs[0], probe_cfg, env_kw)
+    try:
+        q.start(ep)
+        q.answer([ep])  # warm-up (first-call allocations)
+        ep.queue.clear()
+        t0 = time.perf_counter()
+        q.answer([ep])
+        query_s = time.perf_counter() - t0
+        chunk = max(1, len(ep.queue))
+        n, spent = 0, 0.0
+        while n < probe_steps and ep.stop is None:
+            if not ep.queue:
+                q.answer([ep])
+            t0 = time.perf_counter()
+            ep.step()
+            spent += time.perf_counter() - t0
+            n += 1
+        step_s = spent / max(1, n)
+    finally:
+        ep.env.close()
+        if ep.ex is not None:
+            ep.ex.close()
+    per_query = chunk if cfg.execute_steps is None else min(chunk, cfg.execute_steps)
+    if cfg.executor == "ensemble":
+        per_query = cfg.execute_steps or 1
+    max_queries = -(-total // per_query)
+    return {
+        "episodes": len(jobs),
+        "max_steps": total,
+        "step_s": step_s,
+        "query_s": query_s,
+        "max_queries": max_queries,
+        "max_s": total * step_s + max_queries * query_s,
+    }
+
+
 def run_episode(env, policy: Policy, seed: int, cfg: EvalConfig, video_path: Path | None = None) -> dict:
     """One closed-loop episode of `policy` in an existing `env` from `env.reset(seed=seed)` (same stop rules
     as `evaluate`); -> outcome dict (the fields of `EpisodeRecord` that do not name the task)."""
