@@ -10,6 +10,8 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import os
+import threading
+import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from typing import Any
@@ -17,10 +19,33 @@ from typing import Any
 logger = logging.getLogger(__name__)
 
 
+def die_with_parent(poll_s: float = 0.5) -> None:
+    """Make this worker process exit when the process that started it dies (even by SIGKILL).
+
+    A daemon thread polls the parent pid and exits on a change (a dead parent's children are re-parented
+    to init or a subreaper), so workers never outlive a killed driver by more than `poll_s`. (Linux's
+    PR_SET_PDEATHSIG is not used: it fires when the parent *thread* that forked exits, and pools start
+    workers from helper threads.) With the workers gone, multiprocessing's resource tracker sees its pipe
+    close and exits too.
+    """
+    parent = os.getppid()
+    if parent <= 1:
+        os._exit(1)  # the parent is already gone
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent:
+                os._exit(1)  # nobody is left to collect our results; no cleanup handlers to run
+
+    threading.Thread(target=watch, name="ervla-parent-watchdog", daemon=True).start()
+
+
 def _init_worker() -> None:
     # One annotator per core: keep BLAS/torch from each starting a thread per core as well.
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
+    die_with_parent()
 
 
 class InlineExecutor:

@@ -63,8 +63,11 @@ _ENV_KEY: tuple | None = None
 
 
 def _init_worker() -> None:
+    from ervla.annotate.executors import die_with_parent
+
     # Mesa's software rasteriser would otherwise start one thread per core in every worker.
     os.environ.setdefault("LP_NUM_THREADS", "1")
+    die_with_parent()  # a killed `ervla sim generate` leaves no simulator processes behind
 
 
 def _env_for(args: GenerateArgs) -> TabletopEnv:

@@ -274,6 +274,8 @@ class Trainer:
             state = load_train_state(self.ckpt, self.optimizer, self.scheduler, self.rank)
             self.start_step = int(state["step"])
             logger.info("resumed from %s at step %d", self.ckpt, self.start_step)
+            if self.acc.is_main_process:  # drop the lines a crashed run logged after this checkpoint
+                truncate_metrics(self.out / "metrics.jsonl", self.start_step)
         self.history: list[dict[str, Any]] = []
         self.skipped: list[int] = []  # steps whose update was skipped (non-finite loss / grad norm)
         self._tb = self._wandb = None
@@ -584,3 +586,24 @@ class Trainer:
                 self._tb.add_scalar(k if "/" in k else f"train/{k}", v, step)
         if self._wandb is not None:
             self._wandb.log(scalars, step=step)
+
+def truncate_metrics(path: Path, step: int) -> int:
+    """Keep only the metrics.jsonl lines with "step" <= step (and drop torn ones); returns lines dropped.
+
+    A resumed run logs the steps after its checkpoint again; without this, the log holds them twice.
+    """
+    import json
+
+    if not path.exists():
+        return 0
+    lines = path.read_text().splitlines()
+    keep = []
+    for line in lines:
+        try:
+            if int(json.loads(line).get("step", 0)) <= step:
+                keep.append(line)
+        except (ValueError, TypeError, AttributeError):
+            continue  # a line torn by the crash
+    if len(keep) != len(lines):
+        atomic_write_text(path, "".join(f"{line}\n" for line in keep))
+    return len(lines) - len(keep)
