@@ -505,6 +505,17 @@ class LeRobotSource:
                         col(c.T_world_cam_column, f"cameras.{cname}.T_world_cam")
                     ),
                 )
+            if pose is not None and np.ndim(pose) == 3 and c.extrinsics_per == "episode":
+                spread = float(np.abs(pose - pose[0]).max())
+                if spread > 1e-6:
+                    bad(
+                        f"cameras.{cname}.T_world_cam",
+                        f"column {c.T_world_cam_column} varies by {spread:.3g} within the episode "
+                        f"(file {rel})",
+                        "a per-episode static calibration (extrinsics_per: episode) must repeat one pose on "
+                        "every row; use extrinsics_per: step for a moving camera",
+                    )
+                pose = pose[0]  # one static camera-to-world pose for this episode
             cams[cname] = Camera(cname, W, H, c.K_array(), pose, c.is_wrist, c.arm)
             frames[cname] = fr
         if not ok or actions is None:

@@ -143,6 +143,8 @@ class CameraSpec:
     K: tuple[tuple[float, ...], ...] | None = None  # (3, 3) intrinsics in pixels of the stored frames
     T_world_cam: tuple[tuple[float, ...], ...] | None = None  # (4, 4) static camera-to-world pose
     T_world_cam_column: ColumnRef | None = None  # per-step pose column, 16 values row-major (wrist cams)
+    extrinsics_per: Literal["step", "episode"] = "step"  # "episode": the column holds one static pose per
+    # episode, repeated on every row (DROID ships per-episode extrinsics); it must not vary within one
     extrinsics_convention: Literal["opencv", "opengl"] = "opencv"  # axes of the given poses
     is_wrist: bool = False  # camera moves with an end-effector
     arm: str | None = None  # arm a wrist camera rides on
@@ -254,6 +256,7 @@ class EmbodimentSpec:
                     "T_world_cam",
                     "T_world_cam_column",
                     "extrinsics_convention",
+                    "extrinsics_per",
                     "is_wrist",
                     "arm",
                     "flip",
@@ -273,6 +276,9 @@ class EmbodimentSpec:
                     c.get("extrinsics_convention", "opencv"),
                     ("opencv", "opengl"),
                     f"{w}.extrinsics_convention",
+                ),
+                extrinsics_per=_choice(
+                    c.get("extrinsics_per", "step"), ("step", "episode"), f"{w}.extrinsics_per"
                 ),
                 is_wrist=bool(c.get("is_wrist", False)),
                 arm=c.get("arm"),
@@ -322,6 +328,7 @@ class EmbodimentSpec:
             cams[n] = {
                 "key": c.key,
                 "extrinsics_convention": c.extrinsics_convention,
+                "extrinsics_per": c.extrinsics_per,
                 "is_wrist": c.is_wrist,
                 "arm": c.arm,
                 "flip": c.flip,
