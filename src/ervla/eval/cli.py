@@ -146,6 +146,12 @@ def _load_policy(args: EvalArgs):
 
 def run_eval(args: EvalArgs) -> int:
     """Run the evaluation of `args`; returns the exit code (0 ok; user errors raise ValueError/OSError)."""
+    from ervla.eval.libero.suites import is_libero_selector
+
+    if is_libero_selector(args.tasks):  # LIBERO / LIBERO-PRO suites: ervla.eval.libero.cli
+        from ervla.eval.libero.cli import run_libero_eval
+
+        return run_libero_eval(args)
     from ervla.eval.report import format_summary, write_report
     from ervla.eval.runner import (
         EvalConfig,

@@ -1,0 +1,71 @@
+"""`ervla eval --tasks libero_...`: the same command and report for LIBERO / LIBERO-PRO suites.
+
+    ervla eval --expert --tasks libero_object/0-2 --episodes 3         # scripted expert, reduced protocol
+    ervla eval --checkpoint runs/policy --tasks libero_10_lan --episodes 50
+
+`ervla eval` hands over here when every --tasks entry starts with "libero_". --seed is the first init
+state, --num-envs the number of env worker processes (~2 GB each), --image-size the square camera size;
+tabletop-only flags (--perturbations, --max-steps per tier, --executor, --stall-steps, --references) are
+refused rather than ignored. Workers run in $ERVLA_LIBERO_PYTHON or the checkout's .libero/venv.
+"""
+
+from __future__ import annotations
+
+import logging
+
+log = logging.getLogger(__name__)
+
+
+def run_libero_eval(args) -> int:
+    """Evaluate `args` (an `ervla.eval.cli.EvalArgs`) on LIBERO; returns the exit code."""
+    from ervla.eval.cli import _load_policy, _split, output_dir
+    from ervla.eval.libero.env import CAMERAS
+    from ervla.eval.libero.expert import LiberoExpertPolicy
+    from ervla.eval.libero.protocol import LiberoEvalConfig, evaluate_libero
+    from ervla.eval.report import format_summary, write_report
+
+    if args.expert == (args.checkpoint is not None):
+        raise ValueError("give exactly one of --checkpoint PATH or --expert")
+    for flag, value, default in (
+        ("--perturbations", args.perturbations, ""),
+        ("--executor", args.executor, "broker"),
+        ("--head", args.head, "flow"),
+    ):
+        if value != default:
+            raise ValueError(
+                f"{flag} {value!r} does not apply to LIBERO suites; LIBERO-PRO perturbations are suites "
+                "(e.g. --tasks libero_object_lan): drop the flag"
+            )
+    if args.image_size[0] != args.image_size[1]:
+        raise ValueError(f"--image-size {args.image_size[0]} {args.image_size[1]}: LIBERO cameras are square")
+    max_steps = int(args.max_steps) if args.max_steps.strip() else None
+    cameras = tuple(CAMERAS) if args.cameras == "auto" else tuple(_split(args.cameras))
+    cfg = LiberoEvalConfig(
+        tasks=args.tasks,
+        episodes=args.episodes,
+        first_init=args.seed,
+        image_size=int(args.image_size[0]),
+        cameras=cameras,
+        render=not args.expert or args.save_videos,  # the expert reads simulator state
+        max_steps=max_steps,
+        execute_steps=args.execute_steps,
+        num_workers=args.num_envs,
+        save_videos=args.save_videos,
+        progress=args.progress,
+    )
+    tasks = cfg.task_list()  # fails on an unknown suite before loading a model
+    out = output_dir(args)
+    if args.save_videos:
+        from dataclasses import replace
+
+        cfg = replace(cfg, video_dir=out / "videos")
+    policy = LiberoExpertPolicy if args.expert else _load_policy(args)
+    if not args.expert and args.num_envs > 1:
+        raise ValueError("--num-envs > 1 with a checkpoint: LIBERO workers share one policy; use 1")
+    log.info("LIBERO: %d tasks x %d episodes (step caps by suite)", len(tasks), cfg.episodes)
+    result = evaluate_libero(policy, cfg)
+    name = "LIBERO scripted expert" if args.expert else f"LIBERO {args.checkpoint}"
+    paths = write_report(result, out, title=f"SR / PS: {name}")
+    print(format_summary(result.summary()))
+    log.info("wrote %s (%.1f s)", paths["report"], result.wall_s)
+    return 0

@@ -1,0 +1,247 @@
+"""Closed-loop evaluation on LIBERO / LIBERO-PRO with the standard protocol; records in `ervla eval`'s format.
+
+    result = evaluate_libero(ErvlaPolicy.load("runs/policy"), LiberoEvalConfig(tasks="libero_object"))
+    result = evaluate_libero(LiberoExpertPolicy, LiberoEvalConfig(tasks="libero_object/0", episodes=2))
+    write_report(result, "runs/eval-libero")      # ervla.eval.report: SR/PS by suite, variant and task
+
+Protocol (LIBERO's and openpi's scripts): episode j of a task starts from init state (first_init + j) mod 50,
+then `settle_steps` no-op steps; each policy chunk runs open loop for `execute_steps` actions; an episode
+ends at success (`check_success`) or at the suite's step cap (220 spatial / 280 object / 300 goal / 520
+libero_10). The full protocol is 50 episodes per task; a CPU benchmark uses a few (`episodes=3`). Records
+map LIBERO onto the report's groups: tier = base suite, family = suite (with its LIBERO-PRO variant),
+perturbations = the LIBERO-PRO variant ("none", "lan", "object", "swap", "task").
+
+Envs run in worker subprocesses (`num_workers`, each ~2 GB; they die with this process), so this module
+itself needs only the core package: the workers need the `libero` extra (see `worker.default_python`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ervla.eval.libero.env import LiberoEnvConfig
+from ervla.eval.libero.suites import LiberoTask
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LiberoEvalConfig:
+    """What to evaluate on LIBERO and how episodes run."""
+
+    tasks: str = "libero_object"  # suites / tasks: "libero_object", "libero_object/3", "libero_10_lan", ...
+    episodes: int = 50  # episodes per task (the official protocol: 50; the CPU benchmark: a few)
+    first_init: int = 0  # episode j starts from init state (first_init + j) mod 50
+    image_size: int = 128  # H = W of the cameras the policy sees (128 as in LIBERO's data, or 256)
+    cameras: tuple[str, ...] = ("agentview", "wrist")  # views rendered for the policy
+    render: bool = True  # False for privileged policies (the scripted expert): ~10x faster steps
+    reflections: bool = True  # floor reflections; False is faster (~1/255 pixel change), not for reports
+    orientation: str = "pinhole"  # image orientation (`LiberoEnvConfig.orientation`)
+    state: str = "ervla"  # obs["state"] layout (`LiberoEnvConfig.state`)
+    instruction: str = "auto"  # instruction source (`LiberoEnvConfig.instruction`): bddl for PRO suites
+    max_steps: int | None = None  # None = the suite's cap; an int overrides every suite's
+    execute_steps: int | None = None  # actions executed per chunk before re-querying; None = whole chunk
+    num_workers: int = 1  # env worker processes run in parallel (~2 GB each)
+    python: str | None = None  # interpreter of the workers (None: $ERVLA_LIBERO_PYTHON, .libero/venv, this)
+    save_videos: bool = False  # one mp4 per episode (cameras side by side)
+    video_dir: Path | None = None  # where videos go (required with save_videos)
+    progress: bool = True  # show a progress bar
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"episodes={self.episodes}; evaluate at least 1 episode per task")
+        if self.num_workers < 1:
+            raise ValueError(f"num_workers={self.num_workers}; use >= 1")
+        if self.execute_steps is not None and self.execute_steps < 1:
+            raise ValueError(f"execute_steps={self.execute_steps}; use None (whole chunk) or >= 1")
+        if self.save_videos and (self.video_dir is None or not self.render):
+            raise ValueError("save_videos needs video_dir and render=True")
+        self.env_config()  # validates the env fields
+
+    def env_config(self) -> LiberoEnvConfig:
+        return LiberoEnvConfig(
+            image_size=self.image_size,
+            cameras=tuple(self.cameras),
+            render_images=self.render,
+            reflections=self.reflections,
+            orientation=self.orientation,
+            state=self.state,
+            instruction=self.instruction,
+            max_steps=self.max_steps,
+        )
+
+    def task_list(self) -> tuple[LiberoTask, ...]:
+        """The selected tasks (listed by a worker process when LIBERO is not installed here)."""
+        from ervla.eval.libero.worker import resolve_tasks_anywhere
+
+        return resolve_tasks_anywhere(self.tasks, self.python)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["cameras"] = list(self.cameras)
+        d["video_dir"] = str(self.video_dir) if self.video_dir is not None else None
+        d["benchmark"] = "libero"
+        return d
+
+
+PolicyFactory = Callable[[Any], Any]  # env -> policy, called once per task and worker
+
+
+def _is_policy(obj) -> bool:
+    if isinstance(obj, type):
+        return False
+    return callable(getattr(obj, "infer", None)) and callable(getattr(obj, "reset", None))
+
+
+def _chunk(out: Mapping[str, Any]) -> np.ndarray:
+    a = np.asarray(out["actions"], dtype=np.float32)
+    a = a[None] if a.ndim == 1 else a
+    if a.ndim != 2 or a.shape[0] < 1 or a.shape[1] < 7 or not np.isfinite(a[:, :7]).all():
+        raise ValueError(f"policy returned actions of shape {a.shape} (or non-finite); expected (T >= 1, 7)")
+    return a[:, :7]
+
+
+def run_libero_episode(
+    env, policy, episode: int, cfg: LiberoEvalConfig, video_path: Path | None = None
+) -> dict:
+    """One episode of `policy` on an open LIBERO env (in process or a worker); -> record fields."""
+    obs, info = env.reset(seed=cfg.first_init + episode)
+    policy.reset()
+    frames = [np.concatenate(list(obs["images"].values()), 1)] if video_path is not None else None
+    steps = queries = 0
+    best = float(info["progress"])
+    stop = None
+    while stop is None:
+        imgs = {c: obs["images"][c] for c in cfg.cameras if c in obs.get("images", {})}
+        chunk = _chunk(
+            policy.infer({"images": imgs, "instruction": info["instruction"], "state": obs["state"]})
+        )
+        queries += 1
+        n = len(chunk) if cfg.execute_steps is None else min(cfg.execute_steps, len(chunk))
+        for a in chunk[:n]:
+            obs, _, terminated, truncated, info = env.step(a)
+            steps += 1
+            best = max(best, float(info["progress"]))
+            if frames is not None:
+                frames.append(np.concatenate(list(obs["images"].values()), 1))
+            if terminated or (truncated and info["success"]):
+                stop = "success"
+            elif truncated:
+                stop = "budget"
+            if stop is not None:
+                break
+    video = None
+    if frames is not None:
+        from ervla.data.video import encode_video
+
+        video_path.parent.mkdir(parents=True, exist_ok=True)
+        encode_video(np.stack(frames), video_path, fps=20)
+        video = str(video_path)
+    return {
+        "success": bool(info["success"]),
+        "progress": float(info["progress"]),
+        "max_progress": best,
+        "steps": steps,
+        "queries": queries,
+        "instruction": info["instruction"],
+        "video": video,
+        "stop": stop,
+        "budget": int(env.max_steps),
+        "init_state": info.get("init_state"),
+    }
+
+
+def make_record(task: LiberoTask, episode: int, out: dict):
+    """An `ervla.eval.runner.EpisodeRecord` of a LIBERO episode (fields it does not know are dropped)."""
+    from ervla.eval.runner import EpisodeRecord
+
+    known = {f.name for f in dataclasses.fields(EpisodeRecord)}
+    kw = {"task_id": task.task_id, "family": task.suite, "tier": task.base, "seed": episode}
+    kw |= {"perturbations": task.variant, **out}
+    return EpisodeRecord(**{k: v for k, v in kw.items() if k in known})
+
+
+def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_factory=None):
+    """Roll `policy` (a policy, or a factory `env -> policy`) out on every task x episode of `cfg`.
+
+    A shared policy object needs num_workers=1 (it is reset between episodes); with several workers give a
+    factory. env_factory(task, env_config) overrides how envs are made (default: worker subprocesses).
+    -> `ervla.eval.runner.EvalResult` (write it with `ervla.eval.report.write_report`).
+    """
+    from ervla.eval.libero.worker import LiberoWorkerEnv
+    from ervla.eval.runner import EvalResult
+
+    if _is_policy(policy) and cfg.num_workers > 1:
+        raise ValueError("a shared policy object needs num_workers=1; pass a factory env -> policy instead")
+    tasks = cfg.task_list()
+    make = env_factory or (lambda t, c: LiberoWorkerEnv(t, c, python=cfg.python))
+    jobs: queue.Queue = queue.Queue()
+    for ti in range(len(tasks)):
+        jobs.put(ti)
+    results: dict[tuple[int, int], Any] = {}
+    errors: list[BaseException] = []
+    lock = threading.Lock()
+    bar = _bar(len(tasks) * cfg.episodes, cfg.progress)
+    t0 = time.perf_counter()
+
+    def work() -> None:
+        while not errors:
+            try:
+                ti = jobs.get_nowait()
+            except queue.Empty:
+                return
+            task = tasks[ti]
+            env = make(task, cfg.env_config())
+            try:
+                pol = policy if _is_policy(policy) else policy(env)
+                for j in range(cfg.episodes):
+                    vp = None
+                    if cfg.save_videos:
+                        vp = Path(cfg.video_dir) / task.suite / f"task{task.index}" / f"episode{j}.mp4"
+                    rec = make_record(task, j, run_libero_episode(env, pol, j, cfg, vp))
+                    with lock:
+                        results[ti, j] = rec
+                        if bar is not None:
+                            n_ok = sum(r.success for r in results.values())
+                            bar.set_postfix_str(f"SR {n_ok}/{len(results)}")
+                            bar.update(1)
+                    log.debug("%s episode %d: %s", task.task_id, j, rec)
+            except BaseException as e:
+                errors.append(e)
+            finally:
+                env.close()
+
+    try:
+        threads = [
+            threading.Thread(target=work, daemon=True) for _ in range(min(cfg.num_workers, len(tasks)))
+        ]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+    finally:
+        if bar is not None:
+            bar.close()
+    if errors:
+        raise errors[0]
+    result = EvalResult(cfg, [results[k] for k in sorted(results)])
+    result.wall_s = time.perf_counter() - t0
+    return result
+
+
+def _bar(total: int, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc="libero", unit="ep")

@@ -1,0 +1,96 @@
+"""Privileged geometry of a LIBERO scene: object poses with oriented boxes, and goal regions.
+
+Boxes come from the objects' collision geoms (MuJoCo `geom_aabb`, in each geom's frame), gathered in the
+object's root-body frame, so `half` (3,) is the extent along the object's own axes and the narrow horizontal
+axis is the one a parallel gripper should close across.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_CORNERS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+
+
+def _subtree(m, root: int) -> list[int]:
+    parents = np.asarray(m.body_parentid)
+    keep = {root}
+    for b in range(root + 1, m.nbody):  # MuJoCo orders bodies depth first: children follow parents
+        if int(parents[b]) in keep:
+            keep.add(b)
+    return sorted(keep)
+
+
+def _geom_corners(m, d, geoms: list[int]) -> np.ndarray:
+    """World corners (8 * G, 3) of the geoms' local bounding boxes."""
+    aabb = np.asarray(m.geom_aabb)[geoms]  # (G, 6): centre (3), half sizes (3) in the geom frame
+    xpos = np.asarray(d.geom_xpos)[geoms]
+    xmat = np.asarray(d.geom_xmat)[geoms].reshape(-1, 3, 3)
+    local = aabb[:, None, :3] + _CORNERS[None] * aabb[:, None, 3:]  # (G, 8, 3)
+    return (np.einsum("gij,gkj->gki", xmat, local) + xpos[:, None]).reshape(-1, 3)
+
+
+def body_box(sim, body_name: str) -> dict:
+    """{"pos", "rot" (3, 3), "center", "half" (body-frame box), "lo", "hi" (world AABB)} of a body subtree."""
+    m, d = sim.model._model, sim.data._data
+    import mujoco
+
+    root = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body_name)
+    if root < 0:
+        raise KeyError(f"body {body_name!r} is not in the LIBERO scene")
+    bodies = set(_subtree(m, root))
+    geoms = [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) in bodies]
+    coll = [g for g in geoms if m.geom_contype[g] or m.geom_conaffinity[g]]
+    geoms = coll or geoms
+    pos, rot = np.array(d.xpos[root]), np.array(d.xmat[root]).reshape(3, 3)
+    if not geoms:
+        return {"pos": pos, "rot": rot, "center": pos, "half": np.zeros(3), "lo": pos, "hi": pos}
+    pts = _geom_corners(m, d, geoms)
+    loc = (pts - pos) @ rot  # body frame
+    lo_b, hi_b = loc.min(0), loc.max(0)
+    centre = pos + rot @ ((lo_b + hi_b) / 2)
+    return {
+        "pos": pos,
+        "rot": rot,
+        "center": centre,
+        "half": (hi_b - lo_b) / 2,
+        "lo": pts.min(0),
+        "hi": pts.max(0),
+    }
+
+
+def object_boxes(raw_env) -> dict[str, dict]:
+    """Movable objects and fixtures of a LIBERO env by bddl name -> `body_box`."""
+    out = {}
+    for name, obj in {**raw_env.fixtures_dict, **raw_env.objects_dict}.items():
+        try:
+            out[name] = body_box(raw_env.sim, obj.root_body)
+        except KeyError:
+            continue
+    return out
+
+
+def region_boxes(raw_env) -> dict[str, dict]:
+    """bddl regions (MuJoCo sites) -> {"pos" (3,), "size" (3,) half sizes, "parent": owner or None}."""
+    m, d = raw_env.sim.model, raw_env.sim.data
+    out = {}
+    for name in raw_env.object_sites_dict:
+        try:
+            i = m.site_name2id(name)
+        except ValueError:
+            continue
+        parent = getattr(raw_env.object_sites_dict[name], "parent_name", None)
+        out[name] = {"pos": np.array(d.site_xpos[i]), "size": np.array(m.site_size[i]), "parent": parent}
+    return out
+
+
+def finger_axis(sim) -> np.ndarray:
+    """Unit world direction from the right to the left Panda finger: the axis the gripper closes along."""
+    m, d = sim.model._model, sim.data._data
+    import mujoco
+
+    ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"gripper0_{s}finger") for s in ("left", "right")]
+    if min(ids) < 0:
+        raise KeyError("the scene has no gripper0_leftfinger / gripper0_rightfinger bodies (not a Panda?)")
+    v = np.array(d.xpos[ids[0]]) - np.array(d.xpos[ids[1]])
+    return v / max(np.linalg.norm(v), 1e-9)

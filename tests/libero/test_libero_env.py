@@ -1,0 +1,75 @@
+"""LIBERO through the adapter (needs the `libero` extra in this interpreter: `make libero`).
+
+Cross-checks against the simulator's own truth: the gripper's rendered pixels (segmentation) against the
+projected EE point, and the bddl goal (`check_success`) reached by the scripted expert within the suite cap.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ervla.eval.libero.suites import libero_available
+
+pytestmark = [
+    pytest.mark.libero,
+    pytest.mark.skipif(not libero_available(), reason="needs the libero extra (scripts/setup_libero.sh)"),
+]
+
+
+def _nearest(mask: np.ndarray, uv: np.ndarray) -> float:
+    ys, xs = np.nonzero(mask)
+    return float(np.min(np.hypot(xs + 0.5 - uv[0], ys + 0.5 - uv[1])))
+
+
+def test_one_task_steps_with_images_state_calibration_and_success():
+    import mujoco
+
+    from ervla.eval.libero.env import LiberoEnv, LiberoEnvConfig
+    from ervla.eval.libero.suites import resolve_tasks
+    from ervla.geometry import project_points
+
+    task = resolve_tasks("libero_object/0")[0]
+    env = LiberoEnv(task, LiberoEnvConfig(image_size=128, segmentation=True))
+    try:
+        obs, info = env.reset(seed=53)  # episode 53 -> init state 3
+        assert info["init_state"] == 3 and info["success"] is False and info["progress"] == 0.0
+        assert info["instruction"] == task.language and list(info["subtasks"]) == [
+            "in alphabet_soup_1 basket_1_contain_region"
+        ]
+        for _ in range(12):  # move the gripper off the image's vertical centre line, so a mirror would show
+            obs, _, terminated, truncated, info = env.step(np.array([0, 0.8, 0, 0, 0, 0, -1.0]))
+        assert not (terminated or truncated) and info["step"] == 12
+        assert {k: v.shape for k, v in obs["images"].items()} == {
+            "agentview": (128, 128, 3),
+            "wrist": (128, 128, 3),
+        }
+        assert obs["images"]["agentview"].dtype == np.uint8 and obs["images"]["agentview"].std() > 10
+        assert obs["state"].shape == (7,) and obs["libero_state"].shape == (8,)
+        np.testing.assert_allclose(obs["libero_state"][:3], obs["ee_pos"])
+        assert 0.0 <= obs["state"][6] <= 0.2  # the open gripper's closure
+        m = env.sim.model._model
+        body = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, int(b)) or "" for b in m.geom_bodyid]
+        grip = [g for g, b in enumerate(body) if b.startswith("gripper0")]
+        K, T = env.calibration()["agentview"]
+        uv, z = project_points(obs["ee_pos"].astype(np.float64), K, T)
+        assert z > 0 and abs(uv[0] - 64) > 10, uv
+        seg = np.isin(obs["segmentation"]["agentview"], grip)
+        assert _nearest(seg, uv) < 4.0  # the projected grip site lands on the rendered gripper
+        assert _nearest(seg[:, ::-1], uv) > 8.0  # a left-right mirrored image (openpi's rotation) would not
+        Kw, Tw = env.calibration()["wrist"]
+        assert not np.allclose(Tw, env.calibration()["agentview"][1]) and Kw[0, 0] < K[0, 0]  # 75 vs 45 deg
+    finally:
+        env.close()
+
+
+def test_scripted_expert_solves_a_task_within_its_cap_in_a_worker():
+    from ervla.eval.libero.expert import LiberoExpertPolicy
+    from ervla.eval.libero.protocol import LiberoEvalConfig, evaluate_libero
+
+    cfg = LiberoEvalConfig(tasks="libero_object/0", episodes=1, render=False, progress=False)
+    result = evaluate_libero(LiberoExpertPolicy, cfg)
+    (rec,) = result.records
+    assert rec.success and rec.stop == "success" and rec.progress == 1.0
+    assert rec.steps <= 280 and rec.budget == 280
+    assert rec.tier == "libero_object" and rec.perturbations == "none"

@@ -1,0 +1,110 @@
+"""LIBERO adapter pieces that need no simulator: suites, geometry helpers, the worker's lifetime rules."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from ervla.eval.libero.env import LiberoEnvConfig, quat2axisangle
+from ervla.eval.libero.expert import OPEN_WIDTH, footprint
+from ervla.eval.libero.suites import STEP_CAPS, base_suite, is_libero_selector, variant
+
+
+def test_suites_map_to_base_caps_and_variants():
+    assert base_suite("libero_10_lan") == "libero_10" and variant("libero_10_lan") == "lan"
+    assert base_suite("libero_object") == "libero_object" and variant("libero_object") == "none"
+    assert variant("libero_spatial_swap") == "swap"
+    assert [STEP_CAPS[s] for s in ("libero_spatial", "libero_object", "libero_goal", "libero_10")] == [
+        220, 280, 300, 520,
+    ]  # fmt: skip
+    with pytest.raises(ValueError, match="not a LIBERO suite"):
+        base_suite("libero_mine")
+    assert is_libero_selector("libero_object/0,libero_10_lan")
+    assert not is_libero_selector("drawer/basic") and not is_libero_selector("libero_object,clearing")
+
+
+def test_quat2axisangle_matches_scipy_rotvec():
+    from scipy.spatial.transform import Rotation
+
+    rv = np.array([0.3, -1.2, 2.0])
+    q = Rotation.from_rotvec(rv).as_quat()  # (x, y, z, w): robosuite's order
+    np.testing.assert_allclose(quat2axisangle(q), rv, atol=1e-9)
+    np.testing.assert_allclose(quat2axisangle(np.array([0, 0, 0, 1.0])), 0.0)
+
+
+def test_footprint_finds_narrow_axis_of_a_yawed_box():
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_euler("z", 30, degrees=True).as_matrix()
+    box = {"center": np.zeros(3), "rot": R, "half": np.array([0.05, 0.02, 0.04])}
+    u, narrow, wide = footprint(box, steps=180)
+    assert narrow == pytest.approx(0.04, abs=1e-3) and wide == pytest.approx(0.10, abs=2e-3)
+    # the narrow direction is the box's own y axis, up to sign
+    assert abs(abs(u @ R[:2, 1]) - 1.0) < 1e-3
+    assert narrow < OPEN_WIDTH
+
+
+def test_env_config_refuses_bad_values_naming_the_field():
+    with pytest.raises(ValueError, match="cameras"):
+        LiberoEnvConfig(cameras=("front",))
+    with pytest.raises(ValueError, match="orientation"):
+        LiberoEnvConfig(orientation="rot180")
+    c = LiberoEnvConfig(image_size=256, reflections=False)
+    assert LiberoEnvConfig.from_dict(c.to_dict()) == c
+
+
+def test_worker_answers_errors_and_exits_on_eof():
+    from ervla.eval.libero.worker import _read, _write
+
+    p = subprocess.Popen([sys.executable, "-m", "ervla.eval.libero.worker"], stdin=subprocess.PIPE,
+                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)  # fmt: skip
+    _write(p.stdin, {"op": "reset", "seed": 0})
+    reply = _read(p.stdout)
+    assert reply["error"]["type"] == "RuntimeError" and "before 'make'" in reply["error"]["message"]
+    p.stdin.close()
+    assert p.wait(timeout=30) == 0
+
+
+def test_worker_dies_with_its_parent():
+    """A worker whose parent is SIGKILLed goes too (PR_SET_PDEATHSIG), though its stdin stays open."""
+    script = textwrap.dedent(
+        """
+        import subprocess, sys, time
+        from ervla.eval.libero.worker import _die_with_parent
+        p = subprocess.Popen([sys.executable, "-m", "ervla.eval.libero.worker"], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, preexec_fn=_die_with_parent)
+        print(p.pid, flush=True)
+        time.sleep(60)
+        """
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    child = int(parent.stdout.readline())
+    os.kill(child, 0)  # alive
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    for _ in range(100):
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            break
+        if _zombie(child):
+            break
+        time.sleep(0.05)
+    else:
+        os.kill(child, signal.SIGKILL)
+        pytest.fail("the LIBERO worker outlived its parent")
+
+
+def _zombie(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] == "Z"
+    except OSError:
+        return True
