@@ -1,0 +1,98 @@
+"""LIBERO on this machine: scripted-expert success per task, and env steps/s with and without reflections.
+
+    .venv/bin/python benchmarks/libero.py                        # reduced protocol, see below
+    .venv/bin/python benchmarks/libero.py --suites libero_object --tasks 0-9 --inits 3
+
+Reduced protocol (the stated CPU benchmark): each selected task of libero_object and libero_spatial runs
+the scripted expert (privileged object poses, no rendering) from init states 0..inits-1 with the standard
+settle steps and step caps; the official protocol is 50 init states per task (hours on 2 CPU cores). The
+speed part steps one task with two 128x128 cameras for `--speed-steps` random-free no-op-ish actions, with
+the floor reflections on (as reported numbers must be) and off (development), and prints the ratio.
+Envs run in worker processes (`ervla.eval.libero.worker`) in .libero/venv (scripts/setup_libero.sh).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+
+def _expert_success(suite: str, tasks: str, inits: int) -> list[dict]:
+    from ervla.eval.libero.expert import LiberoExpertPolicy
+    from ervla.eval.libero.protocol import LiberoEvalConfig, evaluate_libero
+
+    sel = f"{suite}/{tasks}" if tasks else suite
+    cfg = LiberoEvalConfig(tasks=sel, episodes=inits, render=False, progress=False)
+    t0 = time.perf_counter()
+    res = evaluate_libero(LiberoExpertPolicy, cfg)
+    wall = time.perf_counter() - t0
+    rows: dict[str, dict] = {}
+    for r in res.records:
+        row = rows.setdefault(r.task_id, {"task": r.task_id, "ok": 0, "n": 0, "steps": []})
+        row["ok"] += int(r.success)
+        row["n"] += 1
+        row["steps"].append(r.steps)
+    print(f"\n{suite}: scripted expert, init states 0..{inits - 1} per task ({wall:.0f} s)")
+    print(f"{'task':<22} {'success':>8} {'mean steps':>11}  name")
+    from ervla.eval.libero.worker import resolve_tasks_anywhere
+
+    names = {t.task_id: t.name for t in resolve_tasks_anywhere(sel)}
+    for row in rows.values():
+        steps = np.mean(row["steps"])
+        print(f"{row['task']:<22} {row['ok']:>3}/{row['n']:<4} {steps:>11.0f}  {names[row['task']][:60]}")
+    ok, n = sum(r["ok"] for r in rows.values()), sum(r["n"] for r in rows.values())
+    print(f"{suite} total: {ok}/{n} = {ok / max(n, 1):.0%}")
+    return list(rows.values())
+
+
+def _speed(task_sel: str, steps: int) -> None:
+    from ervla.eval.libero.env import LiberoEnvConfig
+    from ervla.eval.libero.worker import LiberoWorkerEnv, resolve_tasks_anywhere
+
+    task = resolve_tasks_anywhere(task_sel)[0]
+    rates = {}
+    for refl in (True, False):
+        env = LiberoWorkerEnv(task, LiberoEnvConfig(image_size=128, reflections=refl))
+        try:
+            env.reset(seed=0)
+            a = np.array([0, 0, 0.2, 0, 0, 0, -1], dtype=np.float32)
+            env.step(a)  # warm-up
+            t0 = time.perf_counter()
+            for i in range(steps):
+                a[2] = 0.2 if (i // 10) % 2 == 0 else -0.2
+                env.step(a)
+            rates[refl] = steps / (time.perf_counter() - t0)
+        finally:
+            env.close()
+    print(
+        f"\nsteps/s, {task.task_id}, agentview + wrist at 128x128, {steps} steps (worker process, IPC incl.)"
+    )
+    print(f"  reflections on : {rates[True]:.2f} steps/s")
+    print(f"  reflections off: {rates[False]:.2f} steps/s  ({rates[False] / rates[True]:.2f}x)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--suites", default="libero_object,libero_spatial")
+    ap.add_argument("--tasks", default="", help="task range within each suite, e.g. 0-9 (default: all)")
+    ap.add_argument("--inits", type=int, default=2, help="init states per task (official protocol: 50)")
+    ap.add_argument("--speed-task", default="libero_spatial/0")
+    ap.add_argument("--speed-steps", type=int, default=40)
+    ap.add_argument("--skip-experts", action="store_true")
+    args = ap.parse_args(argv)
+    from ervla.eval.libero.worker import default_python
+
+    print(f"LIBERO benchmark (workers: {default_python()})")
+    if not args.skip_experts:
+        for suite in filter(None, args.suites.split(",")):
+            _expert_success(suite.strip(), args.tasks, args.inits)
+    if args.speed_steps > 0:
+        _speed(args.speed_task, args.speed_steps)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
