@@ -23,7 +23,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from ervla.annotate.project import tool_points
-from ervla.annotate.viz import contact_sheet, draw_overlay
+from ervla.annotate.viz import draw_overlay
 from ervla.data.episode import Episode, validate
 from ervla.data.report import inspect_dataset
 from ervla.data.source import open_source
@@ -39,7 +39,9 @@ log = logging.getLogger(__name__)
 
 def overlay_sheet(ep: Episode, steps: int = 4, scale: int = 3) -> np.ndarray:
     """Static-camera frames at evenly spaced steps with GT boxes, gripper point and its future path."""
-    tiles = []
+    from ervla.pictures import sheet
+
+    tiles, captions, objects = [], [], set()
     ts = np.linspace(0, ep.length - 1, steps).round().astype(int)
     arm = next(iter(ep.arms.values()))
     tool = tool_points(arm.ee_pos, arm.ee_rot, np.asarray(arm.tcp_offset, dtype=np.float64))
@@ -49,10 +51,13 @@ def overlay_sheet(ep: Episode, steps: int = 4, scale: int = 3) -> np.ndarray:
         uv, _ = project_points(tool, cam.K, cam.T_world_cam)
         for t in ts:
             boxes = {o: b[t] for o, b in (ep.boxes or {}).get(cam.name, {}).items()}
+            objects |= {o for o, b in boxes.items() if np.isfinite(b).all()}
             tiles.append(
                 draw_overlay(ep.frames[cam.name][t], boxes, points=uv[t:], gripper=uv[t], scale=scale)
             )
-    return contact_sheet(tiles, columns=steps)
+            captions.append(f"{cam.name}  t={t}/{ep.length - 1}  ({t / ep.fps:.1f} s)")
+    title = f"episode {ep.episode_id}: {ep.instruction} -- ground-truth boxes and the projected gripper path"
+    return sheet(tiles, columns=steps, captions=captions, title=title, objects=sorted(objects))
 
 
 def _write_source(args: DemoArgs, root: Path) -> Path:

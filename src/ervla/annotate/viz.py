@@ -7,12 +7,23 @@ returns a new one, never drawing in place.
 from __future__ import annotations
 
 import textwrap
+import zlib
 from collections.abc import Mapping, Sequence
 
 import numpy as np
 from PIL import Image, ImageDraw
 
-_PALETTE = [(255, 215, 0), (0, 200, 255), (255, 80, 160), (120, 255, 120), (255, 140, 0), (180, 120, 255)]
+_PALETTE = [
+    (255, 215, 0), (0, 200, 255), (255, 80, 160), (120, 255, 120), (255, 140, 0), (180, 120, 255),
+    (255, 255, 255), (0, 255, 170), (150, 90, 40), (160, 200, 255), (200, 255, 60), (255, 110, 90),
+]  # fmt: skip
+GRIPPER_COLOUR = (255, 0, 0)  # the projected gripper point (a cross)
+WAYPOINT_COLOUR = (0, 255, 255)  # future gripper path (dots on a white line)
+
+
+def colour_of(name: str) -> tuple[int, int, int]:
+    """One colour per object name, the same in every picture (overlay, CoT sheet, `ervla view`)."""
+    return _PALETTE[zlib.crc32(name.encode("utf-8")) % len(_PALETTE)]
 
 
 def draw_overlay(
@@ -32,14 +43,21 @@ def draw_overlay(
     if scale != 1:
         img = img.resize((img.width * scale, img.height * scale), Image.NEAREST)
     d = ImageDraw.Draw(img)
-    for i, (name, b) in enumerate((boxes or {}).items()):
+    from ervla.pictures import font
+
+    f = font(max(11, 4 * scale))  # legible at the upscaled size
+    for name, b in (boxes or {}).items():
         b = np.asarray(b, dtype=np.float64)
         if not np.isfinite(b).all():
             continue
-        color = _PALETTE[i % len(_PALETTE)]
+        color = colour_of(name)
         d.rectangle([float(v) * scale for v in b], outline=color, width=max(1, scale // 2))
-        if labels:
-            d.text((float(b[0]) * scale + 2, float(b[1]) * scale + 1), name, fill=color)
+        if labels:  # on a dark plate above the box (inside it when the box touches the top edge)
+            x0, y0 = float(b[0]) * scale, float(b[1]) * scale
+            tw, th = d.textlength(name, font=f), f.size + 2
+            y = y0 - th - 1 if y0 - th - 1 >= 0 else y0 + 1
+            d.rectangle([x0, y, x0 + tw + 4, y + th], fill=(0, 0, 0))
+            d.text((x0 + 2, y), name, fill=color, font=f)
     if points is not None:
         pts = np.asarray(points, dtype=np.float64)
         pts = pts[np.isfinite(pts).all(-1)] * scale
@@ -47,12 +65,12 @@ def draw_overlay(
             d.line([tuple(p) for p in pts], fill=(255, 255, 255), width=max(1, scale // 2))
         for p in pts:
             r = max(1.5, scale * 0.75)
-            d.ellipse([p[0] - r, p[1] - r, p[0] + r, p[1] + r], fill=(0, 255, 255))
+            d.ellipse([p[0] - r, p[1] - r, p[0] + r, p[1] + r], fill=WAYPOINT_COLOUR)
     if gripper is not None and np.isfinite(np.asarray(gripper, dtype=np.float64)).all():
         u, v = (float(x) * scale for x in gripper)
         r = 3 * max(1, scale // 2)
-        d.line([u - r, v, u + r, v], fill=(255, 0, 0), width=2)
-        d.line([u, v - r, u, v + r], fill=(255, 0, 0), width=2)
+        d.line([u - r, v, u + r, v], fill=GRIPPER_COLOUR, width=2)
+        d.line([u, v - r, u, v + r], fill=GRIPPER_COLOUR, width=2)
     return np.asarray(img)
 
 
@@ -90,10 +108,13 @@ def _arm_value(value, arm: str | None):
 
 def text_panel(lines: Sequence[str], width: int, line_height: int = 12) -> np.ndarray:
     """Black (len(lines) * line_height, width, 3) panel with white text, for captions under frames."""
+    from ervla.pictures import font
+
     img = Image.new("RGB", (width, max(1, len(lines)) * line_height + 4), (0, 0, 0))
     d = ImageDraw.Draw(img)
+    f = font(line_height - 3)
     for i, line in enumerate(lines):
-        d.text((3, 2 + i * line_height), line, fill=(255, 255, 255))
+        d.text((3, 2 + i * line_height), line, fill=(255, 255, 255), font=f)
     return np.asarray(img)
 
 
@@ -131,7 +152,12 @@ def render_frame(
     chars: int | None = None,
 ) -> np.ndarray:
     """All views side by side with a caption: subtask, movement, reasoning (wrapped), grounding marker."""
-    tiles = [render_view(img, ecot, v, (held_boxes or {}).get(v), scale) for v, img in images.items()]
+    from ervla.pictures import corner_label, legend
+
+    tiles = [
+        corner_label(render_view(img, ecot, v, (held_boxes or {}).get(v), scale), v)
+        for v, img in images.items()
+    ]
     h = max(t.shape[0] for t in tiles)
     tiles = [np.pad(t, ((0, h - t.shape[0]), (0, 0), (0, 0))) for t in tiles]
     row = np.concatenate(tiles, axis=1)
@@ -142,11 +168,19 @@ def render_frame(
     move = acting.get("movement_description", "")
     if isinstance(move, dict):
         move = "; ".join(f"{a}: {m}" for a, m in move.items())
-    chars = chars or max(20, row.shape[1] // 6)
+    line_height = max(14, min(28, row.shape[1] // 40))  # legible when the sheet is fitted to a screen
+    chars = chars or max(20, int(row.shape[1] / (0.55 * line_height)))
     lines = [
         f"t={frame_index}  [{ids.get(plan.get('subtask_name'), '?')}/{n}] {plan.get('subtask_name', '')}"
         f"  (ends {acting.get('subtask_end', '?')}){'  +boxes' if 'Grounding' in ecot else ''}"
     ]
     lines += _wrap(f"move: {move}", chars)
     lines += _wrap(f"why: {plan.get('subtask_reasoning', '-')}", chars)[:4]
-    return np.concatenate([row, text_panel(lines, row.shape[1])], axis=0)
+    objects = sorted({n for v in images for n in (_boxes_of(ecot, v, held_boxes) or {})})
+    panel = text_panel(lines, row.shape[1], line_height)
+    return np.concatenate([row, panel, legend(row.shape[1], objects, size=line_height - 3)], axis=0)
+
+
+def _boxes_of(ecot: Mapping, view: str, held: Mapping[str, Mapping] | None) -> Mapping | None:
+    own = ecot.get("Grounding", {}).get("visible_objects", {}).get(view)
+    return own if own is not None else (held or {}).get(view)
