@@ -73,3 +73,45 @@ def test_scripted_expert_solves_a_task_within_its_cap_in_a_worker():
     assert rec.success and rec.stop == "success" and rec.progress == 1.0
     assert rec.steps <= 280 and rec.budget == 280
     assert rec.tier == "libero_object" and rec.perturbations == "none"
+
+
+def test_recorded_rollout_writes_a_calibrated_lerobot_folder_with_gripper_labels(tmp_path):
+    from ervla.annotate.project import project_episode
+    from ervla.data.lerobot import LeRobotSource
+    from ervla.eval.libero.env import LiberoEnv, LiberoEnvConfig
+    from ervla.eval.libero.expert import LiberoExpertPolicy
+    from ervla.eval.libero.record import LiberoRecorder, write_libero_demos
+    from ervla.eval.libero.suites import resolve_tasks
+
+    task = resolve_tasks("libero_object_lan/0")[0]
+    env = LiberoEnv(task, LiberoEnvConfig(image_size=128))
+    try:
+        obs, info = env.reset(seed=0)
+        pol, rec = LiberoExpertPolicy(env), LiberoRecorder(env)
+        pol.reset()
+        for _ in range(16):  # the approach phase: the gripper sweeps across the view
+            rec.observe(obs)
+            a = pol.infer(obs)["actions"][0]
+            rec.act(a, pol.phase)
+            obs, _, _, _, info = env.step(a)
+        rec.observe(obs)
+        rec.act(a, pol.phase)
+        ep = rec.finish("demo-0", info, task)
+    finally:
+        env.close()
+    assert (
+        ep.instruction == info["instruction"] != task.language
+    )  # LIBERO-PRO's perturbed text, from the bddl
+    (folder,) = write_libero_demos([ep], tmp_path / "demos", encoder_threads=1)
+    back = next(iter(LeRobotSource(folder)))
+    assert back.instruction == ep.instruction and back.length == ep.length == 17
+    np.testing.assert_allclose(back.cameras["agentview"].K, ep.cameras["agentview"].K)
+    np.testing.assert_allclose(
+        back.cameras["agentview"].T_world_cam, ep.cameras["agentview"].T_world_cam, atol=1e-6
+    )
+    assert back.cameras["wrist"].is_wrist and back.cameras["wrist"].per_step_extrinsics
+    proj = project_episode(back, None, max_jump=200.0)
+    assert list(proj) == ["agentview"]  # gripper labels come from the static, calibrated view
+    p = proj["agentview"]["main"]
+    assert p.valid.mean() > 0.9 and np.isfinite(p.uv[p.valid]).all()
+    np.testing.assert_allclose(back.actions, ep.actions, atol=1e-6)

@@ -108,3 +108,56 @@ def _zombie(pid: int) -> bool:
             return f.read().split(")")[-1].split()[0] == "Z"
     except OSError:
         return True
+
+
+class _FakeEnv:
+    """What LiberoRecorder reads from an env: config and calibration (a camera 1 m ahead, looking back)."""
+
+    def __init__(self):
+        from ervla.geometry import intrinsics_from_fovy, look_at
+
+        self.config = LiberoEnvConfig(image_size=64)
+        self.K, self.Kw = intrinsics_from_fovy(45.0, 64, 64), intrinsics_from_fovy(75.0, 64, 64)
+        self.T = look_at(np.array([1.0, 0.0, 0.5]), np.array([0.0, 0.0, 0.1]))
+        self.t = 0
+
+    def calibration(self):
+        self.t += 1
+        wrist = np.eye(4)
+        wrist[:3, 3] = [0.0, 0.0, 0.3 + 0.001 * self.t]
+        return {"agentview": (self.K, self.T), "wrist": (self.Kw, wrist)}
+
+
+def test_recorder_and_writer_keep_calibration_and_give_gripper_labels(tmp_path):
+    from ervla.annotate.project import project_episode
+    from ervla.data.lerobot import LeRobotSource
+    from ervla.eval.libero.record import LiberoRecorder, calibration_key, write_libero_demos
+    from ervla.eval.libero.suites import LiberoTask
+
+    task = LiberoTask("libero_object_lan", 0, "pick", "pick up the soup", "x.bddl", "x.npz")
+    rec = LiberoRecorder(_FakeEnv())
+    rng = np.random.default_rng(0)
+    for t in range(12):
+        rec.observe({
+            "images": {v: rng.integers(0, 255, (64, 64, 3), dtype=np.uint8) for v in ("agentview", "wrist")},
+            "ee_pos": np.array([0.0, 0.01 * t, 0.2], np.float32), "ee_rot": np.eye(3, dtype=np.float32),
+            "gripper": np.array([0.1], np.float32), "joint_pos": np.zeros(7, np.float32),
+        })  # fmt: skip
+        rec.act(np.array([0, 0.2, 0, 0, 0, 0, -1.0]), "approach" if t < 6 else "descend")
+    info = {"success": True, "progress": 1.0, "subtasks": {"in soup basket": True}, "init_state": 0}
+    ep = rec.finish("d0", info | {"instruction": "grab the soup"}, task)
+    assert ep.metadata["segments"] == [[0, 6, "approach"], [6, 12, "descend"]]
+    (folder,) = write_libero_demos([ep], tmp_path / "demos", encoder_threads=1)
+    assert folder.name == f"libero_object_lan-{calibration_key(ep)}"
+    back = next(iter(LeRobotSource(folder)))
+    assert back.instruction == "grab the soup" and back.length == 12
+    np.testing.assert_allclose(
+        back.cameras["agentview"].T_world_cam, ep.cameras["agentview"].T_world_cam, atol=1e-6
+    )
+    assert back.cameras["wrist"].per_step_extrinsics and back.action_spec.position_scale == 0.05
+    proj = project_episode(back, None, max_jump=200.0)
+    assert list(proj) == ["agentview"]
+    p = proj["agentview"]["main"]
+    assert p.valid.all()
+    assert abs(p.uv[0, 0] - 32) < 1.0  # the EE at y=0 sits on the image's vertical centre line
+    assert np.all(np.diff(p.uv[:, 0]) != 0)  # and moves sideways as y grows
