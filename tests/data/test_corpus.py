@@ -41,7 +41,9 @@ def test_shards_round_trip(episodes, tmp_path, root):
     assert c.frame(0)["cot"] is None and c.frame(0)["instruction"] == episodes[0].instruction
     a, s = c.episode_arrays(2)
     np.testing.assert_array_equal(a, episodes[2].actions)
-    np.testing.assert_allclose(s, episodes[2].state_vector("axis_angle"), atol=1e-6)
+    # the default state rotation is continuous rot6d (axis-angle flips sign at |angle| = pi)
+    assert c.meta["state_rotation"] == "rot6d" and s.shape[1] == 3 + 6 + 1
+    np.testing.assert_allclose(s, episodes[2].state_vector("rot6d"), atol=1e-6)
     ideal = c.sample_rows(SampleConfig(horizon=4, use_ideal_length=True))
     assert len(ideal) == 3 * 6 and 5 in ideal and 6 not in ideal and 8 not in ideal and 9 in ideal
     with pytest.raises(IndexError, match="outside corpus"):

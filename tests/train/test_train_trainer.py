@@ -111,7 +111,7 @@ def test_checkpoint_is_a_policy_with_identical_actions(train_config, tmp_path):
     obs = {
         "images": {v: rng.integers(0, 256, (32, 32, 3), dtype=np.uint8) for v in ("front", "side")},
         "instruction": "put the red block next to the green bowl",
-        "state": rng.normal(size=7),
+        "state": rng.normal(size=3 + 6 + 1),  # [pos, rot6d, gripper]: the corpus default
     }
     loaded = ErvlaPolicy.load(ckpts[0], cfg=PolicyConfig(seed=5))
     live = ErvlaPolicy(trainer.unwrapped, trainer.processor, trainer.data.stats, cfg=PolicyConfig(seed=5))

@@ -82,7 +82,9 @@ def write_corpus(
     *,
     annotations: AnnotationLookup | None = None,
     views: Sequence[str] | None = None,
-    state_rotation: Literal["axis_angle", "euler_xyz", "quat_xyzw", "rot6d"] = "axis_angle",
+    # rot6d: continuous (an axis-angle top-down gripper sits at |angle| = pi, where a dim flips sign), and
+    # what the embedded simulator's obs["state"] holds, so its policies get the state they trained on
+    state_rotation: Literal["axis_angle", "euler_xyz", "quat_xyzw", "rot6d"] = "rot6d",
     image_format: Literal["jpeg", "png"] = "jpeg",
     jpeg_quality: int = 95,
     frames_per_shard: int = 2048,
@@ -209,7 +211,7 @@ def convert_dataset(
 class Corpus:
     """A shard folder: `len` frames, `frame(row)` decoded, `episode_arrays(e)` numeric, `sample_rows(cfg)`."""
 
-    def __init__(self, url: str | Path, cache_row_groups: int = 4):
+    def __init__(self, url: str | Path, cache_row_groups: int = 32):
         self.url = str(url)  # where the shards live (path or fsspec URL)
         self._fs, self._root = fsspec.core.url_to_fs(self.url)
         if not self._fs.exists(f"{self._root}/{META_FILE}"):
@@ -290,15 +292,25 @@ class Corpus:
         self._groups.move_to_end(key)
         return self._groups[key], local - start
 
-    def frame(self, row: int) -> dict[str, Any]:
-        """Row -> {"episode", "frame", "instruction", "images": {view: (H, W, 3) uint8}, "cot": dict|None}."""
+    def frame(self, row: int, views: Sequence[str] | None = None) -> dict[str, Any]:
+        """Row -> {"episode", "frame", "instruction", "images": {view: (H, W, 3) uint8}, "cot": dict|None}.
+        views: decode only these (None = every view of the corpus): a policy reading 2 of 3 cameras
+        should not pay for decoding the third."""
         if not 0 <= row < len(self):
             raise IndexError(f"row {row} is outside corpus {self.name!r} of {len(self)} frames")
+        views = self.views if views is None else list(views)
+        missing = [v for v in views if v not in self.views]
+        if missing:
+            raise ValueError(
+                f"corpus {self.name!r} has no views {missing} (it has {self.views}); set "
+                "model.processor.views to views every corpus has"
+            )
         shard = int(np.searchsorted(self._shard_starts, row, side="right") - 1)
         table, r = self._row_group(shard, row - int(self._shard_starts[shard]))
-        rec = {c: table.column(c)[r].as_py() for c in table.column_names}
+        cols = ["episode", "frame", "cot", *(f"image.{v}" for v in views)]
+        rec = {c: table.column(c)[r].as_py() for c in cols}
         e = int(rec["episode"])
-        images = {v: np.asarray(Image.open(io.BytesIO(rec[f"image.{v}"])).convert("RGB")) for v in self.views}
+        images = {v: np.asarray(Image.open(io.BytesIO(rec[f"image.{v}"])).convert("RGB")) for v in views}
         return {
             "episode": e,
             "frame": int(rec["frame"]),
@@ -453,7 +465,7 @@ class MixtureDataset:
         c, i = int(cid[0]), int(idx[0])
         corpus = self.corpora[c]
         row = int(self.rows[c][i])
-        frame = corpus.frame(row)
+        frame = corpus.frame(row, self.cfg.views)
         actions, states = corpus.episode_arrays(frame["episode"])
         rng = np.random.default_rng(int(sample_seed(self.seed, slot)))
         s = build_sample(frame, actions, states, self.normalizer, self.cfg, rng, train=train)

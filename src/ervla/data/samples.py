@@ -63,7 +63,9 @@ class DeltaConfig:
 class AugmentConfig:
     """Image augmentation of training samples (the paper: resize, random crop, photometric distortion)."""
 
-    max_pixels: int = 90_000  # resize so that H * W <= max_pixels, aspect kept (paper: 90,000)
+    # resize so that H * W <= max_pixels, aspect kept; None = the model processor's `max_image_pixels`
+    # (`TrainConfig` resolves it, so training and inference see one resolution: paper 90,000)
+    max_pixels: int | None = None
     crop_scale: float = 0.95  # random crop of this fraction of each side, resized back; 1 = no crop
     brightness: float = 0.2  # brightness factor drawn from [1 - b, 1 + b]
     contrast: float = 0.2  # contrast factor drawn from [1 - c, 1 + c]
@@ -72,7 +74,7 @@ class AugmentConfig:
     enabled: bool = True  # False: resize only (what evaluation and validation see)
 
     def __post_init__(self) -> None:
-        if self.max_pixels <= 0:
+        if self.max_pixels is not None and self.max_pixels <= 0:
             raise ValueError(f"augment.max_pixels={self.max_pixels}; it must be > 0 (paper: 90000)")
         if not 0.0 < self.crop_scale <= 1.0:
             raise ValueError(f"augment.crop_scale={self.crop_scale}; use a fraction in (0, 1] (paper: 0.95)")
@@ -93,6 +95,9 @@ class SampleConfig:
     use_ideal_length: bool = False  # drop frames whose chunk would be short (paper: VLABench)
     delta: DeltaConfig = field(default_factory=DeltaConfig)  # delta actions (absolute-EE datasets)
     augment: AugmentConfig = field(default_factory=AugmentConfig)  # image augmentation in training
+    # camera views decoded and augmented; None = every view of the corpus (`TrainConfig` sets the model
+    # processor's views, so the loader never decodes a camera the policy does not read)
+    views: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -187,10 +192,10 @@ def normalize_targets(
 # images
 
 
-def resize_to_max_pixels(img: Image.Image, max_pixels: int) -> Image.Image:
-    """Downscale (never upscale) so that W * H <= max_pixels, aspect kept."""
+def resize_to_max_pixels(img: Image.Image, max_pixels: int | None) -> Image.Image:
+    """Downscale (never upscale) so that W * H <= max_pixels, aspect kept (None: unchanged)."""
     w, h = img.size
-    if w * h <= max_pixels:
+    if max_pixels is None or w * h <= max_pixels:
         return img
     s = math.sqrt(max_pixels / (w * h))
     size = (max(1, int(w * s)), max(1, int(h * s)))

@@ -321,8 +321,11 @@ def _is_batched(obj) -> bool:
 
 
 def policy_views(policy) -> tuple[str, ...] | None:
-    """The camera views a policy (or factory) declares it consumes (`views`), or None when it does not say."""
+    """The camera views a policy (or factory) declares it consumes (`views`, else the views its
+    `observation` spec records, as `ErvlaPolicy` has), or None when it does not say."""
     v = getattr(policy, "views", None)
+    if v is None:
+        v = getattr(getattr(policy, "observation", None), "views", None)
     return tuple(v) if v is not None else None
 
 

@@ -71,6 +71,30 @@ _MODEL_INPUTS = (
 )
 
 
+class _PatchConv3d(nn.Conv3d):
+    """A Conv3d whose input is exactly one kernel-sized patch per row (Qwen-VL patch embeddings view the
+    pixels as (N, C, T, P, P) with stride = kernel) computed as one matmul: the same numbers, but PyTorch's
+    CPU Conv3d backward took ~80% of a tiny model's training step. Any other input shape goes to Conv3d.
+    Parameters and state_dict keys are those of the Conv3d, so checkpoints do not change."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        if tuple(x.shape[2:]) != tuple(self.kernel_size) or self.groups != 1:
+            return super().forward(x)
+        n, out = x.shape[0], self.out_channels
+        y = F.linear(x.reshape(n, -1), self.weight.reshape(out, -1), self.bias)
+        return y.view(n, out, 1, 1, 1)
+
+
+def _patch_convs_as_linear(module: nn.Module) -> int:
+    """Swap every non-padded Conv3d with stride == kernel for `_PatchConv3d` in place; returns the count."""
+    n = 0
+    for m in module.modules():
+        if type(m) is nn.Conv3d and tuple(m.stride) == tuple(m.kernel_size) and not any(m.padding):
+            m.__class__ = _PatchConv3d
+            n += 1
+    return n
+
+
 def action_query_token(i: int) -> str:
     """Name of the i-th action-query token, `<a_i>`."""
     return SPECIAL_TOKENS["action_query"].format(i=i)
@@ -226,6 +250,9 @@ class VLMBackbone(nn.Module):
         n_base = len(tokenizer)
         new = add_special_tokens(tokenizer, cfg.action_horizon)
         _init_new_token_rows(vlm, tokenizer, new, n_base)
+        n_conv = _patch_convs_as_linear(vlm)
+        if n_conv:
+            logger.debug("%d patch-embedding Conv3d layer(s) run as matmuls", n_conv)
         model = cls(vlm, tokenizer, cfg).eval()  # eval like HF's from_pretrained; trainers call .train()
         extras = Path(cfg.model_id) / EXTRAS_WEIGHTS
         if extras.is_file():

@@ -180,7 +180,8 @@ def tiny(**overrides: Any) -> ERVLAConfig:
             torch_dtype="float32",
             attn_implementation="sdpa",
         ),
-        processor=ProcessorConfig(p_cot=0.5),
+        # 64 x 64 = 4 image tokens per view (patch 16, merge 2): enough to see where objects are on a CPU
+        processor=ProcessorConfig(p_cot=0.5, max_image_pixels=64 * 64),
         dit=DiTConfig(hidden_size=64, num_layers=2, num_heads=2, num_kv_heads=2, head_dim=32),
         choice_head=ChoiceConfig(num_choices=5),
         flow=FlowConfig(num_steps=10),

@@ -37,8 +37,10 @@ from typing import Any
 
 import numpy as np
 import torch
+from PIL import Image
 from torch import Tensor
 
+from ervla.data.samples import resize_to_max_pixels
 from ervla.model.backbone import (
     COT_CLOSE,
     COT_OPEN,
@@ -329,7 +331,11 @@ class ErvlaProcessor:
                         f"sample {i} view {view!r}: image of shape {img.shape} dtype {img.dtype}, "
                         "expected (H, W, 3) uint8"
                     )
-                frames.append(img)
+                # the same PIL downscale as training's `augment_image`, so a policy sees exactly the
+                # resolution (and image-token count) its checkpoint was trained on
+                frames.append(
+                    np.asarray(resize_to_max_pixels(Image.fromarray(img), self.cfg.max_image_pixels))
+                )
                 owners.append(i)
         size = self.image_processor.size
         get = size.get if isinstance(size, Mapping) else lambda k: getattr(size, k, None)

@@ -5,7 +5,10 @@ Observation (a dict):
   "ee_pos":  (3,) float32 TCP position in the base frame (m)
   "ee_rot":  (3, 3) float32 TCP orientation
   "gripper": (1,) float32 jaw closure, 0 open .. 1 closed
-  "state":   (7,) float32 [ee_pos, axis-angle(3), gripper], the same layout as `Episode.state_vector()`
+  "state":   (10,) float32 [ee_pos, rot6d(6), gripper], the layout of `Episode.state_vector("rot6d")` (the
+             corpus default). rot6d (the first two columns of the rotation matrix) is continuous: an
+             axis-angle state of the top-down gripper sits at |angle| = pi and one dim flips sign between
+             +pi and -pi dozens of times per episode, which a policy has to learn around.
   optionally "segmentation" {camera: (H, W) int16 entity ids} and "depth" {camera: (H, W) float32 m}
 Action: (7,) float32 EE deltas [dx, dy, dz, droll, dpitch, dyaw, gripper]; units and limits in
 `ervla.sim.world`. Reward is 1 on success, else 0; `terminated` on success, `truncated` at the step budget.
@@ -40,6 +43,9 @@ from ervla.sim.world import ControlConfig, World
 
 log = logging.getLogger(__name__)
 
+STATE_ROTATION = "rot6d"  # rotation format of obs["state"] (and of the corpus default `state_rotation`)
+STATE_DIM = 3 + 6 + 1  # [ee_pos, rot6d, gripper]
+
 
 @dataclass(frozen=True)
 class EnvConfig:
@@ -53,10 +59,17 @@ class EnvConfig:
     shadows: bool = False  # shadows and reflections: prettier, ~5x slower on a CPU renderer
     max_steps: int | None = None  # step budget; None = the task's own (grows with objects and drawers)
     terminate_on_success: bool = True  # end the episode at the first successful state
+    # 0 = every episode of a task starts from one fixed layout (objects at their region's centre, yaw 0),
+    # 1 = the suite's fully randomized positions and yaws; in between shrinks both ranges (learning curves)
+    layout_spread: float = 1.0
     scene: SceneConfig = field(default_factory=SceneConfig)  # geometry and physics
     control: ControlConfig = field(default_factory=ControlConfig)  # control rate and action limits
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.layout_spread <= 1.0:
+            raise ValueError(
+                f"EnvConfig.layout_spread={self.layout_spread}; use a fraction in [0, 1] (0 fixed, 1 random)"
+            )
         bad = [c for c in self.cameras if c not in CAMERAS]
         if bad:
             raise ValueError(f"EnvConfig.cameras has unknown views {bad}; choose from {CAMERAS}")
@@ -98,7 +111,7 @@ class TabletopEnv(gym.Env):
             "ee_pos": spaces.Box(-2.0, 2.0, (3,), np.float32),  # the workspace is well inside +-2 m
             "ee_rot": spaces.Box(-1.0, 1.0, (3, 3), np.float32),
             "gripper": spaces.Box(0.0, 1.0, (1,), np.float32),
-            "state": spaces.Box(-4.0, 4.0, (7,), np.float32),  # metres and axis-angle radians (<= pi)
+            "state": spaces.Box(-2.0, 2.0, (STATE_DIM,), np.float32),  # metres and rot6d entries (<= 1)
         }
         if self.config.render_images:
             cams = self.config.cameras
@@ -120,7 +133,9 @@ class TabletopEnv(gym.Env):
         super().reset(seed=seed)
         episode_seed = int(seed) if seed is not None else int(self.np_random.integers(2**31 - 1))
         spec = self._pick_task(episode_seed, (options or {}).get("task"))
-        self.setup = sample_episode(spec, episode_seed, self.perturbations, self.config.scene)
+        self.setup = sample_episode(
+            spec, episode_seed, self.perturbations, self.config.scene, spread=self.config.layout_spread
+        )
         self.close()
         self.world = World(self.setup.layout, self.config.scene, self.config.control)
         if self.config.render_images:
@@ -183,7 +198,7 @@ class TabletopEnv(gym.Env):
         grip = w.gripper_closure()
         if pz.noise > 0:
             pos, rot, grip = perturb.noisy_proprio(pos, rot, grip, pz.noise, self.noise_rng)
-        state = np.concatenate([pos, matrix_to_rotation(rot, "axis_angle"), [grip]]).astype(np.float32)
+        state = np.concatenate([pos, matrix_to_rotation(rot, STATE_ROTATION), [grip]]).astype(np.float32)
         obs = {
             "ee_pos": pos.astype(np.float32),
             "ee_rot": rot.astype(np.float32),

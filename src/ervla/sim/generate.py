@@ -45,6 +45,8 @@ class GenerateArgs:
     masks: bool = False  # also store per-step segmentation masks (large)
     shadows: bool = False  # render shadows and reflections (slower on a CPU)
     max_attempts: int = 3  # seeds tried per episode before giving up on it
+    layout_spread: float = 1.0  # object placement: 0 = one fixed layout per task, 1 = fully randomized
+    tasks: str = ""  # task ids / "<family>/<tier>" joined by ","; when set it replaces family and tier
 
 
 def selected_tasks(family: str, tier: str) -> tuple[TaskSpec, ...]:
@@ -55,6 +57,21 @@ def selected_tasks(family: str, tier: str) -> tuple[TaskSpec, ...]:
         if val != "all" and val not in allowed:
             raise ValueError(f"{name} {val!r} is unknown; use one of {(*allowed, 'all')}")
     return tuple(t for f in fams for tr in tiers for t in tier_tasks(f, tr))
+
+
+def args_tasks(args: GenerateArgs) -> tuple[TaskSpec, ...]:
+    """The tasks a generation run cycles through: `args.tasks` if given, else family x tier."""
+    if not args.tasks:
+        return selected_tasks(args.family, args.tier)
+    from ervla.sim.tasks import resolve_tasks
+
+    found: list[TaskSpec] = []
+    for name in (n.strip() for n in args.tasks.split(",") if n.strip()):
+        try:
+            found += [t for t in resolve_tasks(name) if t not in found]
+        except KeyError as e:
+            raise ValueError(f"--tasks: {e.args[0]}") from None
+    return tuple(found)
 
 
 # --- worker side -------------------------------------------------------------------------------------
@@ -75,14 +92,17 @@ def _env_for(args: GenerateArgs) -> TabletopEnv:
     from ervla.sim.perturb import Perturbations
 
     global _ENV, _ENV_KEY
-    key = (args.image_size, args.perturbations, args.shadows)
+    key = (args.image_size, args.perturbations, args.shadows, args.layout_spread, args.tasks)
     if _ENV is None or key != _ENV_KEY:
         if _ENV is not None:
             _ENV.close()
-        cfg = EnvConfig(image_size=tuple(args.image_size), shadows=args.shadows, terminate_on_success=False)
-        _ENV = TabletopEnv(
-            selected_tasks(args.family, args.tier), Perturbations.parse(args.perturbations), None, cfg
+        cfg = EnvConfig(
+            image_size=tuple(args.image_size),
+            shadows=args.shadows,
+            terminate_on_success=False,
+            layout_spread=args.layout_spread,
         )
+        _ENV = TabletopEnv(args_tasks(args), Perturbations.parse(args.perturbations), None, cfg)
         _ENV_KEY = key
     return _ENV
 
@@ -93,7 +113,7 @@ def demonstrate(args: GenerateArgs, index: int) -> Episode:
     from ervla.sim.expert import ExpertConfig
     from ervla.sim.record import RecordConfig, rollout_expert
 
-    tasks = selected_tasks(args.family, args.tier)
+    tasks = args_tasks(args)
     task = tasks[index % len(tasks)]
     env = _env_for(args)
     rec = RecordConfig(masks=args.masks)
@@ -129,7 +149,8 @@ def _check(args: GenerateArgs) -> None:
             "perturbations: 'camera' cannot be written to one LeRobot dataset (it stores one static "
             "calibration per camera); evaluate camera perturbations online with ervla.sim.make instead"
         )
-    selected_tasks(args.family, args.tier)
+    if not args_tasks(args):
+        raise ValueError(f"tasks={args.tasks!r} selects no task; see `ervla sim tasks`")
 
 
 def _episodes(args: GenerateArgs, bar) -> Iterator[Episode]:
@@ -164,7 +185,9 @@ def generate(args: GenerateArgs) -> Path:
         "generating %d %s/%s demonstrations (seed %d, %d worker(s)) -> %s",
         args.episodes, args.family, args.tier, args.seed, args.workers, args.out,
     )  # fmt: skip
-    with tqdm(total=args.episodes, desc=f"sim {args.family}/{args.tier}", unit="ep") as bar:
+    with tqdm(
+        total=args.episodes, desc=f"sim {args.tasks or args.family + '/' + args.tier}", unit="ep"
+    ) as bar:
         out = write_lerobot_dataset(
             _episodes(args, bar), args.out, overwrite=args.overwrite, robot_type=ROBOT_TYPE, progress=False
         )

@@ -66,21 +66,50 @@ def _free(xy, r, placed, keepouts) -> bool:
     return all(np.hypot(x - px, y - py) >= r + pr + GRASP_CLEARANCE for (px, py), pr in placed)
 
 
-def _place(kinds, rng, keepouts, placed, tries: int = 400):
-    """Rejection-sample positions; returns [(xy, yaw)] or None when the table is too crowded."""
-    (x0, x1), (y0, y1) = OBJECT_REGION
+def _region(spread: float) -> tuple[tuple[float, float], tuple[float, float]]:
+    """OBJECT_REGION shrunk about its centre to `spread` of each side (1 = the whole region, exactly)."""
+    if spread == 1.0:
+        return OBJECT_REGION
+    return tuple(  # type: ignore[return-value]
+        ((lo + hi) / 2 - spread * (hi - lo) / 2, (lo + hi) / 2 + spread * (hi - lo) / 2)
+        for lo, hi in OBJECT_REGION
+    )
+
+
+def _place(kinds, rng, keepouts, placed, tries: int = 400, spread: float = 1.0):
+    """Rejection-sample positions; returns [(xy, yaw)] or None when the table is too crowded.
+
+    spread < 1 shrinks the sampling region and the yaw range about their centres; at 0 the first object
+    sits at the region's centre with yaw 0, and each further one (several objects cannot share one spot)
+    at the free candidate nearest to the centre along a fixed ring, so a layout is still one pure function
+    of the task. The rng stream is drawn the same way at every spread, so spreads stay comparable."""
+    (x0, x1), (y0, y1) = _region(spread)
     out = []
     placed = list(placed)
     for k in kinds:
-        for _ in range(tries):
-            xy = (float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1)))
+        for i in range(tries):
+            u = rng.uniform(size=2)
+            xy = (float(x0 + u[0] * (x1 - x0)), float(y0 + u[1] * (y1 - y0)))
+            if spread == 0.0:
+                xy = _ring_point(i)
             if _free(xy, k.radius, placed, keepouts):
                 break
         else:
             return None
         placed.append((xy, k.radius))
-        out.append((xy, float(rng.uniform(-np.pi, np.pi))))
+        out.append((xy, float(spread * rng.uniform(-np.pi, np.pi))))
     return out
+
+
+def _ring_point(i: int) -> tuple[float, float]:
+    """Deterministic candidates for spread 0: the region's centre, then points on growing rings."""
+    (x0, x1), (y0, y1) = OBJECT_REGION
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    if i == 0:
+        return cx, cy
+    r = 0.06 * (1 + (i - 1) // 8)
+    a = (i - 1) % 8 * np.pi / 4
+    return float(cx + r * np.cos(a)), float(cy + r * np.sin(a))
 
 
 def _spatially_unambiguous(spec: TaskSpec, kinds, poses) -> bool:
@@ -107,15 +136,19 @@ def sample_episode(
     seed: int,
     perturbations: Perturbations | None = None,
     scene: SceneConfig | None = None,
+    spread: float = 1.0,
 ) -> EpisodeSetup:
-    """The layout, resolved task and instruction for episode `seed` of `spec` (default: no perturbation)."""
+    """The layout, resolved task and instruction for episode `seed` of `spec` (default: no perturbation).
+    spread in [0, 1] scales the randomization of object positions and yaws (`EnvConfig.layout_spread`)."""
+    if not 0.0 <= spread <= 1.0:
+        raise ValueError(f"layout spread={spread}; use a fraction in [0, 1] (0 fixed, 1 fully random)")
     pz = perturbations or Perturbations()
     scene = scene or SceneConfig()
     kinds = _sample_kinds(spec, stream(seed, "objects"))
     base = SceneLayout(objects=())
     rng_pos = stream(seed, "positions")
     for _ in range(50):
-        poses = _place(kinds, rng_pos, _keepouts(base, scene), [])
+        poses = _place(kinds, rng_pos, _keepouts(base, scene), [], spread=spread)
         if poses is not None and _spatially_unambiguous(spec, kinds, poses):
             break
     else:

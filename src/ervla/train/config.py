@@ -16,7 +16,7 @@ from typing import Any, Literal, get_type_hints
 
 from ervla.data.corpus import PRETRAIN_MIXTURE_WEIGHTS
 from ervla.data.normalize import PAD_WIDTH
-from ervla.data.samples import AugmentConfig, DeltaConfig, SampleConfig
+from ervla.data.samples import DeltaConfig, SampleConfig
 from ervla.model.config import ERVLAConfig, get_preset
 from ervla.model.packing import PackingConfig
 from ervla.overrides import apply_overrides  # typed dotted overrides (--set); re-exported
@@ -140,6 +140,21 @@ class TrainConfig:
             )
         if self.data.sample.width != self.model.action_dim:
             raise ValueError(f"data.sample.width={self.data.sample.width} != model.action_dim")
+        cap, aug = self.model.processor.max_image_pixels, self.data.sample.augment.max_pixels
+        if aug is not None and aug != cap:
+            # the processor saved with every checkpoint resizes inference images to its cap: training at
+            # another resolution would evaluate on a different number of image tokens than it learned on
+            raise ValueError(
+                f"data.sample.augment.max_pixels={aug} != model.processor.max_image_pixels={cap}; "
+                "set only model.processor.max_image_pixels (augment.max_pixels=None follows it)"
+            )
+
+    def sample_config(self) -> SampleConfig:
+        """data.sample with the image cap (and views) resolved to the processor's: one resolution and one
+        camera set from the loader to the deployed policy."""
+        s, proc = self.data.sample, self.model.processor
+        views = s.views if s.views is not None else proc.views
+        return replace(s, augment=replace(s.augment, max_pixels=proc.max_image_pixels), views=views)
 
     def micro_batch(self, world_size: int) -> int:
         """Per-rank micro-batch; the global batch must split evenly."""
@@ -208,7 +223,7 @@ def debug_cpu() -> TrainConfig:
         model=model,
         data=DataConfig(
             corpora=(CorpusEntry("demo", "runs/demo/corpus", 1.0),),  # what `make demo` writes
-            sample=SampleConfig(horizon=model.horizon, augment=AugmentConfig(max_pixels=32 * 32)),
+            sample=SampleConfig(horizon=model.horizon),
         ),
         optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=5),
         steps=20,
@@ -219,6 +234,44 @@ def debug_cpu() -> TrainConfig:
         checkpoint=CheckpointConfig(every=10, keep_last=2),
         val=ValConfig(every=10, batches=1),
         log=LogConfig(every=1),
+    )
+
+
+def learn_cpu() -> TrainConfig:
+    """The smallest recipe that measurably learns closed-loop skills on 2 CPU cores (benchmarks/learning.py).
+
+    What differs from debug-cpu, and why (each measured in benchmarks/learning.py; see README):
+    - the simulator's native 128 x 128 frames at 16 tokens per view (debug-cpu: 4): at 4 tokens one token
+      covers half the image and the policy cannot tell where an object is; no resize in the loader either;
+    - two views (front + wrist), one ambient and one for the grasp, instead of three (a third of the cost);
+    - a chunk of 8 steps (0.8 s at 10 Hz), Euler 10 steps;
+    - AdamW at 1e-3 (warmup 100, cosine to 1e-4), batch 16: a randomly initialized tiny VLM is trained from
+      scratch, not fine-tuned, so the paper's 5e-5 would take hours to move it;
+    - no CoT text by default (CPU time: a CoT sample is ~10x the tokens of a /no_cot one); the grounding
+      fields are one `--set model.cot=true` away.
+    Steps are a budget knob: the benchmark sets them from minutes of training."""
+    base = get_preset("tiny")
+    model = replace(
+        base,
+        backbone=replace(base.backbone, action_horizon=8),
+        processor=replace(base.processor, max_image_pixels=128 * 128, views=("front", "wrist"), p_cot=0.0),
+        cot=False,
+    )
+    return TrainConfig(
+        model=model,
+        data=DataConfig(
+            corpora=(CorpusEntry("learn", "runs/learn/corpus", 1.0),),
+            sample=SampleConfig(horizon=8, truncation="repeat"),
+        ),
+        optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=100),
+        steps=3000,
+        batch_size=16,
+        mixed_precision="no",
+        cpu=True,
+        output_dir="runs/learn/train",
+        checkpoint=CheckpointConfig(every=1000, keep_last=2),
+        val=ValConfig(every=500, batches=2),
+        log=LogConfig(every=50),
     )
 
 
@@ -271,7 +324,7 @@ def pretrain_mixture() -> TrainConfig:
         model=get_preset("pretrain-mixture"),
         data=DataConfig(
             corpora=tuple(CorpusEntry(n, f"data/corpus/{n}", w) for n, w in PRETRAIN_MIXTURE_WEIGHTS.items()),
-            sample=SampleConfig(horizon=30, augment=AugmentConfig(max_pixels=90_000)),
+            sample=SampleConfig(horizon=30),
             num_workers=4,
             packing=PackConfig(enabled=True, max_tokens=17_600),
         ),
@@ -282,6 +335,7 @@ def pretrain_mixture() -> TrainConfig:
 
 TRAIN_PRESETS: dict[str, Callable[[], TrainConfig]] = {
     "debug-cpu": debug_cpu,
+    "learn-cpu": learn_cpu,
     "libero-post": libero_post,
     "vlabench-post": vlabench_post,
     "pretrain-mixture": pretrain_mixture,

@@ -142,8 +142,12 @@ class _MicroBatches(torch.utils.data.Dataset):
         per: int,
         train: bool = True,
         packing: PackingConfig | None = None,
+        force_cot: bool | None = None,
     ):
         self.data, self.processor, self.train = data, processor, train
+        # validation: False = every sample /no_cot (what a deployed policy runs), True = /cot with the
+        # ground-truth CoT wherever one exists (teacher forcing); None = the processor's reasoning dropout
+        self.force_cot = force_cot
         self.rank, self.world, self.per = rank, world, per
         self.packing = packing if train else None  # validation batches stay right padded
 
@@ -153,9 +157,9 @@ class _MicroBatches(torch.utils.data.Dataset):
     def __getitem__(self, k: int) -> dict[str, Any]:
         slots = self.data.sampler.slots(int(k), self.rank, self.world, self.per)
         samples = [self.data.sample(int(g), train=self.train) for g in slots]
-        if not self.train:  # validation teaches nothing: /cot wherever a CoT exists, for CoT token accuracy
+        if self.force_cot is not None:
             for s in samples:
-                s["force_cot"] = bool(self.processor.serialize(s["cot"]))
+                s["force_cot"] = self.force_cot and bool(self.processor.serialize(s["cot"]))
         # the processor draws once per sample, in order: hand it each sample's own draw (reasoning dropout
         # then depends on the slot only, not on how the batch is split over ranks)
         draws = _Draws([random.Random(s["rng_seed"]).random() for s in samples])
@@ -240,12 +244,13 @@ class Trainer:
         corpora = [Corpus(e.path) for e in d.corpora]
         if not corpora:
             raise ValueError("data.corpora is empty; give at least one CorpusEntry(name, path, weight)")
-        self.data = MixtureDataset(corpora, [e.weight for e in d.corpora], d.sample, cfg.seed, stats)
+        sample_cfg = cfg.sample_config()  # the image cap resolved to the processor's
+        self.data = MixtureDataset(corpora, [e.weight for e in d.corpora], sample_cfg, cfg.seed, stats)
         val_entries = d.val_corpora or d.corpora
         self.val_data = MixtureDataset(
             [Corpus(e.path) for e in val_entries],
             [e.weight for e in val_entries],
-            d.sample,
+            sample_cfg,
             cfg.seed + 1,
             self.data.stats,
         )
@@ -470,10 +475,27 @@ class Trainer:
             return self._validate()
 
     def _validate(self) -> dict[str, float]:
+        """The deployed /no_cot pass ("val/..."), then, when the model learns CoT, the teacher-forced /cot
+        pass ("val/cot/...": the ground-truth CoT in the prompt, and its token accuracy). Generated /cot is
+        not run here (it costs a full generation per sample): `ervla eval --mode cot` measures it."""
         model = self.unwrapped
         model.eval()
-        ds = _MicroBatches(self.val_data, self.processor, self.rank, self.world, self.per, train=False)
-        tot = {"val/action_mae": 0.0, "val/choice_mae": 0.0, "val/score_err": 0.0, "val/loss": 0.0}
+        result = self._validate_pass(force_cot=False, prefix="val/")
+        if model.cfg.cot and model.cfg.processor.p_cot > 0:
+            result |= self._validate_pass(force_cot=True, prefix="val/cot/")
+            result["val/cot_token_acc"] = result.pop("val/cot/token_acc")
+        result.pop("val/token_acc", None)  # /no_cot has no CoT labels
+        model.train()
+        return result
+
+    def _validate_pass(self, force_cot: bool, prefix: str) -> dict[str, float]:
+        """Fixed held-out slots: action MAE of the sampled chunk, choice MAE, score error, loss, CoT acc."""
+        model = self.unwrapped
+        ds = _MicroBatches(
+            self.val_data, self.processor, self.rank, self.world, self.per, train=False, force_cot=force_cot
+        )
+        names = ("action_mae", "choice_mae", "score_err", "loss")
+        tot = dict.fromkeys(names, 0.0)
         correct = total = 0
         for k in range(self.cfg.val.batches):
             batch = self._to_device(ds[k])
@@ -492,14 +514,12 @@ class Trainer:
                 hidden = model.backbone(inputs, batch["state"], compute_lm_loss=False).hidden
             w = mask.float()
             denom = w.sum().clamp_min(1)
-            tot["val/action_mae"] += float(((out["actions"].float() - target).abs() * w).sum() / denom)
-            tot["val/loss"] += float(losses["loss"])
+            tot["action_mae"] += float(((out["actions"].float() - target).abs() * w).sum() / denom)
+            tot["loss"] += float(losses["loss"])
             if "choice_actions" in out:
-                tot["val/choice_mae"] += float(
-                    ((out["choice_actions"].float() - target).abs() * w).sum() / denom
-                )
+                tot["choice_mae"] += float(((out["choice_actions"].float() - target).abs() * w).sum() / denom)
                 errs = candidate_errors(out["candidates"].float(), target, mask)
-                tot["val/score_err"] += float((out["scores"].float() - errs).abs().mean())
+                tot["score_err"] += float((out["scores"].float() - errs).abs().mean())
             labels = inputs["labels"][:, 1:]
             sel = labels != -100
             if sel.any():
@@ -510,9 +530,8 @@ class Trainer:
         vals = [v / n for v in tot.values()] + [correct, total]
         red = self.acc.reduce(torch.tensor(vals, dtype=torch.float64, device=self.acc.device), "sum")
         red = red.tolist()
-        result = {k: red[i] / self.world for i, k in enumerate(tot)}
-        result["val/cot_token_acc"] = red[-2] / red[-1] if red[-1] > 0 else float("nan")
-        model.train()
+        result = {prefix + k: red[i] / self.world for i, k in enumerate(names)}
+        result[prefix + "token_acc"] = red[-2] / red[-1] if red[-1] > 0 else float("nan")
         return result
 
     def save(self, step: int) -> Path | None:
@@ -586,6 +605,7 @@ class Trainer:
                 self._tb.add_scalar(k if "/" in k else f"train/{k}", v, step)
         if self._wandb is not None:
             self._wandb.log(scalars, step=step)
+
 
 def truncate_metrics(path: Path, step: int) -> int:
     """Keep only the metrics.jsonl lines with "step" <= step (and drop torn ones); returns lines dropped.

@@ -1,0 +1,81 @@
+"""Layout spread (fixed -> randomized placement) and the continuous rot6d state of the simulator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import ervla.sim as sim
+from ervla.geometry import matrix_to_rotation
+from ervla.sim.layout import OBJECT_REGION, sample_episode
+from ervla.sim.tasks import TASKS
+
+
+def _poses(task: str, seed: int, spread: float):
+    setup = sample_episode(TASKS[task], seed, spread=spread)
+    return [(o.xy, o.yaw) for o in setup.layout.objects]
+
+
+def test_spread_zero_is_one_fixed_layout():
+    a = [_poses("clearing/basic/red_can", s, 0.0) for s in range(6)]
+    assert all(p == a[0] for p in a)  # every seed: the same position and yaw
+    (xy, yaw) = a[0][0]
+    centre = tuple((lo + hi) / 2 for lo, hi in OBJECT_REGION)
+    assert np.allclose(xy, centre) and yaw == 0.0
+    # several objects cannot share a spot: still one fixed, collision-free layout per task
+    task = next(t for t in TASKS if t.startswith("clearing/long_horizon/"))
+    first, second = _poses(task, 0, 0.0), _poses(task, 1, 0.0)
+    assert len(first) > 1 and len({p[0] for p in first}) == len(first)  # distinct spots
+    if len(first) == len(second):  # same object count -> the same spots
+        assert [p[0] for p in first] == [p[0] for p in second]
+
+
+def test_spread_scales_the_randomization():
+    def extent(spread):
+        xy = np.array([_poses("clearing/basic/red_can", s, spread)[0][0] for s in range(40)])
+        yaw = np.array([_poses("clearing/basic/red_can", s, spread)[0][1] for s in range(40)])
+        return np.ptp(xy, axis=0), np.abs(yaw).max()
+
+    (e_half, y_half), (e_full, y_full) = extent(0.5), extent(1.0)
+    width = np.array([hi - lo for lo, hi in OBJECT_REGION])
+    assert np.all(e_half <= 0.5 * width + 1e-9) and y_half <= np.pi / 2 + 1e-9
+    assert np.all(e_full > 0.6 * width) and y_full > np.pi / 2  # the full range is really used
+    with pytest.raises(ValueError, match="layout spread"):
+        sample_episode(TASKS["clearing/basic/red_can"], 0, spread=1.5)
+
+
+# (seed, xy, yaw) of clearing/basic/red_can printed by `sample_episode` at commit 5d38e58, before the
+# spread option existed; regenerate with `git show 5d38e58:src/ervla/sim/layout.py` if the suite changes
+GOLDEN = (
+    (3, (0.4070351155590929, -0.1213433846247986), -2.2424037465720352),
+    (7, (0.37505795258426006, -0.03762772038514772), 1.2312741054228766),
+)
+
+
+def test_full_spread_keeps_the_suite_layouts():
+    """spread=1 (the default) draws exactly the layouts the suite drew before the option existed."""
+    for seed, xy, yaw in GOLDEN:
+        obj = sample_episode(TASKS["clearing/basic/red_can"], seed).layout.objects[0]
+        assert (obj.xy, obj.yaw) == (xy, yaw)
+
+
+def test_state_is_continuous_rot6d():
+    """A top-down gripper sits at |axis-angle| = pi, where one axis-angle dim flips sign between +pi and
+    -pi; the rot6d state does not jump while the gripper turns."""
+    from ervla.sim.expert import ExpertConfig, ScriptedExpert
+
+    env = sim.make("clearing/basic/red_can", render_images=False)
+    obs, _ = env.reset(seed=2)
+    assert obs["state"].shape == (10,) and env.observation_space["state"].shape == (10,)
+    expert = ScriptedExpert(env.world, env.setup.task, env.setup.seed, ExpertConfig())
+    states, rotvecs = [obs["state"]], [matrix_to_rotation(obs["ee_rot"], "axis_angle")]
+    for _ in range(60):
+        obs, *_ = env.step(expert.act())
+        states.append(obs["state"])
+        rotvecs.append(matrix_to_rotation(obs["ee_rot"], "axis_angle"))
+    s, r = np.array(states), np.array(rotvecs)
+    np.testing.assert_allclose(s[-1, 3:9], matrix_to_rotation(obs["ee_rot"], "rot6d"), atol=1e-6)
+    assert np.abs(np.diff(s[:, 3:9], axis=0)).max() < 0.2  # continuous
+    # ... while the axis-angle of the same poses sits at the pi boundary (where it flips)
+    assert np.allclose(np.linalg.norm(r, axis=1), np.pi, atol=0.3)
+    env.close()
