@@ -328,9 +328,16 @@ class ErvlaPolicy:
         )
         self._episode = EpisodeState(cfg.seed)
 
-    def reset(self) -> None:
-        """Start a new episode: forget the cached CoT and restart the refresh counter and the noise seed."""
-        self._episode = EpisodeState(self.cfg.seed)
+    def reset(self, episode_seed: int | None = None) -> None:
+        """Start a new episode: forget the cached CoT and restart the refresh counter and the noise seed.
+        episode_seed (the evaluator passes its episode seed) gives each episode its own flow noise, so
+        episodes of one fixed layout are not all the same sample; None restarts cfg.seed itself."""
+        self._episode = EpisodeState(self._noise_seed(episode_seed))
+
+    def _noise_seed(self, episode_seed: int | None) -> int | None:
+        if episode_seed is None or self.cfg.seed is None:
+            return self.cfg.seed
+        return (self.cfg.seed * 1_000_003 + int(episode_seed)) % 2**62
 
     def new_session(self) -> PolicySession:
         """A client session sharing this model with its own episode state (what `ervla serve` uses)."""
@@ -407,9 +414,10 @@ class ErvlaPolicy:
         v = self.processor.cfg.views
         return tuple(v) if v is not None else None
 
-    def episode_state(self) -> EpisodeState:
-        """A fresh episode for `infer_batch`: what `reset()` gives `infer` (CoT cache, counter, noise)."""
-        return EpisodeState(self.cfg.seed)
+    def episode_state(self, episode_seed: int | None = None) -> EpisodeState:
+        """A fresh episode for `infer_batch`: what `reset(episode_seed)` gives `infer` (CoT cache, counter,
+        noise)."""
+        return EpisodeState(self._noise_seed(episode_seed))
 
     def infer_batch(
         self, observations: list[Mapping[str, Any]], episodes: list[EpisodeState]

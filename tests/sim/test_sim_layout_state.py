@@ -79,3 +79,20 @@ def test_state_is_continuous_rot6d():
     # ... while the axis-angle of the same poses sits at the pi boundary (where it flips)
     assert np.allclose(np.linalg.norm(r, axis=1), np.pi, atol=0.3)
     env.close()
+
+
+def test_expert_seed_fixes_the_demonstration_style():
+    """expert_seed: every episode of a fixed layout replays one motion style; without it styles differ."""
+    from ervla.sim.record import rollout_expert
+
+    env = sim.make("clearing/basic/red_can", render_images=False, layout_spread=0.0)
+
+    def ee_path(seed, expert_seed):
+        rollout_expert(env, seed, record=False, expert_seed=expert_seed)
+        return env.world.ee_pose()[0].copy(), env.steps
+
+    same = [ee_path(s, expert_seed=3) for s in (10, 11)]
+    own = [ee_path(s, expert_seed=None) for s in (10, 11)]
+    assert same[0][1] == same[1][1] and np.allclose(same[0][0], same[1][0])
+    assert own[0][1] != own[1][1] or not np.allclose(own[0][0], own[1][0])
+    env.close()

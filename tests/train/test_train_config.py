@@ -22,7 +22,7 @@ def test_pretrain_preset_is_the_paper_table():
     assert (c.model.horizon, c.model.action_dim, c.model.choice_head.num_choices, c.model.dit.num_layers) == (
         30, 60, 5, 36,
     )  # fmt: skip
-    assert c.model.processor.p_cot == 0.5 and c.data.sample.augment.max_pixels == 90_000
+    assert c.model.processor.p_cot == 0.5 and c.sample_config().augment.max_pixels == 90_000
     weights = {e.name: e.weight for e in c.data.corpora}
     assert weights == {"agibot": 0.518, "droid": 0.180, "fractal": 0.120, "bridge": 0.100, "molmoact": 0.082}
 

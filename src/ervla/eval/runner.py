@@ -468,11 +468,11 @@ class _Queries:
 
     def start(self, ep: _Episode) -> None:
         if self.batched:
-            st = self._state[ep.index] = self.policy.episode_state()
+            st = self._state[ep.index] = self.policy.episode_state(ep.seed)  # own noise per episode
             fn = lambda obs: self.policy.infer_batch([obs], [st])[0]  # noqa: E731
         else:
             pol = self.policy if self.shared else self.policy(ep.env)
-            pol.reset()
+            _reset(pol, ep.seed)
             self._state[ep.index] = pol
             fn = pol.infer
         cfg = ep.cfg
@@ -618,11 +618,22 @@ def estimate_cost(policy: Policy | PolicyFactory, cfg: EvalConfig, probe_steps: 
     }
 
 
+def _reset(policy, seed: int) -> None:
+    """policy.reset(), handing over the episode seed when the policy takes one (`ErvlaPolicy` seeds its
+    flow noise with it: without it every episode of a fixed layout would replay the same sample)."""
+    import inspect
+
+    if "episode_seed" in inspect.signature(policy.reset).parameters:
+        policy.reset(episode_seed=seed)
+    else:
+        policy.reset()
+
+
 def run_episode(env, policy: Policy, seed: int, cfg: EvalConfig, video_path: Path | None = None) -> dict:
     """One closed-loop episode of `policy` in an existing `env` from `env.reset(seed=seed)` (same stop rules
     as `evaluate`); -> outcome dict (the fields of `EpisodeRecord` that do not name the task)."""
     obs, info = env.reset(seed=seed)
-    policy.reset()
+    _reset(policy, seed)
     frames = [_frame(obs)] if video_path is not None else None
     steps = queries = 0
     best = float(info["progress"])

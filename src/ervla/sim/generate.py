@@ -47,6 +47,9 @@ class GenerateArgs:
     max_attempts: int = 3  # seeds tried per episode before giving up on it
     layout_spread: float = 1.0  # object placement: 0 = one fixed layout per task, 1 = fully randomized
     tasks: str = ""  # task ids / "<family>/<tier>" joined by ","; when set it replaces family and tier
+    # one motion style (speeds, heights, pauses, tremor) for every demonstration: the expert's random
+    # stream of this seed instead of each episode's own; None = a new style per episode
+    expert_seed: int | None = None
 
 
 def selected_tasks(family: str, tier: str) -> tuple[TaskSpec, ...]:
@@ -120,7 +123,13 @@ def demonstrate(args: GenerateArgs, index: int) -> Episode:
     for attempt in range(args.max_attempts):
         seed = args.seed + index + attempt * RETRY_SEED_STRIDE
         ep, info = rollout_expert(
-            env, seed, task=task.task_id, episode_id=str(index), expert=ExpertConfig(), config=rec
+            env,
+            seed,
+            task=task.task_id,
+            episode_id=str(index),
+            expert=ExpertConfig(),
+            config=rec,
+            expert_seed=args.expert_seed,
         )
         if info["success"]:
             return validate(ep, require_calibration=True)

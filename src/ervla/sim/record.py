@@ -192,14 +192,18 @@ def rollout_expert(
     expert: ExpertConfig | None = None,
     config: RecordConfig = RecordConfig(),
     record: bool = True,
+    expert_seed: int | None = None,
 ) -> tuple[Episode | None, dict]:
     """Run the scripted expert on episode `seed`; returns (Episode or None when record=False, final info).
+    expert_seed: the seed of the expert's motion style (speeds, heights, pauses, tremor); None = the
+    episode seed. One fixed style over many episodes gives demonstrations a single-frame policy can match.
 
     The expert runs to the end of its plan (it ignores `terminated`, so demonstrations include the final
     release and retreat); without rendering (`record=False`) this is a fast success check.
     """
     obs, info = env.reset(seed=seed, options={"task": task} if task else None)
-    ex = ScriptedExpert(env.world, env.setup.task, env.setup.seed, expert or ExpertConfig())
+    style = env.setup.seed if expert_seed is None else int(expert_seed)
+    ex = ScriptedExpert(env.world, env.setup.task, style, expert or ExpertConfig())
     rec = Recorder(env, config) if record else None
     limit = config.max_steps or env.max_steps
     last = None

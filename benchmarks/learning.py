@@ -1,0 +1,205 @@
+"""Does ERVLA learn on a CPU? generate -> annotate -> train (learn-cpu) -> closed loop on unseen seeds.
+
+    python benchmarks/learning.py --target fixed    # clearing/basic/red_can, one fixed layout (spread 0)
+    python benchmarks/learning.py --target random   # clearing/basic, fully randomized layouts (spread 1)
+    python benchmarks/learning.py --target fixed --steps 300 --episodes 4 --eval-episodes 3   # a quick look
+
+Printed (and written to <out>/learning.json):
+  - closed-loop success rate with a 95% Wilson interval on unseen episode seeds, beside the scripted expert
+    (privileged simulator state) and a uniform random policy on the same seeds, tasks, step budget and
+    stop rule;
+  - open-loop action error on held-out demonstrations (other seeds than the training ones) in raw action
+    units per dim group, against the mean-action baseline (predicting the training mean everywhere);
+  - image sensitivity: how much the predicted chunk changes when a frame's images are swapped for those of
+    another frame of the same episode (same state and instruction), next to how much the ground truth
+    differs between the two frames. A policy that ignores its cameras scores ~0 here.
+Stages are cached under --out (delete a stage's folder, or pass --fresh, to rerun it). Training runs on
+every core this process may use (the figures say how many and how long).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import shutil
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("learning")
+
+TARGETS = {  # name -> (tasks, layout spread, demonstrations, training steps)
+    "fixed": ("clearing/basic/red_can", 0.0, 10, 3000),
+    "random": ("clearing/basic", 1.0, 100, 10000),
+}
+VIEWS = ("front", "wrist")
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate k / n (honest at 0 and n, unlike the normal one)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+def generate(out: Path, tasks: str, spread: float, episodes: int, seed: int) -> Path:
+    from ervla.sim.generate import GenerateArgs
+    from ervla.sim.generate import generate as gen
+
+    if (out / "meta" / "info.json").exists():
+        return out
+    args = GenerateArgs(tasks=tasks, layout_spread=spread, episodes=episodes, seed=seed, out=out,
+                        workers=max(1, min(2, len(os.sched_getaffinity(0)))), overwrite=True)  # fmt: skip
+    return gen(args)
+
+
+def corpus(dataset: Path, out: Path) -> str:
+    from ervla.annotate.runner import annotate_dataset
+    from ervla.annotate.schema import load_annotations
+    from ervla.data.corpus import convert_dataset
+
+    if (out / "corpus.json").exists():
+        return str(out)
+    s = annotate_dataset(dataset, workers=1, overwrite=True)
+    if not s.complete:
+        raise RuntimeError(f"annotation of {dataset} did not finish; see {s.out}/report.json")
+    return convert_dataset(dataset, str(out), dataset.name, annotations=load_annotations(s.out, by="id"))
+
+
+def train(corpus_dir: str, out: Path, backbone: Path, steps: int, overrides: list[str]) -> tuple[Path, float]:
+    from ervla.model.tiny import build_tiny_checkpoint
+    from ervla.train.checkpoint import resolve_checkpoint
+    from ervla.train.config import CorpusEntry, get_train_preset
+    from ervla.train.trainer import Trainer
+
+    if not (backbone / "config.json").exists():
+        build_tiny_checkpoint(backbone)
+    done = out / "train_wall_s.json"
+    if done.exists():
+        return resolve_checkpoint("latest", out), json.loads(done.read_text())["wall_s"]
+    cfg = get_train_preset(
+        "learn-cpu",
+        [f"model.backbone.model_id={backbone}", f"output_dir={out}", f"steps={steps}",
+         f"checkpoint.every={steps}", "val.every=0", "log.progress=false", *overrides],
+    )  # fmt: skip
+    cfg = replace(cfg, data=replace(cfg.data, corpora=(CorpusEntry("learn", corpus_dir, 1.0),)))
+    t0 = time.perf_counter()
+    Trainer(cfg).fit()
+    wall = time.perf_counter() - t0
+    done.write_text(json.dumps({"wall_s": wall, "steps": steps}))
+    return resolve_checkpoint("latest", out), wall
+
+
+def closed_loop(policy, tasks: str, spread: float, episodes: int, execute: int) -> dict:
+    from ervla.eval.runner import EvalConfig, evaluate, evaluate_references
+
+    cfg = EvalConfig(tasks=tasks, episodes=episodes, seed=100_000, layout_spread=spread, cameras=VIEWS,
+                     execute_steps=execute, progress=True)  # fmt: skip
+    res = {"policy": evaluate(policy, cfg), **evaluate_references(cfg)}
+    out = {}
+    for name, r in res.items():
+        n = len(r.records)
+        k = sum(x.success for x in r.records)
+        out[name] = {
+            "success_rate": k / n, "ci95": wilson(k, n), "episodes": n,
+            "progress": float(np.mean([x.max_progress for x in r.records])), "wall_s": r.wall_s,
+        }  # fmt: skip
+    return out
+
+
+def open_loop(policy, held_out: str, train_corpus: str) -> dict:
+    """Held-out demonstrations: raw-unit action MAE of the policy vs the mean action, and image swaps."""
+    from ervla.data.corpus import Corpus
+
+    tr, ho = Corpus(train_corpus), Corpus(held_out)
+    mean = np.concatenate([tr.episode_arrays(e)[0] for e in range(tr.num_episodes)]).mean(0)
+    err, base, swap, gt_diff = [], [], [], []
+    rng = np.random.default_rng(0)
+    for e in range(ho.num_episodes):
+        actions, states = ho.episode_arrays(e)
+        T = len(actions)
+        for t in rng.choice(T - 8, size=min(6, T - 8), replace=False):
+            t = int(t)
+            f = ho.frame(int(ho.offsets[e] + t), VIEWS)
+            obs = {"images": f["images"], "instruction": f["instruction"], "state": states[t]}
+            policy.reset()
+            a = policy.infer(obs)["actions"][:8]
+            gt = actions[t : t + 8]
+            err.append(np.abs(a - gt).mean(0))
+            base.append(np.abs(mean - gt).mean(0))
+            u = int((t + T // 2) % (T - 8))  # another phase of the same episode
+            other = ho.frame(int(ho.offsets[e] + u), VIEWS)
+            policy.reset()
+            b = policy.infer({**obs, "images": other["images"]})["actions"][:8]
+            swap.append(np.abs(b - a).mean(0))
+            gt_diff.append(np.abs(actions[u : u + 8] - gt).mean(0))
+
+    def groups(x):
+        x = np.mean(x, 0)
+        return {"pos_mm": float(1000 * x[:3].mean()), "rot_mrad": float(1000 * x[3:6].mean()),
+                "gripper": float(x[6])}  # fmt: skip
+
+    return {"policy": groups(err), "mean_action": groups(base), "image_swap_change": groups(swap),
+            "ground_truth_change": groups(gt_diff), "samples": len(err)}  # fmt: skip
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--target", choices=sorted(TARGETS), default="fixed")
+    p.add_argument("--episodes", type=int, help="training demonstrations (default per target)")
+    p.add_argument("--steps", type=int, help="training steps (default per target)")
+    p.add_argument("--eval-episodes", type=int, default=20, help="closed-loop episodes per task")
+    p.add_argument("--execute", type=int, default=4, help="actions executed per chunk before re-querying")
+    p.add_argument("--set", action="append", default=[], help="extra learn-cpu overrides (dotted=value)")
+    p.add_argument("--out", type=Path, default=None, help="work folder (default runs/learning/<target>)")
+    p.add_argument("--fresh", action="store_true", help="delete the work folder first")
+    args = p.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    import torch
+
+    from ervla.policy import ErvlaPolicy
+
+    tasks, spread, n_demo, n_steps = TARGETS[args.target]
+    n_demo, n_steps = args.episodes or n_demo, args.steps or n_steps
+    out = args.out or Path("runs/learning") / args.target
+    if args.fresh and out.exists():
+        shutil.rmtree(out)
+    cores = len(os.sched_getaffinity(0))
+    torch.set_num_threads(cores)
+    ds = generate(out / "demos", tasks, spread, n_demo, seed=0)
+    held = generate(out / "held_out", tasks, spread, max(2, n_demo // 10), seed=50_000)
+    c_train, c_held = corpus(ds, out / "corpus"), corpus(held, out / "held_out_corpus")
+    ckpt, wall = train(c_train, out / "train", out / "tiny-backbone", n_steps, args.set)
+    policy = ErvlaPolicy.load(ckpt)
+    ol = open_loop(policy, c_held, c_train)
+    cl = closed_loop(policy, tasks, spread, args.eval_episodes, args.execute)
+    report = {"target": args.target, "tasks": tasks, "layout_spread": spread, "demonstrations": n_demo,
+              "steps": n_steps, "train_wall_min": wall / 60, "cores": cores, "checkpoint": str(ckpt),
+              "overrides": args.set, "closed_loop": cl, "open_loop": ol}  # fmt: skip
+    (out / "learning.json").write_text(json.dumps(report, indent=2))
+    print(
+        f"\nlearning benchmark: {tasks} (layout spread {spread:g}), {n_demo} demos, {n_steps} steps of "
+        f"learn-cpu in {wall / 60:.1f} min on {cores} core(s); eval seeds >= 100000, execute {args.execute}"
+    )
+    for name, r in cl.items():
+        lo, hi = r["ci95"]
+        print(f"  {name:8s} SR {r['success_rate']:.2f}  95% CI [{lo:.2f}, {hi:.2f}]  "
+              f"max progress {r['progress']:.2f}  ({r['episodes']} episodes)")  # fmt: skip
+    print(f"  open loop on {ol['samples']} held-out chunks (MAE per step: mm / mrad / gripper):")
+    for name in ("policy", "mean_action", "image_swap_change", "ground_truth_change"):
+        g = ol[name]
+        print(f"    {name:20s} {g['pos_mm']:7.2f} mm  {g['rot_mrad']:7.2f} mrad  {g['gripper']:6.3f}")
+    print(f"  report: {out / 'learning.json'}")
+
+
+if __name__ == "__main__":
+    main()
