@@ -25,6 +25,7 @@ from ervla.data.report import InspectArgs  # the argument dataclass lives with i
 from ervla.eval.cli import EvalArgs
 from ervla.serve.cli import ServeArgs
 from ervla.sim.generate import GenerateArgs
+from ervla.study import StudyArgs
 from ervla.train.cli import TrainArgs
 from ervla.view import ViewArgs
 
@@ -128,6 +129,7 @@ Command = (
     | Annotated[EvalArgs, tyro.conf.subcommand("eval")]
     | Annotated[ServeArgs, tyro.conf.subcommand("serve")]
     | Annotated[ViewArgs, tyro.conf.subcommand("view")]
+    | Annotated[StudyArgs, tyro.conf.subcommand("study")]
 )
 
 
@@ -297,6 +299,11 @@ def _dispatch(args: object) -> int:
         from ervla.view import run_view
 
         return run_view(args)
+    if isinstance(args, StudyArgs):
+        from ervla.study import run_study
+
+        run_study(args)
+        return 0
     if isinstance(args, DemoArgs):
         from ervla.demo import run_demo
 

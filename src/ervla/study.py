@@ -1,0 +1,251 @@
+"""`ervla study ablations`: the paper's ablation rows, trained and evaluated on one corpus, seeds, budget.
+
+Rows (paper Tables 2-3, appendix C "ERVLA Ablations"), each one override set of the same preset:
+    ERVLA               choice + knowledge truncation + end-to-end flow gradients + CoT (p_cot 0.5)
+    No Choice (E2E)     model.choice=false
+    No CoT              model.cot=false
+    No Choice + KI      model.choice=false, model.knowledge_insulation=true
+    Choice w/o KT       model.knowledge_truncation=false
+    AR CoT+FAST         model.model_type=ar_fast (the autoregressive CoT + FAST-token baseline)
+Every row trains `seeds` runs on one corpus (the same data, the same step budget), and every checkpoint is
+evaluated closed loop on the same unseen episode seeds in each of `modes` (no_cot; cot / refresh=k where
+affordable). The table gives SR with a 95% Wilson interval over all episodes of all seeds, progress, SR per
+tier, and the paper's LIBERO-Plus total beside each row with both rankings. At CPU scale (tiny random VLM,
+minutes of training, one simulated task) intervals are wide: the table says which differences it resolves
+(non-overlapping intervals) and which it does not. The same command runs at GPU scale with
+`--preset libero-post --corpus data/corpus/...` (and `--tasks`/episodes of a real benchmark).
+
+The data: `--corpus` (a shard folder), or by default one built here from the simulator (scripted expert ->
+annotate -> shards), cached under the output folder. `--quick` shrinks everything to seconds (the suite).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import tyro
+
+log = logging.getLogger(__name__)
+
+# row -> overrides of the preset (on top of BASE_OVERRIDES)
+ROWS: dict[str, tuple[str, ...]] = {
+    "ERVLA": (),
+    "No Choice (E2E)": ("model.choice=false",),
+    "No CoT": ("model.cot=false",),
+    "No Choice + KI": ("model.choice=false", "model.knowledge_insulation=true"),
+    "Choice w/o KT": ("model.knowledge_truncation=false",),
+    "AR CoT+FAST": ("model.model_type=ar_fast",),
+}
+# the full ERVLA learns CoT with reasoning dropout (learn-cpu alone trains without CoT text, for speed)
+BASE_OVERRIDES = ("model.cot=true", "model.processor.p_cot=0.5")
+# the paper's LIBERO-Plus totals (Table 2); the AR row is its ECoT entry (autoregressive CoT + action tokens)
+PAPER_LIBERO_PLUS = {
+    "ERVLA": 86.9,
+    "Choice w/o KT": 84.7,
+    "No Choice + KI": 76.5,
+    "No CoT": 70.8,
+    "No Choice (E2E)": 61.9,
+    "AR CoT+FAST": 24.3,
+}
+
+
+@dataclass(frozen=True)
+class StudyArgs:
+    """Train + evaluate the paper's ablation rows on one corpus with the same seeds and budget; one table."""
+
+    study: tyro.conf.Positional[Literal["ablations"]]  # which study (the paper's ablation table)
+    preset: str = "learn-cpu"  # training preset of every row (GPU scale: libero-post)
+    corpus: Path | None = None  # shard folder; None = build one from the simulator under out/data
+    backbone: str | None = None  # model.backbone.model_id; None = the preset's (learn-cpu: a tiny local one)
+    steps: int = 2000  # training steps of every run (the same budget for every row)
+    seeds: tuple[int, ...] = (0, 1)  # training seeds per row
+    rows: tuple[str, ...] = tuple(ROWS)  # which rows (names as in the table)
+    tasks: str = "clearing/basic/red_can"  # simulator tasks of the data and the evaluation
+    layout_spread: float = 0.0  # object placement: 0 one fixed layout, 1 fully randomized
+    demos: int = 10  # demonstrations generated when no --corpus is given
+    expert_seed: int | None = 7  # one demonstration style (None: a new style per demonstration)
+    episodes: int = 10  # evaluation episodes per task, per seed and mode
+    max_steps: int | None = None  # evaluation step budget; None = the task's own
+    execute_steps: int = 4  # actions executed per chunk before re-querying
+    modes: tuple[str, ...] = ("no_cot",)  # policy modes evaluated: "no_cot", "cot", "refresh=k"
+    set: tuple[str, ...] = ()  # extra overrides for every row (dotted=value)
+    out: Path = Path("runs/study/ablations")  # runs, table.md and study.json
+    quick: bool = False  # seconds: 1 demo at 64 px, 2 steps, 1 short episode, 1 seed (a smoke run)
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate k / n (honest at 0 and at n)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+def build_sim_corpus(
+    out: Path,
+    tasks: str,
+    spread: float,
+    demos: int,
+    seed: int = 0,
+    expert_seed: int | None = None,
+    image_size: tuple[int, int] = (128, 128),
+    workers: int = 1,
+) -> str:
+    """Scripted-expert demonstrations -> Embodied-CoT annotations -> training shards (cached in `out`)."""
+    from ervla.annotate.runner import annotate_dataset
+    from ervla.annotate.schema import load_annotations
+    from ervla.data.corpus import convert_dataset
+    from ervla.sim.generate import GenerateArgs, generate
+
+    shards = out / "corpus"
+    if (shards / "corpus.json").exists():
+        return str(shards)
+    dataset = out / "demos"
+    if not (dataset / "meta" / "info.json").exists():
+        generate(GenerateArgs(tasks=tasks, layout_spread=spread, episodes=demos, seed=seed, out=dataset,
+                              workers=workers, image_size=image_size, expert_seed=expert_seed,
+                              overwrite=True))  # fmt: skip
+    s = annotate_dataset(dataset, workers=1, overwrite=True)
+    if not s.complete:
+        raise RuntimeError(f"annotation of {dataset} did not finish; see {s.out}/report.json")
+    return convert_dataset(dataset, str(shards), dataset.name, annotations=load_annotations(s.out, by="id"))
+
+
+def _train(args: StudyArgs, row: str, seed: int, corpus: str, steps: int, run: Path) -> Path:
+    from ervla.train.checkpoint import resolve_checkpoint
+    from ervla.train.config import CorpusEntry, get_train_preset
+    from ervla.train.trainer import Trainer
+
+    done = run / "study_done.json"
+    if done.exists():
+        return resolve_checkpoint("latest", run)
+    ov = [*BASE_OVERRIDES, *ROWS[row], *args.set, f"seed={seed}", f"steps={steps}", f"output_dir={run}",
+          f"checkpoint.every={steps}", "checkpoint.keep_last=1", "val.every=0", "log.progress=false",
+          "log.tensorboard=false"]  # fmt: skip
+    if args.backbone is not None:
+        ov.append(f"model.backbone.model_id={args.backbone}")
+    cfg = get_train_preset(args.preset, ov)
+    cfg = replace(cfg, data=replace(cfg.data, corpora=(CorpusEntry("study", corpus, 1.0),)))
+    records = Trainer(cfg).fit()
+    done.write_text(json.dumps({"row": row, "seed": seed, "steps": steps, "last": records[-1]}))
+    return resolve_checkpoint("latest", run)
+
+
+def _evaluate(args: StudyArgs, ckpt: Path, mode: str, episodes: int, max_steps: int | None) -> list[dict]:
+    from ervla.eval.runner import EvalConfig, evaluate
+    from ervla.policy import ErvlaPolicy, PolicyConfig
+
+    policy = ErvlaPolicy.load(ckpt, cfg=PolicyConfig(mode=mode))
+    views = policy.processor.cfg.views
+    cfg = EvalConfig(tasks=args.tasks, episodes=episodes, seed=100_000, layout_spread=args.layout_spread,
+                     max_steps=max_steps, execute_steps=args.execute_steps,
+                     cameras=tuple(views) if views else None, progress=False)  # fmt: skip
+    return [r.to_dict() for r in evaluate(policy, cfg).records]
+
+
+def summarize(records: list[dict]) -> dict:
+    """Episode records (all seeds) -> SR, its 95% interval, progress and SR per tier."""
+    n, k = len(records), sum(bool(r["success"]) for r in records)
+    tiers: dict[str, list[bool]] = {}
+    for r in records:
+        tiers.setdefault(r["tier"], []).append(bool(r["success"]))
+    return {
+        "episodes": n,
+        "success_rate": k / n if n else 0.0,
+        "ci95": wilson(k, n),
+        "progress": float(np.mean([r["max_progress"] for r in records])) if n else 0.0,
+        "by_tier": {t: float(np.mean(v)) for t, v in sorted(tiers.items())},
+    }
+
+
+def format_table(result: dict) -> str:
+    """Markdown: one line per (row, mode), the paper's number and both rankings, then what it resolves."""
+    lines = [
+        "| row | mode | SR | 95% CI | progress | SR by tier | paper LIBERO-Plus | rank (ours / paper) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    entries = [(row, mode, s) for row, modes in result["rows"].items() for mode, s in modes.items()]
+    sr = {row: max(m["success_rate"] for m in modes.values()) for row, modes in result["rows"].items()}
+    rank_ours = {row: 1 + sum(v > sr[row] for v in sr.values()) for row in sr}  # ties share a rank
+    paper = sorted((r for r in result["rows"] if r in PAPER_LIBERO_PLUS), key=lambda r: -PAPER_LIBERO_PLUS[r])
+    rank_paper = {row: i + 1 for i, row in enumerate(paper)}
+    for row, mode, s in entries:
+        lo, hi = s["ci95"]
+        tiers = ", ".join(f"{t} {v:.2f}" for t, v in s["by_tier"].items())
+        lines.append(
+            f"| {row} | {mode} | {s['success_rate']:.2f} | [{lo:.2f}, {hi:.2f}] | {s['progress']:.2f} | "
+            f"{tiers} | {PAPER_LIBERO_PLUS.get(row, float('nan')):.1f} | "
+            f"{rank_ours[row]} / {rank_paper.get(row, '-')} |"
+        )
+    best = {
+        row: max(modes.values(), key=lambda m: m["success_rate"]) for row, modes in result["rows"].items()
+    }
+    resolved = [
+        f"{a} > {b}" for a in best for b in best if a != b and best[a]["ci95"][0] > best[b]["ci95"][1]
+    ]
+    lines.append("")
+    lines.append(
+        "Resolved at 95% (non-overlapping intervals): "
+        + (", ".join(resolved) if resolved else "none")
+        + f". {result['note']}"
+    )
+    return "\n".join(lines)
+
+
+def run_study(args: StudyArgs) -> dict:
+    """Train and evaluate every row; writes out/study.json and out/table.md; returns the result."""
+    unknown = [r for r in args.rows if r not in ROWS]
+    if unknown:
+        raise ValueError(f"--rows {unknown} unknown; choose from {list(ROWS)}")
+    steps, seeds, episodes, max_steps = args.steps, args.seeds, args.episodes, args.max_steps
+    size, demos = (128, 128), args.demos
+    if args.quick:
+        steps, seeds, episodes, max_steps, size, demos = 2, seeds[:1], 1, 8, (64, 64), 1
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    corpus = str(args.corpus) if args.corpus is not None else build_sim_corpus(
+        out / "data", args.tasks, args.layout_spread, demos, expert_seed=args.expert_seed, image_size=size
+    )  # fmt: skip
+    if args.backbone is None:
+        from ervla.model.config import TINY_BACKBONE_DIR
+        from ervla.train.config import get_train_preset
+
+        if get_train_preset(args.preset).model.backbone.model_id == TINY_BACKBONE_DIR:
+            # the CPU presets' random tiny Qwen3-VL: built locally, once, beside the study's runs
+            from ervla.model.tiny import build_tiny_checkpoint
+
+            tiny = out / "tiny-backbone"
+            if not (tiny / "config.json").exists():
+                build_tiny_checkpoint(tiny)
+            args = replace(args, backbone=str(tiny))
+    rows: dict[str, dict] = {}
+    for row in args.rows:
+        per_mode: dict[str, list[dict]] = {m: [] for m in args.modes}
+        slug = row.lower().replace(" ", "-").replace("(", "").replace(")", "").replace("+", "plus")
+        for seed in seeds:
+            ckpt = _train(args, row, seed, corpus, steps, out / "runs" / slug / f"seed-{seed}")
+            for mode in args.modes:
+                per_mode[mode] += _evaluate(args, ckpt, mode, episodes, max_steps)
+        rows[row] = {m: summarize(recs) for m, recs in per_mode.items()}
+        log.info("%s: %s", row, {m: round(s["success_rate"], 2) for m, s in rows[row].items()})
+    result = {
+        "preset": args.preset, "corpus": corpus, "steps": steps, "seeds": list(seeds), "tasks": args.tasks,
+        "layout_spread": args.layout_spread, "episodes_per_seed": episodes, "modes": list(args.modes),
+        "rows": rows,
+        "note": (f"{len(seeds)} seed(s) x {episodes} episode(s) per row and mode, {steps} steps each; the "
+                 "paper's numbers are LIBERO-Plus totals of Qwen3-VL-4B runs, so only orderings compare."),
+    }  # fmt: skip
+    (out / "study.json").write_text(json.dumps(result, indent=2))
+    table = format_table(result)
+    (out / "table.md").write_text(table + "\n")
+    log.info("ablation table written to %s:\n%s", out / "table.md", table)
+    return result
