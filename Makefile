@@ -23,6 +23,7 @@ bench: setup
 	.venv/bin/python benchmarks/sim.py
 	.venv/bin/python benchmarks/annotate.py
 	.venv/bin/python benchmarks/train.py
+	.venv/bin/python benchmarks/eval.py
 
 # Cross-check against lerobot itself (separate environment, not part of `make test`: ~85 s, ~6 GB once).
 interop: setup
