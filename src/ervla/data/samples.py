@@ -29,7 +29,8 @@ import numpy as np
 from PIL import Image, ImageEnhance
 
 from ervla.data.normalize import PAD_WIDTH, Normalizer, pad_to_width
-from ervla.data.stats import DatasetStats, RunningStats, stats_from_running
+from ervla.data.stats import DatasetStats, stats_from_running
+from ervla.data.stats_columnar import ColumnarStats
 from ervla.geometry import wrap_angle
 
 ACTION_KEY, STATE_KEY = "action", "observation.state"  # stats keys (as in `ervla.data.stats`)
@@ -148,23 +149,39 @@ def action_chunk(
     return chunk.astype(np.float32), mask
 
 
+def chunk_rows(actions: np.ndarray, states: np.ndarray, frames: np.ndarray, cfg: SampleConfig) -> np.ndarray:
+    """The real steps of the chunks of `frames`, vectorized: equal to concatenating `action_chunk(...)[0]`
+    masked by its step mask over `frames` (same float32 values, same order). -> (R, A) float32."""
+    L, T = len(actions), cfg.horizon
+    idx = np.asarray(frames, dtype=np.int64)[:, None] + np.arange(T)  # (F, T) step of each chunk slot
+    mask = idx < L
+    if cfg.truncation == "repeat":
+        mask[:] = True
+    chunk = np.asarray(actions)[np.minimum(idx, L - 1)].astype(np.float64)  # (F, T, A)
+    d = cfg.delta
+    if d.enabled:
+        a_dims, s_dims = list(d.action_dims), list(d.state_dims)
+        chunk[:, :, a_dims] -= np.asarray(states)[frames][:, None, s_dims].astype(np.float64)
+        if d.wrap_dims:
+            w = list(d.wrap_dims)
+            chunk[:, :, w] = wrap_angle(chunk[:, :, w])
+    return chunk[mask].astype(np.float32)
+
+
 def sample_stats(episodes: Any, cfg: SampleConfig) -> DatasetStats:
     """Gaussian stats of the *transformed* targets: every real chunk step of every valid frame, and states.
 
     episodes: iterable of (actions (L, A), states (L, S)). The chunk of frame t holds steps t..t+T-1, so a
     step's action is counted once per chunk that contains it, exactly as the loss sees it.
     """
-    ra, rs = RunningStats(ACTION_KEY), RunningStats(STATE_KEY)
+    ra, rs = ColumnarStats(ACTION_KEY), ColumnarStats(STATE_KEY)
     for actions, states in episodes:
         frames = valid_frames(len(actions), cfg)
         if not len(frames):
             continue
-        rows = []
-        for t in frames:
-            chunk, mask = action_chunk(actions, states, int(t), cfg)
-            rows.append(chunk[mask])
-        ra.update(np.concatenate(rows))
-        rs.update(np.asarray(states, dtype=np.float64)[frames])
+        for i in range(0, len(frames), 4096):  # bounded memory: (4096, T, A) chunk rows at a time
+            ra.update(chunk_rows(actions, states, frames[i : i + 4096], cfg))
+        rs.update(np.asarray(states)[frames])
     if ra.count == 0:
         raise ValueError(
             f"no valid frames for horizon {cfg.horizon} (use_ideal_length={cfg.use_ideal_length}); "

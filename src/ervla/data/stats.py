@@ -100,7 +100,21 @@ class RunningStats:
 
     def update(self, batch: Any) -> None:
         """Add rows: batch (N, D) of finite numbers (any float dtype; accumulated in float64)."""
-        x = np.asarray(batch, dtype=np.float64)
+        x = self._checked(batch, np.float64)
+        if x.shape[0] == 0:
+            return
+        mean_b = x.mean(axis=0)
+        m2_b = np.square(x - mean_b).sum(axis=0)
+        self.count, self._mean, self._m2 = combine_moments(
+            self.count, self._mean, self._m2, x.shape[0], mean_b, m2_b
+        )
+        np.minimum(self._min, x.min(axis=0), out=self._min)
+        np.maximum(self._max, x.max(axis=0), out=self._max)
+        self._add_to_sketches(x)
+
+    def _checked(self, batch: Any, dtype: Any) -> np.ndarray:
+        """batch as a (N, D) array of `dtype`; fixes the width on the first batch; rejects NaN/Inf."""
+        x = np.asarray(batch, dtype=dtype)
         if x.ndim != 2:
             raise ValueError(
                 f"{self.key}: batch has shape {x.shape}; pass (N, D) rows (reshape a (N,) as (N, 1))"
@@ -112,21 +126,16 @@ class RunningStats:
                 f"{self.key}: batch has width {x.shape[1]} but the stream has width {self.dim}; "
                 "every batch of one key must have the same dimensions"
             )
-        if x.shape[0] == 0:
-            return
-        if not np.isfinite(x).all():
+        if x.shape[0] and not np.isfinite(x).all():
             row, col = _first_nonfinite(x)
             raise ValueError(
                 f"{self.key}: NaN/Inf at batch row {row} (stream row {self.count + row}), column {col} "
                 f"(value {x[row, col]}); fix or drop the corrupted rows before computing stats"
             )
-        mean_b = x.mean(axis=0)
-        m2_b = np.square(x - mean_b).sum(axis=0)
-        self.count, self._mean, self._m2 = combine_moments(
-            self.count, self._mean, self._m2, x.shape[0], mean_b, m2_b
-        )
-        np.minimum(self._min, x.min(axis=0), out=self._min)
-        np.maximum(self._max, x.max(axis=0), out=self._max)
+        return x
+
+    def _add_to_sketches(self, x: np.ndarray) -> None:
+        """x (N, D) float64 rows (already checked) -> one datasketches update per column."""
         cols = np.ascontiguousarray(x.T)
         for sketch, col in zip(self._sketches, cols, strict=True):
             sketch.update(col)
@@ -498,8 +507,10 @@ def accumulate_stats(
     total: int | None = None,
 ) -> dict[str, RunningStats]:
     """One streaming pass over `episodes` -> partial `RunningStats` per key (merge them across workers)."""
+    from ervla.data.stats_columnar import ColumnarStats  # vectorized drop-in (imports this module)
+
     extractors = extractors or {}
-    running = {key: RunningStats(key, k=k) for key in keys}
+    running: dict[str, RunningStats] = {key: ColumnarStats(key, k=k) for key in keys}
     for ep in tqdm(episodes, total=total, disable=not progress, desc="stats", unit="ep"):
         for key, rs in running.items():
             rows, names = _rows_and_names(ep, key, state_rotation, extractors)
