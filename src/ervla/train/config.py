@@ -333,12 +333,42 @@ def pretrain_mixture() -> TrainConfig:
     )
 
 
+def _transfer(base: TrainConfig, steps: int) -> TrainConfig:
+    """The VLM-to-VLA transfer recipe (appendix "VLM-to-VLA Transfer Study", training-protocol table) on a
+    post-training preset's data: the autoregressive CoT+FAST model (FAST tokens, horizon 10, the whole VLM
+    trained), reasoning dropout p = 0.5, AdamW betas (0.9, 0.95), weight decay 0.1, peak LR 1e-4 cosine to
+    5e-7 after 2,000 warmup steps, clip 1.0, bf16, a checkpoint every 2,000 steps. The w/o-CoT arm is the
+    `no-cot` ablation; another backbone is an override of model.backbone.* (the paper's default here:
+    Qwen3-VL-4B). The batch size is not given in the table: the presets keep 64."""
+    model = replace(base.model, model_type="ar_fast", processor=replace(base.model.processor, p_cot=0.5))
+    return replace(
+        base,
+        model=model,
+        optim=OptimConfig(lr=1e-4, min_lr=5e-7, betas=(0.9, 0.95), weight_decay=0.1, warmup_steps=2000),
+        steps=steps,
+        checkpoint=CheckpointConfig(every=2000),
+    )
+
+
+def transfer_libero() -> TrainConfig:
+    """VLM-to-VLA transfer study on LIBERO: the transfer recipe (`_transfer`) for 10,000 steps."""
+    return _transfer(libero_post(), 10_000)
+
+
+def transfer_vlabench() -> TrainConfig:
+    """VLM-to-VLA transfer study on VLABench: the transfer recipe (`_transfer`) for 20,000 steps, with the
+    vlabench-post data (delta EE actions, use_ideal_length)."""
+    return _transfer(vlabench_post(), 20_000)
+
+
 TRAIN_PRESETS: dict[str, Callable[[], TrainConfig]] = {
     "debug-cpu": debug_cpu,
     "learn-cpu": learn_cpu,
     "libero-post": libero_post,
     "vlabench-post": vlabench_post,
     "pretrain-mixture": pretrain_mixture,
+    "transfer-libero": transfer_libero,
+    "transfer-vlabench": transfer_vlabench,
 }
 
 
