@@ -132,7 +132,8 @@ def main() -> None:
         results = []
         base_rate = base_cpu = None
         print(
-            f"  {'configuration':46s} {'ep/min':>8s} {'speed-up':>9s} {'steps':>7s} {'queries':>8s}  SR    PS"
+            f"  {'configuration':46s} {'ep/min':>8s} {'speed-up':>9s} {'ep/CPU-min':>10s} {'speed-up':>9s} "
+            f"{'steps':>7s} {'queries':>8s}  SR    PS"
         )
         for name, cfg in rows:
             res, dt = run(policy, cfg)
