@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import os
 import shutil
 import time
@@ -33,46 +32,13 @@ import numpy as np
 
 log = logging.getLogger("learning")
 
-TARGETS = {  # name -> (tasks, layout spread, demonstrations, training steps)
-    "fixed": ("clearing/basic/red_can", 0.0, 10, 3000),
-    "random": ("clearing/basic", 1.0, 100, 10000),
+TARGETS = {  # name -> (tasks, layout spread, demonstrations, training steps, expert style seed)
+    # one layout and one demonstration style: the policy must close the loop on its own observations
+    "fixed": ("clearing/basic/red_can", 0.0, 8, 4000, 7),
+    # every episode its own object positions, yaws and demonstration style
+    "random": ("clearing/basic", 1.0, 100, 10000, None),
 }
 VIEWS = ("front", "wrist")
-
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate k / n (honest at 0 and n, unlike the normal one)."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return (max(0.0, c - h), min(1.0, c + h))
-
-
-def generate(out: Path, tasks: str, spread: float, episodes: int, seed: int) -> Path:
-    from ervla.sim.generate import GenerateArgs
-    from ervla.sim.generate import generate as gen
-
-    if (out / "meta" / "info.json").exists():
-        return out
-    args = GenerateArgs(tasks=tasks, layout_spread=spread, episodes=episodes, seed=seed, out=out,
-                        workers=max(1, min(2, len(os.sched_getaffinity(0)))), overwrite=True)  # fmt: skip
-    return gen(args)
-
-
-def corpus(dataset: Path, out: Path) -> str:
-    from ervla.annotate.runner import annotate_dataset
-    from ervla.annotate.schema import load_annotations
-    from ervla.data.corpus import convert_dataset
-
-    if (out / "corpus.json").exists():
-        return str(out)
-    s = annotate_dataset(dataset, workers=1, overwrite=True)
-    if not s.complete:
-        raise RuntimeError(f"annotation of {dataset} did not finish; see {s.out}/report.json")
-    return convert_dataset(dataset, str(out), dataset.name, annotations=load_annotations(s.out, by="id"))
 
 
 def train(corpus_dir: str, out: Path, backbone: Path, steps: int, overrides: list[str]) -> tuple[Path, float]:
@@ -101,6 +67,7 @@ def train(corpus_dir: str, out: Path, backbone: Path, steps: int, overrides: lis
 
 def closed_loop(policy, tasks: str, spread: float, episodes: int, execute: int) -> dict:
     from ervla.eval.runner import EvalConfig, evaluate, evaluate_references
+    from ervla.study import wilson
 
     cfg = EvalConfig(tasks=tasks, episodes=episodes, seed=100_000, layout_spread=spread, cameras=VIEWS,
                      execute_steps=execute, progress=True)  # fmt: skip
@@ -167,17 +134,19 @@ def main() -> None:
     import torch
 
     from ervla.policy import ErvlaPolicy
+    from ervla.study import build_sim_corpus
 
-    tasks, spread, n_demo, n_steps = TARGETS[args.target]
+    tasks, spread, n_demo, n_steps, style = TARGETS[args.target]
     n_demo, n_steps = args.episodes or n_demo, args.steps or n_steps
     out = args.out or Path("runs/learning") / args.target
     if args.fresh and out.exists():
         shutil.rmtree(out)
     cores = len(os.sched_getaffinity(0))
     torch.set_num_threads(cores)
-    ds = generate(out / "demos", tasks, spread, n_demo, seed=0)
-    held = generate(out / "held_out", tasks, spread, max(2, n_demo // 10), seed=50_000)
-    c_train, c_held = corpus(ds, out / "corpus"), corpus(held, out / "held_out_corpus")
+    workers = max(1, min(2, cores))
+    c_train = build_sim_corpus(out / "train_data", tasks, spread, n_demo, 0, style, workers=workers)
+    # held-out demonstrations: other seeds (other layouts when spread > 0) and their own styles
+    c_held = build_sim_corpus(out / "held_out", tasks, spread, max(2, n_demo // 10), 50_000, workers=workers)
     ckpt, wall = train(c_train, out / "train", out / "tiny-backbone", n_steps, args.set)
     policy = ErvlaPolicy.load(ckpt)
     ol = open_loop(policy, c_held, c_train)
