@@ -21,6 +21,12 @@ Robot-facing guards (on by default, so also in `ervla serve` and `ervla eval`):
   - chunks are clipped to `ActionLimits` stored in policy.json (default from the training stats, see
     `ActionLimits.from_stats`); `out["clipped"]` counts the clipped values per action dim;
   - loading checks the stats' widths against the model config and policy.json before reading weights.
+Action convention: the model predicts the training targets (`ervla.data.samples.action_chunk`). Where the
+training data was turned into deltas (`DeltaConfig`, saved in policy.json as "delta"), `infer` rebuilds
+the dataset's absolute targets from the state of the observation (the chunk's start):
+a[delta.action_dims] = delta + state[delta.state_dims], the wrap_dims (Euler angles) wrapped back to
+[-pi, pi). Clipping to `ActionLimits` happens before, in the trained (delta) units the default limits are
+computed in. Data stored as per-step deltas (LIBERO) has no DeltaConfig and is returned as stored.
 Episode state (CoT cache, refresh counter, noise generator) lives in an `EpisodeState`; `infer` uses the
 policy's own one unless given another, and `new_session()` gives each client of a server its own.
 """
@@ -39,7 +45,9 @@ import numpy as np
 import torch
 
 from ervla.data.normalize import Normalizer, NormMode, PaddedNormalizer
+from ervla.data.samples import DeltaConfig
 from ervla.data.stats import DatasetStats, FeatureStats
+from ervla.geometry import wrap_angle
 from ervla.io_utils import atomic_write_json
 from ervla.model.ar import model_class
 from ervla.model.config import ERVLAConfig
@@ -221,6 +229,32 @@ class ObservationSpec:
         return spec
 
 
+def delta_to_dict(delta: DeltaConfig | None) -> dict[str, list[int]]:
+    """policy.json "delta" entry (empty lists: the actions are the dataset's as stored)."""
+    d = delta or DeltaConfig()
+    return {
+        "action_dims": list(d.action_dims),
+        "state_dims": list(d.state_dims),
+        "wrap_dims": list(d.wrap_dims),
+    }
+
+
+def delta_from_dict(d: Any, where: str) -> DeltaConfig:
+    """Inverse of `delta_to_dict`; None (a policy.json written before deltas were saved) = no deltas."""
+    if d is None:
+        return DeltaConfig()
+    fields_ = ("action_dims", "state_dims", "wrap_dims")
+    if not isinstance(d, Mapping) or set(d) != set(fields_):
+        raise ValueError(f"{where}: delta is {d!r}; expected an object with exactly {list(fields_)}")
+    for f in fields_:
+        if not isinstance(d[f], list) or not all(type(v) is int and v >= 0 for v in d[f]):
+            raise ValueError(f"{where}: delta.{f} is {d[f]!r}; expected a list of dim indices >= 0")
+    try:
+        return DeltaConfig(*(tuple(d[f]) for f in fields_))
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from e
+
+
 def default_policy_meta(
     stats: DatasetStats,
     norm_mode: NormMode | Mapping[str, NormMode],
@@ -230,6 +264,7 @@ def default_policy_meta(
     action_limits: ActionLimits | None = None,
     observation: ObservationSpec | None = None,
     views: tuple[str, ...] | None = None,
+    delta: DeltaConfig | None = None,
 ) -> dict[str, Any]:
     """The policy.json content (shared by `ErvlaPolicy.save` and training checkpoints)."""
     limits = action_limits or ActionLimits.from_stats(stats[action_key])
@@ -247,6 +282,7 @@ def default_policy_meta(
         "policy": asdict(cfg),  # the defaults this policy was saved with
         "action_limits": limits.to_dict(),
         "observation": obs.to_dict(),
+        "delta": delta_to_dict(delta),  # the training targets' delta convention, undone by `infer`
     }
 
 
@@ -293,6 +329,7 @@ class ErvlaPolicy:
         device: torch.device | str | None = None,
         action_limits: ActionLimits | None = None,
         observation: ObservationSpec | None = None,
+        delta: DeltaConfig | None = None,
     ):
         self.model = model.eval()  # ERVLA in eval mode
         self.processor = processor  # prompt building; shares the backbone's special tokens
@@ -326,6 +363,17 @@ class ErvlaPolicy:
             action_names=stats[action_key].names,
             views=None if views is None else tuple(views),
         )
+        # the training targets' delta convention (data.sample.delta): `infer` adds the state back
+        self.delta = delta or DeltaConfig()
+        for name, dims, width in (
+            ("action_dims", self.delta.action_dims, norm.width(action_key)),
+            ("state_dims", self.delta.state_dims, norm.width(state_key)),
+        ):
+            if any(not 0 <= j < width for j in dims):
+                raise ValueError(
+                    f"delta.{name}={dims} has dims outside the {width} dims of the stats; use the delta "
+                    "config the checkpoint was trained with (data.sample.delta)"
+                )
         self._episode = EpisodeState(cfg.seed)
 
     def reset(self, episode_seed: int | None = None) -> None:
@@ -372,11 +420,31 @@ class ErvlaPolicy:
             batch, state_t, dim_mask=self._dim_mask, num_steps=self.cfg.num_steps, generator=ep.generator
         )
         chunk = out["choice_actions"] if self.cfg.use_choice and "choice_actions" in out else out["actions"]
-        actions, clipped = self._guard_chunk(chunk[0].float().cpu().numpy())
+        actions, clipped = self._guard_chunk(chunk[0].float().cpu().numpy(), obs["state"])
         timing["act"] = time.perf_counter() - t1
         return {"actions": actions, "cot": sample.get("cot_text"), "timing": timing, "clipped": clipped}
 
-    def _guard_chunk(self, chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _guard_chunk(self, chunk: np.ndarray, state: Any) -> tuple[np.ndarray, np.ndarray]:
+        """normalized padded chunk (T, 60), raw state (S,) -> (T, D) float32 in the dataset's convention,
+        checked finite, clipped (in the trained units); + clip counts (D,)."""
+        actions, clipped = self._clipped_targets(chunk)
+        return self.to_dataset_convention(actions, state), clipped
+
+    def to_dataset_convention(self, actions: np.ndarray, state: Any) -> np.ndarray:
+        """Trained targets (T, D) -> the dataset's actions: delta dims + state[state_dims] (the state at the
+        chunk's start), wrap_dims wrapped back to [-pi, pi); unchanged without deltas. float32."""
+        d = self.delta
+        if not d.enabled:
+            return actions
+        out = actions.astype(np.float64)
+        ref = np.asarray(state, dtype=np.float64)[list(d.state_dims)]
+        out[:, list(d.action_dims)] += ref
+        if d.wrap_dims:
+            w = list(d.wrap_dims)
+            out[:, w] = wrap_angle(out[:, w])
+        return out.astype(np.float32)
+
+    def _clipped_targets(self, chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """normalized padded chunk (T, 60) -> raw (T, D) float32 checked finite, clipped; + counts (D,)."""
         actions = self._action_norm.decode(self.action_key, chunk).astype(np.float32)
         bad = ~np.isfinite(actions)
@@ -455,7 +523,7 @@ class ErvlaPolicy:
         timing = {"act": (time.perf_counter() - t1) / n} | ({"cot": (t1 - t0) / n} if k is not None else {})
         results = []
         for i, s in enumerate(samples):
-            actions, clipped = self._guard_chunk(chunk[i])
+            actions, clipped = self._guard_chunk(chunk[i], observations[i]["state"])
             results.append({"actions": actions, "cot": s.get("cot_text"), "timing": dict(timing),
                             "clipped": clipped})  # fmt: skip
         return results
@@ -494,6 +562,7 @@ class ErvlaPolicy:
             self.action_key,
             action_limits=self.action_limits,
             observation=self.observation,
+            delta=self.delta,
         )
         atomic_write_json(path / POLICY_FILE, meta)
 
@@ -568,6 +637,7 @@ class ErvlaPolicy:
             device=device,
             action_limits=limits,
             observation=observation,
+            delta=delta_from_dict(meta.get("delta"), str(path / POLICY_FILE)),
         )
 
 

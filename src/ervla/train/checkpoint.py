@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from ervla.data.samples import DeltaConfig
 from ervla.data.stats import DatasetStats
 from ervla.io_utils import atomic_directory, atomic_write_json, atomic_write_text
 from ervla.model.ervla import BACKBONE_DIR, ERVLA
@@ -107,7 +108,9 @@ def optimizer_from_files(
 # save / find / load
 
 
-def write_policy_folder(path: Path, model: ERVLA, processor: Any, stats: DatasetStats) -> None:
+def write_policy_folder(
+    path: Path, model: ERVLA, processor: Any, stats: DatasetStats, delta: DeltaConfig | None = None
+) -> None:
     """The `ErvlaPolicy.save` layout, written without wrapping the training model in a policy (which would
     switch it to eval mode and move it)."""
     model.save_pretrained(path)
@@ -117,8 +120,14 @@ def write_policy_folder(path: Path, model: ERVLA, processor: Any, stats: Dataset
     # observation spec (widths, names, the processor's views) come from the stats, as in ErvlaPolicy.save
     views = getattr(getattr(processor, "cfg", None), "views", None)
     views = None if views is None else tuple(views)
-    meta = default_policy_meta(stats, "gaussian", PolicyConfig(), views=views)
+    meta = default_policy_meta(stats, "gaussian", PolicyConfig(), views=views, delta=delta)
     (path / POLICY_FILE).write_text(json.dumps(meta, indent=2))
+
+
+def delta_of_train_config(train_config_json: str) -> DeltaConfig:
+    """data.sample.delta of a resolved TrainConfig JSON (what the policy must undo at inference)."""
+    d = json.loads(train_config_json).get("data", {}).get("sample", {}).get("delta") or {}
+    return DeltaConfig(*(tuple(d.get(f, ())) for f in ("action_dims", "state_dims", "wrap_dims")))
 
 
 def save_checkpoint(
@@ -139,7 +148,7 @@ def save_checkpoint(
     root = Path(run_dir) / CHECKPOINTS_DIR
     target = root / step_dir_name(step)
     with atomic_directory(target, overwrite=True) as tmp:
-        write_policy_folder(tmp, model, processor, stats)
+        write_policy_folder(tmp, model, processor, stats, delta_of_train_config(train_config_json))
         (tmp / TRAIN_CONFIG_FILE).write_text(train_config_json)
         sd = tmp / STATE_DIR
         sd.mkdir()
