@@ -34,7 +34,7 @@ log = logging.getLogger("learning")
 
 TARGETS = {  # name -> (tasks, layout spread, demonstrations, training steps, expert style seed)
     # one layout and one demonstration style: the policy must close the loop on its own observations
-    "fixed": ("clearing/basic/red_can", 0.0, 8, 4000, 7),
+    "fixed": ("clearing/basic/red_can", 0.0, 8, 2500, 7),
     # every episode its own object positions, yaws and demonstration style
     "random": ("clearing/basic", 1.0, 100, 10000, None),
 }
@@ -65,13 +65,20 @@ def train(corpus_dir: str, out: Path, backbone: Path, steps: int, overrides: lis
     return resolve_checkpoint("latest", out), wall
 
 
-def closed_loop(policy, tasks: str, spread: float, episodes: int, execute: int) -> dict:
+def closed_loop(ckpt: Path, tasks: str, spread: float, episodes: int, execute: int) -> dict:
+    """Both heads of the checkpoint (DiT flow samples and the choice branch's best-scored candidate), the
+    scripted expert and a random policy, on the same unseen seeds, step budget and stop rule."""
     from ervla.eval.runner import EvalConfig, evaluate, evaluate_references
+    from ervla.policy import ErvlaPolicy, PolicyConfig
     from ervla.study import wilson
 
     cfg = EvalConfig(tasks=tasks, episodes=episodes, seed=100_000, layout_spread=spread, cameras=VIEWS,
                      execute_steps=execute, progress=True)  # fmt: skip
-    res = {"policy": evaluate(policy, cfg), **evaluate_references(cfg)}
+    res = {
+        "choice head": evaluate(ErvlaPolicy.load(ckpt, cfg=PolicyConfig(use_choice=True)), cfg),
+        "flow (DiT)": evaluate(ErvlaPolicy.load(ckpt), cfg),
+        **evaluate_references(cfg),
+    }
     out = {}
     for name, r in res.items():
         n = len(r.records)
@@ -83,10 +90,12 @@ def closed_loop(policy, tasks: str, spread: float, episodes: int, execute: int) 
     return out
 
 
-def open_loop(policy, held_out: str, train_corpus: str) -> dict:
+def open_loop(ckpt: Path, held_out: str, train_corpus: str, use_choice: bool) -> dict:
     """Held-out demonstrations: raw-unit action MAE of the policy vs the mean action, and image swaps."""
     from ervla.data.corpus import Corpus
+    from ervla.policy import ErvlaPolicy, PolicyConfig
 
+    policy = ErvlaPolicy.load(ckpt, cfg=PolicyConfig(use_choice=use_choice))
     tr, ho = Corpus(train_corpus), Corpus(held_out)
     mean = np.concatenate([tr.episode_arrays(e)[0] for e in range(tr.num_episodes)]).mean(0)
     err, base, swap, gt_diff = [], [], [], []
@@ -133,7 +142,6 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     import torch
 
-    from ervla.policy import ErvlaPolicy
     from ervla.study import build_sim_corpus
 
     tasks, spread, n_demo, n_steps, style = TARGETS[args.target]
@@ -148,9 +156,8 @@ def main() -> None:
     # held-out demonstrations: other seeds (other layouts when spread > 0) and their own styles
     c_held = build_sim_corpus(out / "held_out", tasks, spread, max(2, n_demo // 10), 50_000, workers=workers)
     ckpt, wall = train(c_train, out / "train", out / "tiny-backbone", n_steps, args.set)
-    policy = ErvlaPolicy.load(ckpt)
-    ol = open_loop(policy, c_held, c_train)
-    cl = closed_loop(policy, tasks, spread, args.eval_episodes, args.execute)
+    ol = {h: open_loop(ckpt, c_held, c_train, h == "choice head") for h in ("choice head", "flow (DiT)")}
+    cl = closed_loop(ckpt, tasks, spread, args.eval_episodes, args.execute)
     report = {"target": args.target, "tasks": tasks, "layout_spread": spread, "demonstrations": n_demo,
               "steps": n_steps, "train_wall_min": wall / 60, "cores": cores, "checkpoint": str(ckpt),
               "overrides": args.set, "closed_loop": cl, "open_loop": ol}  # fmt: skip
@@ -161,12 +168,13 @@ def main() -> None:
     )
     for name, r in cl.items():
         lo, hi = r["ci95"]
-        print(f"  {name:8s} SR {r['success_rate']:.2f}  95% CI [{lo:.2f}, {hi:.2f}]  "
+        print(f"  {name:12s} SR {r['success_rate']:.2f}  95% CI [{lo:.2f}, {hi:.2f}]  "
               f"max progress {r['progress']:.2f}  ({r['episodes']} episodes)")  # fmt: skip
-    print(f"  open loop on {ol['samples']} held-out chunks (MAE per step: mm / mrad / gripper):")
-    for name in ("policy", "mean_action", "image_swap_change", "ground_truth_change"):
-        g = ol[name]
-        print(f"    {name:20s} {g['pos_mm']:7.2f} mm  {g['rot_mrad']:7.2f} mrad  {g['gripper']:6.3f}")
+    for head, o in ol.items():
+        print(f"  {head}, open loop on {o['samples']} held-out chunks (MAE per step: mm / mrad / gripper):")
+        for name in ("policy", "mean_action", "image_swap_change", "ground_truth_change"):
+            g = o[name]
+            print(f"    {name:20s} {g['pos_mm']:7.2f} mm  {g['rot_mrad']:7.2f} mrad  {g['gripper']:6.3f}")
     print(f"  report: {out / 'learning.json'}")
 
 

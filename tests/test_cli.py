@@ -283,10 +283,16 @@ def test_version(capsys):
     assert capsys.readouterr().out.strip() == f"ervla {ervla.__version__}"
 
 
-def test_quiet_logs_by_default_and_detail_with_v(capsys):
+def test_quiet_logs_by_default_and_detail_with_v(capsys, monkeypatch):
     import logging
 
     from ervla.cli import setup_logging
+
+    # once deepspeed / transformers are imported (other tests do), their loggers have their own handlers
+    # and do not propagate; the filter under test is ours, so give those loggers their plain default here
+    for name in ("DeepSpeed", "transformers"):
+        monkeypatch.setattr(logging.getLogger(name), "propagate", True)
+        monkeypatch.setattr(logging.getLogger(name), "handlers", [])
 
     for verbose in (0, 1):
         setup_logging(verbose)

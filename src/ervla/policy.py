@@ -61,6 +61,22 @@ STATS_FILE = "stats.json"  # the dataset statistics the model was trained with
 POLICY_FORMAT = "ervla.policy/1"  # version tag of policy.json
 
 
+def binary_dims(fs: FeatureStats, tol: float = 0.02) -> np.ndarray:
+    """Indices of dims whose training values sat at their min and max only.
+
+    Bhatia-Davis: Var <= (max - mean)(mean - min), with equality exactly for two-point distributions on
+    {min, max}; a dim within `tol` of the bound is binary (a gripper command), a continuous one is far
+    below it. Needs only the saved moments and extremes, so old checkpoints get it too."""
+    mn, mx = np.asarray(fs.min, np.float64), np.asarray(fs.max, np.float64)
+    mean, std = np.asarray(fs.mean, np.float64), np.asarray(fs.std, np.float64)
+    bound = (mx - mean) * (mean - mn)
+    ok = (mx - mn > 1e-6) & (bound > 1e-12)
+    # both levels hold >= 1% of the data: one corrupt 1e6 in a column near 0 also meets the moment bound
+    # (all mass at min, a speck at max) but its q99 stays far below max
+    both = np.asarray(fs.q99, np.float64) - np.asarray(fs.q01, np.float64) >= (1 - tol) * (mx - mn)
+    return np.flatnonzero(ok & both & (std**2 >= (1 - tol) * np.where(ok, bound, 1.0)))
+
+
 @dataclass(frozen=True)
 class PolicyConfig:
     """How `ErvlaPolicy.infer` acts; none of it changes the checkpoint."""
@@ -72,6 +88,9 @@ class PolicyConfig:
     seed: int | None = 0  # noise seed of the policy's generator; None = a random seed
     use_choice: bool = False  # return the best-scored choice candidate instead of the DiT chunk
     clip_actions: bool = True  # clip chunks to the stored ActionLimits (False = explicitly off)
+    # snap dims the training data only ever held at two values (a gripper's open/close command) to the
+    # nearer of the two: a flow sample of -0.75 for "open" half-closes a real gripper (see `binary_dims`)
+    snap_binary: bool = True
 
     def __post_init__(self) -> None:
         self.refresh_every  # noqa: B018 -- validates mode
@@ -350,6 +369,9 @@ class ErvlaPolicy:
         check_widths(stats, state_key, action_key, mcfg, "stats")
         # bounds of the robot's action space, applied when cfg.clip_actions
         self.action_limits = action_limits or ActionLimits.from_stats(stats[action_key])
+        self._binary = binary_dims(stats[action_key])  # two-valued action dims (grippers), snapped
+        fs = stats[action_key]
+        self._binary_levels = (np.asarray(fs.min)[self._binary], np.asarray(fs.max)[self._binary])
         if self.action_limits.width != norm.width(action_key):
             raise ValueError(
                 f"action_limits ({self.action_limits.source}) have {self.action_limits.width} dims but the "
@@ -454,6 +476,10 @@ class ErvlaPolicy:
                 f"the model produced non-finite actions ({int(bad.sum())} of {actions.size} values, dims "
                 f"{dims[:8]}); no actions returned - check the observation's units and the checkpoint"
             )
+        if self.cfg.snap_binary and len(self._binary):
+            lo, hi = self._binary_levels
+            b = self._binary
+            actions[:, b] = np.where(actions[:, b] > (lo + hi) / 2, hi, lo)
         if not self.cfg.clip_actions:
             return actions, np.zeros(actions.shape[1], dtype=np.int64)
         return self.action_limits.clip(actions)

@@ -138,8 +138,9 @@ def test_head_choice_executes_the_choice_heads_chunk(tiny_policy_dir, tmp_path, 
     (pol,) = loaded
     assert pol.cfg.use_choice
     out = preds[-1]  # the last query of the run (estimate probe queries come first)
-    choice = pol._guard_chunk(out["choice_actions"][0].float().numpy())[0]
-    flow = pol._guard_chunk(out["actions"][0].float().numpy())[0]
+    state = np.zeros(pol.model.cfg.backbone.state_dim)  # no deltas in this policy: the state is unused
+    choice = pol._guard_chunk(out["choice_actions"][0].float().numpy(), state)[0]
+    flow = pol._guard_chunk(out["actions"][0].float().numpy(), state)[0]
     assert not np.allclose(choice, flow)
     # 6 steps of 4-action chunks: the last query's chunk executed its first 2 actions, the choice head's
     np.testing.assert_allclose(np.stack(sent[-2:]), choice[:2], rtol=1e-5, atol=1e-7)

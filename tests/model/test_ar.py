@@ -177,7 +177,7 @@ def test_trainer_runs_three_steps_of_the_ar_baseline(tiny_backbone_dir, tmp_path
     obs = {
         "images": {v: ep.frames[v][0] for v in ep.frames},
         "instruction": ep.instruction,
-        "state": ep.state_vector()[0],
+        "state": ep.state_vector("rot6d")[0],  # the corpus default
     }
     out = policy.infer(obs)
     assert out["actions"].shape == (cfg.model.horizon, ep.action_spec.dim)
