@@ -1,0 +1,81 @@
+"""`ervla plan`: exact parameter counts on the meta device, per-strategy placement, the CLI."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+import torch
+
+from ervla.cli import main
+from ervla.model.backbone import VLMBackbone
+from ervla.model.config import tiny
+from ervla.model.ervla import ERVLA
+from ervla.model.tiny import tiny_backbone_cfg
+from ervla.train.config import get_train_preset
+from ervla.train.plan import QWEN3_VL_4B, PlanArgs, count_parameters, decoder_layer_bytes, plan, plan_for
+
+
+@pytest.fixture(scope="module")
+def paper_ddp():
+    return plan(PlanArgs(preset="pretrain-mixture", gpus=8, strategy="ddp"))
+
+
+def test_meta_count_equals_the_built_tiny_model(tiny_backbone_dir):
+    bcfg = tiny_backbone_cfg(tiny_backbone_dir, action_horizon=4)
+    cfg = tiny(backbone=bcfg)
+    n_vlm, n_heads = count_parameters(cfg)
+    tiny_backbone = VLMBackbone.from_pretrained(bcfg)
+    model = ERVLA(cfg, tiny_backbone)
+    heads = sum(p.numel() for n, p in model.named_parameters() if not n.startswith("backbone."))
+    assert n_heads == heads
+    vlm = sum(p.numel() for p in model.backbone.parameters())
+    hidden = tiny_backbone.hidden_size
+    assert abs(vlm - n_vlm) <= 64 * hidden  # only the embedding rows of the tokens our backbone adds differ
+
+
+def test_the_paper_model_and_what_ddp_would_need(paper_ddp):
+    p = paper_ddp
+    assert 4.3e9 < p.params_backbone < 4.6e9  # Qwen3-VL-4B
+    assert 5.0e9 < p.params_backbone + p.params_heads < 5.25e9  # the issue's 5.1B
+    assert p.params + p.grads + p.optim == 16 * (p.params_backbone + p.params_heads)  # ~76 GiB replicated
+    assert not p.fits(checkpointing=True)
+    tc = QWEN3_VL_4B["text_config"]
+    per_token = 36 * decoder_layer_bytes(2560, 32, 8, 128, tc["intermediate_size"], True)
+    assert 4.5e6 < per_token < 5.5e6  # "~5 MB per token over 36 layers"
+    assert p.activations_ckpt < p.activations / 10
+    assert p.tokens_per_step == 8 * p.tokens_per_gpu
+
+
+def test_sharding_divides_by_the_ranks(paper_ddp):
+    z3_8 = plan(PlanArgs(gpus=8, strategy="deepspeed-zero3"))
+    z3_16 = plan(PlanArgs(gpus=16, strategy="deepspeed-zero3"))
+    z2_8 = plan(PlanArgs(gpus=8, strategy="deepspeed-zero2"))
+    n = paper_ddp.params_backbone + paper_ddp.params_heads
+    assert z3_8.optim == pytest.approx(2 * z3_16.optim) == pytest.approx(12 * n / 8)
+    assert z2_8.params == 2 * n and z2_8.grads == pytest.approx(2 * n / 8)
+    assert z2_8.fits(checkpointing=True) and z3_8.total_ckpt < z2_8.total_ckpt
+
+
+def test_plan_for_a_local_config_and_errors(tiny_backbone_dir):
+    tcfg = get_train_preset("debug-cpu")
+    tcfg = replace(
+        tcfg,
+        model=replace(tcfg.model, backbone=replace(tcfg.model.backbone, model_id=str(tiny_backbone_dir))),
+    )
+    p = plan_for(tcfg, PlanArgs(preset="debug-cpu", gpus=1, strategy="ddp"))
+    assert p.fits(checkpointing=False) and p.params_backbone > 0
+    with pytest.raises(ValueError, match="strategy='zero9'"):
+        plan_for(tcfg, PlanArgs(strategy="zero9"))  # type: ignore[arg-type]
+    bad = replace(
+        tcfg, model=replace(tcfg.model, backbone=replace(tcfg.model.backbone, model_id="nope/missing"))
+    )
+    with pytest.raises(ValueError, match="model_id='nope/missing' is neither a known config"):
+        plan_for(bad, PlanArgs())
+
+
+def test_cli_prints_the_plan(capsys):
+    assert main(["plan", "--preset", "pretrain-mixture", "--gpus", "8", "--strategy", "fsdp"]) == 0
+    out = capsys.readouterr().out
+    assert "strategy fsdp, 8 GPU(s)" in out and "fits 80 GB: True" in out and "tokens / step" in out
+    torch.manual_seed(0)  # leave the global RNG as other tests expect
