@@ -4,7 +4,9 @@ Prints rows/s on one core for 60-d float32 columns: the current path (`RunningSt
 datasketches update per column), the columnar path fed numpy batches, and the columnar path reading a
 Parquet file (list<float32> column, pyarrow record batches); the ratio; the accuracy of both against
 numpy (moments, worst quantile rank error against the KLL bound); and `sample_stats` (vectorized chunk
-rows) against the per-frame `action_chunk` loop it replaced.
+rows) against the per-frame `action_chunk` loop it replaced. Times are this process's CPU time
+(`time.process_time`, one thread pinned to one core), so a machine shared with other jobs does not
+distort the per-core rates.
 
     .venv/bin/python benchmarks/stats_columnar.py [--rows 1000000] [--dim 60] [--k 3000]
 """
@@ -43,11 +45,11 @@ def _worst_rank(sorted_cols: np.ndarray, fs) -> float:
 
 
 def _feed(rs, data: np.ndarray, batch: int) -> float:
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for i in range(0, len(data), batch):
         rs.update(data[i : i + batch])
     rs.result()
-    return time.perf_counter() - t0
+    return time.process_time() - t0
 
 
 def _sample_stats_loop(eps, cfg: SampleConfig) -> None:  # the per-frame path sample_stats used before
@@ -83,10 +85,10 @@ def main() -> None:
         pq.write_table(
             pa.table({"x": pa.array(list(data), pa.list_(pa.float32()))}), path, row_group_size=65_536
         )
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         pstats = parquet_stats([path], {"x": "x"}, k=args.k)["x"]
         fs_pq = pstats.result()
-        t_pq = time.perf_counter() - t0
+        t_pq = time.process_time() - t0
     r_old, r_new, r_pq = nb / t_old, N / t_new, N / t_pq
     print(f"current  RunningStats.update ({nb:,} rows, batch {args.batch}): {r_old:>12,.0f} rows/s")
     print(
@@ -120,11 +122,11 @@ def main() -> None:
         (rng.normal(size=(300, 7)).astype(np.float32), rng.normal(size=(300, 8)).astype(np.float32))
         for _ in range(40)
     ]
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     _sample_stats_loop(eps, cfg)
-    t1 = time.perf_counter()
+    t1 = time.process_time()
     sample_stats(eps, cfg)
-    t2 = time.perf_counter()
+    t2 = time.process_time()
     n_frames = sum(len(a) for a, _ in eps)
     print(
         f"sample_stats (40 episodes x 300 frames, horizon 10, delta on 6 dims): per-frame loop "
