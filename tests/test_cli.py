@@ -70,7 +70,8 @@ def test_missing_dataset_is_a_clean_error(tmp_path, capsys):
 
 def test_console_script_runs_the_demo_on_the_simulator(tmp_path):
     out = tmp_path / "demo"
-    cmd = [sys.executable, "-m", "ervla", "demo", "--out", str(out), "--episodes", "2", "--workers", "1"]
+    cmd = [sys.executable, "-m", "ervla", "demo", "--out", str(out), "--episodes", "2", "--workers", "1",
+           "--train-steps", "20", "--eval-episodes", "1"]  # fmt: skip
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     info = json.loads((out / "dataset" / "meta" / "info.json").read_text())
@@ -82,9 +83,13 @@ def test_console_script_runs_the_demo_on_the_simulator(tmp_path):
     log = " ".join((proc.stderr + proc.stdout).split())  # rich wraps long log lines
     assert "closed-loop rollout of the trained policy" in log
     assert "scripted expert on the same tasks and seeds: success rate 1.00" in log
-    assert (out / "eval" / "report.json").exists() and (out / "eval" / "sr_ps_by_tier.png").exists()
+    assert "trained policy: " in log and "successes on unseen seeds" in log
+    report = json.loads((out / "eval" / "report.json").read_text())
+    assert {"expert", "random"} <= set(report["references"])  # the same budget, in the report itself
+    assert (out / "eval" / "sr_ps_by_tier.png").exists()
     ckpts = list((out / "train" / "checkpoints").glob("step-*"))
     assert [c.name for c in ckpts] == ["step-00000020"]
+    assert (out / "corpus" / "corpus.json").exists()  # the README's debug-cpu command trains on it
 
 
 def test_demo_synthetic_source(tmp_path):

@@ -61,11 +61,13 @@ def test_every_command_names_a_real_program():
     targets = set(re.findall(r"^([\w-]+):", (ROOT / "Makefile").read_text(), re.M))
     assert len(COMMANDS) >= 10
     for argv in COMMANDS:
-        assert argv[0] in (".venv/bin/ervla", ".venv/bin/torchrun", "make"), (
+        assert argv[0] in (".venv/bin/ervla", ".venv/bin/torchrun", ".venv/bin/python", "make"), (
             f"{argv[0]!r}: write .venv/bin/... (a bare name is not on a fresh clone's PATH)"
         )
         if argv[0] == "make":
             assert set(argv[1:]) <= targets, argv
+        if argv[0] == ".venv/bin/python":  # a script of this repository (benchmarks/...)
+            assert (ROOT / argv[1]).is_file(), argv
 
 
 @pytest.mark.parametrize("argv", [a for a in COMMANDS if ervla_argv(a) is not None], ids=shlex.join)

@@ -5,10 +5,12 @@ workers) -> read back through `open_source` -> validate and inspect -> normaliza
 picture of GT boxes and the projected gripper path, drawn from the *re-read* dataset so that the picture
 checks the round trip and the calibration too -> Embodied-CoT annotation of every frame (`ervla.annotate`)
 -> a contact sheet of the annotations -> training shards that join frames with their CoT -> a tiny ERVLA
-trained for a few steps (`ervla.train`, debug-cpu preset, a random tiny Qwen3-VL built locally) -> the
-checkpoint loaded as a policy and run closed-loop in the simulator, success and progress decided by the
-simulator. A few CPU steps do not make a competent policy: the last stage proves the loop, not the skill.
-`--source synthetic` swaps the simulator for pinhole-drawn synthetic episodes (no rollout then).
+(a random tiny Qwen3-VL built locally) trained with the learn-cpu recipe on scripted demonstrations of one
+fixed-layout task (clearing/basic/red_can) -> the checkpoint loaded as a policy and run closed loop on
+unseen episode seeds, beside the scripted expert and a random policy under the same step budget and stop
+rule; success and progress decided by the simulator. 2500 steps (~10 min on 2 cores) make that policy
+succeed; fewer steps prove the loop only. `--source synthetic` swaps the simulator for pinhole-drawn
+synthetic episodes (debug-cpu for 20 steps, no rollout then).
 """
 
 from __future__ import annotations
@@ -115,15 +117,80 @@ def run_demo(args: DemoArgs) -> None:
     log.info("annotation contact sheet written to %s", out / "annotations")
 
     if args.train_steps > 0:
-        ckpt = train_tiny(args, root, s.out)
+        from ervla.annotate.schema import load_annotations
+        from ervla.data.corpus import convert_dataset
+
+        # the showcase dataset's shards: what the README's `ervla train --preset debug-cpu` reads
+        corpus = convert_dataset(
+            root, str(out / "corpus"), "demo", annotations=load_annotations(s.out, by="id")
+        )
         if args.source == "sim":
-            rollout(args, ckpt)
+            learn_and_evaluate(args)
+        else:
+            train_tiny(args, corpus)
 
 
-def train_tiny(args: DemoArgs, dataset: Path, annotations: Path) -> Path:
-    """Shards with CoT joined by (episode, frame) -> debug-cpu training -> the latest checkpoint folder."""
-    from ervla.annotate.schema import load_annotations
-    from ervla.data.corpus import convert_dataset
+# the fixed-layout task the demo's policy learns: one layout, one demonstration style (benchmarks/learning.py
+# measures the same recipe, and a randomized variant)
+LEARN_TASK, LEARN_DEMOS, LEARN_STYLE = "clearing/basic/red_can", 8, 7
+
+
+def learn_and_evaluate(args: DemoArgs) -> None:
+    """Scripted demonstrations of one fixed-layout task -> learn-cpu for `train_steps` -> the checkpoint
+    (choice head, gripper snapped) closed loop on unseen seeds beside the scripted expert and a random
+    policy under the same step budget and stop rule; report.json + plot under out/eval."""
+    from ervla.eval.report import format_summary, write_report
+    from ervla.eval.runner import EvalConfig, evaluate, evaluate_references
+    from ervla.model.tiny import build_tiny_checkpoint
+    from ervla.policy import ErvlaPolicy, PolicyConfig
+    from ervla.study import build_sim_corpus, wilson
+    from ervla.train.checkpoint import resolve_checkpoint
+    from ervla.train.config import CorpusEntry, get_train_preset
+    from ervla.train.trainer import Trainer
+
+    backbone = args.out / "tiny-backbone"
+    if not (backbone / "config.json").exists():
+        build_tiny_checkpoint(backbone)
+    corpus = build_sim_corpus(args.out / "learn", LEARN_TASK, 0.0, LEARN_DEMOS, args.seed, LEARN_STYLE,
+                              workers=args.workers)  # fmt: skip
+    steps = args.train_steps
+    cfg = get_train_preset(
+        "learn-cpu",
+        [f"model.backbone.model_id={backbone}", f"output_dir={args.out / 'train'}", f"steps={steps}",
+         f"checkpoint.every={steps}", "checkpoint.keep_last=1", "val.every=0"],
+    )  # fmt: skip
+    cfg = replace(cfg, data=replace(cfg.data, corpora=(CorpusEntry("learn", corpus, 1.0),)))
+    log.info("training learn-cpu for %d steps on %s (fixed layout): ~0.2-0.3 s per step on 2 cores", steps,
+             LEARN_TASK)  # fmt: skip
+    records = Trainer(cfg).fit()
+    log.info("trained %d steps: loss %.3f -> %.3f", len(records), records[0]["loss"], records[-1]["loss"])
+    ckpt = resolve_checkpoint("latest", cfg.output_dir)
+    # the choice head: at this CPU scale its best-scored candidate is far more precise than the DiT's
+    # flow samples (benchmarks/learning.py measures both)
+    policy = ErvlaPolicy.load(ckpt, cfg=PolicyConfig(use_choice=True))
+    ecfg = EvalConfig(tasks=LEARN_TASK, episodes=args.eval_episodes, seed=100_000, layout_spread=0.0,
+                      cameras=policy.processor.cfg.views, progress=True)  # fmt: skip
+    result = evaluate(policy, ecfg)
+    refs = evaluate_references(ecfg)
+    ref_summaries = {n: r.summary() for n, r in refs.items()}
+    paths = write_report(result, args.out / "eval", references=refs, title=f"demo: {LEARN_TASK}")
+    log.info(
+        "closed-loop rollout of the trained policy:\n%s", format_summary(result.summary(), ref_summaries)
+    )
+    ok = sum(r.success for r in result.records)
+    n = len(result.records)
+    lo, hi = wilson(ok, n)
+    log.info(
+        "trained policy: %d/%d successes on unseen seeds (SR %.2f, 95%% CI [%.2f, %.2f]); scripted expert on "
+        "the same tasks and seeds: success rate %.2f; random policy: %.2f",
+        ok, n, ok / n, lo, hi, ref_summaries["expert"]["overall"]["success_rate"],
+        ref_summaries["random"]["overall"]["success_rate"],
+    )  # fmt: skip
+    log.info("evaluation report and SR/PS plot written to %s", paths["report"].parent)
+
+
+def train_tiny(args: DemoArgs, corpus: str) -> Path:
+    """debug-cpu for at most 20 steps on the synthetic demo corpus (no simulator to evaluate it in)."""
     from ervla.model.tiny import build_tiny_checkpoint
     from ervla.train.checkpoint import resolve_checkpoint
     from ervla.train.config import apply_overrides, get_train_preset
@@ -132,46 +199,18 @@ def train_tiny(args: DemoArgs, dataset: Path, annotations: Path) -> Path:
     backbone = args.out / "tiny-backbone"
     if not (backbone / "config.json").exists():
         build_tiny_checkpoint(backbone)
-    corpus = convert_dataset(
-        dataset, str(args.out / "corpus"), "demo", annotations=load_annotations(annotations, by="id")
-    )
+    steps = min(args.train_steps, 20)
     cfg = apply_overrides(
         get_train_preset("debug-cpu"),
         [
             f"model.backbone.model_id={backbone}",
             f"output_dir={args.out / 'train'}",
-            f"steps={args.train_steps}",
-            f"checkpoint.every={args.train_steps}",
-            f"val.every={args.train_steps}",
+            f"steps={steps}",
+            f"checkpoint.every={steps}",
+            f"val.every={steps}",
         ],
     )
     cfg = replace(cfg, data=replace(cfg.data, corpora=(replace(cfg.data.corpora[0], path=corpus),)))
     records = Trainer(cfg).fit()
-    first, last = records[0]["loss"], records[-1]["loss"]
-    log.info("trained %d steps: loss %.3f -> %.3f", len(records), first, last)
+    log.info("trained %d steps: loss %.3f -> %.3f", len(records), records[0]["loss"], records[-1]["loss"])
     return resolve_checkpoint("latest", cfg.output_dir)
-
-
-def rollout(args: DemoArgs, checkpoint: Path) -> None:
-    """Closed-loop evaluation of the trained checkpoint on one episode of each demo task (`ervla.eval`),
-    success and progress decided by the simulator; report.json + the SR/PS-by-tier plot under out/eval."""
-    from ervla.eval.report import format_summary, write_report
-    from ervla.eval.runner import EvalConfig, ExpertPolicy, evaluate
-    from ervla.policy import ErvlaPolicy
-
-    policy = ErvlaPolicy.load(checkpoint)
-    cfg = EvalConfig(
-        tasks=f"{args.family}/{args.tier}",
-        episodes=1,
-        seed=args.seed + 1000,  # unseen seeds: the demo dataset used args.seed ...
-        max_steps=args.rollout_steps,
-    )
-    result = evaluate(policy, cfg)
-    paths = write_report(result, args.out / "eval")
-    log.info("closed-loop rollout of the trained policy:\n%s", format_summary(result.summary()))
-    log.info("evaluation report and SR/PS plot written to %s", paths["report"].parent)
-    # The scripted expert on the same tasks and seeds, under the env's own step budget: the reference a
-    # trained policy is measured against (and proof that the tasks are solvable from these seeds).
-    expert = evaluate(ExpertPolicy, replace(cfg, max_steps=None, render=False))
-    sr = expert.summary()["overall"]["success_rate"]
-    log.info("scripted expert on the same tasks and seeds: success rate %.2f", sr)

@@ -41,6 +41,7 @@ class EvalArgs:
     stall_steps: int = 50  # end an episode after this many steps without progress or motion (0 = never)
     references: str = "expert,random"  # reference policies on the same seeds and budget ("" = none)
     image_size: tuple[int, int] = (128, 128)  # (H, W) of the rendered cameras
+    layout_spread: float = 1.0  # object placement: 0 = one fixed layout per task (the demo's), 1 = random
     out: Path | None = None  # output folder (report.json, sr_ps_by_tier.png, videos/); default: a new one
     overwrite: bool = False  # allow --out to replace an earlier report
     save_videos: bool = False  # one mp4 per episode under <out>/videos
@@ -192,6 +193,7 @@ def run_eval(args: EvalArgs) -> int:
         num_envs=args.num_envs,
         executor=args.executor,
         ensemble_decay=args.ensemble_decay,
+        layout_spread=args.layout_spread,
     )
     refs = [r for r in _split(args.references) if not (args.expert and r == "expert")]
     est = estimate_cost(policy, cfg)
