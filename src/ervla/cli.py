@@ -74,8 +74,8 @@ class StatsArgs:
 @dataclass(frozen=True)
 class DemoArgs:
     """End to end on the embedded default: simulate -> LeRobot v3 -> inspect -> stats -> overlay ->
-    annotate -> shards -> train a tiny ERVLA (learn-cpu) on a fixed-layout task until it succeeds ->
-    closed-loop evaluation against the scripted expert and a random policy on the same budget."""
+    annotate -> shards -> train a tiny ERVLA (learn-cpu) on a fixed-layout task -> closed-loop evaluation
+    against the scripted expert and a random policy on the same budget."""
 
     out: Path = Path("runs/demo")  # output folder (dataset, stats, pictures, corpus, backbone, train, eval)
     # "sim": MuJoCo tabletop scripted experts; "synthetic": pinhole-drawn episodes (no rollout then)
@@ -87,9 +87,10 @@ class DemoArgs:
     length: int = 40  # steps per synthetic episode (the simulator's experts decide their own length)
     seed: int = 0  # seed of the first episode; episode i uses seed + i
     overwrite: bool = True  # replace an earlier demo output
-    # steps of the learn-cpu recipe on the fixed-layout task (sim source; ~0.2-0.3 s each on 2 CPU cores,
-    # 2500 succeed there) or of debug-cpu on the synthetic corpus (capped at 20); 0 = stop after annotation
-    train_steps: int = 2500
+    # steps of the learn-cpu recipe on the fixed-layout task (sim source; ~0.3 s each on one CPU core: by
+    # 1500 the policy grasps and lifts the can) or of debug-cpu on the synthetic corpus (capped at 20);
+    # 0 = stop after annotation
+    train_steps: int = 1500
     eval_episodes: int = 10  # closed-loop episodes of the trained policy and of the reference policies
 
 

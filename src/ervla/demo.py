@@ -8,9 +8,11 @@ checks the round trip and the calibration too -> Embodied-CoT annotation of ever
 (a random tiny Qwen3-VL built locally) trained with the learn-cpu recipe on scripted demonstrations of one
 fixed-layout task (clearing/basic/red_can) -> the checkpoint loaded as a policy and run closed loop on
 unseen episode seeds, beside the scripted expert and a random policy under the same step budget and stop
-rule; success and progress decided by the simulator. 2500 steps (~10 min on 2 cores) make that policy
-succeed; fewer steps prove the loop only. `--source synthetic` swaps the simulator for pinhole-drawn
-synthetic episodes (debug-cpu for 20 steps, no rollout then).
+rule; success and progress decided by the simulator. With the default 1500 steps (~7 min on one core)
+the policy reaches, grasps and lifts the can (progress 0.5; the random policy: 0) but does not yet place it
+reliably: one longer run placed it in 20/20 episodes, fresh 2500- and 3000-step runs did not
+(benchmarks/learning.py measures it). `--source synthetic` swaps the simulator for pinhole-drawn synthetic
+episodes (debug-cpu for 20 steps, no rollout then).
 """
 
 from __future__ import annotations

@@ -238,9 +238,10 @@ def debug_cpu() -> TrainConfig:
 
 
 def learn_cpu() -> TrainConfig:
-    """The smallest recipe that measurably learns closed-loop skills on 2 CPU cores (benchmarks/learning.py).
+    """The smallest recipe that measurably learns closed-loop skills on a CPU (benchmarks/learning.py): on
+    one fixed-layout task it grasps and lifts by 1250-1500 steps; placing is not yet reproducible (README).
 
-    What differs from debug-cpu, and why (each measured in benchmarks/learning.py; see README):
+    What differs from debug-cpu, and why:
     - the simulator's native 128 x 128 frames at 16 tokens per view (debug-cpu: 4): at 4 tokens one token
       covers half the image and the policy cannot tell where an object is; no resize in the loader either;
     - two views (front + wrist), one ambient and one for the grasp, instead of three (a third of the cost);
