@@ -660,12 +660,29 @@ def run_episode(env, policy: Policy, seed: int, cfg: EvalConfig, video_path: Pat
                 stop = "stalled"
             if stop is not None:
                 break
+    return episode_outcome(info, best, steps, queries, stop, int(env.max_steps), frames, video_path,
+                           env.config.control.control_hz)  # fmt: skip
+
+
+def episode_outcome(
+    info: Mapping[str, Any],
+    best: float,
+    steps: int,
+    queries: int,
+    stop: str,
+    budget: int,
+    frames: list | None,
+    video_path: Path | None,
+    fps: float,
+) -> dict:
+    """The record fields every closed-loop episode loop returns (this one and `ervla.eval.libero`'s),
+    writing the episode's video first when frames were collected."""
     video = None
-    if frames is not None and frames[0] is not None:
+    if frames is not None and frames and frames[0] is not None:
         from ervla.data.video import encode_video
 
         video_path.parent.mkdir(parents=True, exist_ok=True)
-        encode_video(np.stack(frames), video_path, fps=env.config.control.control_hz)
+        encode_video(np.stack(frames), video_path, fps=fps)
         video = str(video_path)
     return {
         "success": bool(info["success"]),
@@ -676,7 +693,7 @@ def run_episode(env, policy: Policy, seed: int, cfg: EvalConfig, video_path: Pat
         "instruction": info["instruction"],
         "video": video,
         "stop": stop,
-        "budget": int(env.max_steps),
+        "budget": budget,
     }
 
 

@@ -22,7 +22,7 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +31,7 @@ import numpy as np
 
 from ervla.eval.libero.env import LiberoEnvConfig
 from ervla.eval.libero.suites import LiberoTask
+from ervla.eval.runner import _actions, _is_policy, episode_outcome  # the tabletop loop's checks
 
 log = logging.getLogger(__name__)
 
@@ -97,20 +98,6 @@ class LiberoEvalConfig:
 PolicyFactory = Callable[[Any], Any]  # env -> policy, called once per task and worker
 
 
-def _is_policy(obj) -> bool:
-    if isinstance(obj, type):
-        return False
-    return callable(getattr(obj, "infer", None)) and callable(getattr(obj, "reset", None))
-
-
-def _chunk(out: Mapping[str, Any]) -> np.ndarray:
-    a = np.asarray(out["actions"], dtype=np.float32)
-    a = a[None] if a.ndim == 1 else a
-    if a.ndim != 2 or a.shape[0] < 1 or a.shape[1] < 7 or not np.isfinite(a[:, :7]).all():
-        raise ValueError(f"policy returned actions of shape {a.shape} (or non-finite); expected (T >= 1, 7)")
-    return a[:, :7]
-
-
 def run_libero_episode(
     env, policy, episode: int, cfg: LiberoEvalConfig, video_path: Path | None = None
 ) -> dict:
@@ -123,7 +110,7 @@ def run_libero_episode(
     stop = None
     while stop is None:
         imgs = {c: obs["images"][c] for c in cfg.cameras if c in obs.get("images", {})}
-        chunk = _chunk(
+        chunk = _actions(
             policy.infer({"images": imgs, "instruction": info["instruction"], "state": obs["state"]})
         )
         queries += 1
@@ -140,25 +127,8 @@ def run_libero_episode(
                 stop = "budget"
             if stop is not None:
                 break
-    video = None
-    if frames is not None:
-        from ervla.data.video import encode_video
-
-        video_path.parent.mkdir(parents=True, exist_ok=True)
-        encode_video(np.stack(frames), video_path, fps=20)
-        video = str(video_path)
-    return {
-        "success": bool(info["success"]),
-        "progress": float(info["progress"]),
-        "max_progress": best,
-        "steps": steps,
-        "queries": queries,
-        "instruction": info["instruction"],
-        "video": video,
-        "stop": stop,
-        "budget": int(env.max_steps),
-        "init_state": info.get("init_state"),
-    }
+    out = episode_outcome(info, best, steps, queries, stop, int(env.max_steps), frames, video_path, fps=20)
+    return {**out, "init_state": info.get("init_state")}
 
 
 def make_record(task: LiberoTask, episode: int, out: dict):
