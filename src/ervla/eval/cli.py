@@ -47,6 +47,9 @@ class EvalArgs:
     save_videos: bool = False  # one mp4 per episode under <out>/videos
     device: str = "cpu"  # torch device for the checkpoint policy
     mode: str | None = None  # checkpoint policy mode override: "no_cot", "cot", "refresh=k"
+    # which embodiment of a multi-embodiment checkpoint acts (its stats, action layout, limits; None = the
+    # default, the mixture's first corpus); `ervla serve --embodiment` picks the same way
+    embodiment: str | None = None
     progress: bool = True  # show a progress bar
 
 
@@ -81,6 +84,8 @@ def _check_args(args: EvalArgs) -> None:
             f"--mode {args.mode} applies to a checkpoint; the scripted expert (--expert) reads simulator "
             "state and has no reasoning mode: drop --mode or evaluate --checkpoint PATH"
         )
+    if args.expert and args.embodiment is not None:
+        raise ValueError(f"--embodiment {args.embodiment} applies to a checkpoint; drop it with --expert")
     if args.expert and args.head != "flow":
         raise ValueError(f"--head {args.head} applies to a checkpoint; drop it with --expert")
     if (err := task_error(args.tasks)) is not None:
@@ -136,7 +141,7 @@ def _load_policy(args: EvalArgs):
     overrides: dict = {"use_choice": args.head == "choice"}
     if args.mode:
         overrides["mode"] = args.mode
-    policy = ErvlaPolicy.load(args.checkpoint, device=args.device, **overrides)
+    policy = ErvlaPolicy.load(args.checkpoint, device=args.device, embodiment=args.embodiment, **overrides)
     if args.head == "choice" and getattr(policy.model, "choice_head", None) is None:
         raise ValueError(
             f"--head choice: {args.checkpoint} has no choice head (trained with model.choice=false or an AR "

@@ -26,6 +26,8 @@ def run_libero_eval(args) -> int:
 
     if args.expert == (args.checkpoint is not None):
         raise ValueError("give exactly one of --checkpoint PATH or --expert")
+    if args.expert and args.embodiment is not None:
+        raise ValueError(f"--embodiment {args.embodiment} applies to a checkpoint; drop it with --expert")
     for flag, value, default in (
         ("--perturbations", args.perturbations, ""),
         ("--executor", args.executor, "broker"),
