@@ -267,7 +267,8 @@ def test_corpus_build_writes_shards_train_accepts(dataset, tmp_path, capsys):
         (["demo"], ["closed-loop evaluation", "pinhole-drawn episodes", "backbone"]),
         (["stats"], ["ervla_norm_stats.json"]),
         (["annotate"], ["vllm-qwen", "ervla annotate viz DATASET"]),
-        (["sim", "generate"], ["45 s of wall time per episode"]),
+        (["sim", "generate"], ["4 s of one CPU core per clearing/basic episode"]),
+        (["sim", "vqa"], ["object-box questions", "--layout-spread", "--scenes"]),
         (["corpus", "build"], ["ervla train --corpus"]),
     ],
 )

@@ -26,6 +26,7 @@ from ervla.eval.cli import EvalArgs
 from ervla.fast_cli import FastArgs
 from ervla.serve.cli import ServeArgs
 from ervla.sim.generate import GenerateArgs
+from ervla.sim.vqa import SceneVqaArgs
 from ervla.study import StudyArgs
 from ervla.train.cli import TrainArgs
 from ervla.train.plan import PlanArgs
@@ -103,8 +104,13 @@ class SimTasksArgs:
 
 
 GENERATE_HELP = (
-    "Generate scripted-expert demonstrations as a LeRobot v3 dataset. Cost: about 45 s of wall time per "
-    "episode on 2 CPU cores with 2 workers (50 episodes took 37 min); try --episodes 2 first."
+    "Generate scripted-expert demonstrations as a LeRobot v3 dataset. Cost: about 4 s of one CPU core per "
+    "clearing/basic episode at 128 x 128 (measured here; drawer and long-horizon tasks run longer); "
+    "try --episodes 2 first."
+)
+SIM_VQA_HELP = (
+    "Render object layouts of simulator tasks (no rollout) and write per-view object-box questions as an "
+    "action-free VQA corpus (LLaVA layout) to mix into training as grounding supervision; ~0.5 s per scene."
 )
 
 
@@ -115,6 +121,7 @@ class SimArgs:
     command: tyro.conf.OmitArgPrefixes[  # what to do with the simulator
         Annotated[GenerateArgs, tyro.conf.subcommand("generate", description=GENERATE_HELP)]
         | Annotated[SimTasksArgs, tyro.conf.subcommand("tasks")]
+        | Annotated[SceneVqaArgs, tyro.conf.subcommand("vqa", description=SIM_VQA_HELP)]
     ]
 
 
@@ -280,6 +287,11 @@ def _dispatch(args: object) -> int:
         return stats_dataset(args)
     if isinstance(args, SimArgs) and isinstance(args.command, SimTasksArgs):
         _print_tasks(args.command.tasks)
+        return 0
+    if isinstance(args, SimArgs) and isinstance(args.command, SceneVqaArgs):
+        from ervla.sim.vqa import build_scene_vqa
+
+        build_scene_vqa(args.command)
         return 0
     if isinstance(args, SimArgs):
         from ervla.sim.generate import generate

@@ -190,6 +190,11 @@ def build_vqa_sample(rec: Mapping[str, Any], cfg: Any, rng: np.random.Generator 
 # embodied VQA from ECoT annotations
 
 
+def box_question(name: str, view: str) -> str:
+    """The grounding question for one object in one view (also asked of simulator scenes: `ervla sim vqa`)."""
+    return f"Where is the {name} in the {view} view? Give its box [x1, y1, x2, y2] on a 0-1000 grid."
+
+
 def ecot_questions(cot: Mapping[str, Any], instruction: str, views: Sequence[str], max_boxes: int = 3):
     """A frame's ECoT JSON -> [(question, answer)]: visible objects and boxes per view (grounded frames),
     the next subtask, the gripper position per view. Coordinates are the annotator's 0-1000 grid."""
@@ -204,9 +209,7 @@ def ecot_questions(cot: Mapping[str, Any], instruction: str, views: Sequence[str
             for obj, box in list(objs.items())[:max_boxes]:
                 b = "[" + ", ".join(str(round(float(x))) for x in box) + "]"
                 name = str(obj).replace("_", " ")
-                qa.append(
-                    (f"Where is the {name} in the {view} view? Give its box [x1, y1, x2, y2] {grid}.", b)
-                )
+                qa.append((box_question(name, view), b))
     plan = cot.get("Planning") or {}
     if plan.get("subtask_name"):
         qa.append((f"The task is: {instruction}. What should the robot do next?", str(plan["subtask_name"])))
