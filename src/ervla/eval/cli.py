@@ -25,6 +25,10 @@ class EvalArgs:
     results under perturbations say nothing about perception.
     """
 
+    # "auto": the tabletop, or LIBERO / LIBERO-PRO when --tasks names libero_* suites; "libero-plus": the
+    # LIBERO-Plus families (--perturbations camera=2,robot) of one suite (--tasks libero_object) through the
+    # policy server, in LIBERO-Plus's own environment (ervla.eval.libero.plus)
+    benchmark: Literal["auto", "libero-plus"] = "auto"
     checkpoint: Path | None = None  # a policy folder written by ErvlaPolicy.save (or a training checkpoint)
     expert: bool = False  # evaluate the scripted expert instead (a sanity check of the benchmark)
     tasks: str = "all"  # "all", a family, "<family>/<tier>", task ids; several joined by ","
@@ -154,6 +158,10 @@ def run_eval(args: EvalArgs) -> int:
     """Run the evaluation of `args`; returns the exit code (0 ok; user errors raise ValueError/OSError)."""
     from ervla.eval.libero.suites import is_libero_selector
 
+    if args.benchmark == "libero-plus":  # LIBERO-Plus through the policy server: ervla.eval.libero.plus
+        from ervla.eval.libero.plus import run_libero_plus_eval
+
+        return run_libero_plus_eval(args)
     if is_libero_selector(args.tasks):  # LIBERO / LIBERO-PRO suites: ervla.eval.libero.cli
         from ervla.eval.libero.cli import run_libero_eval
 

@@ -151,14 +151,16 @@ def suite_tasks(suite: str) -> list[str]:
     return list(libero_task_map[suite])
 
 
-def pick_tasks(names: list[str], families: tuple[str, ...], per_family: int) -> dict[str, list[str]]:
-    """The first `per_family` tasks of each family, in the suite's order, spread over its base tasks."""
+def pick_tasks(names: list[str], families: tuple[str, ...], per_family) -> dict[str, list[str]]:
+    """The first `per_family` tasks of each family (an int, or {family: int}), in the suite's order, spread
+    over its base tasks."""
+    want = per_family if isinstance(per_family, dict) else dict.fromkeys(families, per_family)
     out: dict[str, list[str]] = {f: [] for f in families}
     seen: dict[str, set] = {f: set() for f in families}
     for pass_ in range(2):  # first one task per base task, then fill up
         for n in names:
             f = family(n)
-            if f in out and len(out[f]) < per_family and n not in out[f]:
+            if f in out and len(out[f]) < want.get(f, 1) and n not in out[f]:
                 if pass_ == 0 and base_name(n) in seen[f]:
                     continue
                 out[f].append(n)
@@ -219,6 +221,7 @@ def run_task(
     max_steps: int | None,
     views: dict[str, str],
     state: str,
+    first_init: int = 0,
 ) -> list[dict]:
     from liberoplus.liberoplus import get_libero_path
     from liberoplus.liberoplus.envs import OffScreenRenderEnv
@@ -243,7 +246,7 @@ def run_task(
         )
         for j in range(episodes):
             env.reset()
-            o = env.set_init_state(states[j % len(states)])
+            o = env.set_init_state(states[(first_init + j) % len(states)])
             for _ in range(SETTLE_STEPS):
                 o, *_ = env.step(NOOP)
             client.reset()
@@ -265,6 +268,8 @@ def run_task(
                     "task": name,
                     "family": family(name),
                     "episode": j,
+                    "init_state": (first_init + j) % len(states),
+                    "budget": cap,
                     "success": success,
                     "steps": steps,
                     "queries": queries,
@@ -283,10 +288,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--port", type=int, default=8000)
     ap.add_argument("--suite", default="libero_object")
     ap.add_argument(
-        "--families", default=",".join(FAMILIES), help="comma-separated, from " + ",".join(FAMILIES)
+        "--families",
+        default=",".join(FAMILIES),
+        help="comma-separated, from " + ",".join(FAMILIES) + "; family=N takes N tasks of it",
     )
-    ap.add_argument("--per-family", type=int, default=1, help="tasks per family")
-    ap.add_argument("--episodes", type=int, default=1, help="episodes per task (init states 0..)")
+    ap.add_argument("--per-family", type=int, default=1, help="tasks per family without =N")
+    ap.add_argument("--episodes", type=int, default=1, help="episodes per task")
+    ap.add_argument("--first-init", type=int, default=0, help="init state of episode 0")
     ap.add_argument("--image-size", type=int, default=128)
     ap.add_argument("--execute-steps", type=int, default=5, help="actions run per chunk (openpi: 5)")
     ap.add_argument("--max-steps", type=int, default=None, help="step cap (default: the suite's)")
@@ -306,7 +314,13 @@ def main(argv: list[str] | None = None) -> int:
         "--state", choices=("ervla", "rot6d"), default="ervla", help="state layout the policy wants"
     )
     args = ap.parse_args(argv)
-    fams = tuple(f for f in args.families.split(",") if f)
+    counts = {}
+    for item in filter(None, (x.strip() for x in args.families.split(","))):
+        name, _, n = item.partition("=")
+        if n and not n.isdigit():
+            raise SystemExit(f"error: --families {item!r}: use family or family=N (N tasks)")
+        counts[name] = int(n) if n else args.per_family
+    fams = tuple(counts)
     bad = [f for f in fams if f not in FAMILIES]
     if bad:
         raise SystemExit(f"error: --families {bad}; choose from {list(FAMILIES)}")
@@ -318,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault(
         "LIBERO_CONFIG_PATH", str(Path(__file__).resolve().parents[4] / ".libero" / "plus-config")
     )
-    chosen = pick_tasks(suite_tasks(args.suite), fams, args.per_family)
+    chosen = pick_tasks(suite_tasks(args.suite), fams, counts)
     client = Client(args.host, args.port, os.environ.get("ERVLA_SERVE_TOKEN"))
     rows, errors = [], []
     try:
@@ -336,6 +350,7 @@ def main(argv: list[str] | None = None) -> int:
                         args.max_steps,
                         views,
                         args.state,
+                        args.first_init,
                     )
                 except Exception as e:  # a task LIBERO-Plus cannot build: recorded, the run goes on
                     errors.append(
