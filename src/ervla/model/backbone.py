@@ -19,20 +19,28 @@ image placeholder positions are found by the model as usual (their embeddings ar
 vision merge and the deepstack injection are exactly those of the native `input_ids` path (a test pins
 this on the prefix).
 
-Key/value extraction: we run with an empty unbounded `DynamicCache()` and read it back (a sliding-window
+Key/value extraction: we run with an empty unbounded `DynamicCache` and read it back (a sliding-window
 layer's HF default cache would keep only its last W positions; ours keeps all, aligned from position 0).
 The cache holds exactly the keys the VLM's own queries attend to (after k-norm and RoPE), costs no extra
 compute, works for every HF decoder, and keeps the autograd graph in train mode. Hooks on
-`k_proj`/`v_proj` would have to re-apply the model-specific norm and rotary embedding. Caveat: HF
-gradient checkpointing drops the cache inside checkpointed layers, so it is not supported here (the
-forward raises instead of returning no K/V).
+`k_proj`/`v_proj` would have to re-apply the model-specific norm and rotary embedding.
+
+Gradient checkpointing (`BackboneConfig.gradient_checkpointing`, off by default): HF's own checkpointing
+drops the cache inside checkpointed layers (a backward replay would append to it twice), which would leave
+the DiT without K/V. With the switch on, the backbone turns on torch's non-reentrant per-layer
+checkpointing of the VLM itself and runs with a replay-safe cache (`ervla.model.kv_checkpoint`): the
+forward stores every layer's post-RoPE K/V as usual, the replays in backward recompute them without
+storing, so the DiT reads the same K/V with the same gradients into the VLM (a test pins both against the
+unchecked model), while each layer keeps only its input and those K/V between forward and backward.
+Eval mode and `no_grad` are unaffected. Enabling checkpointing on the HF model directly
+(`vlm.gradient_checkpointing_enable()`) still drops the cache; the forward then raises naming the switch.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +49,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
+from ervla.model import kv_checkpoint
 from ervla.model.adapters import adapter_for, load_config, resolve_model_id
 from ervla.model.packing import is_packed, packed_attention_mask, segment_positions
 
@@ -149,6 +158,7 @@ class BackboneConfig:
     freeze_llm: bool = False  # language model + LM head frozen; our control-token parameters stay trainable
     torch_dtype: str = "bfloat16"  # weights dtype; "float32" on CPU tests
     attn_implementation: str | None = None  # e.g. "sdpa", "flash_attention_2"; None = transformers' default
+    gradient_checkpointing: bool = False  # recompute VLM layers in backward, keeping the DiT's K/V
 
     def __post_init__(self) -> None:
         if self.action_horizon < 1:
@@ -244,6 +254,8 @@ class VLMBackbone(nn.Module):
             persistent=False,
         )
         self.apply_freeze()
+        if cfg.gradient_checkpointing:
+            self.set_gradient_checkpointing(True)
 
     # ------------------------------------------------------------------------------------------------
     # construction, freezing, persistence
@@ -305,6 +317,27 @@ class VLMBackbone(nn.Module):
         if head is not None:
             # a tied head shares the embedding table, which belongs to the LLM
             head.requires_grad_(not self.cfg.freeze_llm)
+
+    def set_gradient_checkpointing(self, enable: bool) -> None:
+        """Per-layer non-reentrant checkpointing of the VLM that keeps the DiT's K/V (module docstring);
+        `cfg.gradient_checkpointing` follows, so a saved checkpoint records it. Raises naming the family
+        when its layers cannot keep the cache."""
+        if enable:
+            kv_checkpoint.enable(self.vlm, self.adapter.family)
+        else:
+            kv_checkpoint.disable(self.vlm)
+        self.cfg = replace(self.cfg, gradient_checkpointing=enable)
+
+    def _run_vlm(self, batch: dict[str, Tensor], embeds: Tensor, mask: Any, position_ids: Any) -> Any:
+        """The adapter's HF call with a fresh replay-safe cache -> (HF output, the filled cache)."""
+        cache = _full_cache()
+        if self.cfg.gradient_checkpointing:
+            layers = kv_checkpoint.text_decoder_layers(self.vlm)
+            with kv_checkpoint.keep_cache_in_checkpointed_layers(layers):
+                out = self.adapter.run(self.vlm.model, batch, embeds, mask, position_ids, cache)
+        else:
+            out = self.adapter.run(self.vlm.model, batch, embeds, mask, position_ids, cache)
+        return out, self._cache(cache.seal())
 
     def extra_state_dict(self) -> dict[str, Tensor]:
         """Our parameters only (state projection, action queries, score query)."""
@@ -397,9 +430,8 @@ class VLMBackbone(nn.Module):
         positions = self.control_positions(input_ids)
         embeds = self.embed(input_ids, state, positions)  # (B, S, H)
         position_ids = self.adapter.position_ids(inner, batch)  # Qwen: (3, B, S) M-RoPE; None = arange
-        out = self.adapter.run(inner, batch, embeds, attention_mask, position_ids, _full_cache())
+        out, cache = self._run_vlm(batch, embeds, attention_mask, position_ids)
         hidden = out.last_hidden_state  # (B, S, H)
-        cache = self._cache(out)
         state_pos, query_pos, score_pos = positions
         rows = torch.arange(input_ids.shape[0], device=input_ids.device)
         labels = batch.get("labels")
@@ -414,12 +446,22 @@ class VLMBackbone(nn.Module):
             prefix_len=batch.get("prefix_len", state_pos),
         )
 
-    def _cache(self, out: Any) -> Any:
-        cache = getattr(out, "cache", None)
-        if cache is None or len(cache.layers) != self.num_layers:
+    def _cache(self, cache: Any) -> Any:
+        """The cache the forward filled, checked to hold every text layer's K/V (what the DiT reads)."""
+        filled = sum(1 for layer in cache.layers if getattr(layer, "is_initialized", False))
+        if len(cache.layers) != self.num_layers or filled != self.num_layers:
+            hf_ckpt = kv_checkpoint.is_enabled(self.vlm) and not self.cfg.gradient_checkpointing
+            why = (
+                "gradient checkpointing was turned on on the HF model directly (vlm."
+                "gradient_checkpointing_enable()), which drops the cache inside checkpointed layers; turn it "
+                "off there and set model.backbone.gradient_checkpointing=true, which keeps the K/V"
+                if hf_ckpt
+                else "every text decoder layer must write its K/V through cache.update, which this model's "
+                "layers did not; its family needs an adapter that reads K/V another way"
+            )
             raise RuntimeError(
-                f"the VLM returned no per-layer KV cache ({type(cache).__name__}); gradient checkpointing "
-                "drops it inside checkpointed layers, so disable it (vlm.gradient_checkpointing_disable())"
+                f"the VLM forward left {filled} of {self.num_layers} layers in the per-layer KV cache "
+                f"({type(cache).__name__}, {len(cache.layers)} layers) the DiT reads; {why}"
             )
         return cache
 
@@ -447,9 +489,8 @@ class VLMBackbone(nn.Module):
             # (rows, 1, S, S) causal block-diagonal (+ the family's bidirectional blocks), or one per layer
             # type when the text model mixes sliding-window and full layers
             mask = self.adapter.packed_mask(batch, impl, embeds.dtype)
-        out = self.adapter.run(inner, batch, embeds, mask, position_ids, _full_cache())
+        out, cache = self._run_vlm(batch, embeds, mask, position_ids)
         hidden = out.last_hidden_state.reshape(R, S, H)  # (R, S, H)
-        cache = self._cache(out)
         keys = tuple(layer.keys for layer in cache.layers)  # (R, kv, S, d), or (1, kv, R * S, d) flattened
         values = tuple(layer.values for layer in cache.layers)
         if flatten:
@@ -532,10 +573,9 @@ class VLMBackbone(nn.Module):
 
 
 def _full_cache() -> Any:
-    """An empty cache whose layers all keep every position (no sliding-window truncation)."""
-    from transformers.cache_utils import DynamicCache
-
-    return DynamicCache()
+    """An empty cache whose layers all keep every position (no sliding-window truncation), safe for the
+    backward replay of a checkpointed layer (`ervla.model.kv_checkpoint.KVCaptureCache`)."""
+    return kv_checkpoint.new_cache()
 
 
 def _init_new_token_rows(vlm: nn.Module, tokenizer: Any, new: list[str], n_base: int) -> None:
