@@ -107,9 +107,14 @@ def vlm_grad_max(model: ERVLA, part: str) -> float:
 
 
 @pytest.mark.parametrize("packed", [False, True])
+@pytest.mark.parametrize("freeze_llm", [False, True])
 def test_gradients_equal_with_and_without_checkpointing(
-    tiny_backbone, tiny_backbone_cfg, tiny_processor, make_sample, caches, packed
+    tiny_backbone, tiny_backbone_cfg, tiny_processor, make_sample, caches, packed, freeze_llm
 ):
+    if freeze_llm:  # the control-token parameters still train through the frozen, checkpointed layers
+        tiny_backbone.cfg = dataclasses.replace(tiny_backbone.cfg, freeze_llm=True)
+        tiny_backbone.apply_freeze()
+        tiny_backbone_cfg = tiny_backbone.cfg
     ref, ckpt = pair(tiny_backbone, tiny_backbone_cfg)
     samples = [
         make_sample(0, force_cot=True),
@@ -133,7 +138,9 @@ def test_gradients_equal_with_and_without_checkpointing(
     assert float(want["vlm"].detach()) > 0 and float(want["choice"].detach()) > 0
     n = assert_same_grads(ref, ckpt)
     assert n > 0.9 * sum(1 for p in ref.parameters() if p.requires_grad)  # nearly all nonzero: a real test
-    assert vlm_grad_max(ckpt, ".visual.") > 0 and vlm_grad_max(ckpt, ".language_model.") > 0
+    assert vlm_grad_max(ckpt, ".visual.") > 0
+    assert (vlm_grad_max(ckpt, ".language_model.") > 0) != freeze_llm
+    assert vlm_grad_max(ckpt, "action_queries") > 0 and vlm_grad_max(ckpt, "state_proj") > 0
 
 
 def test_flow_gradient_reaches_the_vlm_through_checkpointed_kv(tiny_backbone, tiny_backbone_cfg, batch):
@@ -183,15 +190,22 @@ def test_inference_is_unchanged(tiny_backbone, tiny_backbone_cfg, batch, caches)
     assert all(c.replays == 0 for c in caches)
 
 
-def test_config_switch_builds_a_checkpointed_backbone_and_is_saved(tiny_backbone_cfg, tmp_path):
-    cfg = dataclasses.replace(tiny_backbone_cfg, gradient_checkpointing=True)
-    bb = VLMBackbone.from_pretrained(cfg)
-    assert kv_checkpoint.is_enabled(bb.vlm) and bb.cfg.gradient_checkpointing
-    bb.save_pretrained(tmp_path)
-    saved = json.loads((tmp_path / backbone_mod.EXTRAS_CONFIG).read_text())["saved_config"]
+def test_config_switch_builds_a_checkpointed_model_and_is_saved(tiny_backbone_cfg, tmp_path):
+    from ervla.model.config import ERVLAConfig
+    from ervla.overrides import apply_overrides
+    from ervla.train.config import debug_cpu
+
+    run = apply_overrides(debug_cpu(), ["model.backbone.gradient_checkpointing=true"])  # the CLI's --set
+    assert run.model.backbone.gradient_checkpointing and not debug_cpu().model.backbone.gradient_checkpointing
+    mcfg = tiny(backbone=dataclasses.replace(tiny_backbone_cfg, gradient_checkpointing=True))
+    model = ERVLA.from_config(mcfg)  # what the trainer calls: no trainer change needed
+    assert kv_checkpoint.is_enabled(model.backbone.vlm) and model.backbone.cfg.gradient_checkpointing
+    model.save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "backbone" / backbone_mod.EXTRAS_CONFIG).read_text())["saved_config"]
     assert saved["gradient_checkpointing"] is True
-    bb.set_gradient_checkpointing(False)
-    assert not kv_checkpoint.is_enabled(bb.vlm) and not bb.cfg.gradient_checkpointing
+    assert ERVLAConfig.load(tmp_path / "ervla_config.json").backbone.gradient_checkpointing
+    model.backbone.set_gradient_checkpointing(False)
+    assert not kv_checkpoint.is_enabled(model.backbone.vlm) and not model.backbone.cfg.gradient_checkpointing
     plain = VLMBackbone.from_pretrained(tiny_backbone_cfg)
     assert not kv_checkpoint.is_enabled(plain.vlm)  # default off
 
