@@ -11,11 +11,16 @@
             rng.safetensors        torch CPU (+ CUDA) RNG state per rank ("rank<r>.torch", ...)
             rng.json               python / numpy RNG states per rank
             trainer.json           step, sampler position (the next global slot), world size, last metrics
+            deepspeed/ | dcp/      sharded runs instead of optimizer.*: DeepSpeed's engine checkpoint (fp32
+                                   master partitions + Adam moments per rank) or the FSDP optimizer through
+                                   torch.distributed.checkpoint (`checkpoint_sharded.py`)
     <output_dir>/checkpoints/latest   name of the newest complete checkpoint
 
-Nothing is pickled: tensors go to safetensors, the rest to JSON. The folder is built under a temporary name
-and renamed in one step (`ervla.io_utils.atomic_directory`), then `latest` is rewritten atomically, then
-checkpoints beyond the newest `keep_last` are deleted, so a crash at any point leaves a loadable one.
+Nothing of ours is pickled: tensors go to safetensors, the rest to JSON (DeepSpeed's own files under
+train_state/deepspeed/ are its torch.save pickles, read only by --resume; see `checkpoint_sharded.py`).
+The folder is built under a temporary name and renamed in one step (`ervla.io_utils.atomic_directory`),
+then `latest` is rewritten atomically, then checkpoints beyond the newest `keep_last` are deleted, so a
+crash at any point leaves a loadable one.
 """
 
 from __future__ import annotations
@@ -38,10 +43,13 @@ from ervla.data.stats import DatasetStats
 from ervla.io_utils import atomic_directory, atomic_write_json, atomic_write_text, remove_stale_directories
 from ervla.model.ervla import BACKBONE_DIR, ERVLA
 from ervla.policy import PolicyConfig, write_policy_files
+from ervla.train.checkpoint_sharded import DCP_DIR, DEEPSPEED_DIR
 
 logger = logging.getLogger(__name__)
 
 CHECKPOINTS_DIR, LATEST_FILE, STATE_DIR = "checkpoints", "latest", "train_state"
+# train_state/<folder> of a sharded optimizer state -> the strategy that writes it (checkpoint_sharded.py)
+SHARDED_FORMATS = {DEEPSPEED_DIR: "deepspeed-zero2", DCP_DIR: "fsdp"}
 TRAIN_CONFIG_FILE = "train_config.json"
 _STEP_RE = re.compile(r"^step-(\d{8})$")
 
@@ -148,10 +156,12 @@ def save_checkpoint(
     trainer_state: dict[str, Any],
     keep_last: int,
     extra_state: dict[str, dict[str, torch.Tensor]] | None = None,
+    sharded_state: tuple[str, Path] | None = None,
 ) -> Path:
     """Write checkpoint `step` (rank 0 only; `rng_states` gathered from every rank); returns its folder.
     extra_state: file name -> tensors written under state/ inside the same atomic folder (the live
-    weights of an EMA run)."""
+    weights of an EMA run). sharded_state: (name, staging folder) the ranks of a sharded run wrote their
+    optimizer shards into; it is moved to train_state/<name>/ inside the same atomic folder."""
     root = Path(run_dir) / CHECKPOINTS_DIR
     target = root / step_dir_name(step)
     remove_stale_directories(root, ".step-")  # .step-*.tmp of killed runs (a live run's stay: flock-ed)
@@ -177,6 +187,9 @@ def save_checkpoint(
         (sd / "trainer.json").write_text(json.dumps(trainer_state, indent=2, allow_nan=True))
         for name, tensors in (extra_state or {}).items():
             save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, sd / name)
+        if sharded_state is not None:
+            name, staged = sharded_state
+            shutil.move(str(staged), str(sd / name))
     atomic_write_text(root / LATEST_FILE, target.name + "\n")
     prune_checkpoints(root, keep_last)
     logger.info("checkpoint step %d -> %s", step, target)
@@ -225,9 +238,14 @@ def load_train_state(
     """Restore optimizer, scheduler and this rank's RNG states; returns trainer.json."""
     sd = Path(ckpt) / STATE_DIR
     if optimizer is not None and not (sd / "optimizer.safetensors").is_file():
-        logger.warning(
-            "checkpoint %s has no optimizer state (a DeepSpeed run); the optimizer starts fresh", ckpt
-        )
+        sharded = [n for n in SHARDED_FORMATS if (sd / n).is_dir()]
+        if sharded:
+            raise ValueError(
+                f"checkpoint {ckpt} holds a sharded optimizer state ({STATE_DIR}/{sharded[0]}/, written by a "
+                f"{SHARDED_FORMATS[sharded[0]]} run) but this run keeps a whole optimizer per rank; resume "
+                f"with distributed={SHARDED_FORMATS[sharded[0]]!r}"
+            )
+        logger.warning("checkpoint %s has no optimizer state; the optimizer starts fresh", ckpt)
     elif optimizer is not None:
         optimizer_from_files(
             optimizer,

@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import os
 import random
 from collections.abc import Callable
 from dataclasses import replace
@@ -44,12 +45,22 @@ from ervla.model.flow import sample_time
 from ervla.model.packing import PackingConfig, pack_batch
 from ervla.model.processor import ErvlaProcessor
 from ervla.train.checkpoint import (
+    CHECKPOINTS_DIR,
     STATE_DIR,
     load_train_state,
     resolve_checkpoint,
     rng_state,
     save_checkpoint,
     write_metrics_line,
+)
+from ervla.train.checkpoint_sharded import (
+    DCP_DIR,
+    DEEPSPEED_DIR,
+    begin_staging,
+    load_deepspeed_state,
+    load_fsdp_state,
+    save_deepspeed_state,
+    save_fsdp_state,
 )
 from ervla.train.config import TrainConfig
 from ervla.train.ema import EMA, LIVE_FILE, restore_live
@@ -290,8 +301,13 @@ class Trainer:
             )
         if decay and self.ckpt is None:
             self.ema = EMA(self.unwrapped, decay)
+        # where the optimizer state lives in a checkpoint: None = whole on every rank (DDP, one process;
+        # train_state/optimizer.safetensors), else each rank's shard under train_state/<this>/
+        self._sharded = DEEPSPEED_DIR if self._deepspeed else DCP_DIR if self._cpu_fsdp else None
         if self.ckpt is not None:
-            state = load_train_state(self.ckpt, self.optimizer, self.scheduler, self.rank)
+            opt = None if self._sharded else self.optimizer
+            state = load_train_state(self.ckpt, opt, self.scheduler, self.rank)
+            self._load_sharded_state(self.ckpt)
             self.start_step = int(state["step"])
             if decay:  # the loaded weights are the EMA; the live ones come from train_state/
                 self.ema = restore_live(
@@ -563,17 +579,59 @@ class Trainer:
 
         states = gather_object([rng_state()]) if self.world > 1 else [rng_state()]
         path = None
-        # DeepSpeed partitions the optimizer state over ranks: its state_dict is not the torch layout, so
-        # DeepSpeed checkpoints hold weights + scheduler + RNG only (resume restarts the optimizer moments)
-        # CPU FSDP2 likewise keeps a DTensor shard of every Adam moment per rank
-        sharded = self.acc.state.deepspeed_plugin is not None or self._cpu_fsdp
-        opt = None if sharded else self.optimizer
-        if opt is None and self.acc.is_main_process:
-            logger.warning("sharded run: checkpoint %d has no optimizer state (exact resume: DDP)", step)
+        opt = None if self._sharded else self.optimizer
+        staged = self._save_sharded_state(step)  # collective: every rank writes its optimizer shard
         with self.full_params(), self._deployed_weights() as live:
-            path = self._save(step, states, opt, live)
+            path = self._save(step, states, opt, live, staged)
         self.acc.wait_for_everyone()
         return path
+
+    def _save_sharded_state(self, step: int) -> tuple[str, Path] | None:
+        """Sharded runs: every rank writes its part of the optimizer state (DeepSpeed: its engine
+        checkpoint, with the fp32 master partitions; FSDP: torch DCP) into a staging folder that rank 0 then
+        moves into the atomic checkpoint folder. Returns (train_state/ name, staging folder) or None."""
+        if self._sharded is None:
+            return None
+        folder, lock = begin_staging(self.out / CHECKPOINTS_DIR, step, self.acc.is_main_process)
+        try:
+            self.acc.wait_for_everyone()  # the empty folder exists before any rank writes
+            if self._deepspeed:
+                save_deepspeed_state(self.model, folder)
+            else:
+                save_fsdp_state(self.model, self._torch_optimizer, folder, self.rank)
+            self.acc.wait_for_everyone()  # every shard is on disk before rank 0 moves the folder
+        finally:
+            if lock is not None:
+                os.close(lock)
+        return self._sharded, folder
+
+    def _load_sharded_state(self, ckpt: Path) -> None:
+        """Collective: restore this run's sharded optimizer state (and ZeRO's fp32 master weights) from
+        train_state/<format>/; a checkpoint without one (written before sharded states existed) warns and
+        starts the optimizer fresh, one of another strategy is refused."""
+        if self._sharded is None:
+            return
+        sd = ckpt / STATE_DIR
+        folder = sd / self._sharded
+        if not folder.is_dir():
+            other = [n for n in (DEEPSPEED_DIR, DCP_DIR, "optimizer.safetensors") if (sd / n).exists()]
+            if other:
+                raise ValueError(
+                    f"checkpoint {ckpt} holds its optimizer state as {STATE_DIR}/{other[0]}, not the "
+                    f"{STATE_DIR}/{self._sharded}/ that distributed={self.cfg.distributed!r} reads; resume "
+                    "with the strategy that wrote it"
+                )
+            logger.warning("checkpoint %s has no optimizer state; the optimizer starts fresh", ckpt)
+            return
+        if self._deepspeed:
+            load_deepspeed_state(self.model, folder)
+        else:
+            load_fsdp_state(self.model, self._torch_optimizer, folder)
+
+    @property
+    def _torch_optimizer(self) -> torch.optim.Optimizer:
+        """The AdamW under accelerate's wrapper (what torch.distributed.checkpoint reads and writes)."""
+        return getattr(self.optimizer, "optimizer", self.optimizer)
 
     @contextlib.contextmanager
     def _deployed_weights(self):
@@ -586,7 +644,12 @@ class Trainer:
             yield live
 
     def _save(
-        self, step: int, states: list[Any], opt: Any, live: dict[str, Any] | None = None
+        self,
+        step: int,
+        states: list[Any],
+        opt: Any,
+        live: dict[str, Any] | None = None,
+        staged: tuple[str, Path] | None = None,
     ) -> Path | None:
         path = None
         if self.acc.is_main_process:
@@ -610,6 +673,7 @@ class Trainer:
                 },
                 keep_last=self.cfg.checkpoint.keep_last,
                 extra_state={LIVE_FILE: live} if live is not None else None,
+                sharded_state=staged,
             )
         return path
 
