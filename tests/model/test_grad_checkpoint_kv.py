@@ -273,3 +273,42 @@ def test_every_family_keeps_kv_and_gradients(name, tmp_path):
         layer.self_attn.k_proj.weight for layer in kv_checkpoint.text_decoder_layers(flow_ckpt.backbone.vlm)
     ]
     assert all(float(w.grad.abs().max()) > 0 for w in k_proj)  # the DiT's gradient through every layer's K
+
+
+def test_trainer_runs_the_switch_unchanged(tiny_backbone_dir, tmp_path):
+    """`--set model.backbone.gradient_checkpointing=true` through the unchanged Trainer: the same losses and
+    gradient norms, step for step, as without it."""
+    from ervla.data.corpus import write_corpus
+    from ervla.data.synthetic import make_episode
+    from ervla.overrides import apply_overrides
+    from ervla.train.config import CheckpointConfig, CorpusEntry, ValConfig, debug_cpu
+    from ervla.train.trainer import Trainer
+
+    eps = [make_episode(seed=s, length=12, image_size=(32, 32)) for s in range(2)]
+    for ep in eps:
+        ep.frames.pop("wrist")
+    cot = {"Understanding": {"goal": "put the red block"}, "Planning": {"subtask_name": "grasp block"}}
+    ann = {("0", t): cot for t in range(0, 12, 2)}
+    corpus = write_corpus(eps, str(tmp_path / "corpus"), "synthetic", annotations=ann, image_format="png")
+    base = debug_cpu()
+    base = dataclasses.replace(
+        base,
+        model=dataclasses.replace(
+            base.model, backbone=dataclasses.replace(base.model.backbone, model_id=str(tiny_backbone_dir))
+        ),
+        data=dataclasses.replace(base.data, corpora=(CorpusEntry("synthetic", corpus, 1.0),)),
+        log=dataclasses.replace(base.log, tensorboard=False, progress=False),
+        steps=3,
+        checkpoint=CheckpointConfig(every=100, keep_last=1),
+        val=ValConfig(every=0),
+    )
+    curves = {}
+    for on in ("false", "true"):
+        cfg = apply_overrides(
+            base, [f"model.backbone.gradient_checkpointing={on}", f"output_dir={tmp_path / on}"]
+        )
+        trainer = Trainer(cfg)
+        assert kv_checkpoint.is_enabled(trainer.model.backbone.vlm) == (on == "true")
+        curves[on] = [(r["loss"], r["vlm"], r["flow"], r["grad_norm"]) for r in trainer.fit()]
+    assert len({c[0] for c in curves["false"]}) > 1  # it trained
+    np.testing.assert_allclose(np.array(curves["true"]), np.array(curves["false"]), rtol=1e-5, atol=0)
