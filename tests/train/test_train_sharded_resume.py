@@ -170,3 +170,70 @@ def test_fsdp_resume_restores_sharded_adam_through_dcp(train_config, tmp_path):
     assert groups and all(k.startswith("param_groups.") for k in groups)
     assert not (ckpt / "train_state/optimizer.safetensors").exists()
     assert not list(ckpt.parent.glob(".shards-*"))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# refusing a strategy that cannot hold the model (applied by the Trainer on CUDA devices only)
+
+H100 = 85_031_714_816  # torch.cuda.get_device_properties(...).total_memory of an H100 80GB HBM3
+
+
+@pytest.fixture(scope="module")
+def paper_params() -> int:
+    from ervla.train.config import get_train_preset
+    from ervla.train.plan import count_parameters
+
+    return sum(count_parameters(get_train_preset("pretrain-mixture").model))  # Qwen3-VL-4B + DiT + choice
+
+
+def test_ddp_of_the_paper_model_is_refused_with_the_numbers(paper_params):
+    from ervla.train.trainer import check_strategy_fits, model_state_bytes
+
+    n = paper_params
+    need = model_state_bytes(n, n, "ddp", 8, bf16=True)
+    assert need == 16 * n and 75 * 2**30 < need < 78 * 2**30  # the issue's ~76 GiB per GPU
+    with pytest.raises(ValueError, match="GiB per GPU") as err:
+        check_strategy_fits(n, n, "ddp", 8, True, H100, "NVIDIA H100 80GB HBM3")
+    msg = str(err.value)
+    assert "distributed='ddp' on 8 GPU(s)" in msg and f"{need / 2**30:.1f} GiB per GPU" in msg
+    assert "79.2 GiB of NVIDIA H100 80GB HBM3" in msg and "90%" in msg
+    fsdp = model_state_bytes(n, n, "fsdp", 8, bf16=True)
+    assert f"distributed='fsdp' ({fsdp / 2**30:.1f} GiB per GPU)" in msg and "'deepspeed-zero3'" in msg
+    for strategy in ("fsdp", "deepspeed-zero2", "deepspeed-zero3"):  # what the message proposes does fit
+        check_strategy_fits(n, n, strategy, 8, True, H100, "H100")
+
+
+def test_one_gpu_is_told_how_many_it_needs_and_small_models_pass(paper_params):
+    from ervla.train.trainer import check_strategy_fits, model_state_bytes
+
+    n = paper_params
+    with pytest.raises(ValueError, match=r"'fsdp' on >= 2 GPUs .*'deepspeed-zero3' on >= 2 GPUs"):
+        check_strategy_fits(n, n, "ddp", 1, True, H100, "H100")
+    check_strategy_fits(n, n, "fsdp", 2, True, H100, "H100")  # the proposed count is enough
+    frozen = model_state_bytes(n, 0, "ddp", 8, bf16=True)  # frozen weights need no grads / Adam state
+    assert frozen == 4 * n
+    check_strategy_fits(n, 0, "ddp", 8, True, H100, "H100")
+    check_strategy_fits(10**8, 10**8, "ddp", 1, False, H100, "H100")
+    # ZeRO-2 under bf16: bf16 weights replicated, bf16 grads + fp32 master + Adam (14 B) sharded
+    assert model_state_bytes(n, n, "deepspeed-zero2", 8, bf16=True) == n * (2 + 14 / 8)
+    with pytest.raises(ValueError, match="'fsdp' on >= 210 GPUs") as err:  # 1T parameters
+        check_strategy_fits(10**12, 10**12, "ddp", 1, True, H100, "H100")
+    assert "zero2" not in str(err.value)  # its replicated bf16 weights alone exceed the card
+
+
+def test_strategy_of_reads_what_accelerate_set_up():
+    from types import SimpleNamespace
+
+    from accelerate.utils import DistributedType
+
+    from ervla.train.trainer import strategy_of
+
+    def acc(plugin=None, kind=DistributedType.MULTI_GPU):
+        return SimpleNamespace(state=SimpleNamespace(deepspeed_plugin=plugin), distributed_type=kind)
+
+    assert strategy_of(acc(), cpu_fsdp=False) == "ddp"
+    assert strategy_of(acc(kind=DistributedType.NO), cpu_fsdp=False) == "ddp"
+    assert strategy_of(acc(kind=DistributedType.FSDP), cpu_fsdp=False) == "fsdp"
+    assert strategy_of(acc(kind=DistributedType.MULTI_CPU), cpu_fsdp=True) == "fsdp"
+    ds = acc(SimpleNamespace(zero_stage=3), DistributedType.DEEPSPEED)
+    assert strategy_of(ds, cpu_fsdp=False) == "deepspeed-zero3"

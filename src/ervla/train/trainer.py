@@ -64,6 +64,7 @@ from ervla.train.checkpoint_sharded import (
 )
 from ervla.train.config import TrainConfig
 from ervla.train.ema import EMA, LIVE_FILE, restore_live
+from ervla.train.plan import FIT_MARGIN, GIB
 
 logger = logging.getLogger(__name__)
 
@@ -121,6 +122,72 @@ def build_accelerator(cfg: TrainConfig):
         if cfg.distributed == "fsdp":
             kwargs["fsdp_plugin"] = FullyShardedDataParallelPlugin()
     return Accelerator(**kwargs)
+
+
+# Bytes per parameter of weights and of gradients + AdamW state (m, v, and the fp32 master where the
+# strategy keeps one), as (replicated on every rank, sharded over the ranks); key (strategy, bf16 autocast).
+# Under bf16 the trainer keeps fp32 weights (DDP / FSDP) and DeepSpeed bf16 weights + an fp32 master copy;
+# the bf16 rows are ervla.train.plan's table.
+_STATE_BYTES: dict[tuple[str, bool], tuple[tuple[int, int], tuple[int, int]]] = {
+    ("ddp", True): ((4, 0), (12, 0)),
+    ("ddp", False): ((4, 0), (12, 0)),
+    ("fsdp", True): ((0, 4), (0, 12)),
+    ("fsdp", False): ((0, 4), (0, 12)),
+    ("deepspeed-zero0", True): ((2, 0), (14, 0)),
+    ("deepspeed-zero0", False): ((4, 0), (12, 0)),
+    ("deepspeed-zero1", True): ((2, 0), (2, 12)),
+    ("deepspeed-zero1", False): ((4, 0), (4, 8)),
+    ("deepspeed-zero2", True): ((2, 0), (0, 14)),
+    ("deepspeed-zero2", False): ((4, 0), (0, 12)),
+    ("deepspeed-zero3", True): ((0, 2), (0, 14)),
+    ("deepspeed-zero3", False): ((0, 4), (0, 12)),
+}
+
+
+def model_state_bytes(n_params: int, n_trainable: int, strategy: str, world: int, bf16: bool) -> float:
+    """Per-GPU bytes of weights + gradients + AdamW state (no activations) of `strategy` on `world` ranks."""
+    (w_rep, w_sh), (t_rep, t_sh) = _STATE_BYTES[(strategy, bf16)]
+    return n_params * (w_rep + w_sh / world) + n_trainable * (t_rep + t_sh / world)
+
+
+def check_strategy_fits(
+    n_params: int, n_trainable: int, strategy: str, world: int, bf16: bool, card_bytes: float, card: str
+) -> None:
+    """Refuse a strategy whose weights + gradients + AdamW state alone exceed FIT_MARGIN of the card (it
+    would run out of memory at the first step, before activations), naming the bytes, the card and which
+    strategies fit instead."""
+    need = model_state_bytes(n_params, n_trainable, strategy, world, bf16)
+    usable = FIT_MARGIN * card_bytes
+    if need <= usable:
+        return
+    fixes = []
+    for alt in ("fsdp", "deepspeed-zero2", "deepspeed-zero3"):
+        b = model_state_bytes(n_params, n_trainable, alt, world, bf16)
+        if b <= usable:
+            fixes.append(f"distributed={alt!r} ({b / GIB:.1f} GiB per GPU)")
+            continue
+        rep = model_state_bytes(n_params, n_trainable, alt, 10**15, bf16)  # its replicated part
+        if usable > rep:  # the number of ranks from which its sharded part fits beside it
+            fixes.append(f"distributed={alt!r} on >= {math.ceil((b - rep) * world / (usable - rep))} GPUs")
+    raise ValueError(
+        f"distributed={strategy!r} on {world} GPU(s): weights + gradients + AdamW state of "
+        f"{n_params / 1e9:.2f} B parameters ({n_trainable / 1e9:.2f} B trainable, "
+        f"{'bf16 autocast, fp32 master' if bf16 else 'fp32'}) need {need / GIB:.1f} GiB per GPU before "
+        f"activations, more than {FIT_MARGIN:.0%} of the {card_bytes / GIB:.1f} GiB of {card}; use "
+        + " or ".join(fixes)  # FSDP shards everything: some GPU count always fits
+    )
+
+
+def strategy_of(acc: Any, cpu_fsdp: bool) -> str:
+    """The placement accelerate actually set up: "ddp" (also one process), "fsdp", "deepspeed-zero<k>"."""
+    from accelerate.utils import DistributedType
+
+    plugin = acc.state.deepspeed_plugin
+    if plugin is not None:
+        return f"deepspeed-zero{int(plugin.zero_stage)}"
+    if cpu_fsdp or acc.distributed_type == DistributedType.FSDP:
+        return "fsdp"
+    return "ddp"
 
 
 def _check_distributed(cfg: TrainConfig, acc: Any) -> bool:
@@ -254,6 +321,17 @@ class Trainer:
             self.model = model_cls.from_config(mcfg)
             stats = None
         self.model.train()
+        if self.acc.device.type == "cuda":  # before prepare() moves (and replicates) the model
+            dev = self.acc.device
+            check_strategy_fits(
+                sum(p.numel() for p in self.model.parameters()),
+                sum(p.numel() for p in self.model.parameters() if p.requires_grad),
+                strategy_of(self.acc, self._cpu_fsdp),
+                self.world,
+                cfg.mixed_precision == "bf16",
+                torch.cuda.get_device_properties(dev).total_memory,
+                torch.cuda.get_device_name(dev),
+            )
         self.processor = ErvlaProcessor.for_backbone(self.model.backbone, cfg.model.processor_config())
         d = cfg.data
         corpora = [open_corpus(e.path) for e in d.corpora]  # shard folders and action-free VQA corpora
