@@ -14,7 +14,8 @@ checkpointing), whether it fits an 80 GB card, and tokens per optimizer step. No
 - activations of the VLM's decoder layers are estimated from the tensors autograd saves per token and
   layer in bf16 (norm inputs, q/k/v before and after q/k-norm + RoPE, the attention output, the MLP's
   gate, up, activation and product), with a fused attention kernel (no S x S scores); per-layer
-  checkpointing keeps only each layer's input plus one layer's activations during its recomputation.
+  checkpointing keeps only each layer's input, the per-layer K/V the DiT reads and one layer's activations
+  during its recomputation.
   The vision encoder and the DiT are estimated the same way; the LM-head logits (bf16 + the fp32 loss
   copy) over the labelled positions (`PlanArgs.label_tokens`) are listed separately; benchmarks/
   plan_memory.py sets these figures beside measured small CPU configs. Workspace, allocator fragmentation and
@@ -269,6 +270,9 @@ def plan_for(tcfg: Any, args: PlanArgs) -> Plan:
             tokens_gpu * L * tc.hidden_size
             + vis_tokens * Lv * vc.hidden_size
             + dit_tokens * d.num_layers * d.hidden_size
+            # the per-layer K/V the DiT reads stay alive across the step (model/kv_checkpoint.py); counted
+            # over all tokens, an upper bound when knowledge truncation slices them to the prefix
+            + tokens_gpu * L * 2 * tc.num_key_value_heads * tc.head_dim
         )
         + max(tokens_gpu * llm_layer, vis_tokens * vis_layer, dit_tokens * dit_layer)
     )
