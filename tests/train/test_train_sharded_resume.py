@@ -35,6 +35,9 @@ def opt_state(tr):
         opt = zo.optimizer
         extra = list(getattr(zo, "single_partition_of_fp32_groups", None)
                      or getattr(zo, "fp32_partitioned_groups_flat", None) or [])
+        rec["master_dtype"] = str(extra[0].dtype)
+        rec["master_is_bf16"] = all(torch.equal(t, t.bfloat16().float()) for t in extra)
+        rec["engine_dtype"] = str(next(tr.model.module.parameters()).dtype)
     else:
         opt = tr._torch_optimizer
     out = {}
@@ -52,7 +55,8 @@ def opt_state(tr):
 cfg = TrainConfig.from_dict(json.loads(open(sys.argv[1]).read()))
 resume = sys.argv[2] or None
 tr = Trainer(cfg, resume=resume)
-rec = {"rank": tr.rank, "world": tr.world, "start": tr.start_step, "at_start": opt_state(tr), "saved": {}}
+rec = {"rank": tr.rank, "world": tr.world, "start": tr.start_step, "saved": {}}
+rec["at_start"] = opt_state(tr)
 save = tr.save
 def save_and_record(step):
     rec["saved"][str(step)] = opt_state(tr)
@@ -133,6 +137,8 @@ def _ds_shm_leftovers(port: int) -> list[Path]:
 
 @pytest.mark.slow
 def test_deepspeed_zero2_resume_restores_master_weights_and_adam(train_config, tmp_path, request):
+    """bf16 autocast: the engine's weights are bf16, the fp32 master lives in each rank's ZeRO partition;
+    a resume that rebuilt the master from the bf16 weights would differ from step K+2 on."""
     pytest.importorskip("deepspeed")
     if shutil.which("g++") is None and shutil.which("c++") is None:
         pytest.skip("DeepSpeed's CPU backend compiles a shared-memory op and needs a C++ compiler")
@@ -143,13 +149,19 @@ def test_deepspeed_zero2_resume_restores_master_weights_and_adam(train_config, t
         stale.unlink(missing_ok=True)
     try:
         full, resumed, ckpt = _full_then_resumed(
-            train_config, tmp_path, port, ext=ext, distributed="deepspeed-zero2"
+            train_config, tmp_path, port, ext=ext, distributed="deepspeed-zero2", mixed_precision="bf16"
         )
     finally:
         for left in _ds_shm_leftovers(port):
             left.unlink(missing_ok=True)
     _assert_exact_resume(full, resumed)
     assert any(k.startswith("master.") for k in full[0]["saved"][str(K)])  # the fp32 master is compared
+    for r in full:  # and it holds more than the bf16 engine weights do
+        assert (r["engine_dtype"], r["master_dtype"], r["master_is_bf16"]) == (
+            "torch.bfloat16",
+            "torch.float32",
+            False,
+        )
     engine = ckpt / "train_state/deepspeed/engine"
     names = sorted(p.name for p in engine.iterdir())
     assert "mp_rank_00_model_states.pt" in names
