@@ -249,3 +249,43 @@ def test_strategy_of_reads_what_accelerate_set_up():
     assert strategy_of(acc(kind=DistributedType.MULTI_CPU), cpu_fsdp=True) == "fsdp"
     ds = acc(SimpleNamespace(zero_stage=3), DistributedType.DEEPSPEED)
     assert strategy_of(ds, cpu_fsdp=False) == "deepspeed-zero3"
+
+
+# ---------------------------------------------------------------------------------------------------------
+# a checkpoint's optimizer state is read only by the strategy that wrote it (never silently dropped)
+
+
+def _state_dir(tmp_path: Path, *entries: str) -> Path:
+    sd = tmp_path / "ckpt/train_state"
+    sd.mkdir(parents=True)
+    for e in entries:
+        (sd / e).mkdir() if "." not in e else (sd / e).write_bytes(b"")
+    return sd.parent
+
+
+def test_whole_optimizer_runs_refuse_a_sharded_checkpoint(tmp_path):
+    import torch
+
+    from ervla.train.checkpoint import load_train_state
+
+    ckpt = _state_dir(tmp_path, "dcp")
+    opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(2))])
+    with pytest.raises(ValueError, match=r"train_state/dcp/.*resume with distributed='fsdp'"):
+        load_train_state(ckpt, opt, None, 0)
+
+
+def test_sharded_runs_refuse_another_format_and_warn_on_none(tmp_path, caplog):
+    from types import SimpleNamespace
+
+    from ervla.train.trainer import Trainer
+
+    fsdp = SimpleNamespace(_sharded="dcp", _deepspeed=False, cfg=SimpleNamespace(distributed="fsdp"))
+    ddp_ckpt = _state_dir(tmp_path / "a", "optimizer.safetensors")
+    with pytest.raises(ValueError, match=r"train_state/optimizer.safetensors, not the train_state/dcp/"):
+        Trainer._load_sharded_state(fsdp, ddp_ckpt)
+    zero_ckpt = _state_dir(tmp_path / "b", "deepspeed")
+    with pytest.raises(ValueError, match=r"train_state/deepspeed"):
+        Trainer._load_sharded_state(fsdp, zero_ckpt)
+    old = _state_dir(tmp_path / "c")  # written before sharded runs kept their optimizer
+    Trainer._load_sharded_state(fsdp, old)
+    assert "no optimizer state; the optimizer starts fresh" in caplog.text

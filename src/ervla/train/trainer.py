@@ -5,7 +5,9 @@ Determinism: micro-step k = step * grad_accum + m of rank r draws the global slo
 `MixtureSampler.slots(k, r, world, micro_batch)`; every random draw of that micro-step (augmentation and CoT
 dropout per sample, flow noise and time, any dropout in the model) is seeded from (seed, k, r). So the run
 is a pure function of (config, step): resume restores weights, optimizer, scheduler and the step, and the
-rest follows -- on CPU the resumed loss curve is bitwise the uninterrupted one (tests/train).
+rest follows -- on CPU the resumed loss curve is bitwise the uninterrupted one (tests/train), under DDP,
+DeepSpeed ZeRO-2 and FSDP alike: sharded runs checkpoint each rank's optimizer shard (ZeRO: with the fp32
+master partition) through DeepSpeed's engine checkpoint / torch DCP (checkpoint_sharded.py).
 
 Packing (`data.packing.enabled`): each drawn micro-batch is FFD-packed by `pack_batch` inside the loader
 (state / actions / action_mask / slots follow their sample), so packing is also a pure function of k.
@@ -381,7 +383,9 @@ class Trainer:
             self.ema = EMA(self.unwrapped, decay)
         # where the optimizer state lives in a checkpoint: None = whole on every rank (DDP, one process;
         # train_state/optimizer.safetensors), else each rank's shard under train_state/<this>/
-        self._sharded = DEEPSPEED_DIR if self._deepspeed else DCP_DIR if self._cpu_fsdp else None
+        # (accelerate's own FSDP on GPUs goes through DCP as well; only the CPU FSDP2 path is tested here)
+        fsdp = self._cpu_fsdp or strategy_of(self.acc, False) == "fsdp"
+        self._sharded = DEEPSPEED_DIR if self._deepspeed else DCP_DIR if fsdp else None
         if self.ckpt is not None:
             opt = None if self._sharded else self.optimizer
             state = load_train_state(self.ckpt, opt, self.scheduler, self.rank)
