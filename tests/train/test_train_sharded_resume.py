@@ -130,6 +130,19 @@ def _assert_exact_resume(full: list[dict], resumed: list[dict]) -> None:
     assert full[0]["saved"][str(K)] != full[1]["saved"][str(K)]  # each rank holds its own shard
 
 
+def _assert_policy_holds_the_trained_weights(run: Path, ranks: list[dict]) -> None:
+    """The last checkpoint's deployable part loads as a policy holding the final (gathered) weights."""
+    import hashlib
+
+    from ervla.policy import ErvlaPolicy
+
+    policy = ErvlaPolicy.load(run / "checkpoints" / f"step-{N:08d}")
+    h = hashlib.sha256()
+    for _, t in sorted(policy.model.state_dict().items()):
+        h.update(t.detach().cpu().float().numpy().tobytes())
+    assert h.hexdigest() == ranks[0]["weights"] == ranks[1]["weights"]
+
+
 def _ds_shm_leftovers(port: int) -> list[Path]:
     shm = Path("/dev/shm")
     return sorted(shm.glob(f"deepspeed_allreduce_buffer_{os.getuid()}_*_{port}_*")) if shm.is_dir() else []
@@ -155,6 +168,7 @@ def test_deepspeed_zero2_resume_restores_master_weights_and_adam(train_config, t
         for left in _ds_shm_leftovers(port):
             left.unlink(missing_ok=True)
     _assert_exact_resume(full, resumed)
+    _assert_policy_holds_the_trained_weights(tmp_path / "full", full)
     assert any(k.startswith("master.") for k in full[0]["saved"][str(K)])  # the fp32 master is compared
     for r in full:  # and it holds more than the bf16 engine weights do
         assert (r["engine_dtype"], r["master_dtype"], r["master_is_bf16"]) == (
@@ -175,6 +189,7 @@ def test_deepspeed_zero2_resume_restores_master_weights_and_adam(train_config, t
 def test_fsdp_resume_restores_sharded_adam_through_dcp(train_config, tmp_path):
     full, resumed, ckpt = _full_then_resumed(train_config, tmp_path, 29542, distributed="fsdp")
     _assert_exact_resume(full, resumed)
+    _assert_policy_holds_the_trained_weights(tmp_path / "full", full)
     dcp = ckpt / "train_state/dcp"
     shards = sorted(p.name for p in dcp.glob("*.safetensors"))
     assert len(shards) == 2, shards  # each rank wrote its own shard of the moments
