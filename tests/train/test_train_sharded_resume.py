@@ -284,8 +284,9 @@ def test_whole_optimizer_runs_refuse_a_sharded_checkpoint(tmp_path):
     from ervla.train.checkpoint import load_train_state
 
     ckpt = _state_dir(tmp_path, "dcp")
+    (ckpt / "train_state/trainer.json").write_text('{"step": 2, "world_size": 2}')
     opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(2))])
-    with pytest.raises(ValueError, match=r"train_state/dcp/.*resume with distributed='fsdp'"):
+    with pytest.raises(ValueError, match=r"train_state/dcp/.*of 2 ranks.*distributed='fsdp' on several"):
         load_train_state(ckpt, opt, None, 0)
 
 

@@ -240,10 +240,12 @@ def load_train_state(
     if optimizer is not None and not (sd / "optimizer.safetensors").is_file():
         sharded = [n for n in SHARDED_FORMATS if (sd / n).is_dir()]
         if sharded:
+            world = json.loads((sd / "trainer.json").read_text()).get("world_size")
             raise ValueError(
                 f"checkpoint {ckpt} holds a sharded optimizer state ({STATE_DIR}/{sharded[0]}/, written by a "
-                f"{SHARDED_FORMATS[sharded[0]]} run) but this run keeps a whole optimizer per rank; resume "
-                f"with distributed={SHARDED_FORMATS[sharded[0]]!r}"
+                f"{SHARDED_FORMATS[sharded[0]]} run of {world} ranks) but this run keeps a whole optimizer "
+                f"per rank (DDP or one process); resume with distributed={SHARDED_FORMATS[sharded[0]]!r} on "
+                "several ranks (DeepSpeed: as many as wrote it)"
             )
         logger.warning("checkpoint %s has no optimizer state; the optimizer starts fresh", ckpt)
     elif optimizer is not None:
