@@ -4,7 +4,8 @@ DDP keeps one whole optimizer on every rank and `checkpoint.py` writes it to `op
 ZeRO-2/3 and FSDP every rank owns a shard, so each rank writes its own part with the backend's own checkpoint
 code, into a staging folder next to the checkpoints; rank 0 then moves that folder into the atomic
 checkpoint folder as `train_state/<format>/` (`save_checkpoint(sharded_state=...)`), so the checkpoint stays
-one complete folder or nothing, and the deployable part (the policy's safetensors) is unchanged.
+one complete folder or nothing, and the deployable part (the policy's safetensors) is unchanged. The run
+folder must be one file system seen by every rank (as DeepSpeed's own checkpoints assume).
 
     train_state/deepspeed/  `DeepSpeedEngine.save_checkpoint(tag="engine")`: engine/mp_rank_00_model_states.pt
                             (module weights, engine step counters) and one
