@@ -23,26 +23,32 @@ import numpy as np
 def _expert_success(suite: str, tasks: str, inits: int) -> list[dict]:
     from ervla.eval.libero.expert import LiberoExpertPolicy
     from ervla.eval.libero.protocol import LiberoEvalConfig, evaluate_libero
-
-    sel = f"{suite}/{tasks}" if tasks else suite
-    cfg = LiberoEvalConfig(tasks=sel, episodes=inits, render=False, progress=False)
-    t0 = time.perf_counter()
-    res = evaluate_libero(LiberoExpertPolicy, cfg)
-    wall = time.perf_counter() - t0
-    rows: dict[str, dict] = {}
-    for r in res.records:
-        row = rows.setdefault(r.task_id, {"task": r.task_id, "ok": 0, "n": 0, "steps": []})
-        row["ok"] += int(r.success)
-        row["n"] += 1
-        row["steps"].append(r.steps)
-    print(f"\n{suite}: scripted expert, init states 0..{inits - 1} per task ({wall:.0f} s)")
-    print(f"{'task':<22} {'success':>8} {'mean steps':>11}  name")
     from ervla.eval.libero.worker import resolve_tasks_anywhere
 
-    names = {t.task_id: t.name for t in resolve_tasks_anywhere(sel)}
+    sel = f"{suite}/{tasks}" if tasks else suite
+    t0 = time.perf_counter()
+    rows: dict[str, dict] = {}
+    for task in resolve_tasks_anywhere(sel):
+        row = rows.setdefault(task.task_id, {"task": task.task_id, "ok": 0, "n": 0, "steps": [], "why": ""})
+        row["name"] = task.name
+        cfg = LiberoEvalConfig(tasks=task.task_id, episodes=inits, render=False, progress=False)
+        try:
+            res = evaluate_libero(LiberoExpertPolicy, cfg)
+        except ValueError as e:  # a goal the expert has no behaviour for: counted as failures, named
+            row["n"], row["why"] = inits, str(e)
+            continue
+        for r in res.records:
+            row["ok"] += int(r.success)
+            row["n"] += 1
+            row["steps"].append(r.steps)
+    wall = time.perf_counter() - t0
+    print(f"\n{suite}: scripted expert, init states 0..{inits - 1} per task ({wall:.0f} s)")
+    print(f"{'task':<22} {'success':>8} {'mean steps':>11}  name")
     for row in rows.values():
-        steps = np.mean(row["steps"])
-        print(f"{row['task']:<22} {row['ok']:>3}/{row['n']:<4} {steps:>11.0f}  {names[row['task']][:60]}")
+        steps = f"{np.mean(row['steps']):.0f}" if row["steps"] else "-"
+        print(f"{row['task']:<22} {row['ok']:>3}/{row['n']:<4} {steps:>11}  {row['name'][:60]}")
+        if row["why"]:
+            print(f"{'':<22} no expert behaviour: {row['why'][:120]}")
     ok, n = sum(r["ok"] for r in rows.values()), sum(r["n"] for r in rows.values())
     print(f"{suite} total: {ok}/{n} = {ok / max(n, 1):.0%}")
     return list(rows.values())

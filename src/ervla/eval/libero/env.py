@@ -110,6 +110,9 @@ def quat2axisangle(q: np.ndarray) -> np.ndarray:
     return q[:3] * 2.0 * np.arccos(q[3]) / den
 
 
+_ARTICULATION_GOALS = ("open", "close", "turnon", "turnoff")  # unary bddl predicates on joints
+
+
 class LiberoEnv:
     """One LIBERO task (see the module docstring). Needs the `libero` extra in this interpreter."""
 
@@ -214,11 +217,20 @@ class LiberoEnv:
         obstacles=True adds "obstacles" (`scene.obstacle_geoms`: every non-robot collision box), which
         experts read once per episode to plan a collision-free grasp.
         """
-        from ervla.eval.libero.scene import finger_axis, object_boxes, obstacle_geoms, region_boxes
+        from ervla.eval.libero.scene import (
+            articulations,
+            finger_axis,
+            object_boxes,
+            obstacle_geoms,
+            region_boxes,
+        )
 
         pos, rot = self.ee_pose()
         extra = {"obstacles": obstacle_geoms(self._raw)} if obstacles else {}
+        # joints of what Open / Close / TurnOn / TurnOff goals name (drawers, knobs)
+        moving = [g[1] for g in self.goal if len(g) == 2 and g[0].lower() in _ARTICULATION_GOALS]
         return extra | {
+            "articulations": articulations(self._raw, moving),
             "ee_pos": pos,
             "ee_rot": rot,
             "finger_axis": finger_axis(self.sim),

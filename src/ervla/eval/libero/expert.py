@@ -369,6 +369,16 @@ class LiberoExpert:
         return np.clip(a, -1.0, 1.0).astype(np.float32)
 
 
+def make_expert(priv: dict, config: LiberoExpertConfig = LiberoExpertConfig()):
+    """The expert for the task's goal: a knob to turn on (`articulated.TurnOnExpert`), else pick-and-place."""
+    knobs = [g[1] for g in priv["goal"] if len(g) == 2 and g[0].lower() == "turnon"]
+    if knobs:
+        from ervla.eval.libero.articulated import TurnOnExpert
+
+        return TurnOnExpert(priv, knobs[0])
+    return LiberoExpert(priv, config)
+
+
 class LiberoExpertPolicy:
     """The scripted expert behind the policy interface; reads `env.privileged()` every step."""
 
@@ -387,7 +397,7 @@ class LiberoExpertPolicy:
 
     def infer(self, obs) -> dict:
         if self._expert is None:
-            self._expert = LiberoExpert(self.env.privileged(obstacles=True), self.config)
+            self._expert = make_expert(self.env.privileged(obstacles=True), self.config)
         priv = self.env.privileged()
         if self._expert.done:
             a = np.zeros(7, dtype=np.float32)

@@ -128,3 +128,37 @@ def obstacle_geoms(raw_env) -> dict:
         owners.append(owner_of_body.get(b, ""))
     corners = _geom_corners(m, d, keep).reshape(-1, 8, 3) if keep else np.zeros((0, 8, 3))
     return {"corners": corners, "owner": owners}
+
+
+def articulations(raw_env, names) -> dict[str, list[dict]]:
+    """Hinge / slide joints of bddl objects or sites (what Open / Close / TurnOn goals test) -> per name a
+    list of {"joint", "type" ("hinge" | "slide"), "qpos", "axis" (3,) world, "anchor" (3,) world, "corners"
+    (G, 8, 3) world boxes of the moving body's collision geoms}. Free joints are left out."""
+    import mujoco
+
+    m, d = raw_env.sim.model._model, raw_env.sim.data._data
+    out: dict[str, list[dict]] = {}
+    for name in names:
+        obj = raw_env.fixtures_dict.get(name) or raw_env.objects_dict.get(name)
+        obj = obj if obj is not None else raw_env.object_sites_dict.get(name)
+        rows = []
+        for jn in getattr(obj, "joints", None) or ():
+            j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, jn)
+            hinge, slide = int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)
+            if j < 0 or int(m.jnt_type[j]) not in (hinge, slide):  # (pybind enums are not ints)
+                continue
+            b = int(m.jnt_bodyid[j])
+            geoms = [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) == b]
+            coll = [g for g in geoms if m.geom_contype[g] or m.geom_conaffinity[g]] or geoms
+            corners = _geom_corners(m, d, coll).reshape(-1, 8, 3) if coll else np.zeros((0, 8, 3))
+            rows.append({
+                "joint": jn,
+                "type": "hinge" if int(m.jnt_type[j]) == hinge else "slide",
+                "qpos": float(d.qpos[m.jnt_qposadr[j]]),
+                "axis": np.array(d.xaxis[j]),
+                "anchor": np.array(d.xanchor[j]),
+                "corners": corners,
+            })  # fmt: skip
+        if rows:
+            out[name] = rows
+    return out

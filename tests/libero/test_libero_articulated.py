@@ -1,0 +1,58 @@
+"""The knob expert's geometry without the simulator: it finds the lever, starts behind it and pushes it round
+the hinge in the turning-on (+angle) direction, following the knob as it turns; goals pick the expert."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+
+def _box(center, half) -> np.ndarray:
+    s = np.array([[a, b, c] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)], np.float64)
+    return np.asarray(center, np.float64) + s * np.asarray(half, np.float64)
+
+
+def _priv(qpos: float, ee) -> dict:
+    """A knob at the origin turning about +z: a hub and a lever 4 cm out along the angle `qpos`."""
+    c, s = np.cos(qpos), np.sin(qpos)
+    lever = _box([0.04 * c, 0.04 * s, 0.92], [0.006, 0.006, 0.01])
+    hub = _box([0.0, 0.0, 0.91], [0.015, 0.015, 0.01])
+    art = {"joint": "k", "type": "hinge", "qpos": qpos, "axis": np.array([0.0, 0.0, 1.0]),
+           "anchor": np.array([0.0, 0.0, 0.9]), "corners": np.stack([hub, lever])}  # fmt: skip
+    return {"ee_pos": np.asarray(ee, np.float64), "ee_rot": np.diag([1.0, -1.0, -1.0]),
+            "goal": [["turnon", "stove"]], "articulations": {"stove": [art]}, "objects": {}}  # fmt: skip
+
+
+def test_lever_is_the_box_farthest_from_the_axis():
+    from ervla.eval.libero.articulated import lever
+
+    p, r, top, k = lever(_priv(0.0, [0, 0, 1.2])["articulations"]["stove"][0])
+    assert k == 1 and r == pytest.approx(0.04) and top == pytest.approx(0.93)
+    np.testing.assert_allclose(p, [0.04, 0.0, 0.92])
+
+
+def test_knob_expert_starts_behind_the_lever_and_pushes_it_round():
+    from ervla.eval.libero.articulated import TurnOnExpert
+    from ervla.eval.libero.expert import make_expert
+
+    ex = make_expert(_priv(0.0, [0.0, 0.0, 1.2]))
+    assert isinstance(ex, TurnOnExpert) and ex.phase == "approach"
+    a = ex.act(_priv(0.0, [0.0, 0.0, 1.2]))
+    assert a[0] > 0 and a[1] < 0 and a[6] == 1.0  # towards +x (the lever) and -y (behind it), closed
+    start = ex._pusher(_priv(0.0, [0, 0, 1])["articulations"]["stove"][0], -ex._behind)
+    assert start[1] < 0 and np.hypot(*start[:2]) == pytest.approx(0.04)
+    ex.phase, ex.t = "push", 0
+    for q in (0.0, 0.3):  # pushing: +y at the start, then round the circle (-x grows) as the knob turns
+        here = 0.04 * np.array([np.cos(q - 0.2), np.sin(q - 0.2), 0]) + [0, 0, 0.93]
+        a = ex.act(_priv(q, here))
+        tangent = np.array([-np.sin(q), np.cos(q)])
+        assert float(a[:2] @ tangent) > 0.2, (q, a)
+    ex.act(_priv(0.75, here))  # past the target angle: done pushing
+    assert ex.phase == "retreat"
+
+
+def test_pick_and_place_goals_keep_the_pick_and_place_expert():
+    from ervla.eval.libero.expert import make_expert
+
+    with pytest.raises(ValueError, match=r"handles \(In\|On obj target\) goals"):
+        make_expert({"goal": [["open", "drawer"]], "objects": {}})
