@@ -4,9 +4,10 @@ A knob (LIBERO's flat stove button) is a hinge about a vertical axis with a leve
 on once its angle passes 0.5 rad. The expert pushes the lever round with the closed gripper: it finds the
 lever as the moving body's collision box farthest from the hinge axis, goes above a point behind the lever
 (on the side opposite to the positive turning direction), lowers the fingertips to the lever's height, then
-moves the fingertips round the hinge axis, a fixed angle ahead of the knob's, until the joint angle passes
-`target` (the turn-on threshold plus a margin), and rises. Same interface as
-`ervla.eval.libero.expert.LiberoExpert`: `act(priv) -> (7,)`, `phase`, `done`.
+drives the fingertips at full speed along the tangent of their circle round the hinge axis (a target a fixed
+angle ahead stalled near 0.45 rad: too little OSC force), pulled back onto the circle, until the joint angle
+passes `target` (the turn-on threshold plus a margin), and rises; a stalled push re-approaches. Same
+interface as `ervla.eval.libero.expert.LiberoExpert`: `act(priv) -> (7,)`, `phase`, `done`.
 """
 
 from __future__ import annotations
@@ -112,8 +113,17 @@ class TurnOnExpert:
             if e < c.tol or self.t > c.lower_steps:  # resting on the knob's base also ends it
                 self._next("push")
         elif self.phase == "push":  # the fingertips circle the axis, `lead` ahead of the knob's angle
-            goal = self._pusher(art, q - self._q0 + c.lead)
-            a, _ = self._move(priv, np.r_[goal[:2], z_push], c.push_speed)
+            # full-speed along the circle's tangent at the fingertips (the most force OSC gives without
+            # cutting the chord), with a proportional pull back onto the circle and to the push height
+            o, ax = np.asarray(art["anchor"]), np.asarray(art["axis"])
+            rel = pos - o
+            rel[2] = 0.0
+            rho = max(float(np.linalg.norm(rel)), 1e-6)
+            tangent = np.cross(ax, rel / rho)
+            target = self._pusher(art, q - self._q0 + c.lead)
+            a, _ = self._move(priv, np.r_[target[:2], z_push], c.push_speed)
+            radial = (np.linalg.norm(self._arm[:2]) - rho) * rel / rho
+            a[:2] = c.push_speed * tangent[:2] + np.clip(radial[:2] / POS_SCALE * c.gain, -0.5, 0.5)
             if self.t == 1 or q > self._best + 0.01:
                 self._best, self._gain_t = q, self.t
             if q >= c.target:
