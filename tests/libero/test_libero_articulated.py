@@ -56,3 +56,34 @@ def test_pick_and_place_goals_keep_the_pick_and_place_expert():
 
     with pytest.raises(ValueError, match=r"handles \(In\|On obj target\) goals"):
         make_expert({"goal": [["open", "drawer"]], "objects": {}})
+
+
+class _GoalEnv:
+    """privileged() of a knob scene whose goal has several predicates; `on` marks which already hold."""
+
+    def __init__(self, goal, on=()):
+        self.goal, self.on, self.calls = goal, set(on), 0
+
+    def privileged(self, obstacles: bool = False) -> dict:
+        self.calls += obstacles
+        done = {" ".join(g): " ".join(g) in self.on for g in self.goal}
+        priv = _priv(0.0, [0.0, 0.0, 1.2])
+        priv["articulations"]["stove2"] = priv["articulations"]["stove"]
+        return priv | {"goal": self.goal, "subtasks": done}
+
+
+def test_several_goals_run_in_order_skipping_those_without_an_expert_or_already_done():
+    from ervla.eval.libero.articulated import TurnOnExpert
+    from ervla.eval.libero.expert import LiberoExpertPolicy
+
+    goal = [["close", "drawer"], ["turnon", "stove"], ["turnon", "stove2"]]
+    env = _GoalEnv(goal, on={"turnon stove"})
+    pol = LiberoExpertPolicy(env)
+    pol.infer({})
+    assert isinstance(pol._expert, TurnOnExpert) and pol._expert.name == "stove2"  # the first still to do
+    assert pol._queue == [] and env.calls == 1
+    pol._expert.done = True  # finished: nothing left, it holds with the gripper open
+    a = pol.infer({})["actions"][0]
+    assert env.calls == 1 and np.all(a[:6] == 0) and a[6] == -1.0
+    with pytest.raises(ValueError, match="handles"):  # no predicate has an expert: named, not ignored
+        LiberoExpertPolicy(_GoalEnv([["open", "drawer"]])).infer({})

@@ -379,29 +379,52 @@ def make_expert(priv: dict, config: LiberoExpertConfig = LiberoExpertConfig()):
     return LiberoExpert(priv, config)
 
 
+def has_expert(goal) -> bool:
+    """A goal predicate some expert here handles: (In|On obj target) or (Turnon knob)."""
+    op = str(goal[0]).lower()
+    return (len(goal) == 3 and op in ("in", "on")) or (len(goal) == 2 and op == "turnon")
+
+
 class LiberoExpertPolicy:
-    """The scripted expert behind the policy interface; reads `env.privileged()` every step."""
+    """The scripted expert behind the policy interface; reads `env.privileged()` every step.
+
+    A goal of several predicates (libero_10: "turn on the stove and put the moka pot on it") runs one expert
+    per predicate in the bddl's order, skipping those that already hold and those no expert handles (Open /
+    Close); a task none of whose predicates has an expert raises ValueError naming its goal."""
 
     views: tuple[str, ...] = ()  # cameras it consumes: none
 
     def __init__(self, env, config: LiberoExpertConfig | None = None):
         self.env, self.config = env, config or LiberoExpertConfig()
-        self._expert: LiberoExpert | None = None
+        self._expert = None
+        self._queue: list | None = None  # goals still to do (None: not read yet)
 
     def reset(self) -> None:
-        self._expert = None
+        self._expert, self._queue = None, None
 
     @property
     def phase(self) -> str:
         return self._expert.phase if self._expert is not None else "approach"
 
+    def _start_next(self) -> None:
+        priv = self.env.privileged(obstacles=True)
+        if self._queue is None:
+            self._queue = [g for g in priv["goal"] if has_expert(g)]
+            if not self._queue:
+                make_expert(priv, self.config)  # raises, naming the goal no expert handles
+        while self._queue:
+            g = self._queue.pop(0)
+            if priv["subtasks"].get(" ".join(g)):  # already holds
+                continue
+            self._expert = make_expert({**priv, "goal": [g]}, self.config)
+            return
+
     def infer(self, obs) -> dict:
-        if self._expert is None:
-            self._expert = make_expert(self.env.privileged(obstacles=True), self.config)
-        priv = self.env.privileged()
-        if self._expert.done:
+        if self._queue is None or (self._expert is not None and self._expert.done and self._queue):
+            self._start_next()
+        if self._expert is None or self._expert.done:
             a = np.zeros(7, dtype=np.float32)
             a[6] = -1.0
         else:
-            a = self._expert.act(priv)
+            a = self._expert.act(self.env.privileged())
         return {"actions": a[None]}
