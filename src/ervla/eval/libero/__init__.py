@@ -8,7 +8,9 @@ The simulator itself needs the `libero` extra (mujoco<4), which lives in its own
 (`scripts/setup_libero.sh` -> .libero/venv); this package imports it only inside env worker processes, so
 the evaluator, the policy and the report run in the project's main environment. Modules:
 suites (selectors, step caps), env (the in-process adapter), worker (subprocess envs), protocol
-(evaluate_libero), expert (scripted pick-and-place), record (demos -> LeRobot), scene (privileged geometry).
+(evaluate_libero), expert (scripted pick-and-place, goal sequencing), articulated (knob turning), record
+(demos -> LeRobot), scene (privileged geometry and joints), plus (`ervla eval --benchmark libero-plus`:
+the policy server driven by plus_client in LIBERO-Plus's own environment).
 """
 
 from __future__ import annotations
