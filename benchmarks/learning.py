@@ -1,6 +1,7 @@
 """Does ERVLA learn on a CPU? generate -> annotate -> train (learn-cpu) -> closed loop on unseen seeds.
 
     python benchmarks/learning.py --target fixed    # clearing/basic/red_can, one fixed layout (spread 0)
+    python benchmarks/learning.py --target random-half   # clearing/basic/red_can, layout spread 0.5
     python benchmarks/learning.py --target random   # clearing/basic, fully randomized layouts (spread 1)
     python benchmarks/learning.py --target fixed --steps 300 --episodes 4 --eval-episodes 3   # a quick look
 
@@ -48,18 +49,28 @@ class Target:
     # unjittered start and the deterministic choice head, every episode is the same rollout (its interval
     # is then not a rate); a small start jitter makes the episodes independent
     evals: tuple[str, ...]
+    # grounding supervision: simulator scenes (`ervla sim vqa`, other seeds than data and evaluation) whose
+    # object-box questions are mixed into training at this weight; 0 scenes = demonstrations only (measured
+    # on random-half at 3000 steps: 1,800 scenes at weight 0.3 left the answers constant and did not help)
+    vqa_scenes: int = 0
+    vqa_weight: float = 0.3
 
 
 TARGETS = {
     # one layout, one demonstration style, one start: the skill as demonstrated, then 3 mm start jitter
     "fixed": Target("clearing/basic/red_can", 0.0, 8, 1500, 7, 0.0, 0.0, ("", "robot_init=0.03")),
+    # half the randomization: the red can anywhere in the middle 17 x 23 cm of the object region (and its yaw
+    # in +-90 deg), a new placement per episode; 120 demonstrations of one style, ~60 min on one core
+    "random-half": Target("clearing/basic/red_can", 0.5, 120, 12000, 7, 0.0, 0.0, ("",)),
     # every episode its own object positions and yaws
     "random": Target("clearing/basic", 1.0, 120, 10000, 7, 0.004, 0.1, ("",)),
 }
 VIEWS = ("front", "wrist")
 
 
-def train(corpus_dir: str, out: Path, backbone: Path, steps: int, overrides: list[str]) -> tuple[Path, float]:
+def train(
+    corpus: str, out: Path, backbone: Path, steps: int, overrides: list[str], vqa: tuple[str, float] | None
+) -> tuple[Path, float]:
     from ervla.model.tiny import build_tiny_checkpoint
     from ervla.train.checkpoint import resolve_checkpoint
     from ervla.train.config import CorpusEntry, get_train_preset
@@ -75,7 +86,10 @@ def train(corpus_dir: str, out: Path, backbone: Path, steps: int, overrides: lis
         [f"model.backbone.model_id={backbone}", f"output_dir={out}", f"steps={steps}",
          f"checkpoint.every={steps}", "val.every=0", "log.progress=false", *overrides],
     )  # fmt: skip
-    cfg = replace(cfg, data=replace(cfg.data, corpora=(CorpusEntry("learn", corpus_dir, 1.0),)))
+    corpora = (CorpusEntry("learn", corpus, 1.0),)
+    if vqa is not None:
+        corpora += (CorpusEntry("scene-vqa", vqa[0], vqa[1]),)
+    cfg = replace(cfg, data=replace(cfg.data, corpora=corpora))
     t0 = time.perf_counter()
     Trainer(cfg).fit()
     wall = time.perf_counter() - t0
@@ -155,6 +169,8 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=20, help="closed-loop episodes per task")
     p.add_argument("--execute", type=int, default=4, help="actions executed per chunk before re-querying")
     p.add_argument("--set", action="append", default=[], help="extra learn-cpu overrides (dotted=value)")
+    p.add_argument("--vqa-scenes", type=int, help="simulator scenes of object-box VQA mixed into training")
+    p.add_argument("--vqa-weight", type=float, help="mixture weight of that VQA corpus (demonstrations: 1)")
     p.add_argument("--out", type=Path, default=None, help="work folder (default runs/learning/<target>)")
     p.add_argument("--fresh", action="store_true", help="delete the work folder first")
     args = p.parse_args()
@@ -164,7 +180,9 @@ def main() -> None:
     from ervla.study import build_sim_corpus
 
     target = TARGETS[args.target]
-    target = replace(target, demos=args.episodes or target.demos, steps=args.steps or target.steps)
+    vqa = {"vqa_scenes": args.vqa_scenes, "vqa_weight": args.vqa_weight}
+    vqa = {k: v for k, v in vqa.items() if v is not None}
+    target = replace(target, demos=args.episodes or target.demos, steps=args.steps or target.steps, **vqa)
     tasks, spread, n_demo, n_steps = target.tasks, target.layout_spread, target.demos, target.steps
     jitter = f"robot_init={target.init_jitter:g}" if target.init_jitter else ""
     out = args.out or Path("runs/learning") / args.target
@@ -179,7 +197,17 @@ def main() -> None:
     # held-out demonstrations: other seeds (other starts / layouts) and their own styles, no DART noise
     c_held = build_sim_corpus(out / "held_out", tasks, spread, max(2, n_demo // 10), 50_000, workers=workers,
                               perturbations=jitter)  # fmt: skip
-    ckpt, wall = train(c_train, out / "train", out / "tiny-backbone", n_steps, args.set)
+    vqa = None
+    if target.vqa_scenes:
+        from ervla.sim.vqa import SceneVqaArgs, build_scene_vqa
+
+        v_dir = out / "scene_vqa"
+        if not (v_dir / "vqa.json").exists():
+            build_scene_vqa(SceneVqaArgs(tasks=tasks, scenes=target.vqa_scenes, out=v_dir,
+                                         layout_spread=spread, views=VIEWS, perturbations=jitter,
+                                         overwrite=True))  # fmt: skip
+        vqa = (str(v_dir), target.vqa_weight)
+    ckpt, wall = train(c_train, out / "train", out / "tiny-backbone", n_steps, args.set, vqa)
     ol = {h: open_loop(ckpt, c_held, c_train, h == "choice head") for h in ("choice head", "flow (DiT)")}
     cl = {p: closed_loop(ckpt, target, args.eval_episodes, args.execute, p) for p in target.evals}
     report = {"target": args.target, **asdict(target), "demonstrations": n_demo,
@@ -190,6 +218,7 @@ def main() -> None:
         f"\nlearning benchmark: {tasks} (layout spread {spread:g}), {n_demo} demos, {n_steps} steps of "
         f"learn-cpu in {wall / 60:.1f} min on {cores} core(s); DART {target.action_noise * 1000:g} mm, "
         f"start jitter {target.init_jitter:g}; eval seeds >= 100000, execute {args.execute}"
+        + (f"; scene VQA {target.vqa_scenes}, weight {target.vqa_weight:g}" if target.vqa_scenes else "")
     )
     for pert, table in cl.items():
         print(f"  closed loop, {pert if pert else 'start as demonstrated'}:")
