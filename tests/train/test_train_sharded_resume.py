@@ -7,6 +7,7 @@ run's, right after the resume and at the end. Plus the refusal of a strategy who
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -41,13 +42,23 @@ def opt_state(tr):
     else:
         opt = tr._torch_optimizer
     out = {}
-    for gi, g in enumerate(opt.param_groups):
-        for pi, p in enumerate(g["params"]):
+    # ZeRO-3 empties the torch optimizer's param groups between its per-group steps: its state is keyed by
+    # the fp32 master partitions themselves
+    groups = [[t] for t in extra] if tr._zero3 else [g["params"] for g in opt.param_groups]
+    for gi, params in enumerate(groups):
+        for pi, p in enumerate(params):
             for n, v in opt.state.get(p, {}).items():
                 if isinstance(v, torch.Tensor):
                     out[f"{gi}.{pi}.{n}"] = v.to_local() if hasattr(v, "to_local") else v
     for i, t in enumerate(extra):
         out[f"master.{i}"] = t
+    if tr._zero3:  # drop the alignment padding of ZeRO-3's flat partitions (never-written memory)
+        zo = tr.model.optimizer
+        for k, v in out.items():
+            if v.numel() > 1:
+                i = int(k.split(".")[1] if k.startswith("master.") else k.split(".")[0])
+                lean = zo._get_lean_tensors(v, zo.fp16_partitioned_groups[i], zo.groups_padding[i])
+                out[k] = torch.cat(lean)
     return {k: [hashlib.sha256(v.detach().cpu().float().contiguous().numpy().tobytes()).hexdigest(),
                 float(v.detach().double().abs().sum()), v.numel()]
             for k, v in out.items()}
@@ -70,7 +81,14 @@ with tr.full_params():
     h = hashlib.sha256()
     for name, p in sorted(tr.unwrapped.state_dict().items()):
         h.update(p.detach().cpu().float().numpy().tobytes())
+    rec["weights_finite"] = all(bool(torch.isfinite(p).all()) for p in tr.unwrapped.state_dict().values())
 rec["weights"] = h.hexdigest()
+# ZeRO-3 outside a gather: a partitioned parameter is empty, its ds_tensor holds this rank's slice
+ps = list(tr.unwrapped.parameters())
+rec["partitioned"] = sum(p.numel() == 0 and getattr(p, "ds_numel", 0) > 0 for p in ps)
+rec["local_numel"] = sum(p.ds_tensor.numel() if p.numel() == 0 and hasattr(p, "ds_tensor") else p.numel()
+                         for p in ps)
+rec["full_numel"] = sum(getattr(p, "ds_numel", p.numel()) for p in ps)
 open(f"{cfg.output_dir}/rank{tr.rank}.json", "w").write(json.dumps(rec))
 """
 
@@ -183,6 +201,48 @@ def test_deepspeed_zero2_resume_restores_master_weights_and_adam(train_config, t
     assert not (ckpt / "train_state/optimizer.safetensors").exists()
     assert (ckpt / "ervla_heads.safetensors").is_file()  # the deployable policy part is unchanged
     assert not list(ckpt.parent.glob(".shards-*"))  # the staging folders were moved in
+
+
+@pytest.mark.slow
+def test_deepspeed_zero3_trains_and_resumes_exactly(train_config, tmp_path, request):
+    """ZeRO-3 partitions the weights themselves (every rank holds 1/2 of each): it trains on 2 CPU ranks
+    (the backbone's own query parameters are gathered by ZeRO-3's hooks), its engine checkpoint resumes
+    bitwise (fp32 master partitions + Adam moments), and the deployable policy holds the gathered weights."""
+    pytest.importorskip("deepspeed")
+    if shutil.which("g++") is None and shutil.which("c++") is None:
+        pytest.skip("DeepSpeed's CPU backend compiles a shared-memory op and needs a C++ compiler")
+    port = 29543
+    cache = getattr(request.config, "cache", None)
+    ext = cache.mkdir("torch_extensions") if cache is not None else tmp_path / "torch_extensions"
+    for stale in _ds_shm_leftovers(port):
+        stale.unlink(missing_ok=True)
+    try:
+        full, resumed, ckpt = _full_then_resumed(
+            train_config, tmp_path, port, ext=ext, distributed="deepspeed-zero3", mixed_precision="bf16"
+        )
+    finally:
+        for left in _ds_shm_leftovers(port):
+            left.unlink(missing_ok=True)
+    assert full[0]["losses"] == full[1]["losses"]  # the logged loss is the all-reduced mean
+    assert all(math.isfinite(x) for x in full[0]["losses"])
+    _assert_exact_resume(full, resumed)
+    _assert_policy_holds_the_trained_weights(tmp_path / "full", full)
+    for r in full:  # the weights themselves are partitioned: each rank holds about half of every tensor
+        assert 0 < r["local_numel"] < r["full_numel"] and r["local_numel"] * 2 >= r["full_numel"]
+        assert (r["engine_dtype"], r["master_dtype"], r["master_is_bf16"]) == (
+            "torch.bfloat16",
+            "torch.float32",
+            False,
+        )
+    assert full[0]["local_numel"] + full[1]["local_numel"] >= full[0]["full_numel"]
+    engine = ckpt / "train_state/deepspeed/engine"
+    names = sorted(p.name for p in engine.iterdir())
+    assert sum(n.endswith("_optim_states.pt") for n in names) == 2, names  # one ZeRO partition per rank
+    # ZeRO-3 has no whole module file: each rank's model states are its own (small) part
+    assert [f"zero_pp_rank_{r}_mp_rank_00_model_states.pt" in names for r in range(2)] == [True, True], names
+    assert not (ckpt / "train_state/optimizer.safetensors").exists()
+    assert (ckpt / "ervla_heads.safetensors").is_file()
+    assert not list(ckpt.parent.glob(".shards-*"))
 
 
 @pytest.mark.slow
@@ -305,3 +365,16 @@ def test_sharded_runs_refuse_another_format_and_warn_on_none(tmp_path, caplog):
     old = _state_dir(tmp_path / "c")  # written before sharded runs kept their optimizer
     Trainer._load_sharded_state(fsdp, old)
     assert "no optimizer state; the optimizer starts fresh" in caplog.text
+
+
+def test_zero3_query_writer_keeps_the_parameter_names_and_checkpoint_keys(tiny_backbone_dir):
+    """ZeRO-3's fix reads the control queries inside a parameter-free child module: the parameter names
+    (EMA, DCP optimizer keys) and the saved extras are still those the existing checkpoints hold."""
+    from ervla.model.backbone import VLMBackbone
+    from ervla.model.tiny import tiny_backbone_cfg
+
+    bb = VLMBackbone.from_pretrained(tiny_backbone_cfg(tiny_backbone_dir, action_horizon=4))
+    assert {"action_queries", "score_query"} <= {n for n, _ in bb.named_parameters()}
+    assert not [k for k in bb.state_dict() if k.startswith("query_writer")]
+    state_proj = {f"state_proj.{i}.{w}" for i in (0, 2) for w in ("weight", "bias")}
+    assert set(bb.extra_state_dict()) == {"action_queries", "score_query", *state_proj}

@@ -112,6 +112,31 @@ def _patch_convs_as_linear(module: nn.Module) -> int:
     return n
 
 
+class _ControlQueryWriter(nn.Module):
+    """Writes the action-query and score-query embeddings into the text embeddings (out of place).
+
+    Parameter-free: it reads its owner's `action_queries` / `score_query` inside its own forward, so their
+    parameter names and checkpoint keys stay the owner's. It exists for DeepSpeed ZeRO-3, which gathers a
+    module's parameters around its forward and again before its backward, the latter hooked on the module's
+    output tensors: `VLMBackbone` returns a dataclass, which ZeRO-3 cannot see into, so the queries' gradient
+    would arrive while they are partitioned ("size of tensor a (0) must match ..."). Registered as
+    external parameters of this module (whose output is a tensor), they are whole in both passes."""
+
+    def forward(
+        self, emb: Tensor, rows: Tensor, query_pos: Tensor, score_pos: Tensor, owner: nn.Module
+    ) -> Tensor:
+        queries, score = owner.action_queries, owner.score_query
+        if hasattr(queries, "ds_id"):  # a ZeRO-3 parameter (only DeepSpeed sets ds_id): gather it here
+            from deepspeed.runtime.zero import register_external_parameter
+
+            for p in (queries, score):
+                if id(p) not in getattr(self, "_external_params", {}):
+                    register_external_parameter(self, p)
+        b, (t, h), dt = rows.shape[0], queries.shape, emb.dtype
+        emb = emb.index_put((rows[:, None].expand(b, t), query_pos), queries.to(dt).expand(b, t, h))
+        return emb.index_put((rows, score_pos), score.to(dt).expand(b, h))
+
+
 def action_query_token(i: int) -> str:
     """Name of the i-th action-query token, `<a_i>`."""
     return SPECIAL_TOKENS["action_query"].format(i=i)
@@ -246,6 +271,7 @@ class VLMBackbone(nn.Module):
         self.state_proj.to(**like)
         self.action_queries = nn.Parameter((torch.randn(cfg.action_horizon, h) * std).to(**like))  # (T, H)
         self.score_query = nn.Parameter((torch.randn(h) * std).to(**like))  # (H,)
+        self.query_writer = _ControlQueryWriter()  # writes the two above into the embeddings (ZeRO-3 safe)
         self.register_buffer(
             "_query_ids",
             torch.tensor(
@@ -406,14 +432,11 @@ class VLMBackbone(nn.Module):
             )
         state_pos, query_pos, score_pos = positions
         emb = self.vlm.get_input_embeddings()(input_ids)  # (B, S, H)
-        t, h = self.action_queries.shape
         # out-of-place index_put keeps autograd simple: the replaced rows get no gradient from the table;
         # the casts matter under autocast, where the Linear returns bf16 but the embedding lookup does not
         dt = emb.dtype
         emb = emb.index_put((rows, state_pos), self.state_proj(state.to(dt)).to(dt))
-        queries = self.action_queries.to(dt).expand(b, t, h)
-        emb = emb.index_put((rows[:, None].expand(b, t), query_pos), queries)
-        return emb.index_put((rows, score_pos), self.score_query.to(dt).expand(b, h))
+        return self.query_writer(emb, rows, query_pos, score_pos, self)
 
     def forward(
         self, batch: dict[str, Tensor], state: Tensor, compute_lm_loss: bool = True

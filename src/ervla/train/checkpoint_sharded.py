@@ -10,7 +10,12 @@ folder must be one file system seen by every rank (as DeepSpeed's own checkpoint
     train_state/deepspeed/  `DeepSpeedEngine.save_checkpoint(tag="engine")`: engine/mp_rank_00_model_states.pt
                             (module weights, engine step counters) and one
                             engine/zero_pp_rank_<r>_mp_rank_00_optim_states.pt per rank (that rank's fp32
-                            master partition and its Adam moments); `load_checkpoint` restores all of it
+                            master partition and its Adam moments); `load_checkpoint` restores all of it.
+                            ZeRO-3 partitions the weights too: no whole-module file, one
+                            engine/zero_pp_rank_<r>_mp_rank_00_model_states.pt per rank (its module state:
+                            counters, buffers; the weights come back from the fp32 master partitions). The
+                            deployable safetensors beside train_state/ are written from the gathered
+                            weights (`Trainer.full_params()`), so `ErvlaPolicy.load` never reads these.
     train_state/dcp/        torch.distributed.checkpoint of the FSDP2 optimizer (`get_optimizer_state_dict`,
                             flattened by parameter name, so it reshards to another world size): the tensors
                             through DCP's safetensors storage (one shard file per rank, DCP's sharding

@@ -6,19 +6,22 @@ Determinism: micro-step k = step * grad_accum + m of rank r draws the global slo
 dropout per sample, flow noise and time, any dropout in the model) is seeded from (seed, k, r). So the run
 is a pure function of (config, step): resume restores weights, optimizer, scheduler and the step, and the
 rest follows -- on CPU the resumed loss curve is bitwise the uninterrupted one (tests/train), under DDP,
-DeepSpeed ZeRO-2 and FSDP alike: sharded runs checkpoint each rank's optimizer shard (ZeRO: with the fp32
-master partition) through DeepSpeed's engine checkpoint / torch DCP (checkpoint_sharded.py).
+DeepSpeed ZeRO-2 / ZeRO-3 and FSDP alike: sharded runs checkpoint each rank's optimizer shard (ZeRO: with the
+fp32 master partition) through DeepSpeed's engine checkpoint / torch DCP (checkpoint_sharded.py). ZeRO-3
+also partitions the weights: the model is built whole and partitioned by prepare() (`_built_whole`), and
+`full_params()` gathers it for the deployable checkpoint.
 
 Packing (`data.packing.enabled`): each drawn micro-batch is FFD-packed by `pack_batch` inside the loader
 (state / actions / action_mask / slots follow their sample), so packing is also a pure function of k.
 
 Launch: `ervla train ...` in one process, or `torchrun --nproc_per_node N -m ervla train ...` /
 `accelerate launch --config_file src/ervla/train/accelerate_configs/<ddp|fsdp|deepspeed_zero2>.yaml ...`.
-DeepSpeed on CPU: torchrun with distributed="deepspeed-zero2" (gloo + DeepSpeed's shared-memory all-reduce,
-which compiles once into $TORCH_EXTENSIONS_DIR). Under DeepSpeed the engine steps inside backward(), so the
-non-finite guard reports a bad step but cannot undo it. FSDP on CPU ranks: accelerate does not shard on
-MULTI_CPU (it would silently run DDP), so the trainer applies torch FSDP2 `fully_shard` to the whole model
-itself (one group; `Trainer.full_params()` gathers the weights for validation and checkpoints).
+DeepSpeed on CPU: torchrun with distributed="deepspeed-zero2" or "deepspeed-zero3" (gloo + DeepSpeed's
+shared-memory all-reduce, which compiles once into $TORCH_EXTENSIONS_DIR). Under DeepSpeed the engine
+steps inside backward(), so the non-finite guard reports a bad step but cannot undo it. FSDP on CPU ranks:
+accelerate does not shard on MULTI_CPU (it would silently run DDP), so the trainer applies torch FSDP2
+`fully_shard` to the whole model itself (one group; `Trainer.full_params()` gathers the weights for
+validation and checkpoints).
 """
 
 from __future__ import annotations
@@ -213,6 +216,27 @@ def _check_distributed(cfg: TrainConfig, acc: Any) -> bool:
     )
 
 
+@contextlib.contextmanager
+def _built_whole(acc: Any):
+    """Build the model whole on every rank under ZeRO-3, as under ZeRO-2 (prepare() then partitions it).
+    accelerate registers its DeepSpeed config with transformers whatever zero3_init_flag says, so
+    `from_pretrained` would build the VLM already partitioned under deepspeed.zero.Init, in the DeepSpeed
+    config's dtype, beside heads built whole in fp32: DeepSpeed's ZeRO-3 optimizer then refuses the mixed
+    dtypes under bf16, the backbone's init statistics read empty partitions, and a resume checkpoint would
+    be loaded into them. The registration is restored afterwards."""
+    plugin = acc.state.deepspeed_plugin
+    if plugin is None or int(plugin.zero_stage) != 3:
+        yield
+        return
+    from transformers.integrations.deepspeed import unset_hf_deepspeed_config
+
+    unset_hf_deepspeed_config()
+    try:
+        yield
+    finally:
+        plugin.set_deepspeed_weakref()
+
+
 class _MicroBatches(torch.utils.data.Dataset):
     """Map-style: micro-step k -> this rank's collated batch (a pure function of k; safe in workers)."""
 
@@ -315,13 +339,14 @@ class Trainer:
         if cfg.mixed_precision != "no":  # fp32 master weights under bf16 autocast
             mcfg = replace(mcfg, backbone=replace(mcfg.backbone, torch_dtype="float32"))
         model_cls = model_class(mcfg)  # ERVLA, or the AR CoT+FAST baseline for model_type="ar_fast"
-        if self.ckpt is not None:
-            self.model = model_cls.from_pretrained(self.ckpt, torch_dtype=mcfg.backbone.torch_dtype)
-            stats: EmbodimentStats | None = EmbodimentStats.load(self.ckpt)  # every embodiment's
-        else:  # the AR baseline without a tokenizer gets FAST fitted on the corpora's real action dims
-            mcfg = fit_fast_for_run(cfg, mcfg, self.out)
-            self.model = model_cls.from_config(mcfg)
-            stats = None
+        with _built_whole(self.acc):
+            if self.ckpt is not None:
+                self.model = model_cls.from_pretrained(self.ckpt, torch_dtype=mcfg.backbone.torch_dtype)
+                stats: EmbodimentStats | None = EmbodimentStats.load(self.ckpt)  # every embodiment's
+            else:  # the AR baseline without a tokenizer gets FAST fitted on the corpora's real action dims
+                mcfg = fit_fast_for_run(cfg, mcfg, self.out)
+                self.model = model_cls.from_config(mcfg)
+                stats = None
         self.model.train()
         if self.acc.device.type == "cuda":  # before prepare() moves (and replicates) the model
             dev = self.acc.device
@@ -367,6 +392,7 @@ class Trainer:
             plugin.deepspeed_config["train_micro_batch_size_per_gpu"] = self.per
             plugin.deepspeed_config.pop("train_batch_size", None)  # derived: micro x accum x world
         self._deepspeed = plugin is not None
+        self._zero3 = plugin is not None and int(plugin.zero_stage) == 3  # the weights are partitioned too
         if self._cpu_fsdp:  # prepare() would wrap the sharded model in DDP on MULTI_CPU
             self.optimizer = self.acc.prepare(self.optimizer)
         else:
@@ -411,7 +437,18 @@ class Trainer:
         """Whole (unsharded) parameters inside the block on every rank (CPU FSDP2); a no-op otherwise.
         Collective under FSDP: every rank must enter it. The module attributes are swapped for gathered
         plain tensors (tied weights stay tied), so `state_dict()`, `save_pretrained`, `predict()` and direct
-        submodule calls see the whole model; root forwards inside do not reshard."""
+        submodule calls see the whole model; root forwards inside do not reshard.
+
+        DeepSpeed ZeRO-3 (collective too): every parameter is gathered whole on every rank for the block
+        (`deepspeed.zero.GatheredParameters`, read-only: changes made inside are dropped) and partitioned
+        again after it; `state_dict()` / `save_pretrained` then see the whole model. Forwards need no
+        gather there (ZeRO-3's hooks gather each module's weights), so validation does not enter it."""
+        if getattr(self, "_zero3", False):
+            from deepspeed.runtime.zero import GatheredParameters
+
+            with GatheredParameters(list(self.unwrapped.parameters()), modifier_rank=None):
+                yield
+            return
         if not self._cpu_fsdp:
             yield
             return
@@ -590,8 +627,9 @@ class Trainer:
     @torch.no_grad()
     def validate(self) -> dict[str, float]:
         """Fixed held-out slots: action MAE of the sampled chunk, choice MAE, score error, CoT token acc."""
+        gather = contextlib.nullcontext() if self._zero3 else self.full_params()  # ZeRO-3: hooks gather
         with (
-            self.full_params(),
+            gather,
             self._deployed_weights(),
         ):  # predict() / backbone() bypass the FSDP root forward
             return self._validate()
