@@ -97,7 +97,7 @@ def _config(train_config, tmp_path: Path, name: str, **kw) -> Path:
     cfg = train_config(
         steps=N,
         batch_size=2,
-        val=ValConfig(every=0),
+        val=kw.pop("val", ValConfig(every=0)),
         checkpoint=CheckpointConfig(every=K, keep_last=5),
         output_dir=str(tmp_path / name),
         **kw,
@@ -218,7 +218,13 @@ def test_deepspeed_zero3_trains_and_resumes_exactly(train_config, tmp_path, requ
         stale.unlink(missing_ok=True)
     try:
         full, resumed, ckpt = _full_then_resumed(
-            train_config, tmp_path, port, ext=ext, distributed="deepspeed-zero3", mixed_precision="bf16"
+            train_config,
+            tmp_path,
+            port,
+            ext=ext,
+            distributed="deepspeed-zero3",
+            mixed_precision="bf16",
+            val=ValConfig(every=N, batches=1),  # validation forwards with ZeRO-3's hooks gathering
         )
     finally:
         for left in _ds_shm_leftovers(port):
@@ -227,8 +233,12 @@ def test_deepspeed_zero3_trains_and_resumes_exactly(train_config, tmp_path, requ
     assert all(math.isfinite(x) for x in full[0]["losses"])
     _assert_exact_resume(full, resumed)
     _assert_policy_holds_the_trained_weights(tmp_path / "full", full)
+    lines = [json.loads(x) for x in (tmp_path / "full/metrics.jsonl").read_text().splitlines()]
+    val = [x for x in lines if "val/action_mae" in x]
+    assert val and math.isfinite(val[0]["val/action_mae"]) and math.isfinite(val[0]["val/loss"])
     for r in full:  # the weights themselves are partitioned: each rank holds about half of every tensor
         assert 0 < r["local_numel"] < r["full_numel"] and r["local_numel"] * 2 >= r["full_numel"]
+        assert r["partitioned"] > 0 and r["weights_finite"]
         assert (r["engine_dtype"], r["master_dtype"], r["master_is_bf16"]) == (
             "torch.bfloat16",
             "torch.float32",
