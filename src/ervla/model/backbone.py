@@ -120,7 +120,8 @@ class _ControlQueryWriter(nn.Module):
     module's parameters around its forward and again before its backward, the latter hooked on the module's
     output tensors: `VLMBackbone` returns a dataclass, which ZeRO-3 cannot see into, so the queries' gradient
     would arrive while they are partitioned ("size of tensor a (0) must match ..."). Registered as
-    external parameters of this module (whose output is a tensor), they are whole in both passes."""
+    external parameters of this module (whose output is a tensor), they are whole in both passes; DeepSpeed's
+    one-time warning that BackboneOutput hides its tensors is then harmless (VLMBackbone owns no others)."""
 
     def forward(
         self, emb: Tensor, rows: Tensor, query_pos: Tensor, score_pos: Tensor, owner: nn.Module
