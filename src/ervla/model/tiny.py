@@ -23,6 +23,7 @@ adapter's, built from the family's structural tokens, so the model sees the fami
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -93,6 +94,10 @@ class TinyVLMConfig:
     )  # image processor floor (the hub model's 65,536 would upscale tiny frames)
     tie_word_embeddings: bool = True  # as Qwen3-VL-4B
     seed: int = 0  # weight init
+    # scale of a 2-D sin-cos initialization of the vision tower's position table; 0 = the HF default
+    # (N(0, 0.02): 20x below the patch embeddings, so a tower trained from scratch keeps almost no absolute
+    # position in its tokens and attention readouts cannot tell where an object is; see learn-cpu)
+    vision_pos_sincos: float = 0.0
 
 
 def _train_tokenizer(cfg: TinyVLMConfig) -> Any:
@@ -125,6 +130,23 @@ def _mrope_section(head_dim: int) -> list[int]:
     half = head_dim // 2
     hw = round(half * 20 / 64)
     return [half - 2 * hw, hw, hw]
+
+
+def sincos_2d(side: int, dim: int) -> torch.Tensor:
+    """(side * side, dim) row-major grid code: sin / cos of x and y at dim / 4 frequencies each, from 4
+    periods across the grid down to ~1/25 (neighbours similar, far cells distinguishable)."""
+    q = dim // 4
+    freq = 4.0 * 2.0 * math.pi * 100.0 ** (-torch.arange(q, dtype=torch.float32) / q)
+    ys, xs = torch.meshgrid(torch.arange(side, dtype=torch.float32), torch.arange(side, dtype=torch.float32),
+                            indexing="ij")  # fmt: skip
+
+    def code(c: torch.Tensor) -> torch.Tensor:
+        a = c.reshape(-1, 1) / side * freq
+        return torch.cat([a.sin(), a.cos()], 1)
+
+    out = torch.zeros(side * side, dim)
+    out[:, : 4 * q] = torch.cat([code(xs), code(ys)], 1)
+    return out
 
 
 def build_tiny_checkpoint(path: str | Path, cfg: TinyVLMConfig = TinyVLMConfig()) -> Path:
@@ -173,6 +195,10 @@ def build_tiny_checkpoint(path: str | Path, cfg: TinyVLMConfig = TinyVLMConfig()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
         model = Qwen3VLForConditionalGeneration(config)
+        if cfg.vision_pos_sincos > 0:
+            table = model.model.visual.pos_embed.weight
+            with torch.no_grad():
+                table.copy_(sincos_2d(int(table.shape[0] ** 0.5), table.shape[1]) * cfg.vision_pos_sincos)
     model.generation_config.eos_token_id = ids["<|im_end|>"]
     model.generation_config.pad_token_id = ids["<|endoftext|>"]
     image_processor = Qwen2VLImageProcessorPil(
