@@ -25,6 +25,12 @@ Printed and written to <out>/libero_post.json: SR with a 95% Wilson interval for
 scripted expert, episodes, mean steps, and the wall time of every stage. Evaluation init states start at
 --eval-init (default 40, beyond the demonstrations' 0..demos-1), so the policy is judged on starts it was not
 trained on. LIBERO rollouts run in env worker processes in .libero/venv (scripts/setup_libero.sh).
+
+Measured 2026-12-15 with the defaults (libero_object/0-1, 10 demos per task, learn-cpu 1500 steps), all on one
+CPU core shared with other jobs: 20/20 demos kept, 2750/2750 frames with gripper labels; recording ~35 min,
+annotate 4 s, convert 0.4 min, train 19.6 min (loss 3.53 -> 0.18). Closed loop on init states 40..47:
+policy 7/16 = 0.44 (95% CI [0.23, 0.67]; task 0 2/8, task 1 5/8) vs scripted expert 16/16 = 1.00 ([0.81,
+1.00]); eval 29 min for the policy, 3.8 min for the expert. (Init states 40..42 alone: 4/6 vs 6/6.)
 """
 
 from __future__ import annotations
