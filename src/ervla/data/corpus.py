@@ -226,21 +226,76 @@ class Corpus:
             raise ValueError(
                 f"{self.url}: corpus format {self.meta.get('format')!r}, expected {CORPUS_FORMAT}"
             )
-        with self._fs.open(f"{self._root}/{EPISODES_FILE}", "rb") as f:
-            eps = pq.read_table(f)
-        self.instructions: list[str] = eps["instruction"].to_pylist()
-        self.lengths = np.asarray(eps["length"].to_pylist(), dtype=np.int64)  # (E,)
-        self.offsets = np.concatenate([[0], np.cumsum(self.lengths)])  # (E + 1,) first row of each episode
-        A, S = self.meta["action_dim"], self.meta["state_dim"]
-        self._actions = [np.asarray(a, np.float32).reshape(-1, A) for a in eps["actions"].to_numpy()]
-        self._states = [np.asarray(s, np.float32).reshape(-1, S) for s in eps["states"].to_numpy()]
+        self._load_episodes()
         self._shard_starts = np.cumsum([0] + [s["rows"] for s in self.meta["shards"]])
         self._cache_size = cache_row_groups
         self._files: dict[int, pq.ParquetFile] = {}
         self._groups: OrderedDict[tuple[int, int], pa.Table] = OrderedDict()
 
+    def _load_episodes(self) -> None:
+        """The episode table: instructions and lengths from episodes.parquet; the actions/states as two
+        (num_frames, A/S) float32 arrays, memory-mapped from the .npy cache next to the shards
+        (`ervla.data.stats_cache`; built on the first open of a writable local folder), so processes
+        opening the same corpus share its pages; remote or read-only folders read them into memory."""
+        from ervla.data import stats_cache
+
+        cols = ["instruction", "length"]
+        with self._fs.open(f"{self._root}/{EPISODES_FILE}", "rb") as f:
+            eps = pq.read_table(f, columns=cols)
+        self.instructions: list[str] = eps["instruction"].to_pylist()
+        self.lengths = np.asarray(eps["length"].to_pylist(), dtype=np.int64)  # (E,)
+        self.offsets = np.concatenate([[0], np.cumsum(self.lengths)])  # (E + 1,) first row of each episode
+        A, S, n = self.meta["action_dim"], self.meta["state_dim"], int(self.offsets[-1])
+        # corpus.json + episodes.parquet size/mtime: what the caches of this folder must have been built from
+        self.identity = stats_cache.corpus_identity(self._fs, self._root, self.meta, EPISODES_FILE)
+        self._episode_npy: tuple[str, str] | None = None  # the memory-mapped cache files, when used
+        folder = stats_cache.local_folder(self.url)
+        cached = None if folder is None else stats_cache.load_episode_cache(folder, self.identity, n, A, S)
+        if cached is None:
+            with self._fs.open(f"{self._root}/{EPISODES_FILE}", "rb") as f:
+                eps = pq.read_table(f, columns=["actions", "states"])
+            actions = self._flat_column(eps, "actions", n, A)
+            states = self._flat_column(eps, "states", n, S)
+            del eps
+            if folder is None:
+                stats_cache._warn_once(self.url, "not a local folder")
+            elif stats_cache.write_episode_cache(folder, self.identity, actions, states):
+                cached = stats_cache.load_episode_cache(folder, self.identity, n, A, S)
+        if cached is not None:
+            actions, states = cached
+            self._episode_npy = tuple(
+                str(folder / name)
+                for name in (stats_cache.EPISODE_ACTIONS_NPY, stats_cache.EPISODE_STATES_NPY)
+            )
+        self._actions_all, self._states_all = actions, states  # (num_frames, A), (num_frames, S) float32
+
+    def _flat_column(self, eps: pa.Table, column: str, n: int, width: int) -> np.ndarray:
+        flat = (
+            eps[column]
+            .combine_chunks()
+            .flatten()
+            .to_numpy(zero_copy_only=False)
+            .astype(np.float32, copy=False)
+        )
+        if flat.size != n * width:
+            raise ValueError(
+                f"{self.url}/{EPISODES_FILE}: column {column!r} holds {flat.size} values but the episode "
+                f"lengths ({n} frames) x width {width} need {n * width}; the corpus is corrupted, rewrite it"
+            )
+        return flat.reshape(n, width)
+
     def __getstate__(self) -> dict[str, Any]:  # data-loader workers open their own files
-        return {**self.__dict__, "_files": {}, "_groups": OrderedDict()}
+        state = {**self.__dict__, "_files": {}, "_groups": OrderedDict()}
+        if self._episode_npy is not None:  # spawned workers re-map the cache instead of copying it
+            state["_actions_all"] = state["_states_all"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        if self._episode_npy is not None:
+            from ervla.data.stats_cache import open_memmap_pair
+
+            self._actions_all, self._states_all = open_memmap_pair(self._episode_npy)
 
     @property
     def name(self) -> str:
@@ -262,8 +317,11 @@ class Corpus:
             return DatasetStats.from_dict(json.load(f))
 
     def episode_arrays(self, e: int) -> tuple[np.ndarray, np.ndarray]:
-        """Episode e -> actions (L, A) float32, states (L, S) float32."""
-        return self._actions[e], self._states[e]
+        """Episode e -> actions (L, A) float32, states (L, S) float32 (read-only views of the table)."""
+        if not 0 <= e < self.num_episodes:
+            raise IndexError(f"episode {e} is outside corpus {self.name!r} of {self.num_episodes} episodes")
+        lo, hi = int(self.offsets[e]), int(self.offsets[e + 1])
+        return np.asarray(self._actions_all[lo:hi]), np.asarray(self._states_all[lo:hi])
 
     def sample_rows(self, cfg: SampleConfig) -> np.ndarray:
         """Rows that may start a sample under cfg (all frames, or those with a full chunk)."""
@@ -498,12 +556,22 @@ class MixtureDataset:
 
     def _compute_stats(self, groups: list[str]) -> EmbodimentStats:
         from ervla.data.samples import sample_stats
+        from ervla.data.stats_cache import cached_sample_stats, local_folder
 
         by_name = {}
         for g in groups:
             members = [c for c, n in zip(self.corpora, self.embodiment_of, strict=True) if n == g]
-            arrays = (c.episode_arrays(e) for c in members for e in range(c.num_episodes))
-            by_name[g] = sample_stats(arrays, self.cfg).with_scale_floor(self.cfg.scale_floor)
+
+            def compute(members: list[Corpus] = members) -> DatasetStats:
+                arrays = (c.episode_arrays(e) for c in members for e in range(c.num_episodes))
+                return sample_stats(arrays, self.cfg)
+
+            # computed once per (corpora, config) and cached in the first member's folder: every rank and
+            # every later run reads the same bits (`ervla.data.stats_cache`)
+            identities = [getattr(c, "identity", None) for c in members]
+            folder = local_folder(members[0].url) if all(identities) else None
+            stats = cached_sample_stats(folder, identities, self.cfg, compute)
+            by_name[g] = stats.with_scale_floor(self.cfg.scale_floor)
         return EmbodimentStats(by_name, groups[0])
 
     @property
