@@ -9,6 +9,10 @@ Prints, for a synthetic corpus folder of --frames frames (episode table only: th
   memory-mapped from the .npy cache (pages shared): the sum of private bytes and of PSS, and the ratios.
 CPU times are this process's (`time.process_time`, pinned to one core).
 
+Measured (defaults, 1M frames, 14-d + 20-d, 130 MiB table; shared 2-core dev machine, 2026-12-15): open
+0.871 s cold vs 0.003 s warm; sample stats 2.825 s cold vs 0.010 s warm (282x), bitwise equal; 2 processes:
+private 713 vs 160 MiB (4.46x), PSS 737 vs 317 MiB (2.32x) in memory vs mmap.
+
     .venv/bin/python benchmarks/stats_cache.py [--frames 1000000] [--episode-length 500] [--adim 14]
 """
 

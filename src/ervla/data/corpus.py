@@ -9,8 +9,13 @@ Shard folder (local path or any fsspec URL: `s3://`, `gs://`, `memory://`, ...):
     stats.json             `DatasetStats` of the raw actions / states (the trainer recomputes the stats of
                            the transformed targets, see `ervla.data.samples.sample_stats`)
 
-The numeric episode table is small and read whole; frames are read one Parquet row group at a time (a
-small per-process cache), so a data-loader worker touches only the row groups it samples.
+    caches (`ervla.data.stats_cache`, written on first use where the folder is local and writable):
+    episodes.*.npy         the episode table (+ episodes.cache.json), memory-mapped by every process
+    sample_stats.<key>.json  a mixture's sample stats per (corpora, SampleConfig fields they depend on)
+
+The numeric episode table is memory-mapped from its .npy cache (processes share its pages; a remote or
+read-only folder reads it into memory); frames are read one Parquet row group at a time (a small
+per-process cache), so a data-loader worker touches only the row groups it samples.
 
 Sampler (`MixtureSampler`): global sample slot g = micro_step * global_micro_batch + rank * per_rank + j.
 Slot g picks its corpus with a counter-based hash of (seed, g) against the cumulative weights, and its

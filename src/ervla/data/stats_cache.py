@@ -53,23 +53,26 @@ def _warn_once(folder: str, why: str) -> None:
         logger.info("corpus %s: caches not written (%s); computing in memory", folder, why)
 
 
+def _is_local(fs: Any) -> bool:
+    protocols = (fs.protocol,) if isinstance(fs.protocol, str) else tuple(fs.protocol)
+    return bool({"file", "local"} & set(protocols))
+
+
 def local_folder(url: str) -> Path | None:
     """The local folder of a corpus url, or None for a remote fsspec URL."""
     fs, root = fsspec.core.url_to_fs(str(url))
-    protocol = fs.protocol if isinstance(fs.protocol, str) else fs.protocol[0]
-    return Path(root) if protocol in ("file", "local") else None
+    return Path(root) if _is_local(fs) else None
 
 
 def corpus_identity(fs: Any, root: str, meta: dict[str, Any], episodes_file: str) -> dict[str, Any]:
     """What a cache built from this corpus is valid for: corpus.json content + episodes.parquet size/mtime."""
     info = fs.info(f"{root}/{episodes_file}")
-    mtime = info.get("mtime", info.get("LastModified", info.get("created")))
-    try:
-        mtime_ns = os.stat(f"{root}/{episodes_file}").st_mtime_ns if local_folder(root) else str(mtime)
-    except OSError:
-        mtime_ns = str(mtime)
+    if _is_local(fs):
+        mtime: Any = os.stat(f"{root}/{episodes_file}").st_mtime_ns
+    else:  # only informative: remote folders keep no caches
+        mtime = str(info.get("mtime", info.get("LastModified", info.get("created"))))
     meta_sha = hashlib.sha256(json.dumps(meta, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
-    return {"meta_sha256": meta_sha, "episodes_size": int(info["size"]), "episodes_mtime": mtime_ns}
+    return {"meta_sha256": meta_sha, "episodes_size": int(info["size"]), "episodes_mtime": mtime}
 
 
 def _read_json(path: Path) -> Any:
