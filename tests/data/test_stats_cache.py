@@ -209,3 +209,36 @@ def test_old_corpus_without_caches_loads_and_trains(corpus_dir):
     ds = MixtureDataset([Corpus(corpus_dir)], [1.0], SampleConfig(horizon=4))
     s = ds.sample(3)
     assert s["actions"].shape == (4, 60) and np.isfinite(s["actions"]).all()
+
+
+def _rank(url: str, cfg: SampleConfig, barrier, queue) -> None:
+    c = Corpus(url)
+    barrier.wait()  # both "ranks" build the mixture at the same time
+    queue.put(json.dumps(MixtureDataset([c], [1.0], cfg).stats.to_dict()))
+
+
+def test_concurrent_ranks_compute_once_and_agree_bitwise(corpus_dir, monkeypatch, tmp_path):
+    import multiprocessing as mp
+
+    real, marks = samples_mod.sample_stats, tmp_path / "computed"
+    marks.mkdir()
+
+    def counting(*a, **k):
+        (marks / str(os.getpid())).touch()
+        return real(*a, **k)
+
+    monkeypatch.setattr(samples_mod, "sample_stats", counting)  # inherited by the forked ranks
+    ctx = mp.get_context("fork")
+    barrier, queue = ctx.Barrier(2), ctx.Queue()
+    cfg = SampleConfig(horizon=4)
+    procs = [ctx.Process(target=_rank, args=(corpus_dir, cfg, barrier, queue)) for _ in range(2)]
+    for p in procs:
+        p.start()
+    results = [queue.get(timeout=60) for _ in procs]
+    for p in procs:
+        p.join(timeout=60)
+        assert p.exitcode == 0
+    assert results[0] == results[1]  # float64 repr: equal text is equal bits
+    assert len(os.listdir(marks)) == 1  # the other rank waited on the lock and read the file
+    monkeypatch.undo()
+    _assert_bitwise(MixtureDataset([Corpus(corpus_dir)], [1.0], cfg).stats, _fresh_stats(corpus_dir, cfg))
