@@ -60,7 +60,8 @@ TARGETS = {
     # one layout, one demonstration style, one start: the skill as demonstrated, then 3 mm start jitter
     "fixed": Target("clearing/basic/red_can", 0.0, 8, 1500, 7, 0.0, 0.0, ("", "robot_init=0.03")),
     # half the randomization: the red can anywhere in the middle 17 x 23 cm of the object region (and its yaw
-    # in +-90 deg), a new placement per episode; 120 demonstrations of one style, ~60 min on one core
+    # in +-90 deg), a new placement per episode; 120 demonstrations of one style; measured: 47 min of training
+    # on one core, 0/20 (the policy closes ~7 cm from the can, near the region's centre)
     "random-half": Target("clearing/basic/red_can", 0.5, 120, 12000, 7, 0.0, 0.0, ("",)),
     # every episode its own object positions and yaws
     "random": Target("clearing/basic", 1.0, 120, 10000, 7, 0.004, 0.1, ("",)),

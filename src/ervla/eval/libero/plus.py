@@ -38,6 +38,43 @@ SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 WORKING_FAMILIES = ("camera", "robot", "noise", "language")  # the families whose envs build (issue 13)
 
 
+# the paper's Table 2 (LIBERO-Plus, post-trained on LIBERO, zero-shot), % success: suites and families
+PAPER_SUITE_KEYS = {"libero_spatial": "Spatial", "libero_object": "Object", "libero_goal": "Goal",
+                    "libero_10": "Long"}  # fmt: skip
+PAPER_FAMILY_KEYS = {"camera": "Camera", "robot": "Robot", "language": "Language", "light": "Light",
+                     "background": "Background", "noise": "Noise", "layout": "Layout"}  # fmt: skip
+PAPER_TABLE = {
+    "ERVLA (paper)": {"Spatial": 96.2, "Object": 89.6, "Goal": 79.6, "Long": 82.1, "Camera": 77.2,
+                      "Robot": 75.3, "Language": 87.1, "Light": 95.1, "Background": 94.7, "Noise": 92.3,
+                      "Layout": 86.4, "Total": 86.9},
+    "pi0.5 (paper)": {"Spatial": 90.4, "Object": 89.9, "Goal": 81.0, "Long": 80.8, "Camera": 71.7,
+                      "Robot": 75.5, "Language": 85.9, "Light": 96.1, "Background": 95.7, "Noise": 86.4,
+                      "Layout": 87.5, "Total": 85.5},
+}  # fmt: skip
+
+
+def paper_comparison(suite: str, by_family: dict) -> str:
+    """This run's SR per family (and over the suite) beside the paper's ERVLA and pi0.5 columns. The paper
+    averages every task of a family over all four suites; this run covers one suite and a few tasks, so
+    the columns are a reference for GPU users running the full recipe, not a like-for-like comparison."""
+    from ervla.study import wilson
+
+    cols = [("suite " + suite, PAPER_SUITE_KEYS.get(suite))]
+    cols += [(f, PAPER_FAMILY_KEYS.get(f)) for f, v in by_family.items() if v.get("episodes")]
+    k = sum(v["successes"] for v in by_family.values())
+    n = sum(v["episodes"] for v in by_family.values())
+    lines = [f"{'':<20}" + "".join(f"{c:>22}" for c, _ in cols)]
+    ours = []
+    for c, _ in cols:
+        kk, nn = (k, n) if c.startswith("suite ") else (by_family[c]["successes"], by_family[c]["episodes"])
+        lo, hi = wilson(kk, nn)
+        ours.append(f"{100 * kk / nn:5.1f} [{100 * lo:.0f}, {100 * hi:.0f}] n={nn}" if nn else "-")
+    lines.append(f"{'this run':<20}" + "".join(f"{o:>22}" for o in ours))
+    for name, row in PAPER_TABLE.items():
+        lines.append(f"{name:<20}" + "".join(f"{row[key] if key else '-':>22}" for _, key in cols))
+    return "\n".join(lines)
+
+
 @dataclass(frozen=True)
 class LiberoPlusEvalConfig:
     """What to evaluate on LIBERO-Plus and how its client runs."""
@@ -293,6 +330,7 @@ def run_libero_plus_eval(args) -> int:
     }
     atomic_write_json(paths["report"], rep)
     print(format_summary(result.summary()))
+    print(paper_comparison(cfg.suite, report["by_family"]))
     if report["missing_families"]:
         print(f"LIBERO-Plus families with no episode (envs failed to build): {report['missing_families']}")
     log.info("wrote %s (%.1f s)", paths["report"], result.wall_s)
