@@ -6,8 +6,9 @@ chunk executed in the wrong order -- shows up here as a policy that wanders off 
 Recipe (seconds on 2 cores): the first 40 steps of a scripted demonstration of clearing/basic/red_can
 (approach and descent to the can, ~19 cm of travel) at 32 x 32 px, one camera; learn-cpu at that resolution,
 300 steps at lr 3e-3; then the checkpoint drives the arm from the same start for 40 steps, re-planning every
-4 actions. Measured: mean TCP distance to the demonstration 14 mm (choice head) and 9 mm (flow head) with a
-linear choice head under heavy machine load; holding still is ~120 mm away on average.
+4 actions. Measured with learn-cpu's two-layer choice head (the same figures on 1 and 2 threads): mean TCP
+distance to the demonstration 6.3 mm (choice head) and 21.2 mm (flow head; the bound is 25); holding still
+is 182 mm away on average.
 """
 
 from __future__ import annotations
