@@ -222,6 +222,23 @@ def ecot_questions(cot: Mapping[str, Any], instruction: str, views: Sequence[str
     return qa
 
 
+def write_record(
+    folder: Path, rid: str, images: Mapping[str, np.ndarray], views: Sequence[str],
+    qa: Sequence[tuple[str, str]], jpeg_quality: int,
+) -> dict[str, Any]:  # fmt: skip
+    """Save one record's images as folder/images/<rid>_<view>.jpg and return its LLaVA-layout record
+    (one human / gpt turn pair per question)."""
+    paths = []
+    for v in views:
+        rel = f"images/{rid}_{v}.jpg"
+        Image.fromarray(images[v]).save(folder / rel, quality=jpeg_quality)
+        paths.append(rel)
+    conv = []
+    for q, a in qa:
+        conv += [{"from": "human", "value": q}, {"from": "gpt", "value": a}]
+    return {"id": rid, "image": paths, "views": list(views), "conversations": conv}
+
+
 def build_ecot_vqa(
     corpora: Sequence[str | Path],
     out: str | Path,
@@ -257,15 +274,7 @@ def build_ecot_vqa(
                 if not qa:
                     continue
                 rid = f"{ci}-{c.name}-{row:07d}"
-                paths = []
-                for v in vs:
-                    rel = f"images/{rid}_{v}.jpg"
-                    Image.fromarray(fr["images"][v]).save(tmp / rel, quality=jpeg_quality)
-                    paths.append(rel)
-                conv = []
-                for q, a in qa:
-                    conv += [{"from": "human", "value": q}, {"from": "gpt", "value": a}]
-                records.append({"id": rid, "image": paths, "views": vs, "conversations": conv})
+                records.append(write_record(tmp, rid, fr["images"], vs, qa, jpeg_quality))
                 counts["records"] += 1
                 counts["samples"] += len(qa)
         if not records:

@@ -22,9 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
-from ervla.data.vqa import box_question
+from ervla.data.vqa import VQA_FILE, VQA_META_FILE, box_question, write_record
 from ervla.io_utils import atomic_directory
 
 log = logging.getLogger(__name__)
@@ -104,16 +103,7 @@ def build_scene_vqa(args: SceneVqaArgs) -> dict[str, int]:
                 if not qa:
                     counts["empty"] += 1
                     continue
-                rid = f"{i:07d}"
-                paths = []
-                for v in args.views:
-                    rel = f"images/{rid}_{v}.jpg"
-                    Image.fromarray(obs["images"][v]).save(tmp / rel, quality=args.jpeg_quality)
-                    paths.append(rel)
-                conv = []
-                for q, a in qa:
-                    conv += [{"from": "human", "value": q}, {"from": "gpt", "value": a}]
-                records.append({"id": rid, "image": paths, "views": list(args.views), "conversations": conv})
+                records.append(write_record(tmp, f"{i:07d}", obs["images"], views, qa, args.jpeg_quality))
                 counts["records"] += 1
                 counts["samples"] += len(qa)
             if not records:
@@ -121,10 +111,10 @@ def build_scene_vqa(args: SceneVqaArgs) -> dict[str, int]:
                     f"no object was visible in any of {args.scenes} scenes of {args.tasks!r} in views "
                     f"{list(args.views)}; check the views or lower min_pixels={args.min_pixels}"
                 )
-            (tmp / "vqa.json").write_text(json.dumps(records))
+            (tmp / VQA_FILE).write_text(json.dumps(records))
             meta = {"name": f"scene-vqa-{args.tasks}", "source": "ervla sim vqa", "tasks": args.tasks,
                     "seed": args.seed, "layout_spread": args.layout_spread, **counts}  # fmt: skip
-            (tmp / "vqa_meta.json").write_text(json.dumps(meta, indent=2))
+            (tmp / VQA_META_FILE).write_text(json.dumps(meta, indent=2))
     finally:
         env.close()
     log.info("scene VQA: %d records, %d questions (%d empty scenes) -> %s", counts["records"],
