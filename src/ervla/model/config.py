@@ -7,6 +7,7 @@ Every ablation of the paper's tables is one field of `ERVLAConfig`, read in one 
   cot                   -> `ERVLAConfig.processor_config` (p_cot forced to 0: no CoT text, no CoT labels)
   p_cot                 -> `processor.p_cot` (reasoning dropout, read by the processor)
   cot field ablation    -> `processor.cot_fields`
+Not in the paper: `readout` (a position-keeping image readout for the heads, a CPU-scale lever).
 The component configs live beside their modules (`DiTConfig` in dit.py, ...) and are re-exported here.
 """
 
@@ -27,6 +28,7 @@ from ervla.model.choice import ChoiceConfig
 from ervla.model.dit import DiTConfig
 from ervla.model.flow import FlowConfig
 from ervla.model.processor import ProcessorConfig
+from ervla.model.readout import ReadoutConfig
 
 __all__ = [
     "PRESETS",
@@ -38,6 +40,7 @@ __all__ = [
     "FlowConfig",
     "LossWeights",
     "ProcessorConfig",
+    "ReadoutConfig",
     "get_preset",
 ]
 
@@ -93,10 +96,16 @@ class ERVLAConfig:
     # uses backbone / processor / action_dim / cot / fast and ignores the DiT / choice / flow / loss weights
     model_type: Literal["ervla", "ar_fast"] = "ervla"
     fast: FastConfig = field(default_factory=FastConfig)  # FAST tokenizer of model_type="ar_fast"
+    # an image readout for the heads besides the VLM (ervla.model.readout; the paper's model: kind "none")
+    readout: ReadoutConfig = field(default_factory=ReadoutConfig)
 
     def __post_init__(self) -> None:
         if self.model_type not in ("ervla", "ar_fast"):
             raise ValueError(f"model_type={self.model_type!r}; use 'ervla' or 'ar_fast'")
+        if self.readout.kind != "none" and not self.processor.views:
+            raise ValueError(
+                f"readout.kind={self.readout.kind!r} needs a fixed camera order: set processor.views"
+            )
         if self.action_dim < 1:
             raise ValueError(f"action_dim={self.action_dim}; it must be >= 1 (paper: 60)")
 

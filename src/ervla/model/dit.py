@@ -251,13 +251,20 @@ class ActionDiT(nn.Module):
         return DiTContext(keys=out_k, values=out_v, key_mask=key_mask.to(torch.bool))
 
     def forward(
-        self, x_t: Tensor, t: Tensor, state: Tensor, ctx: DiTContext, dim_mask: Tensor | None = None
+        self,
+        x_t: Tensor,
+        t: Tensor,
+        state: Tensor,
+        ctx: DiTContext,
+        dim_mask: Tensor | None = None,
+        cond: Tensor | None = None,
     ) -> Tensor:
         """x_t (B, T, A) noisy chunk, t (B,) flow time, state (B, state_dim), ctx -> velocity (B, T, A).
 
         dim_mask (A,) or (B, A) bool, True = real action dim: padded dims are zeroed on the way in and the
         velocity is zero there, so padding is invisible to the DiT and stays put under Euler integration
         (their loss is masked, so anything the DiT predicted there would drift unsupervised at inference).
+        cond (B, H) is added to the timestep conditioning (an image readout, `ervla.model.readout`).
         """
         B, horizon, A = x_t.shape
         if horizon != self.horizon:
@@ -267,6 +274,8 @@ class ActionDiT(nn.Module):
         if keep is not None:
             x_t = x_t.to(dtype) * keep
         c = self.time_mlp(timestep_embedding(t * self.cfg.time_scale, self.cfg.time_freq_dim).to(dtype))
+        if cond is not None:
+            c = c + cond.to(dtype)
         state_tok = self.state_in(state.to(dtype)).view(B, self.cfg.num_state_tokens, -1)
         h = torch.cat([self.sink.expand(B, -1, -1), state_tok, self.action_in(x_t.to(dtype))], dim=1)
         h = h + self.pos

@@ -29,6 +29,7 @@ from ervla.model.config import ERVLAConfig
 from ervla.model.dit import ActionDiT, DiTContext, vlm_key_mask
 from ervla.model.flow import euler_sample, flow_loss, interpolate, sample_time, velocity_target
 from ervla.model.packing import gather_sample_kv
+from ervla.model.readout import GridReadout, config_image_token_id, image_grids
 
 logger = logging.getLogger(__name__)
 
@@ -65,6 +66,19 @@ class ERVLA(nn.Module):
         self.choice_head = (
             ChoiceHead(cfg.choice_head, backbone.hidden_size, cfg.action_dim) if cfg.choice else None
         )
+        # optional position-keeping image readout (not in the paper); its two projections start at zero, so
+        # a fresh readout leaves the heads exactly as without it
+        self.readout = None
+        if cfg.readout.kind == "grid":
+            self.readout = GridReadout(cfg.readout, backbone.hidden_size, len(cfg.processor.views))
+            self.readout_dit = nn.Linear(cfg.readout.hidden, cfg.dit.hidden_size)
+            heads = [self.readout_dit]
+            if cfg.choice:
+                self.readout_choice = nn.Linear(cfg.readout.hidden, backbone.hidden_size)
+                heads.append(self.readout_choice)
+            for lin in heads:
+                nn.init.zeros_(lin.weight)
+                nn.init.zeros_(lin.bias)
         logger.info(
             "ERVLA: DiT %d blocks over %d VLM layers (map %s, kv projection %s), choice=%s, truncation=%s, "
             "insulation=%s",
@@ -93,6 +107,37 @@ class ERVLA(nn.Module):
             return self.dit.prepare_context(keys, values, mask)
         mask = vlm_key_mask(attention_mask, out.prefix_len, truncate=self.cfg.knowledge_truncation)
         return self.dit.prepare_context(keys, values, mask)
+
+    def image_readout(
+        self, out: BackboneOutput, batch: dict[str, Tensor], detach: bool = False
+    ) -> Tensor | None:
+        """(B, readout.hidden) position-keeping image features from the last-layer image-token states
+        (detached from the VLM when `detach`), or None without a readout (`ervla.model.readout`)."""
+        if self.readout is None:
+            return None
+        ids = batch["input_ids"]
+        image = ids == config_image_token_id(self.backbone.vlm.config)
+        if out.segment_ids is not None:  # packed rows: the packed sample of every position
+            owner, n = out.segment_ids, int(out.sample_row.shape[0])
+        else:
+            owner = torch.arange(ids.shape[0], device=ids.device).view(-1, 1).expand_as(ids)
+            n = ids.shape[0]
+        vision = getattr(self.backbone.vlm.config, "vision_config", None)
+        merge = int(getattr(vision, "spatial_merge_size", 1) or 1)
+        counts = self._image_token_counts(image, batch)
+        hidden = out.hidden.detach() if detach else out.hidden
+        return self.readout(hidden, image, owner, image_grids(batch, counts, merge), n)
+
+    @staticmethod
+    def _image_token_counts(image: Tensor, batch: dict[str, Tensor]) -> Tensor:
+        """Tokens per image for the families without `image_grid_thw`: the lengths of the runs of image
+        tokens, in row-major order (every family's prompt separates its views by other tokens)."""
+        if batch.get("image_grid_thw") is not None:
+            return batch["image_grid_thw"].new_zeros(0)
+        flat = torch.cat([image, image.new_zeros(image.shape[0], 1)], dim=1).flatten().long()
+        edges = flat.diff(prepend=flat.new_zeros(1))
+        starts, ends = (edges == 1).nonzero().flatten(), (edges == -1).nonzero().flatten()
+        return ends - starts
 
     def forward(
         self,
@@ -135,7 +180,11 @@ class ERVLA(nn.Module):
         actions_f = actions.float()
         x_t = interpolate(actions_f, noise.float(), t)
         dim_mask = None if action_mask is None else action_mask.any(dim=1)  # (B, D) real action dims
-        v = self.dit(x_t, t, state, self.dit_context(out, batch["attention_mask"]), dim_mask)
+        # under knowledge insulation the DiT's readout reads detached VLM states, the choice branch's does not
+        seen = self.image_readout(out, batch)
+        seen_dit = self.image_readout(out, batch, detach=True) if cfg.knowledge_insulation else seen
+        v = self.dit(x_t, t, state, self.dit_context(out, batch["attention_mask"]), dim_mask,
+                     cond=self._dit_cond(seen_dit))  # fmt: skip
         u = velocity_target(actions_f, noise.float())
         losses["flow"] = flow_loss(v, u, action_mask)
         if per_sample:
@@ -149,7 +198,7 @@ class ERVLA(nn.Module):
 
         # choice branch on the control-query hidden states
         if self.choice_head is not None:
-            cands, scores = self.choice_head(out.action_query_hidden, out.score_hidden)
+            cands, scores = self.choice_head(*self._choice_inputs(out, seen))
             errors = candidate_errors(cands, actions_f, action_mask)
             losses["choice"] = choice_loss(errors, action_mask)
             losses["score"] = score_loss(scores, errors, action_mask)
@@ -207,7 +256,7 @@ class ERVLA(nn.Module):
         out = self.backbone(batch, state, compute_lm_loss=False)
         result = {"actions": self._sample(out, batch, state, dim_mask, noise, num_steps, generator)}
         if self.choice_head is not None:
-            cands, scores = self.choice_head(out.action_query_hidden, out.score_hidden)
+            cands, scores = self.choice_head(*self._choice_inputs(out, self.image_readout(out, batch)))
             if dim_mask is not None:
                 cands = cands * dim_mask.to(cands).view(-1, 1, 1, cands.shape[-1])
             result |= {"choice_actions": select(cands, scores), "candidates": cands, "scores": scores}
@@ -231,8 +280,21 @@ class ERVLA(nn.Module):
             dim_mask = dim_mask.to(device=state.device, dtype=torch.bool)
             noise = noise * dim_mask.view(-1, 1, noise.shape[-1])
         ctx = self.dit_context(out, batch["attention_mask"])
+        cond = self._dit_cond(self.image_readout(out, batch))  # no_grad: nothing to insulate
         steps = self.cfg.flow.num_steps if num_steps is None else num_steps
-        return euler_sample(lambda x, t: self.dit(x, t, state, ctx, dim_mask).float(), noise, steps)
+        velocity = lambda x, t: self.dit(x, t, state, ctx, dim_mask, cond=cond).float()  # noqa: E731
+        return euler_sample(velocity, noise, steps)
+
+    def _dit_cond(self, seen: Tensor | None) -> Tensor | None:
+        """Readout features (B, F) -> the DiT's extra AdaLN conditioning (B, H_dit)."""
+        return None if seen is None else self.readout_dit(seen)
+
+    def _choice_inputs(self, out: BackboneOutput, seen: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Action-query (B, T, H) and score (B, H) states, plus the readout's projection when there is one."""
+        if seen is None:
+            return out.action_query_hidden, out.score_hidden
+        extra = self.readout_choice(seen).to(out.hidden.dtype)
+        return out.action_query_hidden + extra.unsqueeze(1), out.score_hidden + extra
 
     # ------------------------------------------------------------------------------------------------
     # persistence: one folder = config + HF backbone checkpoint + heads
