@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from ervla.cli import main
 from ervla.study import PAPER_LIBERO_PLUS, ROWS, format_table, wilson
 
@@ -35,3 +37,31 @@ def test_table_resolves_only_non_overlapping_intervals():
     assert "| ERVLA | no_cot | 0.95 |" in table and "| 1 / 1 |" in table
     lo, hi = wilson(0, 10)
     assert lo == 0.0 and 0.25 < hi < 0.35  # the rule of three-ish upper bound, not a zero-width interval
+
+
+def test_sim_corpus_keeps_the_experts_rare_saturated_corrections(tmp_path):
+    """The scripted expert's real but rare motions are robust outliers of their column: in 120 random
+    clearing/basic demonstrations the wrist rolled back at the 0.15 rad/step limit for ~10 of ~12,000 rows
+    (a finger pushing on a bottle), in a column that is ~0 everywhere else, and the corpus refused to
+    build (it stopped `benchmarks/learning.py --target random`). Here one such row among ~200."""
+    import numpy as np
+    import pandas as pd
+
+    from ervla.data.corpus import Corpus, convert_dataset
+    from ervla.data.outliers import OutlierError
+    from ervla.sim.generate import GenerateArgs, generate
+    from ervla.study import build_sim_corpus
+
+    demos = tmp_path / "sim" / "demos"
+    generate(GenerateArgs(tasks="clearing/basic/red_can", episodes=2, out=demos, image_size=(32, 32)))
+    (part,) = sorted((demos / "data").rglob("*.parquet"))
+    df = pd.read_parquet(part)
+    rows = np.flatnonzero(df["episode_index"].to_numpy() == 0)[20:21]
+    actions = np.stack(df["action"].to_numpy())
+    actions[rows, 3] = 0.15
+    df["action"] = list(actions)
+    df.to_parquet(part)
+    with pytest.raises(OutlierError, match=r"action\[3\]"):  # the default refuses them
+        convert_dataset(demos, str(tmp_path / "plain"), "demos")
+    corpus = Corpus(build_sim_corpus(tmp_path / "sim", "clearing/basic/red_can", 0.0, 2))
+    assert corpus.num_episodes == 2

@@ -126,7 +126,10 @@ def build_sim_corpus(
     s = annotate_dataset(dataset, workers=1, overwrite=True)
     if not s.complete:
         raise RuntimeError(f"annotation of {dataset} did not finish; see {s.out}/report.json")
-    return convert_dataset(dataset, str(shards), dataset.name, annotations=load_annotations(s.out, by="id"))
+    # our own expert's data: its rare saturated corrections (e.g. the wrist rolling back while a finger pushes
+    # on a bottle, 0.15 rad/step in a column that is 0 in >99.5% of rows) are real motion, not corruption
+    return convert_dataset(dataset, str(shards), dataset.name, annotations=load_annotations(s.out, by="id"),
+                           accept_outliers=True)  # fmt: skip
 
 
 def _train(args: StudyArgs, row: str, seed: int, corpus: str, steps: int, run: Path) -> Path:
