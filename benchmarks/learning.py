@@ -54,17 +54,21 @@ class Target:
     # on random-half at 3000 steps: 1,800 scenes at weight 0.3 left the answers constant and did not help)
     vqa_scenes: int = 0
     vqa_weight: float = 0.3
+    # learn-cpu overrides of this target (before --set ones): the randomized targets add the position-keeping
+    # image readout (ervla.model.readout; without it random-half stayed at 0/20 after 12000 steps)
+    overrides: tuple[str, ...] = ()
 
 
+READOUT = ("model.readout.kind=grid",)
 TARGETS = {
     # one layout, one demonstration style, one start: the skill as demonstrated, then 3 mm start jitter
     "fixed": Target("clearing/basic/red_can", 0.0, 8, 1500, 7, 0.0, 0.0, ("", "robot_init=0.03")),
     # half the randomization: the red can anywhere in the middle 17 x 23 cm of the object region (and its yaw
     # in +-90 deg), a new placement per episode; 120 demonstrations of one style; measured: 47 min of training
     # on one core, 0/20 (the policy closes ~7 cm from the can, near the region's centre)
-    "random-half": Target("clearing/basic/red_can", 0.5, 120, 12000, 7, 0.0, 0.0, ("",)),
+    "random-half": Target("clearing/basic/red_can", 0.5, 120, 8000, 7, 0.0, 0.0, ("",), overrides=READOUT),
     # every episode its own object positions and yaws
-    "random": Target("clearing/basic", 1.0, 120, 10000, 7, 0.004, 0.1, ("",)),
+    "random": Target("clearing/basic", 1.0, 120, 10000, 7, 0.004, 0.1, ("",), overrides=READOUT),
 }
 VIEWS = ("front", "wrist")
 
@@ -208,18 +212,20 @@ def main() -> None:
                                          layout_spread=spread, views=VIEWS, perturbations=jitter,
                                          overwrite=True))  # fmt: skip
         vqa = (str(v_dir), target.vqa_weight)
-    ckpt, wall = train(c_train, out / "train", out / "tiny-backbone", n_steps, args.set, vqa)
+    overrides = [*target.overrides, *args.set]
+    ckpt, wall = train(c_train, out / "train", out / "tiny-backbone", n_steps, overrides, vqa)
     ol = {h: open_loop(ckpt, c_held, c_train, h == "choice head") for h in ("choice head", "flow (DiT)")}
     cl = {p: closed_loop(ckpt, target, args.eval_episodes, args.execute, p) for p in target.evals}
     report = {"target": args.target, **asdict(target), "demonstrations": n_demo,
               "steps": n_steps, "train_wall_min": wall / 60, "cores": cores, "checkpoint": str(ckpt),
-              "overrides": args.set, "closed_loop": cl, "open_loop": ol}  # fmt: skip
+              "overrides": overrides, "closed_loop": cl, "open_loop": ol}  # fmt: skip
     (out / "learning.json").write_text(json.dumps(report, indent=2))
     print(
         f"\nlearning benchmark: {tasks} (layout spread {spread:g}), {n_demo} demos, {n_steps} steps of "
         f"learn-cpu in {wall / 60:.1f} min on {cores} core(s); DART {target.action_noise * 1000:g} mm, "
         f"start jitter {target.init_jitter:g}; eval seeds >= 100000, execute {args.execute}"
         + (f"; scene VQA {target.vqa_scenes}, weight {target.vqa_weight:g}" if target.vqa_scenes else "")
+        + (f"; overrides {' '.join(overrides)}" if overrides else "")
     )
     for pert, table in cl.items():
         print(f"  closed loop, {pert if pert else 'start as demonstrated'}:")

@@ -344,3 +344,33 @@ def test_tiled_images_expand_to_the_tiles_the_model_encodes(name, tmp_path):
     ref = backbone.lm_loss_per_sample(out, batch["labels"])
     got = backbone.lm_loss_per_sample(pout, packed["labels"])
     torch.testing.assert_close(got, ref[packed["sample_index"]], **TOL)
+
+
+def test_grid_readout_reads_each_samples_own_images(family):
+    """`model.readout.kind=grid` on every family: each sample's readout comes from its own two views (an
+    image edit moves that sample's row only), and packing does not change it."""
+    from ervla.model.readout import ReadoutConfig
+
+    _, _, _, backbone, _ = family
+    views = ("cam0", "cam1")
+    proc = ErvlaProcessor.for_backbone(backbone, ProcessorConfig(views=views, p_cot=0.0))
+    model = make_model(
+        family, processor=ProcessorConfig(views=views), readout=ReadoutConfig("grid", 2, 4, 16)
+    )
+    ss = samples(3)
+    batch = proc(ss, train=True, rng=random.Random(0))
+    d = data(3)
+    with torch.no_grad():
+        ref = model.image_readout(model.backbone(batch, d["state"]), batch)
+        edited = copy.deepcopy(ss)
+        edited[1]["images"]["cam1"] = 255 - edited[1]["images"]["cam1"]
+        eb = proc(edited, train=True, rng=random.Random(0))
+        moved = model.image_readout(model.backbone(eb, d["state"]), eb)
+        lengths = sorted(batch["attention_mask"].sum(1).tolist())
+        packed, stats = pack_batch(batch, PackingConfig(max_tokens=lengths[-1] + lengths[0]), extras=d)
+        got = model.image_readout(model.backbone(packed, packed["state"]), packed)
+    assert ref.shape == (3, 16) and bool((ref.abs().sum(1) > 0).all())
+    assert (moved[1] - ref[1]).abs().max() > 1e-4
+    torch.testing.assert_close(moved[[0, 2]], ref[[0, 2]], rtol=0, atol=1e-6)
+    assert stats.n_rows == 2
+    torch.testing.assert_close(got, ref[packed["sample_index"]], **TOL)

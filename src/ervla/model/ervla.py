@@ -128,16 +128,22 @@ class ERVLA(nn.Module):
         hidden = out.hidden.detach() if detach else out.hidden
         return self.readout(hidden, image, owner, image_grids(batch, counts, merge), n)
 
-    @staticmethod
-    def _image_token_counts(image: Tensor, batch: dict[str, Tensor]) -> Tensor:
-        """Tokens per image for the families without `image_grid_thw`: the lengths of the runs of image
-        tokens, in row-major order (every family's prompt separates its views by other tokens)."""
+    def _image_token_counts(self, image: Tensor, batch: dict[str, Tensor]) -> Tensor:
+        """Tokens per image for the families without `image_grid_thw` (square images), from the runs of
+        image tokens in row-major order: a run is one image, or, where a family writes its views' tokens
+        back to back (PaliGemma), the configured number of equal square images."""
         if batch.get("image_grid_thw") is not None:
             return batch["image_grid_thw"].new_zeros(0)
         flat = torch.cat([image, image.new_zeros(image.shape[0], 1)], dim=1).flatten().long()
         edges = flat.diff(prepend=flat.new_zeros(1))
-        starts, ends = (edges == 1).nonzero().flatten(), (edges == -1).nonzero().flatten()
-        return ends - starts
+        runs = (edges == -1).nonzero().flatten() - (edges == 1).nonzero().flatten()
+        views = len(self.cfg.processor.views)
+        counts: list[int] = []
+        for n in runs.tolist():
+            square = round(n**0.5) ** 2 == n
+            split = n % views == 0 and round((n // views) ** 0.5) ** 2 == n // views
+            counts += [n] if square or not split else [n // views] * views
+        return runs.new_tensor(counts)
 
     def forward(
         self,
