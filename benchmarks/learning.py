@@ -64,8 +64,8 @@ TARGETS = {
     # one layout, one demonstration style, one start: the skill as demonstrated, then 3 mm start jitter
     "fixed": Target("clearing/basic/red_can", 0.0, 8, 1500, 7, 0.0, 0.0, ("", "robot_init=0.03")),
     # half the randomization: the red can anywhere in the middle 17 x 23 cm of the object region (and its yaw
-    # in +-90 deg), a new placement per episode; 120 demonstrations of one style; measured: 47 min of training
-    # on one core, 0/20 (the policy closes ~7 cm from the can, near the region's centre)
+    # in +-90 deg), a new placement per episode; 120 demonstrations of one style; measured with the readout:
+    # 8000 steps (82.8 min on one core), choice 0.50 [0.30, 0.70], flow 0.45; without it 0/20 after 12000
     "random-half": Target("clearing/basic/red_can", 0.5, 120, 8000, 7, 0.0, 0.0, ("",), overrides=READOUT),
     # every episode its own object positions and yaws
     "random": Target("clearing/basic", 1.0, 120, 10000, 7, 0.004, 0.1, ("",), overrides=READOUT),
