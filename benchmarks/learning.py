@@ -67,7 +67,8 @@ TARGETS = {
     # in +-90 deg), a new placement per episode; 120 demonstrations of one style; measured with the readout:
     # 8000 steps (82.8 min on one core), choice 0.50 [0.30, 0.70], flow 0.45; without it 0/20 after 12000
     "random-half": Target("clearing/basic/red_can", 0.5, 120, 8000, 7, 0.0, 0.0, ("",), overrides=READOUT),
-    # every episode its own object positions and yaws
+    # every episode its own object positions and yaws; measured with the readout: 10000 steps (121.7 min on
+    # one busy core), choice 0.80 [0.58, 0.92], flow 0.20 [0.08, 0.42] over 20 episodes (4 per task)
     "random": Target("clearing/basic", 1.0, 120, 10000, 7, 0.004, 0.1, ("",), overrides=READOUT),
 }
 VIEWS = ("front", "wrist")
