@@ -18,7 +18,7 @@ import torch
 from ervla.model.config import tiny
 from ervla.model.ervla import ERVLA, LOSS_KEYS, PER_SAMPLE_KEYS
 from ervla.model.flow import action_mask
-from ervla.model.packing import PackingConfig, _image_runs, pack_batch, packed_position_ids, plan_rows
+from ervla.model.packing import PackingConfig, image_runs, pack_batch, packed_position_ids, plan_rows
 
 T, D = 4, 60  # the tiny backbone's horizon, padded action width
 TOL = {"rtol": 1e-4, "atol": 1e-5}
@@ -121,8 +121,8 @@ def test_no_attention_across_sample_boundaries(tiny_backbone, unpacked, impl):
     victim = 1  # packed sample 1 (in the middle of the row)
     s0, n = int(packed["sample_start"][victim]), int(packed["sample_len"][victim])
     # its images: grids are in row-major order, so they follow the images of the samples before it
-    before = len(_image_runs(packed["mm_token_type_ids"][0, :s0]))
-    mine_imgs = len(_image_runs(packed["mm_token_type_ids"][0, s0 : s0 + n]))
+    before = len(image_runs(packed["mm_token_type_ids"][0, :s0]))
+    mine_imgs = len(image_runs(packed["mm_token_type_ids"][0, s0 : s0 + n]))
     patches = packed["image_grid_thw"].prod(-1)
     p0 = int(patches[:before].sum())
     p1 = p0 + int(patches[before : before + mine_imgs].sum())

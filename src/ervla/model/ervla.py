@@ -28,7 +28,7 @@ from ervla.model.choice import ChoiceHead, candidate_errors, choice_loss, score_
 from ervla.model.config import ERVLAConfig
 from ervla.model.dit import ActionDiT, DiTContext, vlm_key_mask
 from ervla.model.flow import euler_sample, flow_loss, interpolate, sample_time, velocity_target
-from ervla.model.packing import gather_sample_kv
+from ervla.model.packing import gather_sample_kv, image_runs
 from ervla.model.readout import GridReadout, config_image_token_id, image_grids
 
 logger = logging.getLogger(__name__)
@@ -134,16 +134,14 @@ class ERVLA(nn.Module):
         back to back (PaliGemma), the configured number of equal square images."""
         if batch.get("image_grid_thw") is not None:
             return batch["image_grid_thw"].new_zeros(0)
-        flat = torch.cat([image, image.new_zeros(image.shape[0], 1)], dim=1).flatten().long()
-        edges = flat.diff(prepend=flat.new_zeros(1))
-        runs = (edges == -1).nonzero().flatten() - (edges == 1).nonzero().flatten()
+        runs = [e - s for row in image for s, e in image_runs(row.long())]
         views = len(self.cfg.processor.views)
         counts: list[int] = []
-        for n in runs.tolist():
+        for n in runs:
             square = round(n**0.5) ** 2 == n
             split = n % views == 0 and round((n // views) ** 0.5) ** 2 == n // views
             counts += [n] if square or not split else [n // views] * views
-        return runs.new_tensor(counts)
+        return torch.tensor(counts, dtype=torch.long)
 
     def forward(
         self,
@@ -243,7 +241,8 @@ class ERVLA(nn.Module):
         (on CPU, then moved, so a seed gives the same chunk on any device).
         """
         out = self.backbone(batch, state, compute_lm_loss=False)
-        return self._sample(out, batch, state, dim_mask, noise, num_steps, generator)
+        seen = self.image_readout(out, batch)
+        return self._sample(out, batch, state, dim_mask, noise, num_steps, generator, seen)
 
     @torch.no_grad()
     def predict(
@@ -260,9 +259,10 @@ class ERVLA(nn.Module):
         {"actions" (B, T, D), "choice_actions" (B, T, D) best-scored candidate, "candidates" (B, N, T, D),
         "scores" (B, N)}."""
         out = self.backbone(batch, state, compute_lm_loss=False)
-        result = {"actions": self._sample(out, batch, state, dim_mask, noise, num_steps, generator)}
+        seen = self.image_readout(out, batch)  # one readout for both heads
+        result = {"actions": self._sample(out, batch, state, dim_mask, noise, num_steps, generator, seen)}
         if self.choice_head is not None:
-            cands, scores = self.choice_head(*self._choice_inputs(out, self.image_readout(out, batch)))
+            cands, scores = self.choice_head(*self._choice_inputs(out, seen))
             if dim_mask is not None:
                 cands = cands * dim_mask.to(cands).view(-1, 1, 1, cands.shape[-1])
             result |= {"choice_actions": select(cands, scores), "candidates": cands, "scores": scores}
@@ -277,7 +277,9 @@ class ERVLA(nn.Module):
         noise: Tensor | None,
         num_steps: int | None,
         generator: torch.Generator | None,
+        seen: Tensor | None,
     ) -> Tensor:
+        """Euler-sample the DiT on the backbone pass `out`; `seen` = `image_readout` of it (None = none)."""
         B = state.shape[0]
         if noise is None:
             noise = torch.randn(B, self.cfg.horizon, self.cfg.action_dim, generator=generator)
@@ -286,7 +288,7 @@ class ERVLA(nn.Module):
             dim_mask = dim_mask.to(device=state.device, dtype=torch.bool)
             noise = noise * dim_mask.view(-1, 1, noise.shape[-1])
         ctx = self.dit_context(out, batch["attention_mask"])
-        cond = self._dit_cond(self.image_readout(out, batch))  # no_grad: nothing to insulate
+        cond = self._dit_cond(seen)  # no_grad: nothing to insulate
         steps = self.cfg.flow.num_steps if num_steps is None else num_steps
         velocity = lambda x, t: self.dit(x, t, state, ctx, dim_mask, cond=cond).float()  # noqa: E731
         return euler_sample(velocity, noise, steps)

@@ -110,7 +110,7 @@ def plan_rows(lengths: list[int], cfg: PackingConfig) -> tuple[list[list[int]], 
     return [sorted(r) for r in rows], sorted(skipped), sorted(deferred)
 
 
-def _image_runs(mm_types: Tensor) -> list[tuple[int, int]]:
+def image_runs(mm_types: Tensor) -> list[tuple[int, int]]:
     """(S,) token types of one sample -> [(start, end)] of every run of image tokens (one run per image)."""
     is_img = mm_types == 1
     edges = torch.diff(is_img.int(), prepend=is_img.new_zeros(1).int(), append=is_img.new_zeros(1).int())
@@ -157,7 +157,7 @@ def pack_batch(
         has_images = True
         g = 0
         for b in range(B):
-            for s, e in _image_runs(batch["mm_token_type_ids"][b, : lengths[b]]):
+            for s, e in image_runs(batch["mm_token_type_ids"][b, : lengths[b]]):
                 n_tok = int(grids[g].prod()) // merge_size**2
                 if n_tok != e - s:
                     raise ValueError(
@@ -339,7 +339,7 @@ def packed_position_ids(
     g = 0
     for r, s0, n in zip(rows, starts, lens, strict=True):  # row-major = the order of the image grids
         types = batch["mm_token_type_ids"][r : r + 1, s0 : s0 + n]
-        n_img = len(_image_runs(types[0]))
+        n_img = len(image_runs(types[0]))
         pos, _ = get_rope_index(
             batch["input_ids"][r : r + 1, s0 : s0 + n],
             mm_token_type_ids=types,

@@ -18,6 +18,7 @@ count is not the configured number of views (auxiliary VQA) get a zero readout a
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
@@ -97,12 +98,11 @@ class GridReadout(nn.Module):
             )
         g = self.cfg.grid
         per_sample: list[list[Tensor]] = [[] for _ in range(n)]
-        start = 0
-        for (r, c), size in zip(grids, sizes, strict=True):
+        starts = [0, *itertools.accumulate(sizes)][:-1]
+        owners = who[torch.tensor(starts, dtype=torch.long, device=who.device)].tolist()  # one host sync
+        for (r, c), start, size, b in zip(grids, starts, sizes, owners, strict=True):
             cells = feats[start : start + size].T.reshape(1, -1, r, c)  # (1, C, r, c) row-major tokens
-            pooled = F.adaptive_avg_pool2d(cells, (g, g)).flatten()  # (C * g * g,)
-            per_sample[int(who[start])].append(pooled)
-            start += size
+            per_sample[b].append(F.adaptive_avg_pool2d(cells, (g, g)).flatten())  # (C * g * g,)
         width = self.num_views * g * g * self.cfg.channels
         rows = [torch.cat(v) if len(v) == self.num_views else feats.new_zeros(width) for v in per_sample]
         valid = torch.tensor([len(v) == self.num_views for v in per_sample], device=feats.device)
