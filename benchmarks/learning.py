@@ -77,6 +77,8 @@ VIEWS = ("front", "wrist")
 def train(
     corpus: str, out: Path, backbone: Path, steps: int, overrides: list[str], vqa: tuple[str, float] | None
 ) -> tuple[Path, float]:
+    import torch
+
     from ervla.model.tiny import build_tiny_checkpoint
     from ervla.train.checkpoint import resolve_checkpoint
     from ervla.train.config import CorpusEntry, get_train_preset
@@ -96,10 +98,16 @@ def train(
     if vqa is not None:
         corpora += (CorpusEntry("scene-vqa", vqa[0], vqa[1]),)
     cfg = replace(cfg, data=replace(cfg.data, corpora=corpora))
+    # the loader workers take cores of their own: threads beyond the rest contend with them
+    torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) - cfg.data.num_workers))
+    log.info("training on %d thread(s) + %d loader worker(s)", torch.get_num_threads(), cfg.data.num_workers)
     t0 = time.perf_counter()
     Trainer(cfg).fit()
     wall = time.perf_counter() - t0
-    done.write_text(json.dumps({"wall_s": wall, "steps": steps}))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(len(os.sched_getaffinity(0)))  # evaluation has the cores to itself again
+    done.write_text(json.dumps({"wall_s": wall, "steps": steps, "threads": threads,
+                                "loader_workers": cfg.data.num_workers}))  # fmt: skip
     return resolve_checkpoint("latest", out), wall
 
 

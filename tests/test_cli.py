@@ -31,6 +31,30 @@ def test_inspect_reports_layout_and_valid_episodes(dataset, capsys):
         assert needle in out, needle
 
 
+def test_inspect_lists_every_distinct_calibration(tmp_path, capsys):
+    """Episodes recorded after the front camera was moved carry their own calibration: inspect shows each
+    calibration with the episodes it covers (it showed only the first episode's)."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    eps = [make_episode(seed=i, length=12, image_size=(32, 48), episode_id=str(i)) for i in range(3)]
+    pose = np.array(eps[2].cameras["front"].T_world_cam, np.float64)
+    pose[:3, 3] += (0.25, 0.0, 0.0)
+    moved = replace(eps[2].cameras["front"], T_world_cam=pose)
+    eps[2] = replace(eps[2], cameras={**eps[2].cameras, "front": moved})
+    root = write_lerobot_dataset(eps, tmp_path / "moved")
+    assert main(["inspect", str(root), "--json"]) == 0
+    cals = json.loads(capsys.readouterr().out)["calibrations"]
+    assert [c["episodes"] for c in cals] == [[0, 1], [2]]
+    front = [{r[0]: r[4] for r in c["cameras"]}["front"] for c in cals]
+    assert front[0] != front[1] and f"{pose[0, 3]:.3f}" in front[1]
+    assert main(["inspect", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert "cameras of episodes 0-1 (calibration 1 of 2" in out
+    assert "cameras of episodes 2 (calibration 2 of 2" in out
+
+
 def test_inspect_json_and_problem_exit_code(dataset, tmp_path, capsys):
     assert main(["inspect", str(dataset), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)

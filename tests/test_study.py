@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from ervla.cli import main
+from ervla.cli import EXIT_USAGE, main
 from ervla.study import PAPER_LIBERO_PLUS, ROWS, format_table, wilson
 
 
@@ -65,3 +65,34 @@ def test_sim_corpus_keeps_the_experts_rare_saturated_corrections(tmp_path):
         convert_dataset(demos, str(tmp_path / "plain"), "demos")
     corpus = Corpus(build_sim_corpus(tmp_path / "sim", "clearing/basic/red_can", 0.0, 2))
     assert corpus.num_episodes == 2
+
+
+def test_study_caches_runs_and_evaluations_and_refuses_a_changed_recipe(tmp_path, monkeypatch, caplog):
+    """A rerun of a finished study trains and evaluates nothing (a stopped study resumes where it was);
+    the same runs read with another recipe are refused instead of silently reused; --jobs 2 trains the
+    runs in processes of their own and gives the table of the in-process study."""
+    import ervla.eval.runner as runner
+
+    out = tmp_path / "study"
+    argv = ["study", "ablations", "--quick", "--out", str(out), "--rows", "No CoT", "No Choice (E2E)"]
+    assert main(argv) == 0
+    first = json.loads((out / "study.json").read_text())
+    caches = sorted((out / "runs").rglob("eval/no-cot-*.json"))
+    assert len(caches) == 2  # one evaluation per run, beside it
+
+    def no_eval(*a, **k):
+        raise AssertionError("a cached run was evaluated again")
+
+    monkeypatch.setattr(runner, "evaluate", no_eval)
+    assert main(argv) == 0
+    assert json.loads((out / "study.json").read_text())["rows"] == first["rows"]
+    assert main([*argv, "--set", "optim.lr=0.01"]) == EXIT_USAGE
+    assert "trained with another recipe" in caplog.text and "--out" in caplog.text
+    monkeypatch.undo()
+
+    par = tmp_path / "par"
+    assert main([*argv[:4], str(par), *argv[5:], "--jobs", "2"]) == 0
+    rows = json.loads((par / "study.json").read_text())["rows"]
+    assert rows.keys() == first["rows"].keys()
+    for row, modes in rows.items():
+        assert modes["no_cot"]["episodes"] == first["rows"][row]["no_cot"]["episodes"] == 1

@@ -21,9 +21,11 @@ annotate -> shards), cached under the output folder. `--quick` shrinks everythin
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
+import os
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -76,6 +78,10 @@ class StudyArgs:
     max_steps: int | None = None  # evaluation step budget; None = the task's own
     execute_steps: int = 4  # actions executed per chunk before re-querying
     modes: tuple[str, ...] = ("no_cot",)  # policy modes evaluated: "no_cot", "cot", "refresh=k"
+    # evaluation perturbations, e.g. "robot_init=0.03": with one layout and an unjittered start a
+    # deterministic head (the choice branch) repeats one rollout in every episode
+    perturbations: str = ""
+    jobs: int = 1  # (row, seed) runs trained + evaluated at once, one process each, the cores split evenly
     set: tuple[str, ...] = ()  # extra overrides for every row (dotted=value)
     out: Path = Path("runs/study/ablations")  # runs, table.md and study.json
     quick: bool = False  # seconds: 1 demo at 64 px, 2 steps, 1 short episode, 1 seed (a smoke run)
@@ -138,30 +144,62 @@ def _train(args: StudyArgs, row: str, seed: int, corpus: str, steps: int, run: P
     from ervla.train.trainer import Trainer
 
     done = run / "study_done.json"
-    if done.exists():
-        return resolve_checkpoint("latest", run)
     ov = [*BASE_OVERRIDES, *ROWS[row], *args.set, f"seed={seed}", f"steps={steps}", f"output_dir={run}",
           f"checkpoint.every={steps}", "checkpoint.keep_last=1", "val.every=0", "log.progress=false",
           "log.tensorboard=false"]  # fmt: skip
     if args.backbone is not None:
         ov.append(f"model.backbone.model_id={args.backbone}")
+    recipe = {"preset": args.preset, "corpus": corpus, "overrides": ov}
+    if done.exists():
+        prev = json.loads(done.read_text())
+        if prev.get("recipe") != recipe:
+            raise ValueError(f"{run} was trained with another recipe ({prev.get('recipe')}); pass another "
+                             "--out (or delete that run) to train this one")  # fmt: skip
+        return resolve_checkpoint("latest", run)
     cfg = get_train_preset(args.preset, ov)
     cfg = replace(cfg, data=replace(cfg.data, corpora=(CorpusEntry("study", corpus, 1.0),)))
     records = Trainer(cfg).fit()
-    done.write_text(json.dumps({"row": row, "seed": seed, "steps": steps, "last": records[-1]}))
+    done.write_text(json.dumps({"row": row, "seed": seed, "steps": steps, "recipe": recipe,
+                                "last": records[-1]}))  # fmt: skip
     return resolve_checkpoint("latest", run)
 
 
 def _evaluate(args: StudyArgs, ckpt: Path, mode: str, episodes: int, max_steps: int | None) -> list[dict]:
+    """Episode records of one checkpoint in one mode, cached beside the run (keyed by every setting that
+    changes them): a study that is stopped, or rerun with more rows, does not evaluate a run twice."""
     from ervla.eval.runner import EvalConfig, evaluate
     from ervla.policy import ErvlaPolicy, PolicyConfig
 
+    setting = {"mode": mode, "episodes": episodes, "seed": 100_000, "tasks": args.tasks,
+               "layout_spread": args.layout_spread, "max_steps": max_steps,
+               "execute_steps": args.execute_steps, "perturbations": args.perturbations}  # fmt: skip
+    key = hashlib.sha256(json.dumps(setting, sort_keys=True).encode()).hexdigest()[:16]
+    cache = ckpt.parent.parent / "eval" / f"{re.sub(r'[^a-z0-9]+', '-', mode)}-{key}.json"
+    if cache.exists():
+        return json.loads(cache.read_text())["records"]
     policy = ErvlaPolicy.load(ckpt, cfg=PolicyConfig(mode=mode))
     views = policy.processor.cfg.views
     cfg = EvalConfig(tasks=args.tasks, episodes=episodes, seed=100_000, layout_spread=args.layout_spread,
-                     max_steps=max_steps, execute_steps=args.execute_steps,
+                     max_steps=max_steps, execute_steps=args.execute_steps, perturbations=args.perturbations,
                      cameras=tuple(views) if views else None, progress=False)  # fmt: skip
-    return [r.to_dict() for r in evaluate(policy, cfg).records]
+    records = [r.to_dict() for r in evaluate(policy, cfg).records]
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"setting": setting, "checkpoint": str(ckpt), "records": records}))
+    tmp.replace(cache)  # atomic: a killed study leaves no half-written cache
+    return records
+
+
+def _run_one(job: tuple[StudyArgs, str, int, str, int, Path, int, int | None, int]) -> tuple:
+    """Train one (row, seed) and evaluate it in every mode -> (row, seed, {mode: records}); a process of its
+    own when jobs > 1."""
+    args, row, seed, corpus, steps, run, episodes, max_steps, threads = job
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+    ckpt = _train(args, row, seed, corpus, steps, run)
+    return row, seed, {mode: _evaluate(args, ckpt, mode, episodes, max_steps) for mode in args.modes}
 
 
 def summarize(records: list[dict]) -> dict:
@@ -243,20 +281,38 @@ def run_study(args: StudyArgs) -> dict:
             if not (tiny / "config.json").exists():
                 build_tiny_checkpoint(tiny)
             args = replace(args, backbone=str(tiny))
-    rows: dict[str, dict] = {}
+    jobs = []
     for row in args.rows:
-        per_mode: dict[str, list[dict]] = {m: [] for m in args.modes}
         # one folder name per row ("Choice w/o KT" -> choice-w-o-kt: a "/" would nest folders)
         slug = re.sub(r"[^a-z0-9]+", "-", row.lower().replace("+", "plus")).strip("-")
-        for seed in seeds:
-            ckpt = _train(args, row, seed, corpus, steps, out / "runs" / slug / f"seed-{seed}")
-            for mode in args.modes:
-                per_mode[mode] += _evaluate(args, ckpt, mode, episodes, max_steps)
+        jobs += [(row, seed, out / "runs" / slug / f"seed-{seed}") for seed in seeds]
+    n_par = max(1, min(args.jobs, len(jobs)))
+    threads = max(1, len(os.sched_getaffinity(0)) // n_par) if n_par > 1 else 0
+    payload = [(args, row, seed, corpus, steps, run, episodes, max_steps, threads) for row, seed, run in jobs]
+    done: dict[tuple[str, int], dict[str, list[dict]]] = {}
+    if n_par == 1:
+        for job in payload:
+            row, seed, res = _run_one(job)
+            done[(row, seed)] = res
+    else:
+        from ervla.annotate.executors import PoolExecutor
+
+        pool = PoolExecutor(n_par)  # spawned workers that die with this process
+        try:
+            for row, seed, res in pool.map_unordered(_run_one, payload):
+                done[(row, seed)] = res
+                log.info("%s seed %d done (%d of %d runs)", row, seed, len(done), len(payload))
+        finally:
+            pool.close()
+    rows: dict[str, dict] = {}
+    for row in args.rows:
+        per_mode = {m: [r for seed in seeds for r in done[(row, seed)][m]] for m in args.modes}
         rows[row] = {m: summarize(recs) for m, recs in per_mode.items()}
         log.info("%s: %s", row, {m: round(s["success_rate"], 2) for m, s in rows[row].items()})
     result = {
         "preset": args.preset, "corpus": corpus, "steps": steps, "seeds": list(seeds), "tasks": args.tasks,
         "layout_spread": args.layout_spread, "episodes_per_seed": episodes, "modes": list(args.modes),
+        "perturbations": args.perturbations, "overrides": [*BASE_OVERRIDES, *args.set],
         "rows": rows,
         "note": (f"{len(seeds)} seed(s) x {episodes} episode(s) per row and mode, {steps} steps each; the "
                  "paper's numbers are LIBERO-Plus totals of Qwen3-VL-4B runs, so only orderings compare."),

@@ -120,6 +120,22 @@ def _camera_rows(ep: Episode) -> list[list[str]]:
     return rows
 
 
+def _calibration_key(ep: Episode) -> tuple:
+    # per-step extrinsics are listed as "per step (T)": the count is the episode's length, not a calibration
+    return tuple((*r[:4], r[4].split(" (")[0] if r[4].startswith("per step") else r[4])
+                 for r in _camera_rows(ep))  # fmt: skip
+
+
+def _spans(indices: list[int]) -> str:
+    """[0, 1, 2, 5, 7, 8] -> "0-2, 5, 7-8"."""
+    out, start = [], indices[0]
+    for a, b in zip(indices, [*indices[1:], None], strict=True):
+        if b != a + 1:
+            out.append(str(a) if a == start else f"{start}-{a}")
+            start = b
+    return ", ".join(out)
+
+
 def layout(ep: Episode) -> dict[str, Any]:
     """State and action layout of an episode (names of every dimension, the action convention)."""
     spec = ep.action_spec
@@ -152,12 +168,16 @@ def inspect_dataset(args: InspectArgs, console: Console | None = None) -> int:
     reports: list[EpisodeReport] = []
     first: Episode | None = None
     arrays: list[tuple[str, np.ndarray, np.ndarray]] = []
+    # distinct camera calibrations -> (the rows of the first episode that has it, the episodes that do)
+    calibrations: dict[tuple, tuple[list[list[str]], list[int]]] = {}
     for i in range(len(src)):
         ep, rep = check_episode(
             src, i, require_calibration=args.require_calibration, check_frames=args.check_frames
         )
         first = first or ep
         reports.append(rep)
+        if ep is not None:
+            calibrations.setdefault(_calibration_key(ep), (_camera_rows(ep), []))[1].append(i)
         if ep is not None and not rep.problems:
             arrays.append((ep.episode_id, np.asarray(ep.actions), ep.state_vector("rot6d")))
     outliers, n_outliers = dataset_outliers(  # rot6d: continuous (axis-angle jumps near half turns)
@@ -175,6 +195,7 @@ def inspect_dataset(args: InspectArgs, console: Console | None = None) -> int:
             "describe": desc,
             "layout": layout(first) if first else None,
             "cameras": _camera_rows(first) if first else [],
+            "calibrations": [{"episodes": eps, "cameras": rows} for rows, eps in calibrations.values()],
             "episodes": [r.__dict__ for r in reports],
             "invalid_episodes": len(bad),
             "outliers": [o.to_dict() for o in outliers],
@@ -192,13 +213,18 @@ def inspect_dataset(args: InspectArgs, console: Console | None = None) -> int:
             head.add_row(k, str(desc[k]))
     head.add_row("episodes read", f"{len(reports)} ({len(bad)} with problems)")
     console.print(head)
-    if first is not None:
-        cams = Table(title="cameras (OpenCV convention, T_world_cam camera-to-world)")
+    for n, (rows, eps_of) in enumerate(calibrations.values()):
+        title = "cameras (OpenCV convention, T_world_cam camera-to-world)"
+        if len(calibrations) > 1:  # sessions recorded with cameras moved or re-calibrated in between
+            title = f"cameras of episodes {_spans(eps_of)} (calibration {n + 1} of {len(calibrations)}; "
+            title += "OpenCV convention, T_world_cam camera-to-world)"
+        cams = Table(title=title)
         for col in ("name", "size", "kind", "intrinsics", "extrinsics"):
             cams.add_column(col)
-        for row in _camera_rows(first):
+        for row in rows:
             cams.add_row(*row)
         console.print(cams)
+    if first is not None:
         lay = layout(first)
         st = Table(title="state / action layout")
         st.add_column("vector")

@@ -263,6 +263,8 @@ def learn_cpu() -> TrainConfig:
       grasp + lift by step 500 instead of 1250), a normalization scale floor (0.25 x the median scale:
       the roll / pitch tracking jitter no longer dominates the losses, choice loss halved) and a two-layer
       choice head (hidden 256: the linear head could not express the sharp gripper / phase switches).
+    One data-loader worker: on 2 cores, 1 training thread + 1 loader process beats 2 training threads
+    without one (0.43 vs 0.58 s/step; 2 threads + 1 worker: 0.51, the three contend).
     Steps are a budget knob: the benchmark sets them from minutes of training."""
     base = get_preset("tiny")
     model = replace(
@@ -277,6 +279,9 @@ def learn_cpu() -> TrainConfig:
         data=DataConfig(
             corpora=(CorpusEntry("learn", "runs/learn/corpus", 1.0),),
             sample=SampleConfig(horizon=8, truncation="repeat", scale_floor=0.25),
+            # JPEG decode + augmentation are ~40% of a step in-process; one worker overlaps them with the
+            # model on a second core (measured: 0.58 -> 0.43 s/step on this 2-core machine)
+            num_workers=1,
         ),
         optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=100, ema_decay=0.995),
         steps=3000,
