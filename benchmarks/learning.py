@@ -67,9 +67,10 @@ TARGETS = {
     # in +-90 deg), a new placement per episode; 120 demonstrations of one style; measured with the readout:
     # 8000 steps (82.8 min on one core), choice 0.50 [0.30, 0.70], flow 0.45; without it 0/20 after 12000
     "random-half": Target("clearing/basic/red_can", 0.5, 120, 8000, 7, 0.0, 0.0, ("",), overrides=READOUT),
-    # every episode its own object positions and yaws; measured with the readout: 10000 steps (121.7 min on
-    # one busy core), choice 0.80 [0.58, 0.92], flow 0.20 [0.08, 0.42] over 20 episodes (4 per task)
-    "random": Target("clearing/basic", 1.0, 120, 10000, 7, 0.004, 0.1, ("",), overrides=READOUT),
+    # every episode its own object positions and yaws; measured with the readout (20 episodes, 4 per task):
+    # 8000 steps in 69.5 min on 2 cores, choice 0.60 [0.39, 0.78], flow 0.20 [0.08, 0.42]; 10000 steps
+    # (121.7 min on one busy core) choice 0.80 [0.58, 0.92], flow 0.20
+    "random": Target("clearing/basic", 1.0, 120, 8000, 7, 0.004, 0.1, ("",), overrides=READOUT),
 }
 VIEWS = ("front", "wrist")
 
@@ -111,7 +112,9 @@ def train(
     return resolve_checkpoint("latest", out), wall
 
 
-def closed_loop(ckpt: Path, target: Target, episodes: int, execute: int, perturbations: str) -> dict:
+def closed_loop(
+    ckpt: Path, target: Target, episodes: int, execute: int, perturbations: str, envs: int
+) -> dict:
     """Both heads of the checkpoint (DiT flow samples and the choice branch's best-scored candidate), the
     scripted expert and a random policy, on the same unseen seeds, step budget and stop rule."""
     from ervla.eval.runner import EvalConfig, evaluate, evaluate_references
@@ -120,7 +123,7 @@ def closed_loop(ckpt: Path, target: Target, episodes: int, execute: int, perturb
 
     cfg = EvalConfig(tasks=target.tasks, episodes=episodes, seed=100_000, layout_spread=target.layout_spread,
                      perturbations=perturbations, cameras=VIEWS, execute_steps=execute,
-                     progress=True)  # fmt: skip
+                     num_envs=envs, progress=True)  # fmt: skip
     res = {
         "choice head": evaluate(ErvlaPolicy.load(ckpt, cfg=PolicyConfig(use_choice=True)), cfg),
         "flow (DiT)": evaluate(ErvlaPolicy.load(ckpt), cfg),
@@ -182,6 +185,8 @@ def main() -> None:
     p.add_argument("--steps", type=int, help="training steps (default per target)")
     p.add_argument("--eval-episodes", type=int, default=20, help="closed-loop episodes per task")
     p.add_argument("--execute", type=int, default=4, help="actions executed per chunk before re-querying")
+    p.add_argument("--num-envs", type=int, default=8,
+                   help="closed-loop episodes in lockstep, one batched policy forward per step")  # fmt: skip
     p.add_argument("--set", action="append", default=[], help="extra learn-cpu overrides (dotted=value)")
     p.add_argument("--vqa-scenes", type=int, help="simulator scenes of object-box VQA mixed into training")
     p.add_argument("--vqa-weight", type=float, help="mixture weight of that VQA corpus (demonstrations: 1)")
@@ -224,7 +229,8 @@ def main() -> None:
     overrides = [*target.overrides, *args.set]
     ckpt, wall = train(c_train, out / "train", out / "tiny-backbone", n_steps, overrides, vqa)
     ol = {h: open_loop(ckpt, c_held, c_train, h == "choice head") for h in ("choice head", "flow (DiT)")}
-    cl = {p: closed_loop(ckpt, target, args.eval_episodes, args.execute, p) for p in target.evals}
+    cl = {p: closed_loop(ckpt, target, args.eval_episodes, args.execute, p, args.num_envs)
+          for p in target.evals}  # fmt: skip
     report = {"target": args.target, **asdict(target), "demonstrations": n_demo,
               "steps": n_steps, "train_wall_min": wall / 60, "cores": cores, "checkpoint": str(ckpt),
               "overrides": overrides, "closed_loop": cl, "open_loop": ol}  # fmt: skip
@@ -232,7 +238,8 @@ def main() -> None:
     print(
         f"\nlearning benchmark: {tasks} (layout spread {spread:g}), {n_demo} demos, {n_steps} steps of "
         f"learn-cpu in {wall / 60:.1f} min on {cores} core(s); DART {target.action_noise * 1000:g} mm, "
-        f"start jitter {target.init_jitter:g}; eval seeds >= 100000, execute {args.execute}"
+        f"start jitter {target.init_jitter:g}; eval seeds >= 100000, execute {args.execute}, "
+        f"{args.num_envs} envs in lockstep"
         + (f"; scene VQA {target.vqa_scenes}, weight {target.vqa_weight:g}" if target.vqa_scenes else "")
         + (f"; overrides {' '.join(overrides)}" if overrides else "")
     )

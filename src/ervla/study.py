@@ -82,6 +82,7 @@ class StudyArgs:
     # deterministic head (the choice branch) repeats one rollout in every episode
     perturbations: str = ""
     jobs: int = 1  # (row, seed) runs trained + evaluated at once, one process each, the cores split evenly
+    num_envs: int = 8  # evaluation episodes run in lockstep, one batched policy forward per step
     set: tuple[str, ...] = ()  # extra overrides for every row (dotted=value)
     out: Path = Path("runs/study/ablations")  # runs, table.md and study.json
     quick: bool = False  # seconds: 1 demo at 64 px, 2 steps, 1 short episode, 1 seed (a smoke run)
@@ -172,7 +173,8 @@ def _evaluate(args: StudyArgs, ckpt: Path, mode: str, episodes: int, max_steps: 
 
     setting = {"mode": mode, "episodes": episodes, "seed": 100_000, "tasks": args.tasks,
                "layout_spread": args.layout_spread, "max_steps": max_steps,
-               "execute_steps": args.execute_steps, "perturbations": args.perturbations}  # fmt: skip
+               "execute_steps": args.execute_steps, "perturbations": args.perturbations,
+               "num_envs": args.num_envs}  # fmt: skip
     key = hashlib.sha256(json.dumps(setting, sort_keys=True).encode()).hexdigest()[:16]
     cache = ckpt.parent.parent / "eval" / f"{re.sub(r'[^a-z0-9]+', '-', mode)}-{key}.json"
     if cache.exists():
@@ -181,7 +183,8 @@ def _evaluate(args: StudyArgs, ckpt: Path, mode: str, episodes: int, max_steps: 
     views = policy.processor.cfg.views
     cfg = EvalConfig(tasks=args.tasks, episodes=episodes, seed=100_000, layout_spread=args.layout_spread,
                      max_steps=max_steps, execute_steps=args.execute_steps, perturbations=args.perturbations,
-                     cameras=tuple(views) if views else None, progress=False)  # fmt: skip
+                     num_envs=args.num_envs, cameras=tuple(views) if views else None,
+                     progress=False)  # fmt: skip
     records = [r.to_dict() for r in evaluate(policy, cfg).records]
     cache.parent.mkdir(parents=True, exist_ok=True)
     tmp = cache.with_suffix(".tmp")
