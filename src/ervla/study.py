@@ -34,6 +34,8 @@ from typing import Literal
 import numpy as np
 import tyro
 
+from ervla.io_utils import atomic_write_json
+
 log = logging.getLogger(__name__)
 
 # row -> overrides of the preset (on top of BASE_OVERRIDES)
@@ -160,8 +162,8 @@ def _train(args: StudyArgs, row: str, seed: int, corpus: str, steps: int, run: P
     cfg = get_train_preset(args.preset, ov)
     cfg = replace(cfg, data=replace(cfg.data, corpora=(CorpusEntry("study", corpus, 1.0),)))
     records = Trainer(cfg).fit()
-    done.write_text(json.dumps({"row": row, "seed": seed, "steps": steps, "recipe": recipe,
-                                "last": records[-1]}))  # fmt: skip
+    # the marker a rerun trusts: written whole or not at all
+    atomic_write_json(done, {"row": row, "seed": seed, "steps": steps, "recipe": recipe, "last": records[-1]})
     return resolve_checkpoint("latest", run)
 
 
@@ -187,9 +189,8 @@ def _evaluate(args: StudyArgs, ckpt: Path, mode: str, episodes: int, max_steps: 
                      progress=False)  # fmt: skip
     records = [r.to_dict() for r in evaluate(policy, cfg).records]
     cache.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cache.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"setting": setting, "checkpoint": str(ckpt), "records": records}))
-    tmp.replace(cache)  # atomic: a killed study leaves no half-written cache
+    # atomic: a killed study leaves no half-written cache
+    atomic_write_json(cache, {"setting": setting, "checkpoint": str(ckpt), "records": records}, indent=None)
     return records
 
 
