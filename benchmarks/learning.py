@@ -21,9 +21,11 @@ every core this process may use (the figures say how many and how long).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
 import os
+import re
 import shutil
 import time
 from dataclasses import asdict, dataclass, replace
@@ -112,40 +114,60 @@ def train(
     return resolve_checkpoint("latest", out), wall
 
 
+def heads(noise_scales: tuple[float, ...]) -> dict[str, dict]:
+    """Report name -> PolicyConfig fields: the choice branch's best-scored candidate, then the DiT's flow
+    samples at each noise scale (1 = a sample of the learned distribution, 0 = the ODE from zero noise)."""
+    out: dict[str, dict] = {"choice head": {"use_choice": True}}
+    for s in noise_scales:
+        out["flow (DiT)" if s == 1 else f"flow, noise {s:g}"] = {"noise_scale": s}
+    return out
+
+
 def closed_loop(
-    ckpt: Path, target: Target, episodes: int, execute: int, perturbations: str, envs: int
-) -> dict:
-    """Both heads of the checkpoint (DiT flow samples and the choice branch's best-scored candidate), the
-    scripted expert and a random policy, on the same unseen seeds, step budget and stop rule."""
+    ckpt: Path, target: Target, episodes: int, execute: int, perturbations: str, envs: int,
+    noise_scales: tuple[float, ...],
+) -> dict:  # fmt: skip
+    """Every head of `heads`, the scripted expert and a random policy, on the same unseen seeds, step
+    budget and stop rule."""
     from ervla.eval.runner import EvalConfig, evaluate, evaluate_references
+    from ervla.io_utils import atomic_write_json
     from ervla.policy import ErvlaPolicy, PolicyConfig
     from ervla.study import wilson
 
     cfg = EvalConfig(tasks=target.tasks, episodes=episodes, seed=100_000, layout_spread=target.layout_spread,
                      perturbations=perturbations, cameras=VIEWS, execute_steps=execute,
                      num_envs=envs, progress=True)  # fmt: skip
-    res = {
-        "choice head": evaluate(ErvlaPolicy.load(ckpt, cfg=PolicyConfig(use_choice=True)), cfg),
-        "flow (DiT)": evaluate(ErvlaPolicy.load(ckpt), cfg),
-        **evaluate_references(cfg),
-    }
+
+    def summary(r) -> dict:
+        n, k = len(r.records), sum(x.success for x in r.records)
+        progress = float(np.mean([x.max_progress for x in r.records]))
+        return {"success_rate": k / n, "ci95": wilson(k, n), "episodes": n, "progress": progress,
+                "wall_s": r.wall_s}  # fmt: skip
+
+    # each head's result is cached beside the checkpoint, keyed by the head and every evaluation setting:
+    # a rerun with another --flow-noise-scales evaluates only the new heads
+    setting = {k: v for k, v in asdict(cfg).items() if k != "progress"}
     out = {}
-    for name, r in res.items():
-        n = len(r.records)
-        k = sum(x.success for x in r.records)
-        out[name] = {
-            "success_rate": k / n, "ci95": wilson(k, n), "episodes": n,
-            "progress": float(np.mean([x.max_progress for x in r.records])), "wall_s": r.wall_s,
-        }  # fmt: skip
+    for name, h in heads(noise_scales).items():
+        key = hashlib.sha256(json.dumps([str(ckpt), h, setting], sort_keys=True, default=str).encode())
+        cache = (
+            ckpt.parent.parent / "eval" / f"{re.sub(r'[^a-z0-9]+', '-', name)}-{key.hexdigest()[:16]}.json"
+        )
+        if not cache.exists():
+            result = summary(evaluate(ErvlaPolicy.load(ckpt, cfg=PolicyConfig(**h)), cfg))
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(cache, {"head": h, "setting": setting, "result": result}, indent=None)
+        out[name] = json.loads(cache.read_text())["result"]
+    out |= {name: summary(r) for name, r in evaluate_references(cfg).items()}
     return out
 
 
-def open_loop(ckpt: Path, held_out: str, train_corpus: str, use_choice: bool) -> dict:
+def open_loop(ckpt: Path, held_out: str, train_corpus: str, head: dict) -> dict:
     """Held-out demonstrations: raw-unit action MAE of the policy vs the mean action, and image swaps."""
     from ervla.data.corpus import Corpus
     from ervla.policy import ErvlaPolicy, PolicyConfig
 
-    policy = ErvlaPolicy.load(ckpt, cfg=PolicyConfig(use_choice=use_choice))
+    policy = ErvlaPolicy.load(ckpt, cfg=PolicyConfig(**head))
     tr, ho = Corpus(train_corpus), Corpus(held_out)
     mean = np.concatenate([tr.episode_arrays(e)[0] for e in range(tr.num_episodes)]).mean(0)
     err, base, swap, gt_diff = [], [], [], []
@@ -187,12 +209,20 @@ def main() -> None:
     p.add_argument("--execute", type=int, default=4, help="actions executed per chunk before re-querying")
     p.add_argument("--num-envs", type=int, default=8,
                    help="closed-loop episodes in lockstep, one batched policy forward per step")  # fmt: skip
+    p.add_argument("--flow-noise-scales", default="1",
+                   help="noise scales (temperatures) the flow head is judged at, e.g. 1,0")  # fmt: skip
     p.add_argument("--set", action="append", default=[], help="extra learn-cpu overrides (dotted=value)")
     p.add_argument("--vqa-scenes", type=int, help="simulator scenes of object-box VQA mixed into training")
     p.add_argument("--vqa-weight", type=float, help="mixture weight of that VQA corpus (demonstrations: 1)")
     p.add_argument("--out", type=Path, default=None, help="work folder (default runs/learning/<target>)")
     p.add_argument("--fresh", action="store_true", help="delete the work folder first")
     args = p.parse_args()
+    try:
+        scales = tuple(float(x) for x in args.flow_noise_scales.split(",") if x.strip())
+    except ValueError:
+        p.error(f"--flow-noise-scales {args.flow_noise_scales!r}: use numbers >= 0 joined by ',' (1,0)")
+    if not scales or min(scales) < 0:
+        p.error(f"--flow-noise-scales {args.flow_noise_scales!r}: use numbers >= 0 joined by ',' (1,0)")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     import torch
 
@@ -228,8 +258,8 @@ def main() -> None:
         vqa = (str(v_dir), target.vqa_weight)
     overrides = [*target.overrides, *args.set]
     ckpt, wall = train(c_train, out / "train", out / "tiny-backbone", n_steps, overrides, vqa)
-    ol = {h: open_loop(ckpt, c_held, c_train, h == "choice head") for h in ("choice head", "flow (DiT)")}
-    cl = {p: closed_loop(ckpt, target, args.eval_episodes, args.execute, p, args.num_envs)
+    ol = {name: open_loop(ckpt, c_held, c_train, h) for name, h in heads(scales).items()}
+    cl = {p: closed_loop(ckpt, target, args.eval_episodes, args.execute, p, args.num_envs, scales)
           for p in target.evals}  # fmt: skip
     report = {"target": args.target, **asdict(target), "demonstrations": n_demo,
               "steps": n_steps, "train_wall_min": wall / 60, "cores": cores, "checkpoint": str(ckpt),
@@ -247,7 +277,7 @@ def main() -> None:
         print(f"  closed loop, {pert if pert else 'start as demonstrated'}:")
         for name, r in table.items():
             lo, hi = r["ci95"]
-            print(f"    {name:12s} SR {r['success_rate']:.2f}  95% CI [{lo:.2f}, {hi:.2f}]  "
+            print(f"    {name:16s} SR {r['success_rate']:.2f}  95% CI [{lo:.2f}, {hi:.2f}]  "
                   f"max progress {r['progress']:.2f}  ({r['episodes']} episodes)")  # fmt: skip
     for head, o in ol.items():
         print(f"  {head}, open loop on {o['samples']} held-out chunks (MAE per step: mm / mrad / gripper):")

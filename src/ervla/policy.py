@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
@@ -89,6 +90,10 @@ class PolicyConfig:
 
     mode: str = "no_cot"  # "no_cot" | "cot" | "refresh=k" (see the module docstring)
     num_steps: int | None = None  # Euler steps; None = the checkpoint's flow.num_steps
+    # flow sampling temperature: the initial noise is noise_scale * N(0, I). 1 = a sample of the learned
+    # distribution (pi0's); 0 = the deterministic ODE from the noise mean, which drops the sample's spread
+    # (measured on the randomized CPU target: open-loop 8.4 -> 4.9 mm/step, see README "Learning on a CPU")
+    noise_scale: float = 1.0
     max_cot_tokens: int = 512  # generation cap for the CoT text
     min_cot_tokens: int = 0  # force at least this many CoT tokens (benchmarks at the paper's lengths)
     seed: int | None = 0  # noise seed of the policy's generator; None = a random seed
@@ -102,6 +107,11 @@ class PolicyConfig:
         self.refresh_every  # noqa: B018 -- validates mode
         if self.num_steps is not None and self.num_steps < 1:
             raise ValueError(f"policy.num_steps={self.num_steps}; use None or at least 1")
+        if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0):
+            raise ValueError(
+                f"policy.noise_scale={self.noise_scale}; use a finite value >= 0 "
+                "(1 = a sample, 0 = deterministic)"
+            )
         if not 0 <= self.min_cot_tokens <= self.max_cot_tokens:
             raise ValueError(
                 f"policy.min_cot_tokens={self.min_cot_tokens} must be in [0, max_cot_tokens="
@@ -556,12 +566,18 @@ class ErvlaPolicy:
         batch = self._to_device(self.processor([sample], train=False))
         t1 = time.perf_counter()
         out = self.model.predict(
-            batch, state_t, dim_mask=self._dim_mask, num_steps=self.cfg.num_steps, generator=ep.generator
+            batch, state_t, dim_mask=self._dim_mask, noise=self._noise(ep), num_steps=self.cfg.num_steps
         )
         chunk = out["choice_actions"] if self.cfg.use_choice and "choice_actions" in out else out["actions"]
         actions, clipped = self._guard_chunk(chunk[0].float().cpu().numpy(), obs["state"])
         timing["act"] = time.perf_counter() - t1
         return {"actions": actions, "cot": sample.get("cot_text"), "timing": timing, "clipped": clipped}
+
+    def _noise(self, ep: EpisodeState) -> torch.Tensor:
+        """The flow's initial noise (1, T, action_dim) from the episode's generator, times noise_scale
+        (drawn even at scale 0, so a scale never shifts the generator's stream for later calls)."""
+        shape = (1, self.model.cfg.horizon, self.model.cfg.action_dim)
+        return torch.randn(*shape, generator=ep.generator) * self.cfg.noise_scale
 
     def _guard_chunk(self, chunk: np.ndarray, state: Any) -> tuple[np.ndarray, np.ndarray]:
         """normalized padded chunk (T, 60), raw state (S,) -> (T, D) float32 in the dataset's convention,
@@ -654,8 +670,7 @@ class ErvlaPolicy:
                 sample["cot_text"] = ep.cot
             samples.append(sample)
         t1 = time.perf_counter()
-        shape = (1, self.model.cfg.horizon, self.model.cfg.action_dim)
-        noise = torch.cat([torch.randn(*shape, generator=ep.generator) for ep in episodes])
+        noise = torch.cat([self._noise(ep) for ep in episodes])
         batch = self._to_device(self.processor(samples, train=False))
         out = self.model.predict(
             batch, state_t, dim_mask=self._dim_mask, noise=noise, num_steps=self.cfg.num_steps

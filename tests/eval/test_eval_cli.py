@@ -39,6 +39,8 @@ def _errors(caplog) -> list[str]:
          "--mode cot applies to a checkpoint; the scripted expert (--expert) reads simulator state and has "
          "no reasoning mode: drop --mode or evaluate --checkpoint PATH"),
         (["--expert", "--head", "choice"], "--head choice applies to a checkpoint; drop it with --expert"),
+        (["--expert", "--noise-scale", "0"],
+         "--noise-scale 0.0 applies to a checkpoint; drop it with --expert"),
         (["--expert", "--episodes", "0"], "--episodes 0: use an integer >= 1"),
         (["--expert", "--cameras", "top"],
          "--cameras 'top': unknown views ['top']; use 'auto' or of ('front', 'side', 'wrist')"),
@@ -133,10 +135,11 @@ def test_head_choice_executes_the_choice_heads_chunk(tiny_policy_dir, tmp_path, 
     monkeypatch.setattr(ERVLA, "predict", predict)
     monkeypatch.setattr(TabletopEnv, "step", lambda self, a: sent.append(np.array(a)) or orig_step(self, a))
     argv = ["eval", "--checkpoint", str(tiny_policy_dir), "--tasks", CAN, *QUICK, "--references", "",
-            "--stall-steps", "0", "--head", "choice", "--out", str(tmp_path)]  # fmt: skip
+            "--stall-steps", "0", "--head", "choice", "--noise-scale", "0.5",
+            "--out", str(tmp_path)]  # fmt: skip
     assert main(argv) == 0
     (pol,) = loaded
-    assert pol.cfg.use_choice
+    assert pol.cfg.use_choice and pol.cfg.noise_scale == 0.5
     out = preds[-1]  # the last query of the run (estimate probe queries come first)
     state = np.zeros(pol.model.cfg.backbone.state_dim)  # no deltas in this policy: the state is unused
     choice = pol._guard_chunk(out["choice_actions"][0].float().numpy(), state)[0]

@@ -134,6 +134,43 @@ def test_refresh_every():
     assert PolicyConfig(mode="refresh=5").refresh_every == 5
 
 
+def test_noise_scale_scales_the_flow_noise_and_zero_is_deterministic(policy):
+    """noise_scale multiplies the seeded initial noise; at 0 every seed gives the ODE from x = 0."""
+    norm = Normalizer(make_stats(), "gaussian")
+    state = torch.zeros(1, 60)
+    state[0, :STATE_DIM] = torch.as_tensor(
+        norm.normalize("observation.state", obs()["state"]), dtype=torch.float32
+    )
+    batch = policy.processor([{k: obs()[k] for k in ("images", "instruction")}], train=False)
+    dims = torch.arange(60) < ACTION_DIM
+    seeded = torch.randn(1, 4, 60, generator=torch.Generator().manual_seed(3))
+
+    def by_hand(noise):
+        chunk = policy.model.sample_actions(batch, state, dim_mask=dims, noise=noise)
+        return norm.unnormalize("action", chunk[0, :, :ACTION_DIM].numpy())
+
+    def act(scale, seed):
+        policy.cfg = dataclasses.replace(policy.cfg, clip_actions=False, noise_scale=scale, seed=seed)
+        policy.reset()
+        return policy.infer(obs())["actions"]
+
+    np.testing.assert_allclose(act(0.5, 3), by_hand(0.5 * seeded), rtol=1e-5, atol=1e-5)
+    zero = act(0.0, 3)
+    np.testing.assert_allclose(zero, by_hand(torch.zeros(1, 4, 60)), rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(act(0.0, 4), zero)  # the seed no longer matters ...
+    assert not np.allclose(act(1.0, 4), act(1.0, 3), atol=1e-4)  # ... it does at 1
+    # batched inference scales each episode's noise the same way
+    policy.cfg = dataclasses.replace(policy.cfg, noise_scale=0.0)
+    (batched,) = policy.infer_batch([obs()], [policy.episode_state()])
+    np.testing.assert_allclose(batched["actions"], zero, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("scale", [-0.1, float("nan"), float("inf")])
+def test_noise_scale_is_validated(scale):
+    with pytest.raises(ValueError, match=r"policy\.noise_scale"):
+        PolicyConfig(noise_scale=scale)
+
+
 # ---- robot-facing guards -------------------------------------------------------------------------------
 
 

@@ -269,3 +269,22 @@ def test_a_real_tiny_ervla_policy_served_matches_direct_inference(tmp_path):
         assert set(out["timing"]) == {"act"}
     finally:
         torch.set_num_threads(threads)
+
+
+def test_serve_cli_passes_its_policy_overrides_to_the_loader(monkeypatch, tmp_path):
+    """`ervla serve --mode/--num-steps/--noise-scale` reach PolicyConfig (loading stops before serving)."""
+    from ervla.cli import main
+    from ervla.policy import ErvlaPolicy
+
+    seen = {}
+
+    def load(cls, path, **kw):
+        seen.update(kw)
+        raise ValueError("stopped after the overrides were read")
+
+    monkeypatch.setattr(ErvlaPolicy, "load", classmethod(load))
+    argv = ["serve", "--checkpoint", str(tmp_path), "--port", "0", "--mode", "refresh=3",
+            "--num-steps", "3", "--noise-scale", "0.25"]  # fmt: skip
+    assert main(argv) == 2  # the loader's error is an exit code, not a traceback
+    assert {k: seen[k] for k in ("mode", "num_steps", "noise_scale")} == {
+        "mode": "refresh=3", "num_steps": 3, "noise_scale": 0.25}  # fmt: skip

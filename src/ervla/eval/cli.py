@@ -51,6 +51,7 @@ class EvalArgs:
     save_videos: bool = False  # one mp4 per episode under <out>/videos
     device: str = "cpu"  # torch device for the checkpoint policy
     mode: str | None = None  # checkpoint policy mode override: "no_cot", "cot", "refresh=k"
+    noise_scale: float | None = None  # flow noise temperature (PolicyConfig.noise_scale; None = saved, 1)
     # which embodiment of a multi-embodiment checkpoint acts (its stats, action layout, limits; None = the
     # default, the mixture's first corpus); `ervla serve --embodiment` picks the same way
     embodiment: str | None = None
@@ -92,6 +93,8 @@ def _check_args(args: EvalArgs) -> None:
         raise ValueError(f"--embodiment {args.embodiment} applies to a checkpoint; drop it with --expert")
     if args.expert and args.head != "flow":
         raise ValueError(f"--head {args.head} applies to a checkpoint; drop it with --expert")
+    if args.expert and args.noise_scale is not None:
+        raise ValueError(f"--noise-scale {args.noise_scale} applies to a checkpoint; drop it with --expert")
     if (err := task_error(args.tasks)) is not None:
         raise ValueError(err)
     for flag, v, lo in (("--episodes", args.episodes, 1), ("--num-envs", args.num_envs, 1),
@@ -145,6 +148,8 @@ def _load_policy(args: EvalArgs):
     overrides: dict = {"use_choice": args.head == "choice"}
     if args.mode:
         overrides["mode"] = args.mode
+    if args.noise_scale is not None:
+        overrides["noise_scale"] = args.noise_scale
     policy = ErvlaPolicy.load(args.checkpoint, device=args.device, embodiment=args.embodiment, **overrides)
     if args.head == "choice" and getattr(policy.model, "choice_head", None) is None:
         raise ValueError(

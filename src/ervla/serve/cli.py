@@ -36,6 +36,7 @@ class ServeArgs:
     )
     mode: str | None = None  # policy mode override: "no_cot", "cot", "refresh=k" (None = the saved one)
     num_steps: int | None = None  # Euler steps override (None = the checkpoint's)
+    noise_scale: float | None = None  # flow noise temperature (PolicyConfig.noise_scale; None = saved, 1)
     device: str = "cpu"  # torch device of the policy, e.g. "cuda"
     action_limits: Path | None = None  # JSON {"low": [...], "high": [...]} replacing the stored bounds
     clip_actions: bool = True  # clip chunks to the action limits; --no-clip-actions turns it off
@@ -78,6 +79,8 @@ def run_serve(args: ServeArgs) -> int:
         overrides["mode"] = args.mode
     if args.num_steps is not None:
         overrides["num_steps"] = args.num_steps
+    if args.noise_scale is not None:
+        overrides["noise_scale"] = args.noise_scale
     policy = ErvlaPolicy.load(
         args.checkpoint,
         device=args.device,
