@@ -50,6 +50,34 @@ def test_shards_round_trip(episodes, tmp_path, root):
         c.frame(27)
 
 
+def test_row_group_cache_is_bounded_by_bytes_and_never_changes_a_frame(episodes, tmp_path, monkeypatch):
+    import pyarrow.parquet as pq
+
+    write_corpus(episodes, tmp_path / "c", "syn", image_format="png", frames_per_shard=7, row_group_size=3)
+    reads = []
+    orig = pq.ParquetFile.read_row_group
+    monkeypatch.setattr(
+        pq.ParquetFile, "read_row_group", lambda self, g, **k: reads.append(g) or orig(self, g, **k)
+    )
+    order = np.random.default_rng(0).permutation(27).tolist() * 2  # random access, every row twice
+    frames = {}
+    for mib in (512.0, 0.0):
+        reads.clear()
+        c = Corpus(tmp_path / "c", cache_mib=mib)
+        got = [c.frame(r) for r in order]
+        frames[mib] = got
+        if mib:  # 11 groups (shards of 7, 7, 7, 6 rows in groups of <= 3): each decoded once, all kept
+            assert len(reads) == 11 and len(c._groups) == 11
+        else:  # only the group in use is kept: most visits re-read
+            assert len(c._groups) == 1 and len(reads) > 40
+        assert c._cached_bytes == sum(t.nbytes for t in c._groups.values())
+    for a, b in zip(frames[512.0], frames[0.0], strict=True):
+        assert a["episode"] == b["episode"] and a["frame"] == b["frame"]
+        np.testing.assert_array_equal(a["images"]["front"], b["images"]["front"])
+    with pytest.raises(ValueError, match="cache_mib"):
+        Corpus(tmp_path / "c", cache_mib=-1)
+
+
 def test_unfinished_corpus_is_refused(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"corpus.json"):
         Corpus(tmp_path)

@@ -210,3 +210,30 @@ def test_save_and_load_round_trip(tiny_processor, make_sample, tmp_path):
     a = proc([make_sample()], train=True, rng=random.Random(3))
     b = loaded([make_sample()], train=True, rng=random.Random(3))
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_prompt_pieces_are_tokenized_once_and_batches_do_not_change(tiny_processor, make_sample, monkeypatch):
+    import ervla.model.adapters.base as adapters
+
+    tok_type = type(tiny_processor.tokenizer)
+    calls = []
+    orig = tok_type.__call__
+    monkeypatch.setattr(
+        tok_type, "__call__", lambda self, text, **k: calls.append(text) or orig(self, text, **k)
+    )
+    samples = [make_sample(force_cot=True), make_sample(force_cot=False)]
+    cached = _with(tiny_processor)  # a fresh adapter: an empty cache
+    first = cached(samples, train=True, rng=random.Random(0))
+    calls.clear()
+    again = cached(samples, train=True, rng=random.Random(0))
+    assert calls == [serialize_cot(samples[0]["cot"], COT_FIELDS)]  # only the CoT text is tokenized again
+    monkeypatch.setattr(adapters, "TOK_CACHE_SIZE", 0)
+    plain = _with(tiny_processor)(samples, train=True, rng=random.Random(0))  # nothing cached
+    for batch in (first, again):
+        assert batch.keys() == plain.keys()
+        for k, v in plain.items():
+            assert torch.equal(batch[k], v) if isinstance(v, torch.Tensor) else batch[k] == v, k
+    # a cached instruction is still checked for reserved tokens on every call
+    for _ in range(2):
+        with pytest.raises(ValueError, match="reserved tokens"):
+            cached([make_sample(instruction="go to <state> now")], train=False)

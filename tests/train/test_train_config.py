@@ -111,6 +111,7 @@ def test_set_values_are_parsed_by_field_type():
         ("val.num_steps=ten", "--set val.num_steps=ten: expected int | None, got 'ten'"),
         ('data.corpora=[{"name":"d"}]', "CorpusEntry needs field(s) ['path']"),
         ("model.dit=3", "names a whole section; set one of its fields instead"),
+        ("data.row_group_cache_mib=-1", "data.row_group_cache_mib=-1.0; use MiB >= 0 (0 = keep one group)"),
     ],
 )
 def test_bad_set_value_names_key_value_and_type(override, message):
@@ -132,3 +133,19 @@ def test_repeated_set_flags_all_apply():
     argv = ["--set", "model.choice=false", "optim.lr=1e-4", "--set", "steps=3", "--set", "optim.lr=2e-4"]
     cfg = resolve_config(tyro.cli(TrainArgs, args=argv))
     assert (cfg.model.choice, cfg.steps, cfg.optim.lr) == (False, 3, 2e-4)  # later ones win
+
+
+def test_the_row_group_cache_budget_is_split_over_the_corpora(tiny_backbone_dir, tmp_path, monkeypatch):
+    """One budget per loader process: each of n corpora keeps data.row_group_cache_mib / n."""
+    import ervla.train.trainer as trainer
+
+    opened = []
+    monkeypatch.setattr(trainer, "open_corpus", lambda url, mib: opened.append(mib) or 1 / 0)
+    cfg = apply_overrides(
+        get_train_preset("debug-cpu"),
+        ['data.corpora=[{"name":"a","path":"x"},{"name":"b","path":"y"}]', "data.row_group_cache_mib=300",
+         f"output_dir={tmp_path}", f"model.backbone.model_id={tiny_backbone_dir}"],
+    )  # fmt: skip
+    with pytest.raises(ZeroDivisionError):
+        trainer.Trainer(cfg)
+    assert opened == [150.0]

@@ -217,7 +217,7 @@ def convert_dataset(
 class Corpus:
     """A shard folder: `len` frames, `frame(row)` decoded, `episode_arrays(e)` numeric, `sample_rows(cfg)`."""
 
-    def __init__(self, url: str | Path, cache_row_groups: int = 32):
+    def __init__(self, url: str | Path, cache_mib: float = 512.0):
         self.url = str(url)  # where the shards live (path or fsspec URL)
         self._fs, self._root = fsspec.core.url_to_fs(self.url)
         if not self._fs.exists(f"{self._root}/{META_FILE}"):
@@ -233,7 +233,13 @@ class Corpus:
             )
         self._load_episodes()
         self._shard_starts = np.cumsum([0] + [s["rows"] for s in self.meta["shards"]])
-        self._cache_size = cache_row_groups
+        # decoded row groups kept, least recently used out first, bounded by their Arrow bytes (not a count:
+        # a group of 120 CPU frames is ~1.3 MB, one of 1000 full-HD frames is ~GBs). A random-access
+        # sampler over a CPU corpus (120 demonstrations, ~150 MB) re-read 85% of its groups with 32 kept
+        if not cache_mib >= 0:
+            raise ValueError(f"cache_mib={cache_mib}; use a size in MiB >= 0 (0 = keep only the last group)")
+        self._cache_bytes = int(cache_mib * 2**20)
+        self._cached_bytes = 0
         self._files: dict[int, pq.ParquetFile] = {}
         self._groups: OrderedDict[tuple[int, int], pa.Table] = OrderedDict()
 
@@ -290,7 +296,7 @@ class Corpus:
         return flat.reshape(n, width)
 
     def __getstate__(self) -> dict[str, Any]:  # data-loader workers open their own files
-        state = {**self.__dict__, "_files": {}, "_groups": OrderedDict()}
+        state = {**self.__dict__, "_files": {}, "_groups": OrderedDict(), "_cached_bytes": 0}
         if self._episode_npy is not None:  # spawned workers re-map the cache instead of copying it
             state["_actions_all"] = state["_states_all"] = None
         return state
@@ -350,9 +356,12 @@ class Corpus:
             g += 1
         key = (shard, g)
         if key not in self._groups:
-            self._groups[key] = pf.read_row_group(g)
-            while len(self._groups) > self._cache_size:
-                self._groups.popitem(last=False)
+            table = pf.read_row_group(g)
+            self._groups[key] = table
+            self._cached_bytes += table.nbytes
+            while len(self._groups) > 1 and self._cached_bytes > self._cache_bytes:
+                _, old = self._groups.popitem(last=False)
+                self._cached_bytes -= old.nbytes
         self._groups.move_to_end(key)
         return self._groups[key], local - start
 
@@ -492,12 +501,13 @@ class MixtureSampler:
 # the mixture of corpora as samples
 
 
-def open_corpus(url: str | Path) -> Any:
-    """A training shard folder (`Corpus`) or an action-free VQA corpus (`ervla.data.vqa.VqaCorpus`: a
-    LLaVA-style JSON, or a folder holding vqa.json), whichever `url` is."""
+def open_corpus(url: str | Path, cache_mib: float = 512.0) -> Any:
+    """A training shard folder (`Corpus`, keeping up to cache_mib of decoded row groups) or an action-free
+    VQA corpus (`ervla.data.vqa.VqaCorpus`: a LLaVA-style JSON, or a folder holding vqa.json), whichever
+    `url` is."""
     from ervla.data.vqa import VqaCorpus, is_vqa_corpus
 
-    return VqaCorpus(url) if is_vqa_corpus(url) else Corpus(url)
+    return VqaCorpus(url) if is_vqa_corpus(url) else Corpus(url, cache_mib=cache_mib)
 
 
 class MixtureDataset:

@@ -402,7 +402,11 @@ class ErvlaProcessor:
         return bool(cot_text) and draw < self.cfg.p_cot
 
     def _tok(self, text: str, i: int, what: str) -> list[int]:
-        ids = self.tokenizer(text, add_special_tokens=False)["input_ids"]
+        # view names and instructions repeat in every sample: the adapter's cache; CoT texts rarely do
+        if what == "CoT text" or self.adapter.tokenizer is not self.tokenizer:
+            ids = self.tokenizer(text, add_special_tokens=False)["input_ids"]
+        else:
+            ids = self.adapter.tok(text)
         bad = self._reserved.intersection(ids)
         if bad:
             names = sorted(self.tokenizer.convert_ids_to_tokens(sorted(bad)))

@@ -71,6 +71,15 @@ class DataConfig:
     sample: SampleConfig = field(default_factory=SampleConfig)  # chunk, deltas, padding, augmentation
     num_workers: int = 0  # data-loader worker processes per rank (0 = in the training process)
     packing: PackConfig = field(default_factory=PackConfig)  # token packing (off = right-padded batches)
+    # decoded parquet row groups kept per loader process (LRU), split evenly over the corpora: a random-
+    # access sampler re-reads a group it evicted (learn-cpu's 150 MB corpus: 1.6x faster batches at 512)
+    row_group_cache_mib: float = 512.0
+
+    def __post_init__(self) -> None:
+        if not self.row_group_cache_mib >= 0:
+            raise ValueError(
+                f"data.row_group_cache_mib={self.row_group_cache_mib}; use MiB >= 0 (0 = keep one group)"
+            )
 
 
 @dataclass(frozen=True)

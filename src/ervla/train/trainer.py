@@ -361,7 +361,8 @@ class Trainer:
             )
         self.processor = ErvlaProcessor.for_backbone(self.model.backbone, cfg.model.processor_config())
         d = cfg.data
-        corpora = [open_corpus(e.path) for e in d.corpora]  # shard folders and action-free VQA corpora
+        cache = d.row_group_cache_mib / max(1, len(d.corpora))  # one budget per process, not per corpus
+        corpora = [open_corpus(e.path, cache) for e in d.corpora]  # shard folders and action-free VQA corpora
         if not corpora:
             raise ValueError("data.corpora is empty; give at least one CorpusEntry(name, path, weight)")
         sample_cfg = cfg.sample_config()  # the image cap resolved to the processor's
@@ -369,7 +370,7 @@ class Trainer:
         self.data = MixtureDataset(corpora, [e.weight for e in d.corpora], sample_cfg, cfg.seed, stats, names)
         val_entries = d.val_corpora or d.corpora
         self.val_data = MixtureDataset(
-            [open_corpus(e.path) for e in val_entries],
+            [open_corpus(e.path, cache) for e in val_entries],
             [e.weight for e in val_entries],
             sample_cfg,
             cfg.seed + 1,

@@ -45,6 +45,9 @@ class ImageBatch:
     rows: list[int]  # per frame: its number of rows in the PIXEL_KEYS tensors
 
 
+TOK_CACHE_SIZE = 4096  # distinct cached prompt pieces (view names, instructions) per tokenizer
+
+
 class UnsupportedBackbone(ValueError):
     """A VLM family ERVLA refuses, with the reason (raised at load time, before any weights are read)."""
 
@@ -77,6 +80,7 @@ class BackboneAdapter:
         """Resolve the structural token ids on `tokenizer`; raises naming a missing token."""
         self.tokenizer = tokenizer
         self.image_processor = image_processor
+        self._tok_cache: dict[str, tuple[int, ...]] = {}  # `tok` of this tokenizer (prompt pieces: a few)
 
     @property
     def image_token_id(self) -> int:
@@ -100,7 +104,14 @@ class BackboneAdapter:
         return [i for i in self.turn_close()[:1]]
 
     def tok(self, text: str) -> list[int]:
-        return self.tokenizer(text, add_special_tokens=False)["input_ids"]
+        """Ids of a prompt piece (a role line, a view name, an instruction), cached: a sample needs ~10 of
+        them and the tokenizer calls were ~8% of a CPU loader's batch (profiled on learn-cpu)."""
+        ids = self._tok_cache.get(text)
+        if ids is None:
+            ids = tuple(self.tokenizer(text, add_special_tokens=False)["input_ids"])
+            if len(self._tok_cache) < TOK_CACHE_SIZE:
+                self._tok_cache[text] = ids
+        return list(ids)
 
     # ------------------------------------------------------------------------------------------------
     # images and per-token inputs
