@@ -6,7 +6,8 @@
     python benchmarks/learning.py --target fixed --steps 300 --episodes 4 --eval-episodes 3   # a quick look
 
 Printed (and written to <out>/learning.json):
-  - closed-loop success rate with a 95% Wilson interval on unseen episode seeds, beside the scripted expert
+  - closed-loop success rate with a 95% Wilson interval on unseen episode seeds of the choice head and of
+    the flow head at each --flow-noise-scales (default 1 and 0), beside the scripted expert
     (privileged simulator state) and a uniform random policy on the same seeds, tasks, step budget and
     stop rule;
   - open-loop action error on held-out demonstrations (other seeds than the training ones) in raw action
@@ -70,8 +71,9 @@ TARGETS = {
     # 8000 steps (82.8 min on one core), choice 0.50 [0.30, 0.70], flow 0.45; without it 0/20 after 12000
     "random-half": Target("clearing/basic/red_can", 0.5, 120, 8000, 7, 0.0, 0.0, ("",), overrides=READOUT),
     # every episode its own object positions and yaws; measured with the readout (20 episodes, 4 per task):
-    # 8000 steps in 69.5 min on 2 cores, choice 0.60 [0.39, 0.78], flow 0.20 [0.08, 0.42]; 10000 steps
-    # (121.7 min on one busy core) choice 0.80 [0.58, 0.92], flow 0.20
+    # 8000 steps in 69.5 min on 2 cores, choice 0.60 [0.39, 0.78], flow 0.20 [0.08, 0.42] (noise 0: 0.50);
+    # a fresh 6000-step run (63.2 min) choice 0.20, flow 0.10 (noise 0: 0.20); 10000 steps (121.7 min on
+    # one busy core) choice 0.80 [0.58, 0.92], flow 0.20
     "random": Target("clearing/basic", 1.0, 120, 8000, 7, 0.004, 0.1, ("",), overrides=READOUT),
 }
 VIEWS = ("front", "wrist")
@@ -151,7 +153,9 @@ def closed_loop(
     for name, h in heads(noise_scales).items():
         key = hashlib.sha256(json.dumps([str(ckpt), h, setting], sort_keys=True, default=str).encode())
         cache = (
-            ckpt.parent.parent / "eval" / f"{re.sub(r'[^a-z0-9]+', '-', name)}-{key.hexdigest()[:16]}.json"
+            ckpt.parent.parent
+            / "eval"
+            / f"{re.sub(r'[^a-z0-9]+', '-', name.lower())}-{key.hexdigest()[:16]}.json"
         )
         if not cache.exists():
             result = summary(evaluate(ErvlaPolicy.load(ckpt, cfg=PolicyConfig(**h)), cfg))
@@ -209,8 +213,9 @@ def main() -> None:
     p.add_argument("--execute", type=int, default=4, help="actions executed per chunk before re-querying")
     p.add_argument("--num-envs", type=int, default=8,
                    help="closed-loop episodes in lockstep, one batched policy forward per step")  # fmt: skip
-    p.add_argument("--flow-noise-scales", default="1",
-                   help="noise scales (temperatures) the flow head is judged at, e.g. 1,0")  # fmt: skip
+    p.add_argument("--flow-noise-scales", default="1,0",
+                   help="noise scales (temperatures) the flow head is judged at (1 = a sample, 0 = the "
+                        "deterministic ODE from zero noise)")  # fmt: skip
     p.add_argument("--set", action="append", default=[], help="extra learn-cpu overrides (dotted=value)")
     p.add_argument("--vqa-scenes", type=int, help="simulator scenes of object-box VQA mixed into training")
     p.add_argument("--vqa-weight", type=float, help="mixture weight of that VQA corpus (demonstrations: 1)")
