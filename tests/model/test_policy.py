@@ -48,19 +48,24 @@ def obs(seed: int = 0) -> dict:
     }
 
 
-def test_chunk_is_the_denormalized_model_output(policy):
-    policy.cfg = dataclasses.replace(policy.cfg, clip_actions=False)
-    out = policy.infer(obs())
-    assert out["actions"].shape == (4, ACTION_DIM) and out["actions"].dtype == np.float32
-    assert out["cot"] is None
-    # recompute by hand: normalize + pad the state, sample with the same seed, unpad + unnormalize
+def by_hand_inputs(policy: ErvlaPolicy) -> tuple:
+    """What `infer(obs())` hands the model, rebuilt by hand: (normalizer, batch, padded state, dim mask)."""
     norm = Normalizer(make_stats(), "gaussian")
     state = torch.zeros(1, 60)
     state[0, :STATE_DIM] = torch.as_tensor(
         norm.normalize("observation.state", obs()["state"]), dtype=torch.float32
     )
     batch = policy.processor([{k: obs()[k] for k in ("images", "instruction")}], train=False)
-    dims = torch.arange(60) < ACTION_DIM
+    return norm, batch, state, torch.arange(60) < ACTION_DIM
+
+
+def test_chunk_is_the_denormalized_model_output(policy):
+    policy.cfg = dataclasses.replace(policy.cfg, clip_actions=False)
+    out = policy.infer(obs())
+    assert out["actions"].shape == (4, ACTION_DIM) and out["actions"].dtype == np.float32
+    assert out["cot"] is None
+    # recompute by hand: normalize + pad the state, sample with the same seed, unpad + unnormalize
+    norm, batch, state, dims = by_hand_inputs(policy)
     chunk = policy.model.sample_actions(
         batch, state, dim_mask=dims, generator=torch.Generator().manual_seed(3)
     )
@@ -136,13 +141,7 @@ def test_refresh_every():
 
 def test_noise_scale_scales_the_flow_noise_and_zero_is_deterministic(policy):
     """noise_scale multiplies the seeded initial noise; at 0 every seed gives the ODE from x = 0."""
-    norm = Normalizer(make_stats(), "gaussian")
-    state = torch.zeros(1, 60)
-    state[0, :STATE_DIM] = torch.as_tensor(
-        norm.normalize("observation.state", obs()["state"]), dtype=torch.float32
-    )
-    batch = policy.processor([{k: obs()[k] for k in ("images", "instruction")}], train=False)
-    dims = torch.arange(60) < ACTION_DIM
+    norm, batch, state, dims = by_hand_inputs(policy)
     seeded = torch.randn(1, 4, 60, generator=torch.Generator().manual_seed(3))
 
     def by_hand(noise):
