@@ -53,7 +53,7 @@ def main() -> None:
         )
         tr = Trainer(cfg)
     (corpus,) = tr.data.corpora
-    group_bytes = max(t.nbytes for t in [corpus._row_group(0, 0)[0]])
+    group_bytes = corpus._row_group(0, 0)[0].nbytes  # the first group's size stands for all
     settings = {
         "baseline": (0, 32 * group_bytes),  # token cache size, row-group cache bytes
         "cached": (adapters.TOK_CACHE_SIZE, corpus._cache_bytes),
