@@ -87,7 +87,7 @@ def train(
     from ervla.model.tiny import build_tiny_checkpoint
     from ervla.train.checkpoint import resolve_checkpoint
     from ervla.train.config import CorpusEntry, get_train_preset
-    from ervla.train.trainer import Trainer
+    from ervla.train.trainer import Trainer, training_threads
 
     if not (backbone / "config.json").exists():
         build_tiny_checkpoint(backbone)
@@ -103,14 +103,12 @@ def train(
     if vqa is not None:
         corpora += (CorpusEntry("scene-vqa", vqa[0], vqa[1]),)
     cfg = replace(cfg, data=replace(cfg.data, corpora=corpora))
-    # the loader workers take cores of their own: threads beyond the rest contend with them
-    torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) - cfg.data.num_workers))
-    log.info("training on %d thread(s) + %d loader worker(s)", torch.get_num_threads(), cfg.data.num_workers)
+    # the trainer runs on `training_threads` beside its loader workers (cores of their own) and restores
+    # the count after, so evaluation has every core again
+    threads = min(torch.get_num_threads(), training_threads(cfg.data.num_workers))
     t0 = time.perf_counter()
     Trainer(cfg).fit()
     wall = time.perf_counter() - t0
-    threads = torch.get_num_threads()
-    torch.set_num_threads(len(os.sched_getaffinity(0)))  # evaluation has the cores to itself again
     done.write_text(json.dumps({"wall_s": wall, "steps": steps, "threads": threads,
                                 "loader_workers": cfg.data.num_workers}))  # fmt: skip
     return resolve_checkpoint("latest", out), wall

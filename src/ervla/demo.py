@@ -8,11 +8,10 @@ checks the round trip and the calibration too -> Embodied-CoT annotation of ever
 (a random tiny Qwen3-VL built locally) trained with the learn-cpu recipe on scripted demonstrations of one
 fixed-layout task (clearing/basic/red_can) -> the checkpoint loaded as a policy and run closed loop on
 unseen episode seeds, beside the scripted expert and a random policy under the same step budget and stop
-rule; success and progress decided by the simulator. With the default 1500 steps (~7 min on one core)
-the policy reaches, grasps and lifts the can (progress 0.5; the random policy: 0) but does not yet place it
-reliably: one longer run placed it in 20/20 episodes, fresh 2500- and 3000-step runs did not
-(benchmarks/learning.py measures it). `--source synthetic` swaps the simulator for pinhole-drawn synthetic
-episodes (debug-cpu for 20 steps, no rollout then).
+rule; success and progress decided by the simulator. With the default 1500 steps the policy places the can
+in some of its unseen, start-jittered episodes (measured on 2 cores: 5/10, SR 0.50 [0.24, 0.76], 17.7 min
+end to end; benchmarks/learning.py measures the same recipe at other budgets). `--source synthetic` swaps
+the simulator for pinhole-drawn synthetic episodes (debug-cpu for 20 steps, no rollout then).
 """
 
 from __future__ import annotations
@@ -163,7 +162,7 @@ def learn_and_evaluate(args: DemoArgs) -> None:
          f"checkpoint.every={steps}", "checkpoint.keep_last=1", "val.every=0"],
     )  # fmt: skip
     cfg = replace(cfg, data=replace(cfg.data, corpora=(CorpusEntry("learn", corpus, 1.0),)))
-    log.info("training learn-cpu for %d steps on %s (fixed layout): ~0.2-0.3 s per step on 2 cores", steps,
+    log.info("training learn-cpu for %d steps on %s (fixed layout): ~0.4-0.6 s per step on 2 cores", steps,
              LEARN_TASK)  # fmt: skip
     records = Trainer(cfg).fit()
     log.info("trained %d steps: loss %.3f -> %.3f", len(records), records[0]["loss"], records[-1]["loss"])

@@ -116,3 +116,44 @@ def test_checkpoint_is_a_policy_with_identical_actions(train_config, tmp_path):
     loaded = ErvlaPolicy.load(ckpts[0], cfg=PolicyConfig(seed=5))
     live = ErvlaPolicy(trainer.unwrapped, trainer.processor, trainer.data.stats, cfg=PolicyConfig(seed=5))
     np.testing.assert_array_equal(loaded.infer(obs)["actions"], live.infer(obs)["actions"])
+
+
+def test_cpu_training_leaves_a_core_per_loader_worker_and_restores_the_threads(
+    train_config, tmp_path, monkeypatch
+):
+    """Threads beyond cores - workers contend with the loader processes (1 thread + 1 worker 0.43 s/step
+    against 2 + 1 at 0.51 on 2 cores): fit() lowers them for the run, and only for the run."""
+    from dataclasses import replace
+
+    from ervla.train.trainer import cpu_threads_beside_loader
+
+    before = torch.get_num_threads()
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    seen = []
+    try:
+        torch.set_num_threads(4)
+        cfg = train_config(
+            steps=2, checkpoint=CheckpointConfig(every=100, keep_last=1), val=ValConfig(every=0)
+        )
+        cfg = replace(cfg, data=replace(cfg.data, num_workers=1))
+
+        def record(step, m, batch):
+            seen.append(torch.get_num_threads())
+            return batch
+
+        Trainer(cfg, batch_hook=record).fit()
+        assert seen == [3, 3]  # 4 cores, one for the worker
+        assert torch.get_num_threads() == 4  # evaluation after training has every core again
+        cpu = torch.device("cpu")
+        with cpu_threads_beside_loader(cpu, 0, 1):  # no workers: nothing to leave room for
+            assert torch.get_num_threads() == 4
+        with cpu_threads_beside_loader(cpu, 1, 2):  # multi-process: the launcher's business
+            assert torch.get_num_threads() == 4
+        torch.set_num_threads(2)
+        with cpu_threads_beside_loader(cpu, 1, 1):  # never raised above the caller's setting
+            assert torch.get_num_threads() == 2
+        with cpu_threads_beside_loader(cpu, 9, 1):  # more workers than cores: still one thread
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

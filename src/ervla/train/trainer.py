@@ -183,6 +183,33 @@ def check_strategy_fits(
     )
 
 
+def training_threads(workers: int) -> int:
+    """Intra-op threads for a one-process CPU run beside `workers` loader processes: the cores this process
+    may use minus one per worker (at least 1). A worker decodes and augments on a core of its own, and
+    threads beyond the rest contend with it: learn-cpu on 2 cores, 1 thread + 1 worker 0.43 s/step against
+    0.51 for 2 threads + 1 worker (and 0.58 for 2 threads in-process)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, cores - workers)
+
+
+@contextlib.contextmanager
+def cpu_threads_beside_loader(device: torch.device, workers: int, world: int):
+    """Lower torch's intra-op threads to `training_threads(workers)` for a one-process CPU run with loader
+    workers, and restore them after. Never raises the count (a caller's lower setting stands); multi-process
+    runs are left to their launcher (torchrun sets OMP_NUM_THREADS per rank)."""
+    before = torch.get_num_threads()
+    n = training_threads(workers)
+    lower = device.type == "cpu" and workers > 0 and world == 1 and n < before
+    if lower:
+        torch.set_num_threads(n)
+        logger.info("training on %d thread(s) beside %d loader worker(s) (was %d)", n, workers, before)
+    try:
+        yield
+    finally:
+        if lower:
+            torch.set_num_threads(before)
+
+
 def strategy_of(acc: Any, cpu_fsdp: bool) -> str:
     """The placement accelerate actually set up: "ddp" (also one process), "fsdp", "deepspeed-zero<k>"."""
     from accelerate.utils import DistributedType
@@ -505,6 +532,10 @@ class Trainer:
             )
 
     def fit(self) -> list[dict[str, Any]]:
+        with cpu_threads_beside_loader(self.acc.device, self.cfg.data.num_workers, self.world):
+            return self._fit()
+
+    def _fit(self) -> list[dict[str, Any]]:
         cfg, acc = self.cfg, self.acc
         A = cfg.grad_accum
         if acc.is_main_process:
