@@ -88,6 +88,27 @@ def test_study_caches_runs_and_evaluations_and_refuses_a_changed_recipe(tmp_path
     assert json.loads((out / "study.json").read_text())["rows"] == first["rows"]
     assert main([*argv, "--set", "optim.lr=0.01"]) == EXIT_USAGE
     assert "trained with another recipe" in caplog.text and "--out" in caplog.text
+    assert main([*argv, "--noise-scale", "-1"]) == EXIT_USAGE
+    assert "--noise-scale -1" in caplog.text
+    monkeypatch.undo()
+    # another flow noise is another evaluation of the same runs (its own cache), and reaches the policy
+    import ervla.policy as policy_mod
+
+    scales = []
+    load = policy_mod.ErvlaPolicy.load.__func__
+
+    def spy(cls, ckpt, cfg=None, **kw):
+        scales.append(cfg.noise_scale)
+        return load(cls, ckpt, cfg=cfg, **kw)
+
+    monkeypatch.setattr(policy_mod.ErvlaPolicy, "load", classmethod(spy))
+    assert main([*argv, "--noise-scale", "0"]) == 0
+    assert scales == [0.0, 0.0]
+    zero = sorted((out / "runs").rglob("eval/no-cot-*.json"))
+    assert len(zero) == 4 and json.loads((out / "study.json").read_text())["noise_scale"] == 0.0
+    assert all(
+        json.loads(c.read_text())["setting"].get("noise_scale") == 0.0 for c in set(zero) - set(caches)
+    )
     monkeypatch.undo()
 
     par = tmp_path / "par"

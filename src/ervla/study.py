@@ -80,6 +80,9 @@ class StudyArgs:
     max_steps: int | None = None  # evaluation step budget; None = the task's own
     execute_steps: int = 4  # actions executed per chunk before re-querying
     modes: tuple[str, ...] = ("no_cot",)  # policy modes evaluated: "no_cot", "cot", "refresh=k"
+    # flow sampling noise of the DiT's evaluation (PolicyConfig.noise_scale): 1 = a sample of the learned
+    # distribution (the paper's / pi0's sampler), 0 = the ODE from the noise's mean; the AR row has no flow
+    noise_scale: float = 1.0
     # evaluation perturbations, e.g. "robot_init=0.03": with one layout and an unjittered start a
     # deterministic head (the choice branch) repeats one rollout in every episode
     perturbations: str = ""
@@ -177,11 +180,13 @@ def _evaluate(args: StudyArgs, ckpt: Path, mode: str, episodes: int, max_steps: 
                "layout_spread": args.layout_spread, "max_steps": max_steps,
                "execute_steps": args.execute_steps, "perturbations": args.perturbations,
                "num_envs": args.num_envs}  # fmt: skip
+    if args.noise_scale != 1.0:  # keyed only off its default, so caches written before the field still hit
+        setting["noise_scale"] = args.noise_scale
     key = hashlib.sha256(json.dumps(setting, sort_keys=True).encode()).hexdigest()[:16]
     cache = ckpt.parent.parent / "eval" / f"{re.sub(r'[^a-z0-9]+', '-', mode)}-{key}.json"
     if cache.exists():
         return json.loads(cache.read_text())["records"]
-    policy = ErvlaPolicy.load(ckpt, cfg=PolicyConfig(mode=mode))
+    policy = ErvlaPolicy.load(ckpt, cfg=PolicyConfig(mode=mode, noise_scale=args.noise_scale))
     views = policy.processor.cfg.views
     cfg = EvalConfig(tasks=args.tasks, episodes=episodes, seed=100_000, layout_spread=args.layout_spread,
                      max_steps=max_steps, execute_steps=args.execute_steps, perturbations=args.perturbations,
@@ -261,6 +266,11 @@ def run_study(args: StudyArgs) -> dict:
         from ervla.study_backbones import run_backbone_study
 
         return run_backbone_study(args)
+    if not (math.isfinite(args.noise_scale) and args.noise_scale >= 0):
+        raise ValueError(
+            f"--noise-scale {args.noise_scale!r}: give a finite number >= 0 (1 = a flow sample, 0 = the ODE "
+            "from zero noise)"
+        )
     unknown = [r for r in args.rows if r not in ROWS]
     if unknown:
         raise ValueError(f"--rows {unknown} unknown; choose from {list(ROWS)}")
@@ -317,9 +327,11 @@ def run_study(args: StudyArgs) -> dict:
         "preset": args.preset, "corpus": corpus, "steps": steps, "seeds": list(seeds), "tasks": args.tasks,
         "layout_spread": args.layout_spread, "episodes_per_seed": episodes, "modes": list(args.modes),
         "perturbations": args.perturbations, "overrides": [*BASE_OVERRIDES, *args.set],
+        "noise_scale": args.noise_scale,
         "rows": rows,
-        "note": (f"{len(seeds)} seed(s) x {episodes} episode(s) per row and mode, {steps} steps each; the "
-                 "paper's numbers are LIBERO-Plus totals of Qwen3-VL-4B runs, so only orderings compare."),
+        "note": (f"{len(seeds)} seed(s) x {episodes} episode(s) per row and mode, {steps} steps each, "
+                 f"the DiT sampled at noise scale {args.noise_scale:g}; the paper's numbers are LIBERO-Plus "
+                 "totals of Qwen3-VL-4B runs, so only orderings compare."),
     }  # fmt: skip
     (out / "study.json").write_text(json.dumps(result, indent=2))
     table = format_table(result)
