@@ -4,6 +4,7 @@
     python benchmarks/learning.py --target random-half   # clearing/basic/red_can, layout spread 0.5
     python benchmarks/learning.py --target random   # clearing/basic, fully randomized layouts (spread 1)
     python benchmarks/learning.py --target fixed --steps 300 --episodes 4 --eval-episodes 3   # a quick look
+    python benchmarks/learning.py --target random --minutes 60   # the steps a timed probe says fit 60 min
 
 Printed (and written to <out>/learning.json):
   - closed-loop success rate with a 95% Wilson interval on unseen episode seeds of the choice head and of
@@ -79,21 +80,13 @@ TARGETS = {
 VIEWS = ("front", "wrist")
 
 
-def train(
-    corpus: str, out: Path, backbone: Path, steps: int, overrides: list[str], vqa: tuple[str, float] | None
-) -> tuple[Path, float]:
-    import torch
-
+def _config(corpus: str, out: Path, backbone: Path, steps: int, overrides: list[str],
+            vqa: tuple[str, float] | None):  # fmt: skip
     from ervla.model.tiny import build_tiny_checkpoint
-    from ervla.train.checkpoint import resolve_checkpoint
     from ervla.train.config import CorpusEntry, get_train_preset
-    from ervla.train.trainer import Trainer, training_threads
 
     if not (backbone / "config.json").exists():
         build_tiny_checkpoint(backbone)
-    done = out / "train_wall_s.json"
-    if done.exists():
-        return resolve_checkpoint("latest", out), json.loads(done.read_text())["wall_s"]
     cfg = get_train_preset(
         "learn-cpu",
         [f"model.backbone.model_id={backbone}", f"output_dir={out}", f"steps={steps}",
@@ -102,14 +95,69 @@ def train(
     corpora = (CorpusEntry("learn", corpus, 1.0),)
     if vqa is not None:
         corpora += (CorpusEntry("scene-vqa", vqa[0], vqa[1]),)
-    cfg = replace(cfg, data=replace(cfg.data, corpora=corpora))
+    return replace(cfg, data=replace(cfg.data, corpora=corpora))
+
+
+# a long run drifts slower than its first minutes (measured: 0.48 s/step in a 150-step probe, 0.53 over the
+# first 1850 steps of the 7000-step run that followed it on the same idle machine)
+PROBE_STEPS, DRIFT = 60, 1.12
+
+
+def steps_for_minutes(corpus: str, out: Path, backbone: Path, minutes: float, overrides: list[str],
+                      vqa: tuple[str, float] | None) -> tuple[int, float]:  # fmt: skip
+    """How many learn-cpu steps fit `minutes` on this machine, probe included -> (steps, probe wall s): a
+    timed run of PROBE_STEPS (its last two thirds timed, the first pay for the loader's start and cold
+    caches), times DRIFT, into what the probe left of the budget."""
+    from ervla.train.trainer import Trainer
+
+    t0 = time.perf_counter()
+    stamps: list[float] = []
+
+    def stamp(step, m, batch):
+        stamps.append(time.perf_counter())
+        return batch
+
+    probe = out.parent / "probe"
+    Trainer(_config(corpus, probe, backbone, PROBE_STEPS, overrides, vqa), batch_hook=stamp).fit()
+    shutil.rmtree(probe, ignore_errors=True)
+    k = len(stamps) // 3
+    per_step = (stamps[-1] - stamps[k]) / (len(stamps) - 1 - k)
+    wall = time.perf_counter() - t0
+    steps = int((minutes * 60 - wall) / (per_step * DRIFT))
+    if steps < 100:
+        raise SystemExit(
+            f"--minutes {minutes:g}: {per_step:.2f} s/step here leaves {steps} steps; give more minutes"
+        )
+    log.info("probe: %.3f s/step -> %d steps fit %g min (x%.2f drift, the probe's %.0f s included)",
+             per_step, steps, minutes, DRIFT, wall)  # fmt: skip
+    return steps, wall
+
+
+def train(
+    corpus: str,
+    out: Path,
+    backbone: Path,
+    steps: int,
+    overrides: list[str],
+    vqa: tuple[str, float] | None,
+    probe_s: float = 0.0,
+) -> tuple[Path, float]:
+    import torch
+
+    from ervla.train.checkpoint import resolve_checkpoint
+    from ervla.train.trainer import Trainer, training_threads
+
+    done = out / "train_wall_s.json"
+    if done.exists():
+        return resolve_checkpoint("latest", out), json.loads(done.read_text())["wall_s"]
+    cfg = _config(corpus, out, backbone, steps, overrides, vqa)
     # the trainer runs on `training_threads` beside its loader workers (cores of their own) and restores
     # the count after, so evaluation has every core again
     threads = min(torch.get_num_threads(), training_threads(cfg.data.num_workers))
     t0 = time.perf_counter()
     Trainer(cfg).fit()
     wall = time.perf_counter() - t0
-    done.write_text(json.dumps({"wall_s": wall, "steps": steps, "threads": threads,
+    done.write_text(json.dumps({"wall_s": wall, "steps": steps, "threads": threads, "probe_s": probe_s,
                                 "loader_workers": cfg.data.num_workers}))  # fmt: skip
     return resolve_checkpoint("latest", out), wall
 
@@ -206,7 +254,10 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--target", choices=sorted(TARGETS), default="fixed")
     p.add_argument("--episodes", type=int, help="training demonstrations (default per target)")
-    p.add_argument("--steps", type=int, help="training steps (default per target)")
+    budget = p.add_mutually_exclusive_group()
+    budget.add_argument("--steps", type=int, help="training steps (default per target)")
+    budget.add_argument("--minutes", type=float,
+                        help="train the steps that fit this budget here, a timed probe included")  # fmt: skip
     p.add_argument("--eval-episodes", type=int, default=20, help="closed-loop episodes per task")
     p.add_argument("--execute", type=int, default=4, help="actions executed per chunk before re-querying")
     p.add_argument("--num-envs", type=int, default=8,
@@ -260,17 +311,33 @@ def main() -> None:
                                          overwrite=True))  # fmt: skip
         vqa = (str(v_dir), target.vqa_weight)
     overrides = [*target.overrides, *args.set]
-    ckpt, wall = train(c_train, out / "train", out / "tiny-backbone", n_steps, overrides, vqa)
+    probe_s = 0.0
+    if args.minutes is not None:
+        done = out / "train" / "train_wall_s.json"
+        if done.exists():  # the trained stage is cached: its steps are those its probe chose
+            cached = json.loads(done.read_text())
+            n_steps, probe_s = cached["steps"], cached.get("probe_s", 0.0)
+        else:
+            n_steps, probe_s = steps_for_minutes(c_train, out / "train", out / "tiny-backbone", args.minutes,
+                                                 overrides, vqa)  # fmt: skip
+    ckpt, wall = train(c_train, out / "train", out / "tiny-backbone", n_steps, overrides, vqa, probe_s)
     ol = {name: open_loop(ckpt, c_held, c_train, h) for name, h in heads(scales).items()}
     cl = {p: closed_loop(ckpt, target, args.eval_episodes, args.execute, p, args.num_envs, scales)
           for p in target.evals}  # fmt: skip
     report = {"target": args.target, **asdict(target), "demonstrations": n_demo,
-              "steps": n_steps, "train_wall_min": wall / 60, "cores": cores, "checkpoint": str(ckpt),
+              "steps": n_steps, "train_wall_min": wall / 60, "probe_min": probe_s / 60, "cores": cores,
+              "checkpoint": str(ckpt),
               "overrides": overrides, "closed_loop": cl, "open_loop": ol}  # fmt: skip
     (out / "learning.json").write_text(json.dumps(report, indent=2))
     print(
         f"\nlearning benchmark: {tasks} (layout spread {spread:g}), {n_demo} demos, {n_steps} steps of "
-        f"learn-cpu in {wall / 60:.1f} min on {cores} core(s); DART {target.action_noise * 1000:g} mm, "
+        f"learn-cpu in {wall / 60:.1f} min on {cores} core(s)"
+        + (
+            f" (steps chosen by a {probe_s / 60:.1f}-min probe to fit {args.minutes:g} min)"
+            if probe_s
+            else ""
+        )
+        + f"; DART {target.action_noise * 1000:g} mm, "
         f"start jitter {target.init_jitter:g}; eval seeds >= 100000, execute {args.execute}, "
         f"{args.num_envs} envs in lockstep"
         + (f"; scene VQA {target.vqa_scenes}, weight {target.vqa_weight:g}" if target.vqa_scenes else "")
