@@ -98,9 +98,9 @@ def _config(corpus: str, out: Path, backbone: Path, steps: int, overrides: list[
     return replace(cfg, data=replace(cfg.data, corpora=corpora))
 
 
-# a long run drifts slower than its first minutes (measured: 0.48 s/step in a 150-step probe, 0.53 over the
-# first 1850 steps of the 7000-step run that followed it on the same idle machine)
-PROBE_STEPS, DRIFT = 60, 1.12
+# a long run is slower than a short probe of it (measured on one idle machine: 0.48 s/step in a 150-step
+# probe, 0.53 over the first 1850 steps of a 7000-step run, 0.482 over all of them; a 60-step probe: 0.415)
+PROBE_STEPS, DRIFT = 60, 1.2
 
 
 def steps_for_minutes(corpus: str, out: Path, backbone: Path, minutes: float, overrides: list[str],
