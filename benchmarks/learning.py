@@ -71,11 +71,11 @@ TARGETS = {
     # in +-90 deg), a new placement per episode; 120 demonstrations of one style; measured with the readout:
     # 8000 steps (82.8 min on one core), choice 0.50 [0.30, 0.70], flow 0.45; without it 0/20 after 12000
     "random-half": Target("clearing/basic/red_can", 0.5, 120, 8000, 7, 0.0, 0.0, ("",), overrides=READOUT),
-    # every episode its own object positions and yaws; measured with the readout (20 episodes, 4 per task):
-    # 8000 steps in 69.5 min on 2 cores, choice 0.60 [0.39, 0.78], flow 0.20 [0.08, 0.42] (noise 0: 0.50);
-    # a fresh 6000-step run (63.2 min) choice 0.20, flow 0.10 (noise 0: 0.20); 10000 steps (121.7 min on
-    # one busy core) choice 0.80 [0.58, 0.92], flow 0.20
-    "random": Target("clearing/basic", 1.0, 120, 8000, 7, 0.004, 0.1, ("",), overrides=READOUT),
+    # every episode its own object positions and yaws; measured with the readout on 2 cores: 7000 steps
+    # (seed 1) in 56.2 min, choice 0.80 [0.65, 0.90] on 40 episodes, flow at noise 0 0.42; 8000 steps (seed
+    # 0) in 69.5 min, choice 0.60 [0.39, 0.78] on 20, flow 0.20 (noise 0: 0.50); 6000 steps (seed 0) in 63.2
+    # min, choice 0.27 [0.17, 0.39] on 60; 10000 steps (121.7 min on one busy core) choice 0.80 on 20
+    "random": Target("clearing/basic", 1.0, 120, 7000, 7, 0.004, 0.1, ("",), overrides=READOUT),
 }
 VIEWS = ("front", "wrist")
 
