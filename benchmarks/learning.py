@@ -71,10 +71,12 @@ TARGETS = {
     # in +-90 deg), a new placement per episode; 120 demonstrations of one style; measured with the readout:
     # 8000 steps (82.8 min on one core), choice 0.50 [0.30, 0.70], flow 0.45; without it 0/20 after 12000
     "random-half": Target("clearing/basic/red_can", 0.5, 120, 8000, 7, 0.0, 0.0, ("",), overrides=READOUT),
-    # every episode its own object positions and yaws; measured with the readout on 2 cores: 7000 steps
-    # (seed 1) in 56.2 min, choice 0.80 [0.65, 0.90] on 40 episodes, flow at noise 0 0.42; 8000 steps (seed
-    # 0) in 69.5 min, choice 0.60 [0.39, 0.78] on 20, flow 0.20 (noise 0: 0.50); 6000 steps (seed 0) in 63.2
-    # min, choice 0.27 [0.17, 0.39] on 60; 10000 steps (121.7 min on one busy core) choice 0.80 on 20
+    # every episode its own object positions and yaws; measured with the readout on 2 cores: --minutes 60
+    # (seed 2) chose 15,814 steps (0.21 s/step there), 56.1 min, on 40 episodes choice 0.60 [0.45, 0.74],
+    # flow 0.82 [0.68, 0.91], flow at noise 0 0.97 [0.87, 1.00]; 7000 steps (seed 1, 0.48 s/step) in 56.2
+    # min, choice 0.80 [0.65, 0.90] on 40, flow at noise 0 0.42; 8000 steps (seed 0) in 69.5 min, choice
+    # 0.60 [0.39, 0.78] on 20, flow 0.20 (noise 0: 0.50); 6000 steps (seed 0) in 63.2 min, choice 0.27
+    # [0.17, 0.39] on 60; 10000 steps (121.7 min on one busy core) choice 0.80 on 20
     "random": Target("clearing/basic", 1.0, 120, 7000, 7, 0.004, 0.1, ("",), overrides=READOUT),
 }
 VIEWS = ("front", "wrist")
