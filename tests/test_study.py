@@ -26,6 +26,21 @@ def test_quick_ablation_study_writes_one_table(tmp_path):
     assert "Resolved at 95%" in table
 
 
+def test_rows_without_cot_are_evaluated_only_in_no_cot():
+    """ "No CoT" never learned to write a CoT (the policy refuses a cot mode for it): its cot / refresh=k
+    entries are left out rather than filled with generated noise; --set model.cot=false does it for all."""
+    from ervla.study import StudyArgs, row_modes
+
+    args = StudyArgs("ablations", modes=("no_cot", "cot", "refresh=4"))
+    assert row_modes("No CoT", args) == ("no_cot",)
+    assert row_modes("ERVLA", args) == row_modes("AR CoT+FAST", args) == ("no_cot", "cot", "refresh=4")
+    off = StudyArgs("ablations", modes=("no_cot", "cot"), set=("model.cot=false",))
+    assert all(row_modes(row, off) == ("no_cot",) for row in ROWS)
+    on_again = StudyArgs("ablations", modes=("cot",), set=("model.cot=false", "model.cot=true"))
+    assert row_modes("ERVLA", on_again) == row_modes("No CoT", on_again) == ("cot",)  # --set comes last
+    assert row_modes("No CoT", StudyArgs("ablations", modes=("cot",))) == ()  # not trained, not in the table
+
+
 def test_table_resolves_only_non_overlapping_intervals():
     def s(k, n):
         return {"no_cot": {"success_rate": k / n, "ci95": wilson(k, n), "progress": 0.0, "by_tier": {}}}

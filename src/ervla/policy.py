@@ -455,6 +455,13 @@ class ErvlaPolicy:
             stats, {state_key: _mode(norm_mode, state_key), action_key: _mode(norm_mode, action_key)}
         )
         mcfg = model.cfg
+        if cfg.refresh_every is not None and not mcfg.cot:
+            # a model trained without CoT labels never learned to write one: its "CoT" would be noise that the
+            # action head was never conditioned on
+            raise ValueError(
+                f"policy.mode={cfg.mode!r} needs a model trained with CoT, but this one has model.cot=false; "
+                "use mode='no_cot' (ervla eval / serve --mode no_cot)"
+            )
         self._state_norm = PaddedNormalizer(norm, width=mcfg.backbone.state_dim, keys=(state_key,))
         self._action_norm = PaddedNormalizer(norm, width=mcfg.action_dim, keys=(action_key,))
         # the embodiment's real action dims: the DiT was trained with the padding masked out

@@ -199,6 +199,18 @@ def _evaluate(args: StudyArgs, ckpt: Path, mode: str, episodes: int, max_steps: 
     return records
 
 
+def row_modes(row: str, args: StudyArgs) -> tuple[str, ...]:
+    """The modes `row` is evaluated in: a row trained without CoT labels (model.cot=false, as "No CoT" is, or
+    every row under --set model.cot=false) never learned to write one, so only no_cot (the policy refuses a
+    cot mode for such a model)."""
+    cot = "true"
+    for o in (*BASE_OVERRIDES, *ROWS[row], *args.set):  # the trainer's order: the last one wins
+        key, _, value = o.partition("=")
+        if key.strip() == "model.cot":
+            cot = value.strip().lower()
+    return args.modes if cot not in ("false", "0", "no") else tuple(m for m in args.modes if m == "no_cot")
+
+
 def _run_one(job: tuple[StudyArgs, str, int, str, int, Path, int, int | None, int]) -> tuple:
     """Train one (row, seed) and evaluate it in every mode -> (row, seed, {mode: records}); a process of its
     own when jobs > 1."""
@@ -208,7 +220,11 @@ def _run_one(job: tuple[StudyArgs, str, int, str, int, Path, int, int | None, in
 
         torch.set_num_threads(threads)
     ckpt = _train(args, row, seed, corpus, steps, run)
-    return row, seed, {mode: _evaluate(args, ckpt, mode, episodes, max_steps) for mode in args.modes}
+    return (
+        row,
+        seed,
+        {mode: _evaluate(args, ckpt, mode, episodes, max_steps) for mode in row_modes(row, args)},
+    )
 
 
 def summarize(records: list[dict]) -> dict:
@@ -297,6 +313,8 @@ def run_study(args: StudyArgs) -> dict:
             args = replace(args, backbone=str(tiny))
     jobs = []
     for row in args.rows:
+        if not row_modes(row, args):
+            continue  # nothing to evaluate it in: not trained either
         # one folder name per row ("Choice w/o KT" -> choice-w-o-kt: a "/" would nest folders)
         slug = re.sub(r"[^a-z0-9]+", "-", row.lower().replace("+", "plus")).strip("-")
         jobs += [(row, seed, out / "runs" / slug / f"seed-{seed}") for seed in seeds]
@@ -320,7 +338,10 @@ def run_study(args: StudyArgs) -> dict:
             pool.close()
     rows: dict[str, dict] = {}
     for row in args.rows:
-        per_mode = {m: [r for seed in seeds for r in done[(row, seed)][m]] for m in args.modes}
+        if not row_modes(row, args):
+            log.warning("%s is not evaluated: it has no CoT, and --modes %s holds no no_cot", row, args.modes)
+            continue
+        per_mode = {m: [r for seed in seeds for r in done[(row, seed)][m]] for m in row_modes(row, args)}
         rows[row] = {m: summarize(recs) for m, recs in per_mode.items()}
         log.info("%s: %s", row, {m: round(s["success_rate"], 2) for m, s in rows[row].items()})
     result = {

@@ -133,6 +133,17 @@ def test_policy_mode_is_validated(mode):
         PolicyConfig(mode=mode)
 
 
+@pytest.mark.parametrize("mode", ["cot", "refresh=3"])
+def test_cot_modes_refuse_a_model_trained_without_cot(policy, mode):
+    """A model.cot=false checkpoint never learned to write a CoT: a cot mode is an error naming the fix, not
+    generated noise fed to the action head; /no_cot still loads."""
+    no_cot = dataclasses.replace(policy.model.cfg, cot=False)
+    policy.model.cfg = no_cot
+    with pytest.raises(ValueError, match=r"model\.cot=false.*mode='no_cot'"):
+        ErvlaPolicy(policy.model, policy.processor, make_stats(), cfg=PolicyConfig(mode=mode))
+    assert ErvlaPolicy(policy.model, policy.processor, make_stats()).cfg.mode == "no_cot"
+
+
 def test_refresh_every():
     assert PolicyConfig().refresh_every is None
     assert PolicyConfig(mode="cot").refresh_every == 1
