@@ -146,6 +146,7 @@ def train(
 ) -> tuple[Path, float]:
     import torch
 
+    from ervla.io_utils import atomic_write_json
     from ervla.train.checkpoint import resolve_checkpoint
     from ervla.train.trainer import Trainer, training_threads
 
@@ -159,8 +160,9 @@ def train(
     t0 = time.perf_counter()
     Trainer(cfg).fit()
     wall = time.perf_counter() - t0
-    done.write_text(json.dumps({"wall_s": wall, "steps": steps, "threads": threads, "probe_s": probe_s,
-                                "loader_workers": cfg.data.num_workers}))  # fmt: skip
+    # the stage's cache marker (a rerun trusts it, and --minutes reads its steps): written whole or not at all
+    atomic_write_json(done, {"wall_s": wall, "steps": steps, "threads": threads, "probe_s": probe_s,
+                             "loader_workers": cfg.data.num_workers})  # fmt: skip
     return resolve_checkpoint("latest", out), wall
 
 

@@ -150,7 +150,7 @@ def _train(args: StudyArgs, row: str, seed: int, corpus: str, steps: int, run: P
     from ervla.train.trainer import Trainer
 
     done = run / "study_done.json"
-    ov = [*BASE_OVERRIDES, *ROWS[row], *args.set, f"seed={seed}", f"steps={steps}", f"output_dir={run}",
+    ov = [*_row_overrides(row, args), f"seed={seed}", f"steps={steps}", f"output_dir={run}",
           f"checkpoint.every={steps}", "checkpoint.keep_last=1", "val.every=0", "log.progress=false",
           "log.tensorboard=false"]  # fmt: skip
     if args.backbone is not None:
@@ -199,16 +199,20 @@ def _evaluate(args: StudyArgs, ckpt: Path, mode: str, episodes: int, max_steps: 
     return records
 
 
+def _row_overrides(row: str, args: StudyArgs) -> list[str]:
+    """The overrides that make `row` (the trainer applies them in order: the last one of a key wins)."""
+    return [*BASE_OVERRIDES, *ROWS[row], *args.set]
+
+
 def row_modes(row: str, args: StudyArgs) -> tuple[str, ...]:
     """The modes `row` is evaluated in: a row trained without CoT labels (model.cot=false, as "No CoT" is, or
     every row under --set model.cot=false) never learned to write one, so only no_cot (the policy refuses a
-    cot mode for such a model)."""
-    cot = "true"
-    for o in (*BASE_OVERRIDES, *ROWS[row], *args.set):  # the trainer's order: the last one wins
-        key, _, value = o.partition("=")
-        if key.strip() == "model.cot":
-            cot = value.strip().lower()
-    return args.modes if cot not in ("false", "0", "no") else tuple(m for m in args.modes if m == "no_cot")
+    cot mode for such a model). Read from the config the trainer builds, not from the override strings."""
+    from ervla.train.config import get_train_preset
+
+    if get_train_preset(args.preset, _row_overrides(row, args)).model.cot:
+        return args.modes
+    return tuple(m for m in args.modes if m == "no_cot")
 
 
 def _run_one(job: tuple[StudyArgs, str, int, str, int, Path, int, int | None, int]) -> tuple:
@@ -311,9 +315,10 @@ def run_study(args: StudyArgs) -> dict:
             if not (tiny / "config.json").exists():
                 build_tiny_checkpoint(tiny)
             args = replace(args, backbone=str(tiny))
+    modes = {row: row_modes(row, args) for row in args.rows}
     jobs = []
     for row in args.rows:
-        if not row_modes(row, args):
+        if not modes[row]:
             continue  # nothing to evaluate it in: not trained either
         # one folder name per row ("Choice w/o KT" -> choice-w-o-kt: a "/" would nest folders)
         slug = re.sub(r"[^a-z0-9]+", "-", row.lower().replace("+", "plus")).strip("-")
@@ -338,10 +343,10 @@ def run_study(args: StudyArgs) -> dict:
             pool.close()
     rows: dict[str, dict] = {}
     for row in args.rows:
-        if not row_modes(row, args):
+        if not modes[row]:
             log.warning("%s is not evaluated: it has no CoT, and --modes %s holds no no_cot", row, args.modes)
             continue
-        per_mode = {m: [r for seed in seeds for r in done[(row, seed)][m]] for m in row_modes(row, args)}
+        per_mode = {m: [r for seed in seeds for r in done[(row, seed)][m]] for m in modes[row]}
         rows[row] = {m: summarize(recs) for m, recs in per_mode.items()}
         log.info("%s: %s", row, {m: round(s["success_rate"], 2) for m, s in rows[row].items()})
     result = {
