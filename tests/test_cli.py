@@ -251,7 +251,7 @@ def test_mistake_uncached_hub_backbone_offline(tmp_path, monkeypatch, fake_corpu
     assert error_line(capsys) == (
         "error: model.backbone.model_id=org/not-cached: not in the local Hugging Face cache and "
         "HF_HUB_OFFLINE=1; "
-        "download it once online (huggingface-cli download org/not-cached --repo-type model) or unset "
+        "download it once online (hf download org/not-cached --repo-type model) or unset "
         "HF_HUB_OFFLINE"
     )
 
@@ -287,7 +287,8 @@ def test_corpus_build_writes_shards_train_accepts(dataset, tmp_path, capsys):
 @pytest.mark.parametrize(
     ("argv", "needles"),
     [
-        (["train"], ["Train ERVLA", "--resume", "repeatable"]),
+        (["train"], ["Train ERVLA", "--resume", "repeatable", "learn-cpu", "ar-fast", "transfer-libero"]),
+        (["serve"], ["shared secret", "ERVLA_SERVE_TOKEN"]),
         (["demo"], ["closed-loop evaluation", "pinhole-drawn episodes", "backbone"]),
         (["stats"], ["ervla_norm_stats.json"]),
         (["annotate"], ["vllm-qwen", "ervla annotate viz DATASET"]),
@@ -304,6 +305,24 @@ def test_help_is_current(argv, needles, capsys):
     for needle in needles:
         assert needle in out, needle
     assert "Command-line arguments of" not in out
+
+
+@pytest.mark.parametrize("argv", [["train"], ["study", "ablations"], ["serve"], ["eval"]], ids=" ".join)
+def test_help_says_repeatable_once(argv, capsys):
+    """tyro adds "(repeatable)" to an append flag itself; a comment that said it too printed it twice."""
+    with pytest.raises(SystemExit):
+        main([*argv, "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "(repeatable) (repeatable)" not in out
+
+
+def test_train_help_lists_every_preset(capsys):
+    from ervla.train.config import TRAIN_PRESETS
+
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    out = capsys.readouterr().out
+    assert [p for p in TRAIN_PRESETS if p not in out] == []
 
 
 def test_version(capsys):

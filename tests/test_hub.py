@@ -67,7 +67,7 @@ def test_uncached_dataset_offline_is_one_line(offline_cache, capsys):
     err = capsys.readouterr().err.strip()
     assert err == (
         "error: DATASET someone/missing: not in the local Hugging Face cache and HF_HUB_OFFLINE=1; download "
-        "it once online (huggingface-cli download someone/missing --repo-type dataset) or unset "
+        "it once online (hf download someone/missing --repo-type dataset) or unset "
         "HF_HUB_OFFLINE"
     )
 

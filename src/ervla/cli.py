@@ -90,7 +90,7 @@ class DemoArgs:
     seed: int = 0  # seed of the first episode; episode i uses seed + i
     overwrite: bool = True  # replace an earlier demo output
     # steps of the learn-cpu recipe on the fixed-layout task (sim source; ~0.3 s each on one CPU core: by
-    # 1500 the policy grasps and lifts the can) or of debug-cpu on the synthetic corpus (capped at 20);
+    # 1500 the policy places the can) or of debug-cpu on the synthetic corpus (capped at 20);
     # 0 = stop after annotation
     train_steps: int = 1500
     eval_episodes: int = 10  # closed-loop episodes of the trained policy and of the reference policies

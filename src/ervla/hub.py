@@ -90,7 +90,7 @@ def resolve(
         if is_offline:
             raise FileNotFoundError(
                 f"{arg}: not in the local Hugging Face cache and HF_HUB_OFFLINE=1; download it once "
-                f"online (huggingface-cli download {repo_id} --repo-type {repo_type}) or unset HF_HUB_OFFLINE"
+                f"online (hf download {repo_id} --repo-type {repo_type}) or unset HF_HUB_OFFLINE"
             ) from None
         raise FileNotFoundError(
             f"{arg}: the Hub cannot be reached and the {what} is not cached; connect, or set HF_HOME "
@@ -99,7 +99,7 @@ def resolve(
     except (RepositoryNotFoundError, GatedRepoError):
         raise FileNotFoundError(
             f"{arg}: no {repo_type} repo {repo_id!r} on the Hub (or it is private/gated: "
-            "`huggingface-cli login`); a local folder of that name does not exist either"
+            "`hf auth login`); a local folder of that name does not exist either"
         ) from None
     except RevisionNotFoundError:
         raise FileNotFoundError(f"{arg}: repo {repo_id!r} has no revision {revision!r}") from None

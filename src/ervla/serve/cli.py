@@ -31,9 +31,8 @@ class ServeArgs:
     checkpoint: Path  # a policy folder (holds policy.json)
     host: str = "127.0.0.1"  # interface to bind; "0.0.0.0" exposes it to the network (use a token)
     port: int = 8000  # TCP port (openpi's default); 0 picks a free one
-    token: str | None = (
-        None  # shared secret clients send as "Authorization: Api-Key ..."; else $ERVLA_SERVE_TOKEN
-    )
+    # shared secret clients send as "Authorization: Api-Key ..."; else $ERVLA_SERVE_TOKEN
+    token: str | None = None
     mode: str | None = None  # policy mode override: "no_cot", "cot", "refresh=k" (None = the saved one)
     num_steps: int | None = None  # Euler steps override (None = the checkpoint's)
     noise_scale: float | None = None  # flow noise temperature (PolicyConfig.noise_scale; None = saved, 1)

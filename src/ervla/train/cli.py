@@ -35,9 +35,11 @@ class TrainArgs:
     """Train ERVLA (or the AR CoT+FAST baseline) from a preset or a saved config, with typed --set
     overrides; --resume continues a run exactly, from the run's own train_config.json."""
 
-    preset: str = "debug-cpu"  # debug-cpu | libero-post | vlabench-post | pretrain-mixture
+    # debug-cpu | learn-cpu | libero-post | vlabench-post | pretrain-mixture | transfer-libero |
+    # transfer-vlabench | ar-fast (ervla.train.config.TRAIN_PRESETS)
+    preset: str = "debug-cpu"
     ablation: str | None = None  # full | no-choice | no-choice-insulation | no-truncation | no-cot
-    # dotted overrides, parsed by the field's type: --set model.choice=false optim.lr=1e-4 (repeatable)
+    # dotted overrides, parsed by the field's type: --set model.choice=false optim.lr=1e-4
     set: Annotated[tuple[tuple[str, ...], ...], tyro.conf.UseAppendAction] = ()
     config: str | None = None  # a saved train_config.json instead of a preset (overrides still apply)
     corpus: tuple[str, ...] = ()  # shorthand: shard folders with equal weights, replacing data.corpora
