@@ -31,6 +31,7 @@ from ervla.study import StudyArgs
 from ervla.train.cli import TrainArgs
 from ervla.train.plan import PlanArgs
 from ervla.view import ViewArgs
+from ervla.vlm.pretrain import VlmEvalArgs, VlmPretrainArgs
 
 log = logging.getLogger("ervla")
 
@@ -125,6 +126,24 @@ class SimArgs:
     ]
 
 
+VLM_PRETRAIN_HELP = (
+    "Pre-train a (small) HF VLM on simulator knowledge questions (identity, colour, category, attributes, "
+    "relations, counting, gripper, boxes; exact labels) or on your own LLaVA-layout VQA data, and report "
+    "held-out accuracy per question type beside chance and the majority answer; writes a HF folder that "
+    "--set model.backbone.model_id=... trains ERVLA on. The default run takes ~1 h on one CPU core."
+)
+
+
+@dataclass(frozen=True)
+class VlmArgs:
+    """The VLM backbone on its own: vision-language pre-training and what it knows."""
+
+    command: tyro.conf.OmitArgPrefixes[  # what to do with the VLM
+        Annotated[VlmPretrainArgs, tyro.conf.subcommand("pretrain", description=VLM_PRETRAIN_HELP)]
+        | Annotated[VlmEvalArgs, tyro.conf.subcommand("eval")]
+    ]
+
+
 ANNOTATE_HELP = (
     "Annotate a dataset with Embodied-CoT frame JSON (paper appendix B); resumable, local or Ray. "
     "Presets: default, vllm-qwen, detector. Pictures of the result: `ervla annotate viz DATASET` "
@@ -145,6 +164,7 @@ Command = (
     | Annotated[ServeArgs, tyro.conf.subcommand("serve")]
     | Annotated[ViewArgs, tyro.conf.subcommand("view")]
     | Annotated[StudyArgs, tyro.conf.subcommand("study")]
+    | Annotated[VlmArgs, tyro.conf.subcommand("vlm")]
 )
 
 
@@ -293,6 +313,13 @@ def _dispatch(args: object) -> int:
 
         build_scene_vqa(args.command)
         return 0
+    if isinstance(args, VlmArgs):
+        from ervla.vlm.pretrain import run as run_vlm_pretrain
+        from ervla.vlm.pretrain import run_eval as run_vlm_eval
+
+        if isinstance(args.command, VlmEvalArgs):
+            return run_vlm_eval(args.command)
+        return run_vlm_pretrain(args.command)
     if isinstance(args, SimArgs):
         from ervla.sim.generate import generate
 

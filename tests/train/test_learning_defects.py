@@ -39,13 +39,13 @@ def cap_tokens(cfg) -> int:
 def test_patch_embedding_matmul_equals_conv3d():
     """Qwen-VL's Conv3d patch embedding runs as one matmul (CPU Conv3d backward dominated a step): same
     outputs and gradients; other input shapes still go through Conv3d."""
-    from ervla.model.backbone import _patch_convs_as_linear
+    from ervla.model.backbone import patch_convs_as_linear
 
     torch.manual_seed(0)
     conv = torch.nn.Conv3d(3, 8, kernel_size=(2, 4, 4), stride=(2, 4, 4))
     fast = torch.nn.Sequential(torch.nn.Conv3d(3, 8, kernel_size=(2, 4, 4), stride=(2, 4, 4)))
     fast[0].load_state_dict(conv.state_dict())
-    assert _patch_convs_as_linear(fast) == 1 and list(fast.state_dict()) == ["0.weight", "0.bias"]
+    assert patch_convs_as_linear(fast) == 1 and list(fast.state_dict()) == ["0.weight", "0.bias"]
     x = torch.randn(5, 3, 2, 4, 4, requires_grad=True)
     x2 = x.detach().clone().requires_grad_(True)
     y, y2 = conv(x), fast(x2)

@@ -52,6 +52,9 @@ logger = logging.getLogger(__name__)
 VQA_FILE, VQA_META_FILE = "vqa.json", "vqa_meta.json"
 KIND = "vqa"  # Corpus.kind of the action corpora is "actions"
 _HUMAN, _GPT = ("human", "user"), ("gpt", "assistant")
+# optional per-record lists, one entry per answer, that `VqaCorpus.record` passes through (knowledge corpora
+# of `ervla.vlm` store the question type and the number of plausible answers)
+RECORD_EXTRAS = ("types", "options")
 
 
 def is_vqa_corpus(url: str | Path) -> bool:
@@ -113,12 +116,17 @@ class VqaCorpus:
             raise ValueError(f"{json_path}: expected a non-empty JSON list of records")
         self._records: list[tuple[str, list[str], list[str]]] = []  # (id, image paths, view names)
         self._samples: list[tuple[int, str, str]] = []  # (record, question with context, answer)
+        self._record_qa: list[list[tuple[str, str]]] = []  # per record: its (question, answer) turns
+        self._record_extra: list[dict[str, Any]] = []  # per record: its RECORD_EXTRAS entries, as stored
         for r, rec in enumerate(records):
             rid = str(rec.get("id", r)) if isinstance(rec, Mapping) else str(r)
             where = f"{json_path} record {rid!r}"
             self._records.append((rid, *self._images_of(rec, where)))
+            pairs = _turns(rec, where)
+            self._record_qa.append(pairs)
+            self._record_extra.append({k: rec[k] for k in RECORD_EXTRAS if k in rec})
             context: list[str] = []
-            for q, a in _turns(rec, where):
+            for q, a in pairs:
                 self._samples.append((r, "\n".join([*context, q]), a))
                 context += [q, a]
         self.name = str(meta.get("name") or Path(folder).name)  # label in logs and sources
@@ -152,6 +160,28 @@ class VqaCorpus:
         if not 0 <= i < len(self._samples):
             raise IndexError(f"sample {i} is outside VQA corpus {self.name!r} of {len(self)} samples")
         r, question, answer = self._samples[i]
+        return {"images": self._read_images(r), "question": question, "answer": answer,
+                "id": self._records[r][0]}  # fmt: skip
+
+    @property
+    def num_records(self) -> int:
+        """Records (image sets) in the corpus; `len` counts answers."""
+        return len(self._records)
+
+    def record(self, r: int, images: bool = True) -> dict[str, Any]:
+        """Record r whole -> {"id", "views", "qa": [(question, answer)] in conversation order, "images":
+        {view: (H, W, 3) uint8} (omitted with images=False), and any RECORD_EXTRAS it stores}."""
+        if not 0 <= r < len(self._records):
+            raise IndexError(
+                f"record {r} is outside VQA corpus {self.name!r} of {len(self._records)} records"
+            )
+        rid, _, views = self._records[r]
+        out = {"id": rid, "views": list(views), "qa": list(self._record_qa[r]), **self._record_extra[r]}
+        if images:
+            out["images"] = self._read_images(r)
+        return out
+
+    def _read_images(self, r: int) -> dict[str, np.ndarray]:
         rid, paths, views = self._records[r]
         images = {}
         for view, p in zip(views, paths, strict=True):
@@ -162,7 +192,7 @@ class VqaCorpus:
             except (OSError, ValueError) as e:
                 msg = f"VQA corpus {self.name!r} record {rid!r}: cannot read image {full} ({e})"
                 raise ValueError(msg) from e
-        return {"images": images, "question": question, "answer": answer, "id": rid}
+        return images
 
 
 def build_vqa_sample(rec: Mapping[str, Any], cfg: Any, rng: np.random.Generator | None, train: bool) -> dict:

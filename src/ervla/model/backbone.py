@@ -102,7 +102,7 @@ class _PatchConv3d(nn.Conv3d):
         return y.view(n, out, 1, 1, 1)
 
 
-def _patch_convs_as_linear(module: nn.Module) -> int:
+def patch_convs_as_linear(module: nn.Module) -> int:
     """Swap every non-padded Conv3d with stride == kernel for `_PatchConv3d` in place; returns the count."""
     n = 0
     for m in module.modules():
@@ -303,7 +303,7 @@ class VLMBackbone(nn.Module):
         n_base = len(tokenizer)
         new = add_special_tokens(tokenizer, cfg.action_horizon)
         _init_new_token_rows(vlm, tokenizer, new, n_base)
-        n_conv = _patch_convs_as_linear(vlm)
+        n_conv = patch_convs_as_linear(vlm)
         if n_conv:
             logger.debug("%d patch-embedding Conv3d layer(s) run as matmuls", n_conv)
         model = cls(vlm, tokenizer, cfg).eval()  # eval like HF's from_pretrained; trainers call .train()

@@ -98,6 +98,9 @@ class TinyVLMConfig:
     # (N(0, 0.02): 20x below the patch embeddings, so a tower trained from scratch keeps almost no absolute
     # position in its tokens and attention readouts cannot tell where an object is; see learn-cpu)
     vision_pos_sincos: float = 0.0
+    # extra texts the BPE merges are trained on besides the built-in prompt corpus (a VLM pre-trained on
+    # questions about our scenes needs their words as few tokens: `ervla.vlm` passes its question texts)
+    tokenizer_corpus: tuple[str, ...] = ()
 
 
 def _train_tokenizer(cfg: TinyVLMConfig) -> Any:
@@ -113,7 +116,7 @@ def _train_tokenizer(cfg: TinyVLMConfig) -> Any:
         initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
         show_progress=False,
     )
-    bpe.train_from_iterator(list(_CORPUS) * 4, trainer)
+    bpe.train_from_iterator(list(_CORPUS) * 4 + list(cfg.tokenizer_corpus), trainer)
     tok = Qwen2Tokenizer(
         tokenizer_object=bpe,
         pad_token="<|endoftext|>",
