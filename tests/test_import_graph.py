@@ -1,0 +1,116 @@
+"""The package's layers hold (docs/design.md): no new import circle, no new upward import, no new private
+name imported across modules. What remains is listed below with its reason; the lists only shrink: a
+finding that is gone must leave its list too (the test says which), so a fix cannot be undone silently."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "import_graph.py"
+
+# circle (its modules) -> why it is still here
+ALLOWED_CIRCLES: dict[frozenset[str], str] = {
+    frozenset({"ervla.cli", "ervla.data.report", "ervla.demo"}): "StatsArgs / DemoArgs live in cli.py",
+    frozenset({"ervla.data.convert", "ervla.data.corpus", "ervla.data.vqa"}): "shared shard writer",
+    frozenset({"ervla.eval.cli", "ervla.eval.libero.cli", "ervla.eval.libero.plus"}): "eval helpers in cli",
+    frozenset({"ervla.annotate.viz", "ervla.pictures"}): "colours and sheets split across the two",
+    frozenset({"ervla.data.stats", "ervla.data.stats_columnar"}): "shared accumulators",
+    frozenset({"ervla.eval.libero.articulated", "ervla.eval.libero.expert"}): "shared expert helpers",
+    frozenset({"ervla.model.adapters.base", "ervla.model.packing"}): "packing helpers used by adapters",
+    frozenset({"ervla.study", "ervla.study_backbones"}): "the backbone study reuses the ablation stages",
+}
+# (importer, imported) -> why
+ALLOWED_UPWARD: dict[tuple[str, str], str] = {
+    ("ervla.data.report", "ervla.cli"): "StatsArgs lives in cli.py",
+    ("ervla.demo", "ervla.cli"): "DemoArgs lives in cli.py",
+    ("ervla.demo", "ervla.annotate.cli"): "the demo draws the annotation pictures through the command",
+    ("ervla.eval.libero.plus", "ervla.study"): "wilson",
+    ("ervla.eval.libero.plus", "ervla.eval.cli"): "policy loading lives in the command",
+    ("ervla.train.trainer", "ervla.fast_cli"): "fitting the FAST tokenizer lives in the command",
+}
+# (importer, imported module, name) -> why
+ALLOWED_PRIVATE: dict[tuple[str, str, str], str] = {
+    ("ervla.annotate.runner", "ervla.annotate.pipeline", "_append_manifest"): "to be made public",
+    ("ervla.eval.libero.cli", "ervla.eval.cli", "_load_policy"): "to be made public",
+    ("ervla.eval.libero.cli", "ervla.eval.cli", "_split"): "to be made public",
+    ("ervla.eval.libero.plus", "ervla.eval.libero.worker", "_die_with_parent"): "to be made public",
+    ("ervla.eval.libero.plus", "ervla.eval.cli", "_load_policy"): "to be made public",
+    ("ervla.eval.libero.plus", "ervla.eval.cli", "_split"): "to be made public",
+    ("ervla.eval.libero.protocol", "ervla.eval.runner", "_actions"): "to be made public",
+    ("ervla.eval.libero.protocol", "ervla.eval.runner", "_is_policy"): "to be made public",
+    ("ervla.model.ar", "ervla.model.backbone", "_MODEL_INPUTS"): "to be made public",
+    ("ervla.model.ar", "ervla.model.backbone", "_init_new_token_rows"): "to be made public",
+    ("ervla.study_backbones", "ervla.study", "_evaluate"): "to be made public",
+    ("ervla.train.trainer", "ervla.data.corpus", "_key"): "to be made public",
+}
+
+
+@pytest.fixture(scope="module")
+def graph():
+    spec = importlib.util.spec_from_file_location("import_graph", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["import_graph"] = mod  # dataclasses resolve their module by name
+    spec.loader.exec_module(mod)
+    return mod, mod.imports()
+
+
+def test_no_new_circle(graph):
+    mod, imps = graph
+    found = {frozenset(c) for c in mod.circles(imps)}
+    new = [sorted(c) for c in found - set(ALLOWED_CIRCLES)]
+    assert new == [], f"new import circle(s): {new}; break them (docs/design.md says which layer owns what)"
+    gone = [sorted(c) for c in set(ALLOWED_CIRCLES) - found]
+    assert gone == [], f"circle(s) gone (or changed): {gone}; remove them from ALLOWED_CIRCLES"
+
+
+def test_no_new_upward_import(graph):
+    mod, imps = graph
+    found = {(i.src, i.dst) for i in mod.upward(imps)}
+    new = sorted(found - set(ALLOWED_UPWARD))
+    assert new == [], f"import(s) up the layers: {new}; move the shared code down (LAYERS in {SCRIPT.name})"
+    gone = sorted(set(ALLOWED_UPWARD) - found)
+    assert gone == [], f"upward import(s) gone: {gone}; remove them from ALLOWED_UPWARD"
+
+
+def test_no_new_private_import(graph):
+    mod, imps = graph
+    found = {(i.src, i.dst, i.name) for i in mod.private(imps)}
+    new = sorted(found - set(ALLOWED_PRIVATE))
+    assert new == [], f"private name(s) imported across modules: {new}; make them public where they live"
+    gone = sorted(set(ALLOWED_PRIVATE) - found)
+    assert gone == [], f"private import(s) gone: {gone}; remove them from ALLOWED_PRIVATE"
+
+
+def test_every_module_has_a_layer(graph):
+    mod, _ = graph
+    assert [m for m in mod.modules() if _no_layer(mod, m)] == []
+
+
+def _no_layer(mod, name: str) -> bool:
+    try:
+        mod.layer(name)
+    except KeyError:
+        return True
+    return False
+
+
+def test_the_checker_sees_a_circle_and_an_upward_import(graph, tmp_path):
+    """The walker finds what it must: a circle through a function-level import, an import from a lower
+    layer into a command, and a private name, in a throwaway package laid out like ours."""
+    mod, _ = graph
+    pkg = tmp_path / "ervla"
+    (pkg / "data").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "data" / "__init__.py").write_text("")
+    (pkg / "data" / "a.py").write_text("def f():\n    from ervla.data.b import g\n")
+    (pkg / "data" / "b.py").write_text("from ervla.data import a\nfrom ervla.cli import _main\n")
+    (pkg / "cli.py").write_text("def _main():\n    pass\n")
+    imps = mod.imports(mod.modules(tmp_path))
+    assert mod.circles(imps) == [["ervla.data.a", "ervla.data.b"]]
+    assert [(i.src, i.dst) for i in mod.upward(imps)] == [("ervla.data.b", "ervla.cli")]
+    assert [(i.src, i.name) for i in mod.private(imps)] == [("ervla.data.b", "_main")]
+    assert sum(i.in_function for i in imps) == 1
