@@ -92,7 +92,7 @@ class PolicyConfig:
     num_steps: int | None = None  # Euler steps; None = the checkpoint's flow.num_steps
     # flow sampling temperature: the initial noise is noise_scale * N(0, I). 1 = a sample of the learned
     # distribution (pi0's); 0 = the deterministic ODE from the noise mean, which drops the sample's spread
-    # (measured on the randomized CPU target: open-loop 8.4 -> 4.9 mm/step, see README "Learning on a CPU")
+    # (measured on the randomized CPU target: open-loop 8.4 -> 4.9 mm/step, see docs/results/learning.md)
     noise_scale: float = 1.0
     max_cot_tokens: int = 512  # generation cap for the CoT text
     min_cot_tokens: int = 0  # force at least this many CoT tokens (benchmarks at the paper's lengths)

@@ -256,7 +256,7 @@ def debug_cpu() -> TrainConfig:
 def learn_cpu() -> TrainConfig:
     """The smallest recipe that measurably learns closed-loop skills on a CPU (benchmarks/learning.py): on
     one fixed-layout task (8 demonstrations of one style) the choice head places the can from step 750 on,
-    at every later checkpoint measured (README, "Learning on a CPU").
+    at every later checkpoint measured (docs/results/learning.md).
 
     What differs from debug-cpu, and why:
     - the simulator's native 128 x 128 frames at 16 tokens per view (debug-cpu: 4): at 4 tokens one token
