@@ -181,10 +181,10 @@ def closed_loop(
 ) -> dict:  # fmt: skip
     """Every head of `heads`, the scripted expert and a random policy, on the same unseen seeds, step
     budget and stop rule."""
+    from ervla.eval.metrics import wilson
     from ervla.eval.runner import EvalConfig, evaluate, evaluate_references
     from ervla.io_utils import atomic_write_json
     from ervla.policy import ErvlaPolicy, PolicyConfig
-    from ervla.study import wilson
 
     cfg = EvalConfig(tasks=target.tasks, episodes=episodes, seed=100_000, layout_spread=target.layout_spread,
                      perturbations=perturbations, cameras=VIEWS, execute_steps=execute,
@@ -284,7 +284,7 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     import torch
 
-    from ervla.study import build_sim_corpus
+    from ervla.experiments.stages import build_sim_corpus
 
     target = TARGETS[args.target]
     vqa = {"vqa_scenes": args.vqa_scenes, "vqa_weight": args.vqa_weight}

@@ -130,7 +130,7 @@ def train(args, corpora: list[str], out: Path) -> tuple[Path, float, dict]:
 
 def ervla_eval(what: list[str], out: Path, args) -> tuple[dict, float]:
     """Stage 5: one `ervla eval` subprocess (cached by its report) -> (summary row, wall seconds)."""
-    from ervla.study import wilson
+    from ervla.eval.metrics import wilson
 
     report = out / "report.json"
     t0 = time.perf_counter()

@@ -14,38 +14,17 @@ SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "import_graph.py"
 
 # circle (its modules) -> why it is still here
 ALLOWED_CIRCLES: dict[frozenset[str], str] = {
-    frozenset({"ervla.cli", "ervla.data.report", "ervla.demo"}): "StatsArgs / DemoArgs live in cli.py",
     frozenset({"ervla.data.convert", "ervla.data.corpus", "ervla.data.vqa"}): "shared shard writer",
-    frozenset({"ervla.eval.cli", "ervla.eval.libero.cli", "ervla.eval.libero.plus"}): "eval helpers in cli",
-    frozenset({"ervla.annotate.viz", "ervla.pictures"}): "colours and sheets split across the two",
     frozenset({"ervla.data.stats", "ervla.data.stats_columnar"}): "shared accumulators",
     frozenset({"ervla.eval.libero.articulated", "ervla.eval.libero.expert"}): "shared expert helpers",
     frozenset({"ervla.model.adapters.base", "ervla.model.packing"}): "packing helpers used by adapters",
-    frozenset({"ervla.study", "ervla.study_backbones"}): "the backbone study reuses the ablation stages",
 }
 # (importer, imported) -> why
-ALLOWED_UPWARD: dict[tuple[str, str], str] = {
-    ("ervla.data.report", "ervla.cli"): "StatsArgs lives in cli.py",
-    ("ervla.demo", "ervla.cli"): "DemoArgs lives in cli.py",
-    ("ervla.demo", "ervla.annotate.cli"): "the demo draws the annotation pictures through the command",
-    ("ervla.eval.libero.plus", "ervla.study"): "wilson",
-    ("ervla.eval.libero.plus", "ervla.eval.cli"): "policy loading lives in the command",
-    ("ervla.train.trainer", "ervla.fast_cli"): "fitting the FAST tokenizer lives in the command",
-}
+ALLOWED_UPWARD: dict[tuple[str, str], str] = {}
 # (importer, imported module, name) -> why
 ALLOWED_PRIVATE: dict[tuple[str, str, str], str] = {
-    ("ervla.annotate.runner", "ervla.annotate.pipeline", "_append_manifest"): "to be made public",
-    ("ervla.eval.libero.cli", "ervla.eval.cli", "_load_policy"): "to be made public",
-    ("ervla.eval.libero.cli", "ervla.eval.cli", "_split"): "to be made public",
-    ("ervla.eval.libero.plus", "ervla.eval.libero.worker", "_die_with_parent"): "to be made public",
-    ("ervla.eval.libero.plus", "ervla.eval.cli", "_load_policy"): "to be made public",
-    ("ervla.eval.libero.plus", "ervla.eval.cli", "_split"): "to be made public",
-    ("ervla.eval.libero.protocol", "ervla.eval.runner", "_actions"): "to be made public",
-    ("ervla.eval.libero.protocol", "ervla.eval.runner", "_is_policy"): "to be made public",
     ("ervla.model.ar", "ervla.model.backbone", "_MODEL_INPUTS"): "to be made public",
     ("ervla.model.ar", "ervla.model.backbone", "_init_new_token_rows"): "to be made public",
-    ("ervla.study_backbones", "ervla.study", "_evaluate"): "to be made public",
-    ("ervla.train.trainer", "ervla.data.corpus", "_key"): "to be made public",
 }
 
 

@@ -4,8 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from ervla.annotate.viz import GRIPPER_COLOUR, colour_of, draw_overlay, render_frame
-from ervla.pictures import caption, corner_label, font, legend, sheet, text_size_for
+from ervla.annotate.viz import draw_overlay, render_frame
+from ervla.pictures import (
+    GRIPPER_COLOUR,
+    caption,
+    colour_of,
+    corner_label,
+    font,
+    legend,
+    sheet,
+    text_size_for,
+)
 
 
 def test_an_object_has_one_colour_whatever_else_is_in_the_picture():

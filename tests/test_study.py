@@ -7,7 +7,8 @@ import json
 import pytest
 
 from ervla.cli import EXIT_USAGE, main
-from ervla.study import PAPER_LIBERO_PLUS, ROWS, format_table, wilson
+from ervla.eval.metrics import wilson
+from ervla.study import PAPER_LIBERO_PLUS, ROWS, format_table
 
 
 def test_quick_ablation_study_writes_one_table(tmp_path):
@@ -64,8 +65,8 @@ def test_sim_corpus_keeps_the_experts_rare_saturated_corrections(tmp_path):
 
     from ervla.data.corpus import Corpus, convert_dataset
     from ervla.data.outliers import OutlierError
+    from ervla.experiments.stages import build_sim_corpus
     from ervla.sim.generate import GenerateArgs, generate
-    from ervla.study import build_sim_corpus
 
     demos = tmp_path / "sim" / "demos"
     generate(GenerateArgs(tasks="clearing/basic/red_can", episodes=2, out=demos, image_size=(32, 32)))

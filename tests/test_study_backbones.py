@@ -8,8 +8,8 @@ import json
 import pytest
 
 from ervla.cli import main
+from ervla.eval.metrics import wilson
 from ervla.model.tiny import ALL_TINY_FAMILIES
-from ervla.study import wilson
 from ervla.study_backbones import QUICK_FAMILIES, REFUSED_TINY, default_families, format_table
 
 

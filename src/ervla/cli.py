@@ -15,13 +15,14 @@ import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated
 
 import tyro
 
 from ervla.annotate.cli import AnnotateArgs, AnnotateVizArgs
 from ervla.corpus_cli import CorpusArgs
-from ervla.data.report import InspectArgs  # the argument dataclass lives with its code
+from ervla.data.report import InspectArgs, StatsArgs  # an argument dataclass lives with its code
+from ervla.demo import DemoArgs
 from ervla.eval.cli import EvalArgs
 from ervla.fast_cli import FastArgs
 from ervla.serve.cli import ServeArgs
@@ -61,40 +62,6 @@ NOISE = (
     "No OpenGL_accelerate module loaded",
     "Setting accelerator to CPU",  # DeepSpeed's auto-detection on a machine without a GPU
 )
-
-
-@dataclass(frozen=True)
-class StatsArgs:
-    """Compute normalization statistics (mean/std/min/max/quantiles) in one streaming pass and save them."""
-
-    dataset: tyro.conf.Positional[Path]  # LeRobot folder, HDF5 demo file, or a Hub dataset id
-    spec: str | None = None  # embodiment spec: built-in name or YAML/JSON path (ervla datasets need none)
-    # where to write the JSON; default: <dataset>/meta/ervla_norm_stats.json or <file>.stats.json
-    out: Path | None = None
-    skip_invalid: bool = False  # skip (and count) invalid episodes instead of stopping at the first one
-
-
-@dataclass(frozen=True)
-class DemoArgs:
-    """End to end on the embedded default: simulate -> LeRobot v3 -> inspect -> stats -> overlay ->
-    annotate -> shards -> train a tiny ERVLA (learn-cpu) on a fixed-layout task -> closed-loop evaluation
-    against the scripted expert and a random policy on the same budget."""
-
-    out: Path = Path("runs/demo")  # output folder (dataset, stats, pictures, corpus, backbone, train, eval)
-    # "sim": MuJoCo tabletop scripted experts; "synthetic": pinhole-drawn episodes (no rollout then)
-    source: Literal["sim", "synthetic"] = "sim"
-    family: str = "drawer"  # sim task family ("drawer", "clearing", "all")
-    tier: str = "basic"  # sim tier ("basic", "distractors", "semantic", "long_horizon", "all")
-    episodes: int = 4  # number of episodes to generate
-    workers: int = 2  # parallel simulator processes
-    length: int = 40  # steps per synthetic episode (the simulator's experts decide their own length)
-    seed: int = 0  # seed of the first episode; episode i uses seed + i
-    overwrite: bool = True  # replace an earlier demo output
-    # steps of the learn-cpu recipe on the fixed-layout task (sim source; ~0.3 s each on one CPU core: by
-    # 1500 the policy places the can) or of debug-cpu on the synthetic corpus (capped at 20);
-    # 0 = stop after annotation
-    train_steps: int = 1500
-    eval_episodes: int = 10  # closed-loop episodes of the trained policy and of the reference policies
 
 
 @dataclass(frozen=True)

@@ -17,9 +17,9 @@ the simulator for pinhole-drawn synthetic episodes (debug-cpu for 20 steps, no r
 from __future__ import annotations
 
 import logging
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Literal
 
 import numpy as np
 from PIL import Image
@@ -28,16 +28,36 @@ from tqdm import tqdm
 from ervla.annotate.project import tool_points
 from ervla.annotate.viz import draw_overlay
 from ervla.data.episode import Episode, validate
-from ervla.data.report import inspect_dataset
+from ervla.data.report import InspectArgs, inspect_dataset
 from ervla.data.source import open_source
 from ervla.data.synthetic import make_episode
 from ervla.geometry import project_points
 from ervla.io_utils import atomic_path
 
-if TYPE_CHECKING:
-    from ervla.cli import DemoArgs
-
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DemoArgs:
+    """End to end on the embedded default: simulate -> LeRobot v3 -> inspect -> stats -> overlay ->
+    annotate -> shards -> train a tiny ERVLA (learn-cpu) on a fixed-layout task -> closed-loop evaluation
+    against the scripted expert and a random policy on the same budget."""
+
+    out: Path = Path("runs/demo")  # output folder (dataset, stats, pictures, corpus, backbone, train, eval)
+    # "sim": MuJoCo tabletop scripted experts; "synthetic": pinhole-drawn episodes (no rollout then)
+    source: Literal["sim", "synthetic"] = "sim"
+    family: str = "drawer"  # sim task family ("drawer", "clearing", "all")
+    tier: str = "basic"  # sim tier ("basic", "distractors", "semantic", "long_horizon", "all")
+    episodes: int = 4  # number of episodes to generate
+    workers: int = 2  # parallel simulator processes
+    length: int = 40  # steps per synthetic episode (the simulator's experts decide their own length)
+    seed: int = 0  # seed of the first episode; episode i uses seed + i
+    overwrite: bool = True  # replace an earlier demo output
+    # steps of the learn-cpu recipe on the fixed-layout task (sim source; ~0.3 s each on one CPU core: by
+    # 1500 the policy places the can) or of debug-cpu on the synthetic corpus (capped at 20);
+    # 0 = stop after annotation
+    train_steps: int = 1500
+    eval_episodes: int = 10  # closed-loop episodes of the trained policy and of the reference policies
 
 
 def overlay_sheet(ep: Episode, steps: int = 4, scale: int = 3) -> np.ndarray:
@@ -88,7 +108,6 @@ def _write_source(args: DemoArgs, root: Path) -> Path:
 
 def run_demo(args: DemoArgs) -> None:
     """Run every stage; raise on the first failure (a demo that half-works is worse than none)."""
-    from ervla.cli import InspectArgs
     from ervla.data.stats import compute_stats
 
     out = args.out
@@ -107,14 +126,14 @@ def run_demo(args: DemoArgs) -> None:
         Image.fromarray(overlay_sheet(src.episode(0))).save(tmp, format="PNG")
     log.info("overlay of GT boxes and projected gripper path written to %s", out / "overlay.png")
 
-    from ervla.annotate.cli import AnnotateVizArgs, run_viz
     from ervla.annotate.runner import annotate_dataset
+    from ervla.annotate.viz import write_episode_pictures
 
     s = annotate_dataset(root, workers=args.workers, overwrite=True)
     if not s.complete:
         raise RuntimeError(f"annotation of {root} did not finish; see {s.out}/report.json")
     log.info("Embodied-CoT annotations: %d episodes, %d frames -> %s", s.annotated, s.frames, s.out)
-    run_viz(AnnotateVizArgs(dataset=root, episodes=(0,), mp4=False, out=out / "annotations"))
+    write_episode_pictures(root, episodes=(0,), mp4=False, out=out / "annotations")
     log.info("annotation contact sheet written to %s", out / "annotations")
 
     if args.train_steps > 0:
@@ -141,11 +160,12 @@ def learn_and_evaluate(args: DemoArgs) -> None:
     """Scripted demonstrations of one fixed-layout task -> learn-cpu for `train_steps` -> the checkpoint
     (choice head, gripper snapped) closed loop on unseen seeds beside the scripted expert and a random
     policy under the same step budget and stop rule; report.json + plot under out/eval."""
+    from ervla.eval.metrics import wilson
     from ervla.eval.report import format_summary, write_report
     from ervla.eval.runner import EvalConfig, evaluate, evaluate_references
+    from ervla.experiments.stages import build_sim_corpus
     from ervla.model.tiny import build_tiny_checkpoint
     from ervla.policy import ErvlaPolicy, PolicyConfig
-    from ervla.study import build_sim_corpus, wilson
     from ervla.train.checkpoint import resolve_checkpoint
     from ervla.train.config import CorpusEntry, get_train_preset
     from ervla.train.trainer import Trainer

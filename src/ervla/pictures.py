@@ -3,12 +3,13 @@
 `ervla.annotate.viz` draws on frames; this module labels the result: a caption strip above each tile
 ("front  t=12"), a legend strip (what each colour and mark means), and a sheet with a title. Text is
 sized for the picture's width, so that a sheet stays readable when a viewer fits it to the screen.
-Colours of objects come from `ervla.annotate.viz.colour_of(name)`: the same object has the same colour in
-the overlay, the CoT contact sheet and the HTML viewer.
+Colours of objects come from `colour_of(name)` here: the same object has the same colour in the overlay,
+the CoT contact sheet and the HTML viewer.
 """
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Sequence
 from functools import cache
 
@@ -16,6 +17,33 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 BACKGROUND, FOREGROUND = (24, 24, 24), (240, 240, 240)
+_PALETTE = [
+    (255, 215, 0), (0, 200, 255), (255, 80, 160), (120, 255, 120), (255, 140, 0), (180, 120, 255),
+    (255, 255, 255), (0, 255, 170), (150, 90, 40), (160, 200, 255), (200, 255, 60), (255, 110, 90),
+]  # fmt: skip
+GRIPPER_COLOUR = (255, 0, 0)  # the projected gripper point (a cross)
+WAYPOINT_COLOUR = (0, 255, 255)  # future gripper path (dots on a white line)
+
+
+def colour_of(name: str) -> tuple[int, int, int]:
+    """One colour per object name, the same in every picture (overlay, CoT sheet, `ervla view`)."""
+    return _PALETTE[zlib.crc32(name.encode("utf-8")) % len(_PALETTE)]
+
+
+def contact_sheet(tiles: Sequence[np.ndarray], columns: int) -> np.ndarray:
+    """Equal-size (H, W, 3) tiles -> one grid image, row-major, padded with black."""
+    if not tiles:
+        raise ValueError("contact_sheet needs at least one tile")
+    H, W, _ = tiles[0].shape
+    rows = -(-len(tiles) // columns)
+    sheet = np.zeros((rows * H, columns * W, 3), dtype=np.uint8)
+    for i, t in enumerate(tiles):
+        r, c = divmod(i, columns)
+        sheet[r * H : (r + 1) * H, c * W : (c + 1) * W] = t
+    return sheet
+
+
+# ============================================================================ annotated frames (ECoT) =====
 
 
 @cache
@@ -41,8 +69,6 @@ def caption(tile: np.ndarray, text: str, size: int | None = None) -> np.ndarray:
 def legend(width: int, objects: Sequence[str], size: int | None = None, gripper: bool = True) -> np.ndarray:
     """A strip explaining the marks of `ervla.annotate.viz.draw_overlay`: one swatch per object box, the
     gripper cross and the waypoint dots; wrapped onto more lines when it is wider than `width`."""
-    from ervla.annotate.viz import GRIPPER_COLOUR, WAYPOINT_COLOUR, colour_of
-
     size = size or text_size_for(width)
     f, s = font(size), size
 
@@ -88,8 +114,6 @@ def sheet(
     gripper: bool = True,
 ) -> np.ndarray:
     """Tiles (each captioned) in a grid, a title strip on top and the legend at the bottom."""
-    from ervla.annotate.viz import contact_sheet
-
     if captions is not None:
         if len(captions) != len(tiles):
             raise ValueError(f"{len(captions)} captions for {len(tiles)} tiles")

@@ -21,7 +21,6 @@ annotate -> shards), cached under the output folder. `--quick` shrinks everythin
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import math
@@ -31,9 +30,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
 import tyro
 
+from ervla.experiments.stages import BASE_OVERRIDES, build_sim_corpus, evaluate_checkpoint, summarize
 from ervla.io_utils import atomic_write_json
 
 log = logging.getLogger(__name__)
@@ -47,8 +46,6 @@ ROWS: dict[str, tuple[str, ...]] = {
     "Choice w/o KT": ("model.knowledge_truncation=false",),
     "AR CoT+FAST": ("model.model_type=ar_fast",),
 }
-# the full ERVLA learns CoT with reasoning dropout (learn-cpu alone trains without CoT text, for speed)
-BASE_OVERRIDES = ("model.cot=true", "model.processor.p_cot=0.5")
 # the paper's LIBERO-Plus totals (Table 2); the AR row is its ECoT entry (autoregressive CoT + action tokens)
 PAPER_LIBERO_PLUS = {
     "ERVLA": 86.9,
@@ -95,55 +92,6 @@ class StudyArgs:
     families: tuple[str, ...] = ()
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate k / n (honest at 0 and at n)."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return (max(0.0, c - h), min(1.0, c + h))
-
-
-def build_sim_corpus(
-    out: Path,
-    tasks: str,
-    spread: float,
-    demos: int,
-    seed: int = 0,
-    expert_seed: int | None = None,
-    image_size: tuple[int, int] = (128, 128),
-    workers: int = 1,
-    action_noise: float = 0.0,
-    perturbations: str = "",
-) -> str:
-    """Scripted-expert demonstrations -> Embodied-CoT annotations -> training shards (cached in `out`).
-    action_noise: DART noise of the demonstrations (m); perturbations: e.g. "robot_init=0.1" (start-pose
-    jitter), both ways to show a cloned policy states off the single demonstrated path."""
-    from ervla.annotate.runner import annotate_dataset
-    from ervla.annotate.schema import load_annotations
-    from ervla.data.corpus import convert_dataset
-    from ervla.sim.generate import GenerateArgs, generate
-
-    shards = out / "corpus"
-    if (shards / "corpus.json").exists():
-        return str(shards)
-    dataset = out / "demos"
-    if not (dataset / "meta" / "info.json").exists():
-        generate(GenerateArgs(tasks=tasks, layout_spread=spread, episodes=demos, seed=seed, out=dataset,
-                              workers=workers, image_size=image_size, expert_seed=expert_seed,
-                              action_noise=action_noise, perturbations=perturbations,
-                              overwrite=True))  # fmt: skip
-    s = annotate_dataset(dataset, workers=1, overwrite=True)
-    if not s.complete:
-        raise RuntimeError(f"annotation of {dataset} did not finish; see {s.out}/report.json")
-    # our own expert's data: its rare saturated corrections (e.g. the wrist rolling back while a finger pushes
-    # on a bottle, 0.15 rad/step in a column that is 0 in >99.5% of rows) are real motion, not corruption
-    return convert_dataset(dataset, str(shards), dataset.name, annotations=load_annotations(s.out, by="id"),
-                           accept_outliers=True)  # fmt: skip
-
-
 def _train(args: StudyArgs, row: str, seed: int, corpus: str, steps: int, run: Path) -> Path:
     from ervla.train.checkpoint import resolve_checkpoint
     from ervla.train.config import CorpusEntry, get_train_preset
@@ -168,35 +116,6 @@ def _train(args: StudyArgs, row: str, seed: int, corpus: str, steps: int, run: P
     # the marker a rerun trusts: written whole or not at all
     atomic_write_json(done, {"row": row, "seed": seed, "steps": steps, "recipe": recipe, "last": records[-1]})
     return resolve_checkpoint("latest", run)
-
-
-def _evaluate(args: StudyArgs, ckpt: Path, mode: str, episodes: int, max_steps: int | None) -> list[dict]:
-    """Episode records of one checkpoint in one mode, cached beside the run (keyed by every setting that
-    changes them): a study that is stopped, or rerun with more rows, does not evaluate a run twice."""
-    from ervla.eval.runner import EvalConfig, evaluate
-    from ervla.policy import ErvlaPolicy, PolicyConfig
-
-    setting = {"mode": mode, "episodes": episodes, "seed": 100_000, "tasks": args.tasks,
-               "layout_spread": args.layout_spread, "max_steps": max_steps,
-               "execute_steps": args.execute_steps, "perturbations": args.perturbations,
-               "num_envs": args.num_envs}  # fmt: skip
-    if args.noise_scale != 1.0:  # keyed only off its default, so caches written before the field still hit
-        setting["noise_scale"] = args.noise_scale
-    key = hashlib.sha256(json.dumps(setting, sort_keys=True).encode()).hexdigest()[:16]
-    cache = ckpt.parent.parent / "eval" / f"{re.sub(r'[^a-z0-9]+', '-', mode)}-{key}.json"
-    if cache.exists():
-        return json.loads(cache.read_text())["records"]
-    policy = ErvlaPolicy.load(ckpt, cfg=PolicyConfig(mode=mode, noise_scale=args.noise_scale))
-    views = policy.processor.cfg.views
-    cfg = EvalConfig(tasks=args.tasks, episodes=episodes, seed=100_000, layout_spread=args.layout_spread,
-                     max_steps=max_steps, execute_steps=args.execute_steps, perturbations=args.perturbations,
-                     num_envs=args.num_envs, cameras=tuple(views) if views else None,
-                     progress=False)  # fmt: skip
-    records = [r.to_dict() for r in evaluate(policy, cfg).records]
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    # atomic: a killed study leaves no half-written cache
-    atomic_write_json(cache, {"setting": setting, "checkpoint": str(ckpt), "records": records}, indent=None)
-    return records
 
 
 def _row_overrides(row: str, args: StudyArgs) -> list[str]:
@@ -227,23 +146,8 @@ def _run_one(job: tuple[StudyArgs, str, int, str, int, Path, int, int | None, in
     return (
         row,
         seed,
-        {mode: _evaluate(args, ckpt, mode, episodes, max_steps) for mode in row_modes(row, args)},
+        {mode: evaluate_checkpoint(args, ckpt, mode, episodes, max_steps) for mode in row_modes(row, args)},
     )
-
-
-def summarize(records: list[dict]) -> dict:
-    """Episode records (all seeds) -> SR, its 95% interval, progress and SR per tier."""
-    n, k = len(records), sum(bool(r["success"]) for r in records)
-    tiers: dict[str, list[bool]] = {}
-    for r in records:
-        tiers.setdefault(r["tier"], []).append(bool(r["success"]))
-    return {
-        "episodes": n,
-        "success_rate": k / n if n else 0.0,
-        "ci95": wilson(k, n),
-        "progress": float(np.mean([r["max_progress"] for r in records])) if n else 0.0,
-        "by_tier": {t: float(np.mean(v)) for t, v in sorted(tiers.items())},
-    }
 
 
 def format_table(result: dict) -> str:

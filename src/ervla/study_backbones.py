@@ -63,7 +63,7 @@ def _backbone(family: str, out: Path) -> str:
 
 def _train(args: Any, family: str, model_id: str, seed: int, corpus: str, steps: int, run: Path) -> dict:
     """Train one (backbone, seed) run -> measurements + the checkpoint path (cached in run/)."""
-    from ervla.study import BASE_OVERRIDES
+    from ervla.experiments.stages import BASE_OVERRIDES
     from ervla.train.checkpoint import resolve_checkpoint
     from ervla.train.config import CorpusEntry, get_train_preset
     from ervla.train.trainer import Trainer
@@ -141,8 +141,8 @@ def run_backbone_study(args: Any) -> dict:
     """Train + evaluate every backbone of `args.families`; writes out/study.json and out/table.md."""
     import numpy as np
 
+    from ervla.experiments.stages import build_sim_corpus, evaluate_checkpoint, summarize
     from ervla.model.adapters import UnsupportedBackbone, load_config, resolve_model_id
-    from ervla.study import _evaluate, build_sim_corpus, summarize
 
     families = tuple(args.families) or (QUICK_FAMILIES if args.quick else default_families())
     steps, seeds, episodes, max_steps = args.steps, args.seeds, args.episodes, args.max_steps
@@ -168,7 +168,7 @@ def run_backbone_study(args: Any) -> dict:
             run = _train(args, family, model_id, seed, corpus, steps, out / "runs" / family / f"seed-{seed}")
             runs.append(run)
             for mode in args.modes:
-                records += _evaluate(args, Path(run["checkpoint"]), mode, episodes, max_steps)
+                records += evaluate_checkpoint(args, Path(run["checkpoint"]), mode, episodes, max_steps)
         s = summarize(records)
         rows[family] = {
             "model_id": model_id,

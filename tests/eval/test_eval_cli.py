@@ -64,9 +64,9 @@ def test_bad_int_names_the_flag(capsys):
 
 
 def test_runs_get_their_own_folder_and_out_is_not_overwritten(tmp_path, monkeypatch, caplog):
-    import ervla.eval.cli as cli
+    import ervla.eval.args as eval_args
 
-    monkeypatch.setattr(cli, "DEFAULT_OUT_ROOT", tmp_path / "runs")
+    monkeypatch.setattr(eval_args, "DEFAULT_OUT_ROOT", tmp_path / "runs")
     argv = ["eval", "--expert", "--tasks", CAN, *QUICK, "--references", ""]
     assert main(argv) == 0 and main(argv) == 0
     runs = sorted((tmp_path / "runs").iterdir())

@@ -77,9 +77,9 @@ def test_worker_dies_with_its_parent():
     script = textwrap.dedent(
         """
         import subprocess, sys, time
-        from ervla.eval.libero.worker import _die_with_parent
+        from ervla.eval.libero.worker import preexec_die_with_parent
         p = subprocess.Popen([sys.executable, "-m", "ervla.eval.libero.worker"], stdin=subprocess.PIPE,
-                             stdout=subprocess.PIPE, preexec_fn=_die_with_parent)
+                             stdout=subprocess.PIPE, preexec_fn=preexec_die_with_parent)
         print(p.pid, flush=True)
         time.sleep(60)
         """

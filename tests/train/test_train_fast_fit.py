@@ -14,8 +14,8 @@ import torch
 from ervla.data.corpus import Corpus, write_corpus
 from ervla.data.samples import SampleConfig
 from ervla.data.synthetic import make_episode
-from ervla.fast_cli import fit_fast
 from ervla.model.fast import FastTokenizer, smooth_chunks
+from ervla.train.fast_fit import fit_fast
 
 
 @pytest.fixture(scope="module")

@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
 import tyro
 
 from ervla.annotate.config import PRESETS, AnnotateConfig
@@ -147,62 +146,22 @@ def run_annotate(args: AnnotateArgs) -> int:
     return 0 if s.ok else 1
 
 
-def render_episode(ep: Any, doc: dict[str, Any], views: list[str], scale: int) -> np.ndarray:
-    """(T, H, W, 3) uint8 annotated frames of one episode, one size (even, for yuv420p video)."""
-    from ervla.annotate.viz import render_frame
-
-    images = {v: np.asarray(ep.frames[v][:]) for v in views}
-    held: dict[str, Any] = {}
-    out = []
-    for rec in doc["frames"]:
-        t, ecot = rec["frame_index"], rec["ecot"]
-        for v, b in ecot.get("Grounding", {}).get("visible_objects", {}).items():
-            held[v] = b  # sparse boxes: show the latest ones until the next grounded frame
-        out.append(render_frame({v: images[v][t] for v in views}, ecot, t, held, scale))
-    H = max(f.shape[0] for f in out)
-    W = max(f.shape[1] for f in out)
-    H, W = H + H % 2, W + W % 2
-    return np.stack([np.pad(f, ((0, H - f.shape[0]), (0, W - f.shape[1]), (0, 0))) for f in out])
-
-
 def run_viz(args: AnnotateVizArgs) -> int:
     """`ervla annotate viz`: PNG contact sheet and MP4 per episode; returns 0."""
-    from PIL import Image
+    from ervla.annotate.viz import write_episode_pictures
 
-    from ervla.annotate.pipeline import episode_indices
-    from ervla.annotate.schema import default_out, load_episode
-    from ervla.annotate.viz import contact_sheet
-    from ervla.data.source import open_source
-    from ervla.data.video import VideoEncoding, encode_video
-    from ervla.io_utils import atomic_path
-
-    src = open_source(args.dataset, args.spec)
-    ann = args.annotations or default_out(args.dataset)
-    out = args.out or ann / "viz"
-    indices = episode_indices(src)
-    written = []
-    for pos in args.episodes:
-        if not 0 <= pos < len(src):
-            raise ValueError(f"episode {pos} is out of range; {args.dataset} has {len(src)} episodes")
-        ep = src.episode(pos)
-        doc = load_episode(ann, indices[pos])
-        views = list(args.views) or list(ep.frames)
-        bad = [v for v in views if v not in ep.frames]
-        if bad:
-            raise ValueError(f"views {bad} are not cameras of the episode; choose from {sorted(ep.frames)}")
-        video = render_episode(ep, doc, views, args.scale)
-        stem = out / f"episode_{indices[pos]:06d}"
-        if args.png:
-            ts = np.linspace(0, len(video) - 1, min(args.sheet_frames, len(video))).round().astype(int)
-            columns = max(1, min(4, len(ts), 2400 // video.shape[2]))  # keep sheets ~2400 px wide
-            sheet = contact_sheet([video[t] for t in ts], columns=columns)
-            with atomic_path(stem.with_suffix(".png"), suffix=".png") as tmp:
-                Image.fromarray(sheet).save(tmp, format="PNG")
-            written.append(stem.with_suffix(".png"))
-        if args.mp4:
-            enc = VideoEncoding(codec="libsvtav1", crf=35, gop=30)
-            encode_video(video, stem.with_suffix(".mp4"), float(ep.fps), enc)
-            written.append(stem.with_suffix(".mp4"))
+    written = write_episode_pictures(
+        args.dataset,
+        args.episodes,
+        spec=args.spec,
+        annotations=args.annotations,
+        out=args.out,
+        views=args.views,
+        png=args.png,
+        mp4=args.mp4,
+        sheet_frames=args.sheet_frames,
+        scale=args.scale,
+    )
     for p in written:
         logger.info("wrote %s", p)
     return 0

@@ -338,7 +338,8 @@ def _read_manifest(path: Path) -> dict[int, dict[str, Any]]:
     return out
 
 
-def _append_manifest(path: Path, entry: dict[str, Any]) -> None:
+def append_manifest(path: Path, entry: dict[str, Any]) -> None:
+    """One JSON line appended and synced: the manifest a resumed run reads never holds half an entry."""
     with open(path, "a", encoding="utf-8") as f:
         f.write(json.dumps(entry, separators=(",", ":")) + "\n")
         f.flush()

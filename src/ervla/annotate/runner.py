@@ -24,7 +24,7 @@ from ervla.annotate.executors import make_executor
 from ervla.annotate.pipeline import (
     RETRY_STATUSES,
     Task,
-    _append_manifest,
+    append_manifest,
     episode_indices,
     manifest_entry,
     prepare_out,
@@ -138,7 +138,7 @@ def annotate_dataset(
                 if res.document is not None:
                     atomic_write_bytes(episode_path(out, res.episode_index), res.document)
                 entry = manifest_entry(res)
-                _append_manifest(manifest, entry)  # after the file: a crash in between just redoes it
+                append_manifest(manifest, entry)  # after the file: a crash in between just redoes it
                 done[res.episode_index] = entry
                 if res.status in RETRY_STATUSES:
                     failed_now += 1

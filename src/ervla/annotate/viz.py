@@ -7,23 +7,22 @@ returns a new one, never drawing in place.
 from __future__ import annotations
 
 import textwrap
-import zlib
 from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from PIL import Image, ImageDraw
 
-_PALETTE = [
-    (255, 215, 0), (0, 200, 255), (255, 80, 160), (120, 255, 120), (255, 140, 0), (180, 120, 255),
-    (255, 255, 255), (0, 255, 170), (150, 90, 40), (160, 200, 255), (200, 255, 60), (255, 110, 90),
-]  # fmt: skip
-GRIPPER_COLOUR = (255, 0, 0)  # the projected gripper point (a cross)
-WAYPOINT_COLOUR = (0, 255, 255)  # future gripper path (dots on a white line)
-
-
-def colour_of(name: str) -> tuple[int, int, int]:
-    """One colour per object name, the same in every picture (overlay, CoT sheet, `ervla view`)."""
-    return _PALETTE[zlib.crc32(name.encode("utf-8")) % len(_PALETTE)]
+from ervla.pictures import (
+    GRIPPER_COLOUR,
+    WAYPOINT_COLOUR,
+    colour_of,
+    contact_sheet,
+    corner_label,
+    font,
+    legend,
+)
 
 
 def draw_overlay(
@@ -43,8 +42,6 @@ def draw_overlay(
     if scale != 1:
         img = img.resize((img.width * scale, img.height * scale), Image.NEAREST)
     d = ImageDraw.Draw(img)
-    from ervla.pictures import font
-
     f = font(max(11, 4 * scale))  # legible at the upscaled size
     for name, b in (boxes or {}).items():
         b = np.asarray(b, dtype=np.float64)
@@ -74,20 +71,6 @@ def draw_overlay(
     return np.asarray(img)
 
 
-def contact_sheet(tiles: Sequence[np.ndarray], columns: int) -> np.ndarray:
-    """Equal-size (H, W, 3) tiles -> one grid image, row-major, padded with black."""
-    if not tiles:
-        raise ValueError("contact_sheet needs at least one tile")
-    H, W, _ = tiles[0].shape
-    rows = -(-len(tiles) // columns)
-    sheet = np.zeros((rows * H, columns * W, 3), dtype=np.uint8)
-    for i, t in enumerate(tiles):
-        r, c = divmod(i, columns)
-        sheet[r * H : (r + 1) * H, c * W : (c + 1) * W] = t
-    return sheet
-
-
-# ============================================================================ annotated frames (ECoT) =====
 def denormalize(xy: np.ndarray, width: int, height: int) -> np.ndarray:
     """[0, 1000] coordinates (..., 2k) -> pixels of a width x height image (inverse of the rounding)."""
     xy = np.asarray(xy, dtype=np.float64)
@@ -108,8 +91,6 @@ def _arm_value(value, arm: str | None):
 
 def text_panel(lines: Sequence[str], width: int, line_height: int = 12) -> np.ndarray:
     """Black (len(lines) * line_height, width, 3) panel with white text, for captions under frames."""
-    from ervla.pictures import font
-
     img = Image.new("RGB", (width, max(1, len(lines)) * line_height + 4), (0, 0, 0))
     d = ImageDraw.Draw(img)
     f = font(line_height - 3)
@@ -152,8 +133,6 @@ def render_frame(
     chars: int | None = None,
 ) -> np.ndarray:
     """All views side by side with a caption: subtask, movement, reasoning (wrapped), grounding marker."""
-    from ervla.pictures import corner_label, legend
-
     tiles = [
         corner_label(render_view(img, ecot, v, (held_boxes or {}).get(v), scale), v)
         for v, img in images.items()
@@ -184,3 +163,73 @@ def render_frame(
 def _boxes_of(ecot: Mapping, view: str, held: Mapping[str, Mapping] | None) -> Mapping | None:
     own = ecot.get("Grounding", {}).get("visible_objects", {}).get(view)
     return own if own is not None else (held or {}).get(view)
+
+
+# ========================================================================================= episodes =====
+
+
+def render_episode(ep: Any, doc: dict[str, Any], views: list[str], scale: int) -> np.ndarray:
+    """(T, H, W, 3) uint8 annotated frames of one episode, one size (even, for yuv420p video)."""
+    images = {v: np.asarray(ep.frames[v][:]) for v in views}
+    held: dict[str, Any] = {}
+    out = []
+    for rec in doc["frames"]:
+        t, ecot = rec["frame_index"], rec["ecot"]
+        for v, b in ecot.get("Grounding", {}).get("visible_objects", {}).items():
+            held[v] = b  # sparse boxes: show the latest ones until the next grounded frame
+        out.append(render_frame({v: images[v][t] for v in views}, ecot, t, held, scale))
+    H = max(f.shape[0] for f in out)
+    W = max(f.shape[1] for f in out)
+    H, W = H + H % 2, W + W % 2
+    return np.stack([np.pad(f, ((0, H - f.shape[0]), (0, W - f.shape[1]), (0, 0))) for f in out])
+
+
+def write_episode_pictures(
+    dataset: Path,
+    episodes: Sequence[int] = (0,),
+    spec: str | None = None,
+    annotations: Path | None = None,
+    out: Path | None = None,
+    views: Sequence[str] = (),
+    png: bool = True,
+    mp4: bool = True,
+    sheet_frames: int = 12,
+    scale: int = 3,
+) -> list[Path]:
+    """Annotated frames of the episodes at `episodes` (positions) as a PNG contact sheet and an MP4 each, in
+    `out` (default <annotations>/viz; annotations default <dataset>/annotations/ecot) -> the files written.
+    The arguments are `ervla annotate viz`'s (`ervla.annotate.cli.AnnotateVizArgs` says what each does)."""
+    from ervla.annotate.pipeline import episode_indices
+    from ervla.annotate.schema import default_out, load_episode
+    from ervla.data.source import open_source
+    from ervla.data.video import VideoEncoding, encode_video
+    from ervla.io_utils import atomic_path
+
+    src = open_source(dataset, spec)
+    ann = annotations or default_out(dataset)
+    out = out or ann / "viz"
+    indices = episode_indices(src)
+    written = []
+    for pos in episodes:
+        if not 0 <= pos < len(src):
+            raise ValueError(f"episode {pos} is out of range; {dataset} has {len(src)} episodes")
+        ep = src.episode(pos)
+        doc = load_episode(ann, indices[pos])
+        shown = list(views) or list(ep.frames)
+        bad = [v for v in shown if v not in ep.frames]
+        if bad:
+            raise ValueError(f"views {bad} are not cameras of the episode; choose from {sorted(ep.frames)}")
+        video = render_episode(ep, doc, shown, scale)
+        stem = out / f"episode_{indices[pos]:06d}"
+        if png:
+            ts = np.linspace(0, len(video) - 1, min(sheet_frames, len(video))).round().astype(int)
+            columns = max(1, min(4, len(ts), 2400 // video.shape[2]))  # keep sheets ~2400 px wide
+            sheet = contact_sheet([video[t] for t in ts], columns=columns)
+            with atomic_path(stem.with_suffix(".png"), suffix=".png") as tmp:
+                Image.fromarray(sheet).save(tmp, format="PNG")
+            written.append(stem.with_suffix(".png"))
+        if mp4:
+            enc = VideoEncoding(codec="libsvtav1", crf=35, gop=30)
+            encode_video(video, stem.with_suffix(".mp4"), float(ep.fps), enc)
+            written.append(stem.with_suffix(".mp4"))
+    return written

@@ -408,7 +408,8 @@ def _mix64(x: np.ndarray) -> np.ndarray:
         return x ^ (x >> np.uint64(31))
 
 
-def _key(*parts: int) -> np.uint64:
+def hash_key(*parts: int) -> np.uint64:
+    """A 64-bit key mixed from integer parts (seed, corpus, epoch, ...): the sampler's only randomness."""
     h = np.zeros(1, dtype=np.uint64)
     for p in parts:
         h = _mix64(h ^ np.uint64(int(p) & 0xFFFFFFFFFFFFFFFF))
@@ -422,7 +423,7 @@ def feistel_permute(x: np.ndarray, n: int, key: int) -> np.ndarray:
         return np.zeros_like(x)
     half = max(1, (int(n - 1).bit_length() + 1) // 2)
     mask = np.uint64((1 << half) - 1)
-    keys = [_key(key, r) for r in range(4)]
+    keys = [hash_key(key, r) for r in range(4)]
 
     def rounds(v: np.ndarray) -> np.ndarray:
         left, right = v >> np.uint64(half), v & mask
@@ -440,7 +441,7 @@ def feistel_permute(x: np.ndarray, n: int, key: int) -> np.ndarray:
 
 def sample_seed(seed: int, slot: int | np.ndarray) -> np.ndarray:
     """The per-sample seed (augmentation, CoT dropout) of global slot(s) g: a hash of (seed, g)."""
-    return _mix64(np.asarray(slot, dtype=np.uint64) ^ _key(seed, 0x5A))
+    return _mix64(np.asarray(slot, dtype=np.uint64) ^ hash_key(seed, 0x5A))
 
 
 @dataclass(frozen=True)
@@ -470,7 +471,7 @@ class MixtureSampler:
     def draw(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Global slots g (K,) -> corpus ids (K,) int64 and indices into that corpus (K,) int64."""
         slots = np.asarray(slots, dtype=np.uint64)
-        u = (_mix64(slots ^ _key(self.seed, 0xC0)) >> np.uint64(11)).astype(np.float64) / float(1 << 53)
+        u = (_mix64(slots ^ hash_key(self.seed, 0xC0)) >> np.uint64(11)).astype(np.float64) / float(1 << 53)
         cum = np.cumsum(self.probabilities)
         cid = np.minimum(np.searchsorted(cum, u, side="right"), len(cum) - 1).astype(np.int64)
         idx = np.zeros(len(slots), dtype=np.int64)
@@ -482,7 +483,7 @@ class MixtureSampler:
             out = np.zeros(len(g), dtype=np.uint64)
             for e in np.unique(epoch):
                 m = epoch == e
-                out[m] = feistel_permute(pos[m], int(n), int(_key(self.seed, int(c), int(e))))
+                out[m] = feistel_permute(pos[m], int(n), int(hash_key(self.seed, int(c), int(e))))
             idx[sel] = out.astype(np.int64)
         return cid, idx
 

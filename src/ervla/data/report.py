@@ -6,7 +6,7 @@ import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
 import tyro
@@ -16,9 +16,6 @@ from rich.table import Table
 from ervla.data.episode import Episode, find_problems
 from ervla.data.outliers import DEFAULT_THRESHOLD, dataset_outliers
 from ervla.data.source import EpisodeSource, open_source
-
-if TYPE_CHECKING:
-    from ervla.cli import StatsArgs
 
 log = logging.getLogger(__name__)
 DECODE_CHUNK = 64  # frames decoded per call by --check-frames all (bounded memory on long episodes)
@@ -39,6 +36,17 @@ class InspectArgs:
     outlier_threshold: float = DEFAULT_THRESHOLD  # robust z (median/MAD) above which a value is an outlier
     accept_outliers: bool = False  # report outliers without failing (they are real, e.g. a fast move)
     json: bool = False  # print a JSON report instead of tables (for scripts); also on errors
+
+
+@dataclass(frozen=True)
+class StatsArgs:
+    """Compute normalization statistics (mean/std/min/max/quantiles) in one streaming pass and save them."""
+
+    dataset: tyro.conf.Positional[Path]  # LeRobot folder, HDF5 demo file, or a Hub dataset id
+    spec: str | None = None  # embodiment spec: built-in name or YAML/JSON path (ervla datasets need none)
+    # where to write the JSON; default: <dataset>/meta/ervla_norm_stats.json or <file>.stats.json
+    out: Path | None = None
+    skip_invalid: bool = False  # skip (and count) invalid episodes instead of stopping at the first one
 
 
 @dataclass

@@ -2,161 +2,11 @@
 
 from __future__ import annotations
 
-import difflib
 import logging
-import time
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Literal
+
+from ervla.eval.args import EvalArgs, check_args, load_policy, output_dir, split_list
 
 log = logging.getLogger(__name__)
-
-DEFAULT_OUT_ROOT = Path("runs/eval")
-
-
-@dataclass(frozen=True)
-class EvalArgs:
-    """Roll a policy out in the embedded MuJoCo benchmark and write SR/PS report, plot and videos.
-
-    Each run writes to its own folder (runs/eval/<policy>-<time>) unless --out names one; an --out that
-    already holds a report is refused without --overwrite. Before starting, a measured cost estimate is
-    logged. The scripted expert and a random policy run on the same tasks, seeds and step budget as
-    references (--references ""  skips them). Note: --expert reads simulator state, not images, so its
-    results under perturbations say nothing about perception.
-    """
-
-    # "auto": the tabletop, or LIBERO / LIBERO-PRO when --tasks names libero_* suites; "libero-plus": the
-    # LIBERO-Plus families (--perturbations camera=2,robot) of one suite (--tasks libero_object) through the
-    # policy server, in LIBERO-Plus's own environment (ervla.eval.libero.plus)
-    benchmark: Literal["auto", "libero-plus"] = "auto"
-    checkpoint: Path | None = None  # a policy folder written by ErvlaPolicy.save (or a training checkpoint)
-    expert: bool = False  # evaluate the scripted expert instead (a sanity check of the benchmark)
-    tasks: str = "all"  # "all", a family, "<family>/<tier>", task ids; several joined by ","
-    episodes: int = 10  # episodes per task and perturbation setting
-    seed: int = 0  # episode j uses seed + j
-    perturbations: str = ""  # e.g. "camera=0.5,lighting=1"; sweep settings joined by ";" ("none;camera=1")
-    max_steps: str = ""  # "" = the env's budget; "400"; or per tier "basic=300,long_horizon=900"
-    execute_steps: int | None = None  # broker/async: actions per chunk; ensemble: query period; None: default
-    executor: Literal["broker", "ensemble", "async"] = "broker"  # chunk execution (ervla.serve.executor)
-    ensemble_decay: float = 0.01  # --executor ensemble: ACT's m in w_i = exp(-m i)
-    head: Literal["flow", "choice"] = "flow"  # action head: the DiT flow chunk or the best-scored choice
-    cameras: str = "auto"  # views the policy gets: "auto" = those it was trained with (all if unknown)
-    num_envs: int = 1  # episodes run in lockstep, their queries batched into one forward pass
-    stall_steps: int = 50  # end an episode after this many steps without progress or motion (0 = never)
-    references: str = "expert,random"  # reference policies on the same seeds and budget ("" = none)
-    image_size: tuple[int, int] = (128, 128)  # (H, W) of the rendered cameras
-    layout_spread: float = 1.0  # object placement: 0 = one fixed layout per task (the demo's), 1 = random
-    out: Path | None = None  # output folder (report.json, sr_ps_by_tier.png, videos/); default: a new one
-    overwrite: bool = False  # allow --out to replace an earlier report
-    save_videos: bool = False  # one mp4 per episode under <out>/videos
-    device: str = "cpu"  # torch device for the checkpoint policy
-    mode: str | None = None  # checkpoint policy mode override: "no_cot", "cot", "refresh=k"
-    noise_scale: float | None = None  # flow noise temperature (PolicyConfig.noise_scale; None = saved, 1)
-    # which embodiment of a multi-embodiment checkpoint acts (its stats, action layout, limits; None = the
-    # default, the mixture's first corpus); `ervla serve --embodiment` picks the same way
-    embodiment: str | None = None
-    progress: bool = True  # show a progress bar
-
-
-def task_error(text: str) -> str | None:
-    """A one-line message for the first unknown name in a --tasks value (None when all resolve)."""
-    from ervla.sim.tasks import FAMILIES, TASKS, TIERS, resolve_tasks
-
-    for name in filter(None, (n.strip() for n in text.split(","))):
-        try:
-            resolve_tasks(name)
-        except KeyError:
-            known = ["all", *FAMILIES, *(f"{f}/{t}" for f in FAMILIES for t in TIERS), *TASKS]
-            close = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
-            hint = f"did you mean {close[0]!r}? " if close else ""
-            return (
-                f"--tasks {name!r} is not a task: {hint}use 'all', a family ({', '.join(FAMILIES)}), "
-                f"'<family>/<tier>' (tiers {', '.join(TIERS)}) or a task id (`ervla sim tasks` lists them)"
-            )
-    if not text.strip():
-        return "--tasks is empty; use 'all', a family, '<family>/<tier>' or task ids joined by ','"
-    return None
-
-
-def _check_args(args: EvalArgs) -> None:
-    """Every user mistake as one ValueError naming the flag, its value and the fix (before any work)."""
-    from ervla.sim.scene import CAMERAS
-
-    if args.expert == (args.checkpoint is not None):
-        raise ValueError("give exactly one of --checkpoint PATH or --expert")
-    if args.expert and args.mode is not None:
-        raise ValueError(
-            f"--mode {args.mode} applies to a checkpoint; the scripted expert (--expert) reads simulator "
-            "state and has no reasoning mode: drop --mode or evaluate --checkpoint PATH"
-        )
-    if args.expert and args.embodiment is not None:
-        raise ValueError(f"--embodiment {args.embodiment} applies to a checkpoint; drop it with --expert")
-    if args.expert and args.head != "flow":
-        raise ValueError(f"--head {args.head} applies to a checkpoint; drop it with --expert")
-    if args.expert and args.noise_scale is not None:
-        raise ValueError(f"--noise-scale {args.noise_scale} applies to a checkpoint; drop it with --expert")
-    if (err := task_error(args.tasks)) is not None:
-        raise ValueError(err)
-    for flag, v, lo in (("--episodes", args.episodes, 1), ("--num-envs", args.num_envs, 1),
-                        ("--stall-steps", args.stall_steps, 0)):  # fmt: skip
-        if v < lo:
-            raise ValueError(f"{flag} {v}: use an integer >= {lo}")
-    if args.execute_steps is not None and args.execute_steps < 1:
-        raise ValueError(f"--execute-steps {args.execute_steps}: use an integer >= 1 (or leave it out)")
-    if min(args.image_size) < 1:
-        raise ValueError(f"--image-size {args.image_size[0]} {args.image_size[1]}: use H W >= 1")
-    if args.cameras != "auto":
-        bad = [c for c in _split(args.cameras) if c not in CAMERAS]
-        if bad or not _split(args.cameras):
-            raise ValueError(f"--cameras {args.cameras!r}: unknown views {bad}; use 'auto' or of {CAMERAS}")
-    from ervla.eval.runner import REFERENCE_POLICIES
-
-    bad = [r for r in _split(args.references) if r not in REFERENCE_POLICIES]
-    if bad:
-        raise ValueError(
-            f"--references {','.join(bad)}: unknown; use some of {','.join(REFERENCE_POLICIES)} or ''"
-        )
-
-
-def _split(text: str) -> list[str]:
-    return [p.strip() for p in text.split(",") if p.strip()]
-
-
-def output_dir(args: EvalArgs) -> Path:
-    """--out, checked against overwriting; or a fresh runs/eval/<policy>-<YYYYmmdd-HHMMSS> folder."""
-    from ervla.eval.report import REPORT_FILE
-
-    if args.out is not None:
-        if (args.out / REPORT_FILE).exists() and not args.overwrite:
-            raise FileExistsError(
-                f"--out {args.out} already holds {REPORT_FILE} from an earlier run; pass --overwrite to "
-                f"replace it, or leave --out out to get a new folder under {DEFAULT_OUT_ROOT}/"
-            )
-        return args.out
-    name = "expert" if args.expert else (args.checkpoint.name or "policy")
-    base = DEFAULT_OUT_ROOT / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    out, k = base, 1
-    while out.exists():
-        k += 1
-        out = base.with_name(f"{base.name}-{k}")
-    return out
-
-
-def _load_policy(args: EvalArgs):
-    from ervla.policy import ErvlaPolicy
-
-    overrides: dict = {"use_choice": args.head == "choice"}
-    if args.mode:
-        overrides["mode"] = args.mode
-    if args.noise_scale is not None:
-        overrides["noise_scale"] = args.noise_scale
-    policy = ErvlaPolicy.load(args.checkpoint, device=args.device, embodiment=args.embodiment, **overrides)
-    if args.head == "choice" and getattr(policy.model, "choice_head", None) is None:
-        raise ValueError(
-            f"--head choice: {args.checkpoint} has no choice head (trained with model.choice=false or an AR "
-            "baseline); use --head flow"
-        )
-    return policy
 
 
 def run_eval(args: EvalArgs) -> int:
@@ -182,12 +32,12 @@ def run_eval(args: EvalArgs) -> int:
         policy_views,
     )
 
-    _check_args(args)
+    check_args(args)
     max_steps = parse_max_steps(args.max_steps)
     out = output_dir(args)
-    policy = ExpertPolicy if args.expert else _load_policy(args)
+    policy = ExpertPolicy if args.expert else load_policy(args)
     if args.cameras != "auto":
-        cameras: tuple[str, ...] | None = tuple(_split(args.cameras))
+        cameras: tuple[str, ...] | None = tuple(split_list(args.cameras))
     else:
         views = policy_views(policy)
         cameras = views if views else None  # () = needs none (rendering is then off); None = all
@@ -213,7 +63,7 @@ def run_eval(args: EvalArgs) -> int:
         ensemble_decay=args.ensemble_decay,
         layout_spread=args.layout_spread,
     )
-    refs = [r for r in _split(args.references) if not (args.expert and r == "expert")]
+    refs = [r for r in split_list(args.references) if not (args.expert and r == "expert")]
     est = estimate_cost(policy, cfg)
     log.info(
         "cost estimate: %d episodes, at most %d steps and %d queries; measured %.3f s/step, %.3f s/query "

@@ -306,7 +306,8 @@ def evaluate_references(
     return out
 
 
-def _is_policy(obj) -> bool:
+def is_policy_instance(obj) -> bool:
+    """A policy object (infer + reset), as opposed to a policy class that is built per env."""
     if isinstance(obj, type):  # a policy class is a factory: ExpertPolicy(env)
         return False
     return callable(getattr(obj, "infer", None)) and callable(getattr(obj, "reset", None))
@@ -314,7 +315,7 @@ def _is_policy(obj) -> bool:
 
 def _is_batched(obj) -> bool:
     return (
-        _is_policy(obj)
+        is_policy_instance(obj)
         and callable(getattr(obj, "infer_batch", None))
         and callable(getattr(obj, "episode_state", None))
     )
@@ -329,7 +330,8 @@ def policy_views(policy) -> tuple[str, ...] | None:
     return tuple(v) if v is not None else None
 
 
-def _actions(out: Mapping[str, Any]) -> np.ndarray:
+def checked_actions(out: Mapping[str, Any]) -> np.ndarray:
+    """A policy output's "actions" as a finite (T, ACTION_DIM) chunk, or a ValueError saying what is wrong."""
     a = np.asarray(out["actions"], dtype=np.float32)
     if a.ndim == 1:
         a = a[None]
@@ -409,7 +411,7 @@ class _Episode:
         return {"images": imgs, "instruction": self.info["instruction"], "state": self.obs["state"]}
 
     def give(self, out: Mapping[str, Any]) -> None:
-        chunk = _actions(out)
+        chunk = checked_actions(out)
         n = len(chunk) if self.cfg.execute_steps is None else min(self.cfg.execute_steps, len(chunk))
         self.queue.extend(chunk[:n])
         self.queries += 1
@@ -457,7 +459,7 @@ class _Queries:
     def __init__(self, policy, num_envs: int):
         self.policy = policy
         self.batched = _is_batched(policy)
-        self.shared = _is_policy(policy)
+        self.shared = is_policy_instance(policy)
         if self.shared and not self.batched and num_envs > 1:
             raise ValueError(
                 f"num_envs={num_envs} needs a policy with infer_batch/episode_state (ErvlaPolicy has them) "
@@ -481,7 +483,7 @@ class _Queries:
 
             def chunk_fn(obs, fn=fn):
                 with self._lock:  # "async" requests run in worker threads; the policy runs one at a time
-                    return _actions(fn(obs))
+                    return checked_actions(fn(obs))
 
             ep.ex = ChunkExecutor(
                 chunk_fn, cfg.executor, execute_steps=cfg.execute_steps, ensemble_decay=cfg.ensemble_decay
@@ -643,7 +645,7 @@ def run_episode(env, policy: Policy, seed: int, cfg: EvalConfig, video_path: Pat
         if cfg.cameras is not None:
             imgs = {c: imgs[c] for c in cfg.cameras if c in imgs}
         obs_p = {"images": imgs, "instruction": info["instruction"], "state": obs["state"]}
-        chunk = _actions(policy.infer(obs_p))
+        chunk = checked_actions(policy.infer(obs_p))
         queries += 1
         n = len(chunk) if cfg.execute_steps is None else min(cfg.execute_steps, len(chunk))
         for a in chunk[:n]:

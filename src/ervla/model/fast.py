@@ -14,10 +14,11 @@ orthonormal IDCT is an orthogonal matrix C^T along time, so per dimension the L2
 <= sqrt(T) * 0.5 / scale and every entry's error is <= sum_k |C[k, t]| * 0.5 / scale <= sqrt(T) * 0.5 / scale
 (a unit-norm column has L1 norm <= sqrt(T)). Use `FastTokenizer.error_bound(T)`.
 
-Action dims: a tokenizer fitted by `ervla fast fit` (`ervla.fast_cli`) or with `real_dims=True` encodes the
-chunk's *real* action dims only (the embodiment's D, not the 60-d padded width): the AR baseline then spends
-no tokens on padding, and chunks of different widths (a mixture) share one BPE. `fit_dims` records the
-widths it was fitted on. A tokenizer JSON without the field (fitted on padded generic chunks) stays padded.
+Action dims: a tokenizer fitted by `ervla fast fit` (`ervla.train.fast_fit`) or with `real_dims=True`
+encodes the chunk's *real* action dims only (the embodiment's D, not the 60-d padded width): the AR
+baseline then spends no tokens on padding, and chunks of different widths (a mixture) share one BPE.
+`fit_dims` records the widths it was fitted on. A tokenizer JSON without the field (fitted on padded
+generic chunks) stays padded.
 
 Malformed sequences (generated ids) decode without error: ids outside the BPE vocabulary are dropped, the
 coefficient sequence is truncated to T * D or zero-padded (missing trailing = highest-frequency

@@ -393,7 +393,7 @@ def transfer_vlabench() -> TrainConfig:
 def ar_fast() -> TrainConfig:
     """The autoregressive CoT+FAST baseline as the paper runs it, on the libero-post data and schedule: the
     same backbone and processor as ERVLA, actions as FAST tokens of the real action dims (the tokenizer is
-    fitted on the corpora at the first step, `ervla.fast_cli.fit_fast_for_run`, or given by
+    fitted on the corpora at the first step, `ervla.train.fast_fit.fit_fast_for_run`, or given by
     model.fast.tokenizer_path from `ervla fast fit`), reasoning dropout p = 0.5."""
     base = libero_post()
     model = replace(base.model, model_type="ar_fast", processor=replace(base.model.processor, p_cot=0.5))

@@ -39,9 +39,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ervla.data.corpus import MixtureDataset, _key, open_corpus
+from ervla.data.corpus import MixtureDataset, hash_key, open_corpus
 from ervla.data.embodiments import EmbodimentStats
-from ervla.fast_cli import fit_fast_for_run
 from ervla.io_utils import atomic_write_text
 from ervla.model.ar import model_class
 from ervla.model.choice import candidate_errors
@@ -69,6 +68,7 @@ from ervla.train.checkpoint_sharded import (
 )
 from ervla.train.config import TrainConfig
 from ervla.train.ema import EMA, LIVE_FILE, restore_live
+from ervla.train.fast_fit import fit_fast_for_run
 from ervla.train.plan import FIT_MARGIN, GIB
 
 logger = logging.getLogger(__name__)
@@ -340,7 +340,7 @@ def _identity(batch: Any) -> Any:
 
 
 def _seed_of(*parts: int) -> int:
-    return int(_key(*parts) >> np.uint64(2))
+    return int(hash_key(*parts) >> np.uint64(2))
 
 
 MODEL_KEYS = ("state", "actions", "action_mask", "slots", "sources", "pack_stats")  # not model inputs

@@ -17,8 +17,8 @@ log = logging.getLogger(__name__)
 
 
 def run_libero_eval(args) -> int:
-    """Evaluate `args` (an `ervla.eval.cli.EvalArgs`) on LIBERO; returns the exit code."""
-    from ervla.eval.cli import _load_policy, _split, output_dir
+    """Evaluate `args` (an `ervla.eval.args.EvalArgs`) on LIBERO; returns the exit code."""
+    from ervla.eval.args import load_policy, output_dir, split_list
     from ervla.eval.libero.env import CAMERAS
     from ervla.eval.libero.expert import LiberoExpertPolicy
     from ervla.eval.libero.protocol import LiberoEvalConfig, evaluate_libero
@@ -41,7 +41,7 @@ def run_libero_eval(args) -> int:
     if args.image_size[0] != args.image_size[1]:
         raise ValueError(f"--image-size {args.image_size[0]} {args.image_size[1]}: LIBERO cameras are square")
     max_steps = int(args.max_steps) if args.max_steps.strip() else None
-    cameras = tuple(CAMERAS) if args.cameras == "auto" else tuple(_split(args.cameras))
+    cameras = tuple(CAMERAS) if args.cameras == "auto" else tuple(split_list(args.cameras))
     cfg = LiberoEvalConfig(
         tasks=args.tasks,
         episodes=args.episodes,
@@ -61,7 +61,7 @@ def run_libero_eval(args) -> int:
         from dataclasses import replace
 
         cfg = replace(cfg, video_dir=out / "videos")
-    policy = LiberoExpertPolicy if args.expert else _load_policy(args)
+    policy = LiberoExpertPolicy if args.expert else load_policy(args)
     if not args.expert and args.num_envs > 1:
         raise ValueError("--num-envs > 1 with a checkpoint: LIBERO workers share one policy; use 1")
     log.info("LIBERO: %d tasks x %d episodes (step caps by suite)", len(tasks), cfg.episodes)

@@ -57,7 +57,7 @@ def paper_comparison(suite: str, by_family: dict) -> str:
     """This run's SR per family (and over the suite) beside the paper's ERVLA and pi0.5 columns. The paper
     averages every task of a family over all four suites; this run covers one suite and a few tasks, so
     the columns are a reference for GPU users running the full recipe, not a like-for-like comparison."""
-    from ervla.study import wilson
+    from ervla.eval.metrics import wilson
 
     cols = [("suite " + suite, PAPER_SUITE_KEYS.get(suite))]
     cols += [(f, PAPER_FAMILY_KEYS.get(f)) for f, v in by_family.items() if v.get("episodes")]
@@ -192,7 +192,7 @@ def policy_layout(policy) -> tuple[tuple[tuple[str, str], ...], str]:
 def run_client(cfg: LiberoPlusEvalConfig, port: int, out_json: Path, timeout_s: float | None = None) -> dict:
     """Run plus_client.py against a server on `port` (a child that dies with this process); -> its report."""
     from ervla.eval.libero import plus_client
-    from ervla.eval.libero.worker import _die_with_parent
+    from ervla.eval.libero.worker import preexec_die_with_parent
 
     py = plus_python(cfg.python)
     init_dir = cfg.init_dir or find_init_dir()
@@ -208,7 +208,7 @@ def run_client(cfg: LiberoPlusEvalConfig, port: int, out_json: Path, timeout_s: 
     log.info("LIBERO-Plus client: %s", " ".join(cmd))
     tail: deque[str] = deque(maxlen=30)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
-                            preexec_fn=_die_with_parent)  # fmt: skip
+                            preexec_fn=preexec_die_with_parent)  # fmt: skip
 
     def drain() -> None:
         for line in iter(proc.stdout.readline, b""):
@@ -284,8 +284,8 @@ def evaluate_libero_plus(policy, cfg: LiberoPlusEvalConfig, work_dir: Path, time
 
 
 def run_libero_plus_eval(args) -> int:
-    """`ervla eval --benchmark libero-plus` (args: an `ervla.eval.cli.EvalArgs`); returns the exit code."""
-    from ervla.eval.cli import _load_policy, output_dir
+    """`ervla eval --benchmark libero-plus` (args: an `ervla.eval.args.EvalArgs`); returns the exit code."""
+    from ervla.eval.args import load_policy, output_dir
     from ervla.eval.report import format_summary, write_report
     from ervla.io_utils import atomic_write_json
 
@@ -310,12 +310,12 @@ def run_libero_plus_eval(args) -> int:
                 execute_steps=args.execute_steps or 5, max_steps=max_steps)  # fmt: skip
     LiberoPlusEvalConfig(**base)  # flag errors before loading a model
     out = output_dir(args)
-    policy = _load_policy(args)
+    policy = load_policy(args)
     views, state = policy_layout(policy)
     if args.cameras != "auto":
-        from ervla.eval.cli import _split
+        from ervla.eval.args import split_list
 
-        views = tuple(p for p in views if p[0] in _split(args.cameras))
+        views = tuple(p for p in views if p[0] in split_list(args.cameras))
     cfg = LiberoPlusEvalConfig(**base, views=views, state=state)
     log.info(
         "LIBERO-Plus %s: families %s, %d episode(s) per task", cfg.suite, cfg.families_arg(), cfg.episodes

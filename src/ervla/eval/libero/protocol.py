@@ -31,7 +31,11 @@ import numpy as np
 
 from ervla.eval.libero.env import LiberoEnvConfig
 from ervla.eval.libero.suites import LiberoTask
-from ervla.eval.runner import _actions, _is_policy, episode_outcome  # the tabletop loop's checks
+from ervla.eval.runner import (  # the tabletop loop's checks
+    checked_actions,
+    episode_outcome,
+    is_policy_instance,
+)
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +114,7 @@ def run_libero_episode(
     stop = None
     while stop is None:
         imgs = {c: obs["images"][c] for c in cfg.cameras if c in obs.get("images", {})}
-        chunk = _actions(
+        chunk = checked_actions(
             policy.infer({"images": imgs, "instruction": info["instruction"], "state": obs["state"]})
         )
         queries += 1
@@ -151,7 +155,7 @@ def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_fact
     from ervla.eval.libero.worker import LiberoWorkerEnv
     from ervla.eval.runner import EvalResult
 
-    if _is_policy(policy) and cfg.num_workers > 1:
+    if is_policy_instance(policy) and cfg.num_workers > 1:
         raise ValueError("a shared policy object needs num_workers=1; pass a factory env -> policy instead")
     tasks = cfg.task_list()
     make = env_factory or (lambda t, c: LiberoWorkerEnv(t, c, python=cfg.python))
@@ -173,7 +177,7 @@ def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_fact
             task = tasks[ti]
             env = make(task, cfg.env_config())
             try:
-                pol = policy if _is_policy(policy) else policy(env)
+                pol = policy if is_policy_instance(policy) else policy(env)
                 for j in range(cfg.episodes):
                     vp = None
                     if cfg.save_videos:

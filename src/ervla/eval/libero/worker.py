@@ -54,7 +54,7 @@ def default_python() -> str:
     return sys.executable
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
+def preexec_die_with_parent() -> None:  # runs in the child between fork and exec
     with contextlib.suppress(OSError):  # not Linux: the stdin-EOF rule still ends the child
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
 
@@ -97,7 +97,7 @@ class LiberoWorkerEnv:
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             env=env,
-            preexec_fn=_die_with_parent,
+            preexec_fn=preexec_die_with_parent,
         )
         if cpus is not None:
             os.sched_setaffinity(self._proc.pid, cpus)
@@ -184,7 +184,7 @@ def resolve_tasks_anywhere(selector: str, python: str | None = None) -> tuple[Li
         return resolve_tasks(selector)
     pipe = subprocess.PIPE
     cmd = [py, "-m", "ervla.eval.libero.worker"]
-    p = subprocess.Popen(cmd, stdin=pipe, stdout=pipe, stderr=pipe, preexec_fn=_die_with_parent)
+    p = subprocess.Popen(cmd, stdin=pipe, stdout=pipe, stderr=pipe, preexec_fn=preexec_die_with_parent)
     try:
         _write(p.stdin, {"op": "tasks", "selector": selector})
         reply = _read(p.stdout)
