@@ -155,6 +155,17 @@ class Vlm:
             self.image_processor.save_pretrained(tmp)
             honour_umask(tmp)
 
+    @classmethod
+    def from_backbone(cls, backbone: Any, image_processor: Any) -> Vlm:
+        """The VLM inside an ERVLA `VLMBackbone` (shared, not copied): what its knowledge-retention
+        evaluation reads after action training. The tokenizer carries ERVLA's special tokens, which the
+        VQA prompts never use."""
+        from ervla.model.adapters import adapter_for
+
+        adapter = adapter_for(backbone.vlm.config)
+        adapter.bind(backbone.tokenizer, image_processor)
+        return cls(backbone.vlm, backbone.tokenizer, image_processor, adapter)
+
     @property
     def end_id(self) -> int:
         """The token that ends an answer (the end of the assistant turn)."""
@@ -302,6 +313,7 @@ def evaluate(vlm: Vlm, corpus: Any, cfg: PretrainConfig, majority: dict[str, str
     per: dict[str, dict[str, float]] = defaultdict(
         lambda: {"n": 0, "correct": 0, "chance": 0.0, "majority": 0}
     )
+    nll_sum, nll_tokens = 0.0, 0
     for i in range(0, len(short), cfg.eval_batch):
         chunk = short[i : i + cfg.eval_batch]
         recs = []
@@ -309,9 +321,12 @@ def evaluate(vlm: Vlm, corpus: Any, cfg: PretrainConfig, majority: dict[str, str
             full = rec(r)
             recs.append({"images": full["images"], "views": full["views"], "qa": [full["qa"][k]]})
         batch = collate(vlm, recs, cfg.max_pixels)
-        pred = forward_logits(vlm, batch)[:, :-1].argmax(-1)
+        logits = forward_logits(vlm, batch)[:, :-1].float()
+        pred = logits.argmax(-1)
         target = batch["labels"][:, 1:]
         ok = ((pred == target) | (target == -100)).all(-1)
+        nll = F.cross_entropy(logits.flatten(0, 1), target.flatten(), ignore_index=-100, reduction="sum")
+        nll_sum, nll_tokens = nll_sum + float(nll), nll_tokens + int((target != -100).sum())
         for (r, k, t, o), good in zip(chunk, ok.tolist(), strict=True):
             s = per[t]
             s["n"] += 1
@@ -344,6 +359,9 @@ def evaluate(vlm: Vlm, corpus: Any, cfg: PretrainConfig, majority: dict[str, str
         "types": types,
         "short_accuracy": sum(s["correct"] for s in per.values()) / max(1, n_short),
         "short_n": n_short,
+        # mean negative log-likelihood per answer token: a continuous retention signal (accuracy moves in
+        # steps of one question; this moves with any change of the answers' probabilities)
+        "answer_nll": nll_sum / max(1, nll_tokens),
         "box": {
             "n": len(errors),
             "unparsed": unparsed,
@@ -546,7 +564,9 @@ def pretrain(cfg: PretrainConfig) -> dict[str, Any]:
         losses.append(float(loss.detach()))
         if step % 50 == 0:
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.3f}")
-            log.debug("step %d loss %.4f", step, np.mean(losses[-50:]))
+        if bar.disable and (step + 1) % 100 == 0:  # no terminal, no bar: a line per 100 steps instead
+            rate = (time.perf_counter() - t_train) / (step + 1)
+            log.info("step %d/%d: loss %.3f, %.2f s/step", step + 1, cfg.steps, np.mean(losses[-100:]), rate)
         if cfg.eval_every and (step + 1) % cfg.eval_every == 0 and step + 1 < cfg.steps:
             run_eval(step + 1)
             report["loss_curve"] = [float(np.mean(losses[i : i + 50])) for i in range(0, len(losses), 50)]

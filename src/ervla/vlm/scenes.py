@@ -35,6 +35,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -170,12 +171,10 @@ def sample_kinds(split: str, index: int, seed: int, cfg: SceneConfig) -> list[Ob
     return out
 
 
-def render_scene(split: str, index: int, seed: int, cfg: SceneConfig = SceneConfig()) -> Scene:
-    """Sample, settle and render scene `index` of `split`; every label is read back from the simulator."""
-    from ervla.sim.goals import where
+def build_world(split: str, index: int, seed: int, cfg: SceneConfig = SceneConfig()) -> Any:
+    """Sample and settle scene `index` of `split` -> the MuJoCo `World` (its objects, gripper and receptacles
+    are what every label is read from)."""
     from ervla.sim.layout import sample_episode
-    from ervla.sim.render import CameraRig, boxes_from_mask
-    from ervla.sim.vqa import grid_box
     from ervla.sim.world import World
 
     kinds = sample_kinds(split, index, seed, cfg)
@@ -194,7 +193,15 @@ def render_scene(split: str, index: int, seed: int, cfg: SceneConfig = SceneConf
     ee = tuple(float(p + rng.uniform(-j, j)) for p, j in zip(layout.ee_pos, cfg.ee_jitter, strict=True))
     closed = bool(rng.random() < cfg.p_closed)
     layout = replace(layout, objects=tuple(objects), ee_pos=ee, gripper=1.0 if closed else 0.0)
-    world = World(layout)
+    return World(layout)
+
+
+def observe(world: Any, split: str, index: int, cfg: SceneConfig = SceneConfig()) -> Scene:
+    """Render a settled `World` and read every label back from it (see the module docstring)."""
+    from ervla.sim.goals import where
+    from ervla.sim.render import CameraRig, boxes_from_mask
+    from ervla.sim.vqa import grid_box
+
     H, W = cfg.image_size
     rig = CameraRig(world, H, W)
     try:
@@ -204,11 +211,10 @@ def render_scene(split: str, index: int, seed: int, cfg: SceneConfig = SceneConf
         rig.close()
     names = list(world.entity_names)
     scene_objects = []
-    for o in layout.objects:
+    for o in world.layout.objects:
         p = world.object_pos(o.name)
-        scene_objects.append(
-            SceneObject(o.name, world.objects[o.name], (float(p[0]), float(p[1])), where(world, o.name))
-        )
+        xy = (float(p[0]), float(p[1]))
+        scene_objects.append(SceneObject(o.name, world.objects[o.name], xy, where(world, o.name)))
     for v, seg in segs.items():
         boxes = boxes_from_mask(seg, len(names))
         counts = np.bincount(seg.ravel().clip(0), minlength=len(names) + 1)
@@ -220,6 +226,11 @@ def render_scene(split: str, index: int, seed: int, cfg: SceneConfig = SceneConf
     if split != "compositions":
         focus = ()
     return Scene(index, split, images, scene_objects, world.gripper_closure() > 0.5, focus)
+
+
+def render_scene(split: str, index: int, seed: int, cfg: SceneConfig = SceneConfig()) -> Scene:
+    """Sample, settle and render scene `index` of `split`; every label is read back from the simulator."""
+    return observe(build_world(split, index, seed, cfg), split, index, cfg)
 
 
 def _others(kind: ObjectKind) -> tuple[str, ...]:
