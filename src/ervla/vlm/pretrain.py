@@ -314,6 +314,7 @@ def evaluate(vlm: Vlm, corpus: Any, cfg: PretrainConfig, majority: dict[str, str
         lambda: {"n": 0, "correct": 0, "chance": 0.0, "majority": 0}
     )
     nll_sum, nll_tokens = 0.0, 0
+    correct: list[int] = []  # per short question, in `_questions` order: paired comparisons across models
     for i in range(0, len(short), cfg.eval_batch):
         chunk = short[i : i + cfg.eval_batch]
         recs = []
@@ -328,6 +329,7 @@ def evaluate(vlm: Vlm, corpus: Any, cfg: PretrainConfig, majority: dict[str, str
         nll = F.cross_entropy(logits.flatten(0, 1), target.flatten(), ignore_index=-100, reduction="sum")
         nll_sum, nll_tokens = nll_sum + float(nll), nll_tokens + int((target != -100).sum())
         for (r, k, t, o), good in zip(chunk, ok.tolist(), strict=True):
+            correct.append(int(good))
             s = per[t]
             s["n"] += 1
             s["correct"] += bool(good)
@@ -362,6 +364,8 @@ def evaluate(vlm: Vlm, corpus: Any, cfg: PretrainConfig, majority: dict[str, str
         # mean negative log-likelihood per answer token: a continuous retention signal (accuracy moves in
         # steps of one question; this moves with any change of the answers' probabilities)
         "answer_nll": nll_sum / max(1, nll_tokens),
+        "correct": correct,
+        "questions": [f"{corpus.record(r, images=False)['id']}/{k}" for r, k, _, _ in short],
         "box": {
             "n": len(errors),
             "unparsed": unparsed,
@@ -669,7 +673,7 @@ class VlmEvalArgs:
     """Evaluate a VLM folder (a `vlm pretrain` backbone, or any HF VLM of a supported family) on held-out
     VQA corpora: accuracy per question type beside chance and the majority answer, box-centre error."""
 
-    backbone: Path  # the VLM folder (e.g. runs/vlm/backbone)
+    backbone: Path  # the VLM folder (e.g. runs/vlm/backbone) or an ERVLA checkpoint (its backbone/)
     corpus: tuple[str, ...] = ()  # held-out VQA folders (default: <out>/corpora/{scenes,compositions})
     train_corpus: str | None = None  # where the majority answers come from (default: <out>/corpora/train)
     out: Path = Path("runs/vlm")  # the pre-training folder the defaults refer to
@@ -681,9 +685,13 @@ class VlmEvalArgs:
     def run(self) -> dict[str, Any]:
         from ervla.data.vqa import VqaCorpus
 
-        if not (self.backbone / "config.json").is_file():
+        folder = self.backbone
+        if (folder / "backbone" / "config.json").is_file():  # an ERVLA checkpoint: the VLM it trained
+            folder = folder / "backbone"
+        if not (folder / "config.json").is_file():
             raise FileNotFoundError(
-                f"{self.backbone} has no config.json; give a VLM folder such as runs/vlm/backbone"
+                f"{self.backbone} has no config.json; give a VLM folder such as runs/vlm/backbone, or an "
+                "ERVLA checkpoint folder (its backbone/ is evaluated: knowledge retention)"
             )
         if self.threads:
             torch.set_num_threads(self.threads)
@@ -692,7 +700,7 @@ class VlmEvalArgs:
         cfg = PretrainConfig(
             out=str(self.out), eval_questions=self.eval_questions, eval_boxes=self.eval_boxes, seed=self.seed
         )
-        vlm = Vlm.load(self.backbone)
+        vlm = Vlm.load(folder)
         return {Path(c).name: evaluate(vlm, VqaCorpus(c), cfg, majority) for c in corpora_}
 
 

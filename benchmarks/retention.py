@@ -1,0 +1,191 @@
+"""Knowledge retention: what action training does to what the VLM knew (paper: knowledge truncation /
+insulation keep it; the end-to-end No-Choice variant forgets most).
+
+    python benchmarks/retention.py --vlm runs/vlm                      # rows full, no-choice, no-choice-ki
+    python benchmarks/retention.py --vlm runs/vlm --rows full --seeds 0,1,2 --steps 800 --episodes 10
+
+For every row (an ablation of `ervla.train.config.ABLATIONS` or one given by overrides) and seed: train
+learn-cpu on the fixed-layout task (clearing/basic/red_can, 8 demonstrations, as benchmarks/learning.py
+--target fixed) starting from the pre-trained VLM of `ervla vlm pretrain` (its `backbone/` folder), then
+  - evaluate that checkpoint's VLM on the pre-training's held-out knowledge splits (scenes, compositions):
+    short-answer accuracy and mean answer NLL, on the same questions as the VLM before action training,
+    with the paired difference and a 95% bootstrap interval over questions;
+  - run the closed loop on unseen seeds (start jittered by 3 mm so episodes are independent): the choice
+    head where the row has one, and the flow head at noise 0.
+Every stage is cached under --out (a rerun only does what is missing); results go to <out>/retention.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+log = logging.getLogger("retention")
+
+ROWS = {  # row name -> learn-cpu overrides (the paper's ablations, as in ervla.train.config.ABLATIONS)
+    "full": (),
+    "no-choice": ("model.choice=false",),
+    "no-choice-ki": ("model.choice=false", "model.knowledge_insulation=true"),
+    "full-ki": ("model.knowledge_insulation=true",),
+    "no-truncation": ("model.knowledge_truncation=false",),
+}
+
+
+def paired_ci(a: list[int], b: list[int], n_boot: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    """mean(b) - mean(a) over paired questions, with a 95% percentile-bootstrap interval."""
+    x = np.asarray(b, float) - np.asarray(a, float)
+    rng = np.random.default_rng(seed)
+    boots = x[rng.integers(0, len(x), (n_boot, len(x)))].mean(1)
+    return float(x.mean()), float(np.quantile(boots, 0.025)), float(np.quantile(boots, 0.975))
+
+
+def knowledge(backbone: Path, vlm_dir: Path, questions: int, cache: Path) -> dict:
+    """Held-out knowledge of one VLM folder (cached as JSON beside it)."""
+    from ervla.data.vqa import VqaCorpus
+    from ervla.io_utils import atomic_write_json
+    from ervla.vlm.pretrain import PretrainConfig, Vlm, evaluate, majority_answers
+
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    majority = majority_answers(VqaCorpus(vlm_dir / "corpora" / "train"))
+    cfg = PretrainConfig(eval_questions=questions, eval_boxes=0, seed=0)
+    vlm = Vlm.load(backbone)
+    out = {
+        s: evaluate(vlm, VqaCorpus(vlm_dir / "corpora" / s), cfg, majority)
+        for s in ("scenes", "compositions")
+    }
+    atomic_write_json(cache, out, indent=None)
+    return out
+
+
+def closed_loop(ckpt: Path, heads: dict[str, dict], episodes: int, cache: Path) -> dict:
+    from ervla.eval.metrics import wilson
+    from ervla.eval.runner import EvalConfig, evaluate
+    from ervla.io_utils import atomic_write_json
+    from ervla.policy import ErvlaPolicy, PolicyConfig
+
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    cfg = EvalConfig(
+        tasks="clearing/basic/red_can",
+        episodes=episodes,
+        seed=100_000,
+        layout_spread=0.0,
+        perturbations="robot_init=0.03",
+        cameras=("front", "wrist"),
+        execute_steps=4,
+        num_envs=min(8, episodes),
+        progress=False,
+    )
+    out = {}
+    for name, h in heads.items():
+        r = evaluate(ErvlaPolicy.load(ckpt, cfg=PolicyConfig(**h)), cfg)
+        n, k = len(r.records), sum(x.success for x in r.records)
+        out[name] = {"success_rate": k / n, "ci95": wilson(k, n), "episodes": n}
+    atomic_write_json(cache, out, indent=None)
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument(
+        "--vlm", type=Path, required=True, help="an `ervla vlm pretrain` folder (backbone/, corpora/)"
+    )
+    p.add_argument(
+        "--rows", default="full,no-choice,no-choice-ki", help=f"rows joined by ',' from {sorted(ROWS)}"
+    )
+    p.add_argument("--seeds", default="0", help="training seeds joined by ','")
+    p.add_argument("--steps", type=int, default=800, help="learn-cpu steps per row")
+    p.add_argument("--episodes", type=int, default=10, help="closed-loop episodes per head (0 = none)")
+    p.add_argument("--questions", type=int, default=600, help="held-out short questions per split")
+    p.add_argument("--out", type=Path, default=Path("runs/retention"))
+    args = p.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    from ervla.experiments.stages import build_sim_corpus
+    from ervla.train.config import get_train_preset
+    from learning import train
+
+    rows = [r.strip() for r in args.rows.split(",") if r.strip()]
+    bad = [r for r in rows if r not in ROWS]
+    if bad:
+        p.error(f"--rows {bad}: choose from {sorted(ROWS)}")
+    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    backbone = args.vlm / "backbone"
+    if not (backbone / "config.json").is_file():
+        p.error(f"{backbone} has no config.json; run `ervla vlm pretrain --out {args.vlm}` first")
+    out = args.out
+    corpus = build_sim_corpus(out / "train_data", "clearing/basic/red_can", 0.0, 8, 0, 7, workers=1)
+    before = knowledge(backbone, args.vlm, args.questions, out / "knowledge_before.json")
+    report: dict = {
+        "vlm": str(args.vlm),
+        "steps": args.steps,
+        "episodes": args.episodes,
+        "before": {
+            s: {k: v for k, v in r.items() if k not in ("correct", "questions")} for s, r in before.items()
+        },
+        "rows": {},
+    }
+    for row in rows:
+        for seed in seeds:
+            run = out / f"{row}-s{seed}"
+            overrides = [*ROWS[row], f"seed={seed}", f"model.backbone.model_id={backbone}"]
+            ckpt, wall = train(
+                corpus, run / "train", out / "unused-tiny-backbone", args.steps, overrides, None
+            )
+            after = knowledge(ckpt / "backbone", args.vlm, args.questions, run / "knowledge_after.json")
+            has_choice = get_train_preset("learn-cpu", overrides).model.choice
+            heads = {"flow, noise 0": {"noise_scale": 0.0}} | (
+                {"choice head": {"use_choice": True}} if has_choice else {}
+            )
+            cl = closed_loop(ckpt, heads, args.episodes, run / "closed_loop.json") if args.episodes else {}
+            res = {"train_min": wall / 60, "closed_loop": cl}
+            for s in ("scenes", "compositions"):
+                a, b = before[s], after[s]
+                assert a["questions"] == b["questions"], "the same questions before and after"
+                d, lo, hi = paired_ci(a["correct"], b["correct"])
+                res[s] = {
+                    "accuracy": b["short_accuracy"],
+                    "delta": d,
+                    "delta_ci95": [lo, hi],
+                    "answer_nll": b["answer_nll"],
+                    "nll_delta": b["answer_nll"] - a["answer_nll"],
+                }
+            report["rows"][f"{row}/s{seed}"] = res
+            (out / "retention.json").write_text(json.dumps(report, indent=2))
+    print(
+        f"\nknowledge retention after {args.steps} learn-cpu steps on clearing/basic/red_can (fixed layout), "
+        f"from {backbone}"
+    )
+    for s in ("scenes", "compositions"):
+        b = report["before"][s]
+        print(
+            f"  held-out {s}: before action training accuracy {b['short_accuracy']:.3f}, answer NLL "
+            f"{b['answer_nll']:.3f} ({b['short_n']} questions)"
+        )
+    print(
+        f"  {'row/seed':<18} {'split':<13} {'accuracy':>8} {'delta [95% CI]':>24} {'NLL delta':>10}"
+        "  closed loop"
+    )
+    for name, res in report["rows"].items():
+        cl = ", ".join(
+            f"{h} {v['success_rate']:.2f} [{v['ci95'][0]:.2f}, {v['ci95'][1]:.2f}]"
+            for h, v in res["closed_loop"].items()
+        )
+        for s in ("scenes", "compositions"):
+            r = res[s]
+            ci = f"{r['delta']:+.3f} [{r['delta_ci95'][0]:+.3f}, {r['delta_ci95'][1]:+.3f}]"
+            print(
+                f"  {name:<18} {s:<13} {r['accuracy']:>8.3f} {ci:>24} {r['nll_delta']:>+10.3f}  "
+                f"{cl if s == 'scenes' else ''}"
+            )
+
+
+if __name__ == "__main__":
+    main()
