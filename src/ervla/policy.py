@@ -427,11 +427,14 @@ class ErvlaPolicy:
         embodiments: EmbodimentStats | None = None,
         embodiment: str | None = None,
         embodiment_meta: Mapping[str, Mapping[str, Any]] | None = None,
+        source: str | None = None,
     ):
         """stats: the acting embodiment's. embodiments: every embodiment of the checkpoint (None = this
         one only), embodiment: the acting one's name (None = the observation spec's, else the set's
         default, else "default"); embodiment_meta: policy.json's per-embodiment entries (limits and
-        observation spec of the others, used by `with_embodiment` and `save`)."""
+        observation spec of the others, used by `with_embodiment` and `save`); source: the folder it was
+        loaded from (errors name it)."""
+        self.source = source
         name = embodiment or (observation.embodiment if observation is not None else None)
         name = name or (embodiments.default if embodiments is not None else DEFAULT_EMBODIMENT)
         if embodiments is None:
@@ -462,6 +465,8 @@ class ErvlaPolicy:
                 f"policy.mode={cfg.mode!r} needs a model trained with CoT, but this one has model.cot=false; "
                 "use mode='no_cot' (ervla eval / serve --mode no_cot)"
             )
+        if cfg.use_choice and getattr(model, "choice_head", None) is None:
+            raise ValueError(no_choice_head_error(model, source or "the model"))
         self._state_norm = PaddedNormalizer(norm, width=mcfg.backbone.state_dim, keys=(state_key,))
         self._action_norm = PaddedNormalizer(norm, width=mcfg.action_dim, keys=(action_key,))
         # the embodiment's real action dims: the DiT was trained with the padding masked out
@@ -541,6 +546,7 @@ class ErvlaPolicy:
             embodiments=self.embodiments,
             embodiment=name,
             embodiment_meta=self._embodiment_meta,
+            source=self.source,
         )
 
     def new_session(self) -> PolicySession:
@@ -575,7 +581,7 @@ class ErvlaPolicy:
         out = self.model.predict(
             batch, state_t, dim_mask=self._dim_mask, noise=self._noise(ep), num_steps=self.cfg.num_steps
         )
-        chunk = out["choice_actions"] if self.cfg.use_choice and "choice_actions" in out else out["actions"]
+        chunk = self._head_chunk(out)
         actions, clipped = self._guard_chunk(chunk[0].float().cpu().numpy(), obs["state"])
         timing["act"] = time.perf_counter() - t1
         return {"actions": actions, "cot": sample.get("cot_text"), "timing": timing, "clipped": clipped}
@@ -682,8 +688,7 @@ class ErvlaPolicy:
         out = self.model.predict(
             batch, state_t, dim_mask=self._dim_mask, noise=noise, num_steps=self.cfg.num_steps
         )
-        chunk = out["choice_actions"] if self.cfg.use_choice and "choice_actions" in out else out["actions"]
-        chunk = chunk.float().cpu().numpy()
+        chunk = self._head_chunk(out).float().cpu().numpy()
         n = len(samples)
         timing = {"act": (time.perf_counter() - t1) / n} | ({"cot": (t1 - t0) / n} if k is not None else {})
         results = []
@@ -735,6 +740,15 @@ class ErvlaPolicy:
             delta=self.delta,
             per_embodiment=per,
         )
+
+    def _head_chunk(self, out: Mapping[str, Any]) -> torch.Tensor:
+        """The chunk of the head `cfg.use_choice` picks (B, T, D); a missing choice branch is an error,
+        never a silent fall back to the flow chunk."""
+        if not self.cfg.use_choice:
+            return out["actions"]
+        if "choice_actions" not in out:
+            raise ValueError(no_choice_head_error(self.model, self.source or "the model"))
+        return out["choice_actions"]
 
     @classmethod
     def load(
@@ -823,7 +837,19 @@ class ErvlaPolicy:
             embodiments=everything,
             embodiment=name,
             embodiment_meta=per_meta,
+            source=str(path),
         )
+
+
+def no_choice_head_error(model: Any, where: str) -> str:
+    """The message for use_choice (`--head choice`) on a model without a choice head, naming `where`."""
+    # the AR baseline has no choice branch at all; an ERVLA trained without one holds None
+    ar = not hasattr(model, "choice_head")
+    why = "the AR CoT+FAST baseline" if ar else "trained with model.choice=false"
+    return (
+        f"{where} has no choice head ({why}), so PolicyConfig.use_choice=True (--head choice) has no chunk "
+        "to return; use the flow head (use_choice=False, --head flow)"
+    )
 
 
 def _mode(norm_mode: NormMode | Mapping[str, NormMode], key: str) -> NormMode:

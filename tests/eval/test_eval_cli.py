@@ -164,9 +164,30 @@ def test_head_choice_refused_without_a_choice_head(tiny_policy_dir, tmp_path, mo
             "--out", str(tmp_path / "o")]  # fmt: skip
     assert main(argv) == 2
     assert _errors(caplog) == [
-        f"--head choice: {tiny_policy_dir} has no choice head (trained with model.choice=false or an AR "
-        "baseline); use --head flow"
+        f"{tiny_policy_dir} has no choice head (trained with model.choice=false), so "
+        "PolicyConfig.use_choice=True (--head choice) has no chunk to return; use the flow head "
+        "(use_choice=False, --head flow)"
     ]
+
+
+def test_a_checkpoint_without_a_choice_head_refuses_use_choice_at_load(tiny_policy_dir, monkeypatch):
+    """The policy itself refuses, naming the folder (ervla serve, the studies and Python callers too), where
+    it used to return the flow chunk silently."""
+    from ervla.model.ervla import ERVLA
+    from ervla.policy import ErvlaPolicy, PolicyConfig
+
+    orig = ERVLA.from_pretrained.__func__
+
+    def headless(cls, *a, **k):
+        model = orig(cls, *a, **k)
+        model.choice_head = None
+        return model
+
+    monkeypatch.setattr(ERVLA, "from_pretrained", classmethod(headless))
+    with pytest.raises(ValueError, match="has no choice head") as e:
+        ErvlaPolicy.load(tiny_policy_dir, cfg=PolicyConfig(use_choice=True))
+    assert str(e.value).startswith(f"{tiny_policy_dir} has no choice head")
+    assert ErvlaPolicy.load(tiny_policy_dir).cfg.use_choice is False  # the flow head still loads
 
 
 def test_report_json_is_plain(tmp_path):

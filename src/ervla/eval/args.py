@@ -151,10 +151,5 @@ def load_policy(args: EvalArgs):
         overrides["mode"] = args.mode
     if args.noise_scale is not None:
         overrides["noise_scale"] = args.noise_scale
-    policy = ErvlaPolicy.load(args.checkpoint, device=args.device, embodiment=args.embodiment, **overrides)
-    if args.head == "choice" and getattr(policy.model, "choice_head", None) is None:
-        raise ValueError(
-            f"--head choice: {args.checkpoint} has no choice head (trained with model.choice=false or an AR "
-            "baseline); use --head flow"
-        )
-    return policy
+    # a checkpoint without a choice head refuses --head choice itself (ErvlaPolicy names the folder)
+    return ErvlaPolicy.load(args.checkpoint, device=args.device, embodiment=args.embodiment, **overrides)
