@@ -14,18 +14,17 @@ SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "import_graph.py"
 
 # circle (its modules) -> why it is still here
 ALLOWED_CIRCLES: dict[frozenset[str], str] = {
-    frozenset({"ervla.data.convert", "ervla.data.corpus", "ervla.data.vqa"}): "shared shard writer",
-    frozenset({"ervla.data.stats", "ervla.data.stats_columnar"}): "shared accumulators",
-    frozenset({"ervla.eval.libero.articulated", "ervla.eval.libero.expert"}): "shared expert helpers",
-    frozenset({"ervla.model.adapters.base", "ervla.model.packing"}): "packing helpers used by adapters",
+    # corpus opens VQA shards and its convert_dataset calls convert.convert, while convert and vqa write and
+    # open shards through corpus: the shard format wants a module of its own below all three
+    frozenset({"ervla.data.convert", "ervla.data.corpus", "ervla.data.vqa"}): "shard format inside corpus",
+    # accumulate_stats (stats) streams through ColumnarStats, which extends stats' RunningStats: the driver
+    # belongs beside ColumnarStats, but every caller imports compute_stats from ervla.data.stats
+    frozenset({"ervla.data.stats", "ervla.data.stats_columnar"}): "driver below its engine",
 }
 # (importer, imported) -> why
 ALLOWED_UPWARD: dict[tuple[str, str], str] = {}
 # (importer, imported module, name) -> why
-ALLOWED_PRIVATE: dict[tuple[str, str, str], str] = {
-    ("ervla.model.ar", "ervla.model.backbone", "_MODEL_INPUTS"): "to be made public",
-    ("ervla.model.ar", "ervla.model.backbone", "_init_new_token_rows"): "to be made public",
-}
+ALLOWED_PRIVATE: dict[tuple[str, str, str], str] = {}
 
 
 @pytest.fixture(scope="module")

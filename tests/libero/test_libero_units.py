@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from ervla.eval.libero.env import LiberoEnvConfig, quat2axisangle
-from ervla.eval.libero.expert import OPEN_WIDTH, footprint
+from ervla.eval.libero.expert import footprint
+from ervla.eval.libero.panda import OPEN_WIDTH
 from ervla.eval.libero.suites import STEP_CAPS, base_suite, is_libero_selector, variant
 
 

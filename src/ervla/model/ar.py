@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ervla.io_utils import honour_umask
-from ervla.model.backbone import _MODEL_INPUTS, STATE_TOKEN, VLMBackbone, _init_new_token_rows
+from ervla.model.backbone import MODEL_INPUTS, STATE_TOKEN, VLMBackbone, init_new_token_rows
 from ervla.model.config import ERVLAConfig
 from ervla.model.fast import FastTokenizer, smooth_chunks
 from ervla.model.packing import is_packed
@@ -65,7 +65,7 @@ def add_fast_tokens(backbone: VLMBackbone, n: int) -> list[str]:
         n_base = len(tok)
         added = [AddedToken(t, lstrip=False, rstrip=False, normalized=False, special=True) for t in new]
         tok.add_special_tokens({"extra_special_tokens": added}, replace_extra_special_tokens=False)
-        _init_new_token_rows(backbone.vlm, tok, new, n_base)
+        init_new_token_rows(backbone.vlm, tok, new, n_base)
     return new
 
 
@@ -220,7 +220,7 @@ class ARFast(nn.Module):
                 image_grid_thw=batch.get("image_grid_thw"),
                 attention_mask=seq["attention_mask"],
             )
-        mm = {k: batch[k] for k in _MODEL_INPUTS if k in batch and k != "mm_token_type_ids"}
+        mm = {k: batch[k] for k in MODEL_INPUTS if k in batch and k != "mm_token_type_ids"}
         out = self._inner(
             inputs_embeds=emb,
             attention_mask=seq["attention_mask"],

@@ -76,7 +76,7 @@ EXTRAS_CONFIG = "ervla_backbone.json"  # the shapes they were saved with
 _DTYPES = ("float32", "bfloat16", "float16")
 # batch keys handed to the HF model besides inputs_embeds / attention_mask (a whitelist, so a trainer's batch
 # may also carry actions, state, masks, ...); each family's adapter owns its own list (`model_inputs`)
-_MODEL_INPUTS = (
+MODEL_INPUTS = (
     "pixel_values",
     "image_grid_thw",
     "mm_token_type_ids",
@@ -302,7 +302,7 @@ class VLMBackbone(nn.Module):
         vlm = AutoModelForImageTextToText.from_pretrained(model_id, **kwargs)
         n_base = len(tokenizer)
         new = add_special_tokens(tokenizer, cfg.action_horizon)
-        _init_new_token_rows(vlm, tokenizer, new, n_base)
+        init_new_token_rows(vlm, tokenizer, new, n_base)
         n_conv = patch_convs_as_linear(vlm)
         if n_conv:
             logger.debug("%d patch-embedding Conv3d layer(s) run as matmuls", n_conv)
@@ -602,7 +602,7 @@ def _full_cache() -> Any:
     return kv_checkpoint.new_cache()
 
 
-def _init_new_token_rows(vlm: nn.Module, tokenizer: Any, new: list[str], n_base: int) -> None:
+def init_new_token_rows(vlm: nn.Module, tokenizer: Any, new: list[str], n_base: int) -> None:
     """Grow the embedding table if the new tokens do not fit, and set their rows to the mean token row.
 
     Checkpoints like Qwen3-VL pad the table (151,936 rows for 151,669 tokens), so new tokens often land on

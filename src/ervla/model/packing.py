@@ -48,10 +48,14 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from ervla.model.adapters.base import IMAGE_KEYS, PIXEL_KEYS, TOKEN_KEYS
-
 logger = logging.getLogger(__name__)
 
+# per-token tensors (B, S) that travel with input_ids (copied by packing, passed to the VLM when present)
+TOKEN_KEYS = ("mm_token_type_ids", "token_type_ids")
+# per-image tensors (N_img, ...) indexed by image (packing reorders them by image)
+IMAGE_KEYS = ("image_grid_thw", "image_sizes")
+# per-row pixel tensors (P, ...): image i owns `image_rows[i]` consecutive rows (packing moves the slices)
+PIXEL_KEYS = ("pixel_values", "pixel_attention_mask")
 PACKED_KEYS = ("segment_ids", "sample_row", "sample_start", "sample_len")  # the keys that mark a packed batch
 
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ervla.eval.libero.expert import FINGER_REACH, POS_SCALE, ROT_SCALE
+from ervla.eval.libero.panda import FINGER_REACH, POS_SCALE, ROT_SCALE
 
 log = logging.getLogger(__name__)
 

@@ -30,12 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-# per-token tensors (B, S) that travel with input_ids (copied by packing, passed to the VLM when present)
-TOKEN_KEYS = ("mm_token_type_ids", "token_type_ids")
-# per-image tensors (N_img, ...) indexed by image (packing reorders them by image)
-IMAGE_KEYS = ("image_grid_thw", "image_sizes")
-# per-row pixel tensors (P, ...): image i owns `image_rows[i]` consecutive rows (packing moves the slices)
-PIXEL_KEYS = ("pixel_values", "pixel_attention_mask")
+from ervla.model.packing import IMAGE_KEYS, PIXEL_KEYS, TOKEN_KEYS, block_attention_mask
 
 
 @dataclass
@@ -162,8 +157,6 @@ class BackboneAdapter:
     def mask_for(self, segment_ids: Tensor, impl: str, dtype: torch.dtype, blocks: Tensor | None) -> Any:
         """segment ids (R, S) -> one mask, or {layer type: mask} when the text model mixes sliding-window
         and full layers (both kinds are read from the text config, as HF does)."""
-        from ervla.model.packing import block_attention_mask
-
         text = self.config.get_text_config()
         window = getattr(text, "sliding_window", None)
         types = set(getattr(text, "layer_types", None) or ())
