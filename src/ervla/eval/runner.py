@@ -43,11 +43,12 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from ervla_client.executor import EXEC_MODES  # the chunk execution modes, defined once with them
+
 log = logging.getLogger(__name__)
 
 ACTION_DIM = 7
 STOP_REASONS = ("success", "budget", "stalled")
-EXEC_MODES = ("broker", "ensemble", "async")  # `ervla.serve.executor.EXEC_MODES` (imported lazily there)
 
 
 class Policy(Protocol):
@@ -479,7 +480,7 @@ class _Queries:
             fn = pol.infer
         cfg = ep.cfg
         if cfg.executor != "broker":  # broker == the runner's own chunk queue (batched across envs)
-            from ervla.serve.executor import ChunkExecutor
+            from ervla_client.executor import ChunkExecutor
 
             def chunk_fn(obs, fn=fn):
                 with self._lock:  # "async" requests run in worker threads; the policy runs one at a time

@@ -53,11 +53,11 @@ import numpy as np
 import websockets.asyncio.server as ws_server
 from websockets.exceptions import ConnectionClosed
 
-from ervla.serve import msgpack_numpy
+from ervla_client import msgpack_numpy
+from ervla_client.protocol import CONTROL_KEY
 
 logger = logging.getLogger(__name__)
 
-CONTROL_KEY = "__control__"  # key of a control request ({"__control__": "reset"})
 CONTROLS = ("reset",)  # control requests this server understands (advertised in the metadata)
 PROTOCOL = "openpi-websocket/msgpack-numpy"  # advertised in the metadata
 TOKEN_ENV = "ERVLA_SERVE_TOKEN"  # environment variable holding the shared token (`ervla serve`)

@@ -5,9 +5,12 @@
         --per-family 2 --out runs/libero-plus/report.json
 
 This file runs in LIBERO-Plus's own environment (scripts/setup_libero_plus.sh: numpy<2, mujoco 3.3, robosuite
-1.4.1), so it imports nothing from ervla: the wire format (msgpack with openpi's numpy tags) is a few lines
-here. Observations are the ones `ervla.eval.libero.env.LiberoEnv` gives (pinhole-oriented agentview +
-wrist images, 7-D state [eef pos, axis-angle, gripper closure]); actions are (T, 7) OSC_POSE chunks.
+1.4.1), so it imports nothing from ervla, only the torch-free client package `ervla_client`
+(clients/ervla-client: numpy, msgpack, websockets), the same wire format the server imports;
+`ervla eval --benchmark libero-plus` puts it on the child's PYTHONPATH (run by hand:
+`PYTHONPATH=clients/ervla-client/src`). Observations are the ones `ervla.eval.libero.env.LiberoEnv`
+gives (pinhole-oriented agentview + wrist images, 7-D state [eef pos, axis-angle, gripper closure]);
+actions are (T, 7) OSC_POSE chunks.
 
 Families (from LIBERO-Plus task names): camera (`_view_` with a moved camera), robot (`_initstate_K`, K != 0),
 noise (`_noise_N`), language (`_language_`), light (`_light_`), background (`_table_` / `_tb_`), layout
@@ -29,80 +32,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ervla_client import WebsocketClientPolicy
+
 FAMILIES = ("camera", "robot", "noise", "language", "light", "background", "layout")
 STEP_CAPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
 SETTLE_STEPS = 10
 NOOP = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
-
-
-# --- openpi's msgpack-numpy ------------------------------------------------------------------------------
-def _pack(obj):
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.kind not in "biufc":
-            raise ValueError(f"cannot send dtype {obj.dtype}")
-        return {
-            b"__ndarray__": True,
-            b"data": np.ascontiguousarray(obj).tobytes(),
-            b"dtype": obj.dtype.str,
-            b"shape": obj.shape,
-        }
-    if isinstance(obj, np.generic):
-        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
-    raise TypeError(f"cannot msgpack {type(obj)}")
-
-
-def _unpack(obj):
-    if b"__ndarray__" in obj:
-        dt = np.dtype(obj[b"dtype"])
-        if dt.kind not in "biufc":
-            raise ValueError(f"refusing dtype {dt}")
-        return np.frombuffer(obj[b"data"], dtype=dt).reshape(obj[b"shape"])
-    if b"__npgeneric__" in obj:
-        return np.dtype(obj[b"dtype"]).type(obj[b"data"])
-    return obj
-
-
-class Client:
-    """Synchronous openpi-protocol client: metadata on connect, then one msgpack frame per request."""
-
-    def __init__(self, host: str, port: int, api_key: str | None = None):
-        import msgpack
-        from websockets.sync.client import connect
-
-        self._msgpack = msgpack
-        headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
-        self.ws = connect(
-            f"ws://{host}:{port}",
-            compression=None,
-            max_size=None,
-            additional_headers=headers,
-            open_timeout=60,
-            legacy=True,  # a plain connection object, as ervla.serve.client and openpi-client hold it
-        )
-        self.metadata = self._recv()
-
-    def _recv(self):
-        msg = self.ws.recv()
-        if isinstance(msg, str):  # errors travel as text: ervla's JSON {"error": {...}}, openpi's traceback
-            try:
-                err = json.loads(msg)["error"]
-                msg = f"{err.get('type')}: {err.get('message')} (field {err.get('field')})"
-            except (ValueError, KeyError, TypeError):
-                pass
-            raise RuntimeError(f"policy server error: {msg}")
-        return self._msgpack.unpackb(msg, object_hook=_unpack, strict_map_key=False)
-
-    def infer(self, obs: dict) -> dict:
-        self.ws.send(self._msgpack.packb(obs, default=_pack, use_bin_type=True))
-        return self._recv()
-
-    def reset(self) -> None:
-        """Reset this connection's episode on an ervla server ({"__control__": "reset"}); openpi: no-op."""
-        if isinstance(self.metadata, dict) and "reset" in self.metadata.get("controls", ()):
-            self.infer({"__control__": "reset"})
-
-    def close(self) -> None:
-        self.ws.close()
 
 
 # --- tasks ------------------------------------------------------------------------------------------------
@@ -333,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         "LIBERO_CONFIG_PATH", str(Path(__file__).resolve().parents[4] / ".libero" / "plus-config")
     )
     chosen = pick_tasks(suite_tasks(args.suite), fams, counts)
-    client = Client(args.host, args.port, os.environ.get("ERVLA_SERVE_TOKEN"))
+    client = WebsocketClientPolicy(args.host, args.port, connect_timeout_s=60)  # token: $ERVLA_SERVE_TOKEN
     rows, errors = [], []
     try:
         for fam, names in chosen.items():
@@ -377,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     missing = [f for f, v in by_family.items() if v["episodes"] == 0]
     report = {
         "suite": args.suite,
-        "server": client.metadata if isinstance(client.metadata, dict) else None,
+        "server": client.get_server_metadata() if isinstance(client.get_server_metadata(), dict) else None,
         "by_family": by_family,
         "missing_families": missing,
         "episodes": rows,

@@ -29,7 +29,7 @@ from pathlib import Path
 
 from ervla.eval.libero.env import LiberoEnvConfig
 from ervla.eval.libero.suites import LiberoTask
-from ervla.serve import msgpack_numpy
+from ervla_client import msgpack_numpy
 
 log = logging.getLogger(__name__)
 

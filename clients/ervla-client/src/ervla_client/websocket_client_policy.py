@@ -1,0 +1,103 @@
+"""A thin synchronous websocket client with openpi-client's `WebsocketClientPolicy` interface.
+
+    policy = WebsocketClientPolicy("localhost", 8000)
+    out = policy.infer({"images": {...}, "instruction": "...", "state": state})   # out["actions"] (T, D)
+    policy.reset()          # on an ervla server; a no-op on a server that does not advertise "reset"
+Works against an ervla `PolicyServer` or an openpi `WebsocketPolicyServer`. Each connection is its own
+session on an ervla server: `reset()` restarts only this client's episode. With a server token, pass
+`api_key=` (or set $ERVLA_SERVE_TOKEN). Execute chunks with `ervla_client.executor.ChunkExecutor`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+
+from websockets.sync.client import ClientConnection, connect
+
+from ervla_client import msgpack_numpy
+from ervla_client.protocol import CONTROL_KEY
+
+logger = logging.getLogger(__name__)
+
+
+class ServeError(RuntimeError):
+    """The server refused or failed a request; `field` names the offending observation key (or None)."""
+
+    def __init__(self, message: str, field: str | None = None, kind: str | None = None):
+        super().__init__(message)
+        self.field = field
+        self.kind = kind
+
+
+class WebsocketClientPolicy:
+    """`infer(obs) -> dict`, `reset()`, `get_server_metadata()` over one websocket connection."""
+
+    def __init__(
+        self,
+        host: str = "localhost",
+        port: int | None = 8000,
+        connect_timeout_s: float | None = 60.0,  # retry a refused connection this long (None = forever)
+        api_key: str
+        | None = None,  # sent as "Authorization: Api-Key ..." (openpi's header); else $ERVLA_SERVE_TOKEN
+    ):
+        self._uri = host if host.startswith(("ws://", "wss://")) else f"ws://{host}"
+        if port is not None:
+            self._uri += f":{port}"
+        api_key = api_key or os.environ.get("ERVLA_SERVE_TOKEN") or None
+        self._headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
+        self._ws, self._metadata = self._connect(connect_timeout_s)
+
+    def _connect(self, timeout_s: float | None) -> tuple[ClientConnection, dict]:
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        logger.info("waiting for server at %s", self._uri)
+        while True:
+            try:
+                ws = connect(
+                    self._uri, compression=None, max_size=None, additional_headers=self._headers, legacy=True
+                )
+                break
+            except (ConnectionRefusedError, TimeoutError, OSError) as e:
+                if deadline is not None and time.monotonic() > deadline:
+                    raise ConnectionError(
+                        f"no policy server at {self._uri} after {timeout_s} s ({e}); start one with "
+                        "`ervla serve --checkpoint PATH` or check host and port"
+                    ) from e
+                time.sleep(0.5)
+        metadata = msgpack_numpy.unpackb(ws.recv())
+        return ws, metadata
+
+    def get_server_metadata(self) -> dict:
+        return self._metadata
+
+    def infer(self, obs: dict) -> dict:
+        """Send one observation; returns the server's reply ("actions", "cot", "timing", "server_timing")."""
+        return self._request(obs)
+
+    def reset(self) -> None:
+        """Reset this session's episode (CoT cache, refresh counter, noise seed) on the server; a no-op if
+        the server has no reset control (an openpi server)."""
+        if "reset" in self._metadata.get("controls", ()):
+            self._request({CONTROL_KEY: "reset"})
+
+    def _request(self, payload: dict) -> dict:
+        self._ws.send(msgpack_numpy.packb(payload))
+        response = self._ws.recv()
+        if isinstance(response, str):
+            try:
+                err = json.loads(response)["error"]
+            except (ValueError, KeyError, TypeError):
+                raise ServeError(f"error in policy server:\n{response}") from None  # openpi's traceback text
+            raise ServeError(err.get("message", response), field=err.get("field"), kind=err.get("type"))
+        return msgpack_numpy.unpackb(response)
+
+    def close(self) -> None:
+        self._ws.close()
+
+    def __enter__(self) -> WebsocketClientPolicy:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
