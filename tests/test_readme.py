@@ -191,8 +191,8 @@ def test_docs_index_links_every_page():
     assert not pages - linked, f"docs/README.md does not link {sorted(pages - linked)}"
 
 
-MODULE = re.compile(r"`(ervla(?:\.\w+)+)`")
-REPO_PATH = re.compile(r"`((?:src|benchmarks|scripts|tests|docs)/[\w./-]+)`")
+MODULE = re.compile(r"`(ervla(?:_client)?(?:\.\w+)+)`")
+REPO_PATH = re.compile(r"`((?:src|benchmarks|scripts|tests|docs|clients)/[\w./-]+)`")
 
 
 def _resolve(dotted: str) -> object:
