@@ -10,12 +10,14 @@ Global flags, before the command: `-v` / `--verbose` (more log detail, third-par
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import logging
 import os
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, Union
 
 import tyro
 
@@ -26,8 +28,7 @@ from ervla.demo import DemoArgs
 from ervla.eval.cli import EvalArgs
 from ervla.fast_cli import FastArgs
 from ervla.serve.cli import ServeArgs
-from ervla.sim.generate import GenerateArgs
-from ervla.sim.vqa import SceneVqaArgs
+from ervla.sim.cli import SimArgs
 from ervla.study import StudyArgs
 from ervla.train.cli import TrainArgs
 from ervla.train.plan import PlanArgs
@@ -64,35 +65,6 @@ NOISE = (
 )
 
 
-@dataclass(frozen=True)
-class SimTasksArgs:
-    """List the benchmark's tasks (id, tier, instruction)."""
-
-    tasks: str = "all"  # a task id, "<family>/<tier>", a family, or "all"
-
-
-GENERATE_HELP = (
-    "Generate scripted-expert demonstrations as a LeRobot v3 dataset. Cost: about 4 s of one CPU core per "
-    "clearing/basic episode at 128 x 128 (measured here; drawer and long-horizon tasks run longer); "
-    "try --episodes 2 first."
-)
-SIM_VQA_HELP = (
-    "Render object layouts of simulator tasks (no rollout) and write per-view object-box questions as an "
-    "action-free VQA corpus (LLaVA layout) to mix into training as grounding supervision; ~0.5 s per scene."
-)
-
-
-@dataclass(frozen=True)
-class SimArgs:
-    """The embedded MuJoCo tabletop benchmark: generate demonstrations, list tasks."""
-
-    command: tyro.conf.OmitArgPrefixes[  # what to do with the simulator
-        Annotated[GenerateArgs, tyro.conf.subcommand("generate", description=GENERATE_HELP)]
-        | Annotated[SimTasksArgs, tyro.conf.subcommand("tasks")]
-        | Annotated[SceneVqaArgs, tyro.conf.subcommand("vqa", description=SIM_VQA_HELP)]
-    ]
-
-
 VLM_PRETRAIN_HELP = (
     "Pre-train a (small) HF VLM on simulator knowledge questions (identity, colour, category, attributes, "
     "relations, counting, gripper, boxes; exact labels) or on your own LLaVA-layout VQA data, and report "
@@ -117,22 +89,52 @@ ANNOTATE_HELP = (
     "(contact sheets and MP4s), `ervla view DATASET` (an HTML page)."
 )
 
-Command = (
-    Annotated[InspectArgs, tyro.conf.subcommand("inspect")]
-    | Annotated[StatsArgs, tyro.conf.subcommand("stats")]
-    | Annotated[DemoArgs, tyro.conf.subcommand("demo")]
-    | Annotated[SimArgs, tyro.conf.subcommand("sim")]
-    | Annotated[AnnotateArgs, tyro.conf.subcommand("annotate", description=ANNOTATE_HELP)]
-    | Annotated[CorpusArgs, tyro.conf.subcommand("corpus")]
-    | Annotated[TrainArgs, tyro.conf.subcommand("train")]
-    | Annotated[PlanArgs, tyro.conf.subcommand("plan")]
-    | Annotated[FastArgs, tyro.conf.subcommand("fast")]
-    | Annotated[EvalArgs, tyro.conf.subcommand("eval")]
-    | Annotated[ServeArgs, tyro.conf.subcommand("serve")]
-    | Annotated[ViewArgs, tyro.conf.subcommand("view")]
-    | Annotated[StudyArgs, tyro.conf.subcommand("study")]
-    | Annotated[VlmArgs, tyro.conf.subcommand("vlm")]
+
+@dataclass(frozen=True)
+class CommandSpec:
+    """One `ervla` command: its word, its argument dataclass, what runs it, the help tyro prints."""
+
+    name: str  # the word after `ervla`
+    args: type  # the argument dataclass tyro builds; it lives with the code that runs it
+    # "module:function" (imported on first use, so `ervla --help` does not import the model stack) or a
+    # function; it takes the arguments and returns the exit code (None = 0)
+    run: str | Callable[[Any], Any]
+    description: str | None = None  # help text instead of the dataclass docstring
+
+
+def _run_vlm(args: VlmArgs) -> int:
+    from ervla.vlm.pretrain import run as run_vlm_pretrain
+    from ervla.vlm.pretrain import run_eval as run_vlm_eval
+
+    if isinstance(args.command, VlmEvalArgs):
+        return run_vlm_eval(args.command)
+    return run_vlm_pretrain(args.command)
+
+
+# the commands, in the order `ervla --help` lists them: the one table both parsing and dispatch read
+COMMANDS: tuple[CommandSpec, ...] = (
+    CommandSpec("inspect", InspectArgs, "ervla.data.report:inspect_dataset"),
+    CommandSpec("stats", StatsArgs, "ervla.data.report:stats_dataset"),
+    CommandSpec("demo", DemoArgs, "ervla.demo:run_demo"),
+    CommandSpec("sim", SimArgs, "ervla.sim.cli:run_sim"),
+    CommandSpec("annotate", AnnotateArgs, "ervla.annotate.cli:run_annotate", ANNOTATE_HELP),
+    CommandSpec("corpus", CorpusArgs, "ervla.corpus_cli:run_corpus"),
+    CommandSpec("train", TrainArgs, "ervla.train.cli:run_train"),
+    CommandSpec("plan", PlanArgs, "ervla.train.plan:run_plan"),
+    CommandSpec("fast", FastArgs, "ervla.fast_cli:run_fast"),
+    CommandSpec("eval", EvalArgs, "ervla.eval.cli:run_eval"),
+    CommandSpec("serve", ServeArgs, "ervla.serve.cli:run_serve"),
+    CommandSpec("view", ViewArgs, "ervla.view:run_view"),
+    CommandSpec("study", StudyArgs, "ervla.study:run_study"),
+    CommandSpec("vlm", VlmArgs, _run_vlm),
 )
+# `ervla annotate viz` is parsed on its own (see `parse`); dispatched like the others
+RUNNERS: dict[type, str | Callable[[Any], Any]] = {c.args: c.run for c in COMMANDS} | {
+    AnnotateVizArgs: "ervla.annotate.cli:run_viz"
+}
+Command = Union[  # noqa: UP007 -- built from the table; `|` cannot fold a generated tuple
+    tuple(Annotated[c.args, tyro.conf.subcommand(c.name, description=c.description)] for c in COMMANDS)
+]
 
 
 class _DropNoise(logging.Filter):
@@ -260,93 +262,11 @@ _USER_OS_ERRORS = (FileNotFoundError, FileExistsError, PermissionError, IsADirec
 
 
 def _dispatch(args: object) -> int:
-    if isinstance(args, AnnotateArgs | AnnotateVizArgs):
-        from ervla.annotate.cli import run_annotate, run_viz
-
-        return run_annotate(args) if isinstance(args, AnnotateArgs) else run_viz(args)
-    if isinstance(args, InspectArgs):
-        from ervla.data.report import inspect_dataset
-
-        return inspect_dataset(args)
-    if isinstance(args, StatsArgs):
-        from ervla.data.report import stats_dataset
-
-        return stats_dataset(args)
-    if isinstance(args, SimArgs) and isinstance(args.command, SimTasksArgs):
-        _print_tasks(args.command.tasks)
-        return 0
-    if isinstance(args, SimArgs) and isinstance(args.command, SceneVqaArgs):
-        from ervla.sim.vqa import build_scene_vqa
-
-        build_scene_vqa(args.command)
-        return 0
-    if isinstance(args, VlmArgs):
-        from ervla.vlm.pretrain import run as run_vlm_pretrain
-        from ervla.vlm.pretrain import run_eval as run_vlm_eval
-
-        if isinstance(args.command, VlmEvalArgs):
-            return run_vlm_eval(args.command)
-        return run_vlm_pretrain(args.command)
-    if isinstance(args, SimArgs):
-        from ervla.sim.generate import generate
-
-        log.info("wrote %s", generate(args.command))
-        return 0
-    if isinstance(args, CorpusArgs):
-        from ervla.corpus_cli import run_corpus
-
-        return run_corpus(args)
-    if isinstance(args, ServeArgs):
-        from ervla.serve.cli import run_serve
-
-        return run_serve(args)
-    if isinstance(args, EvalArgs):
-        from ervla.eval.cli import run_eval
-
-        return run_eval(args)
-    if isinstance(args, TrainArgs):
-        from ervla.train.cli import run_train
-
-        run_train(args)
-        return 0
-    if isinstance(args, PlanArgs):
-        from ervla.train.plan import run_plan
-
-        return run_plan(args)
-    if isinstance(args, FastArgs):
-        from ervla.fast_cli import run_fast
-
-        return run_fast(args)
-    if isinstance(args, ViewArgs):
-        from ervla.view import run_view
-
-        return run_view(args)
-    if isinstance(args, StudyArgs):
-        from ervla.study import run_study
-
-        run_study(args)
-        return 0
-    if isinstance(args, DemoArgs):
-        from ervla.demo import run_demo
-
-        run_demo(args)
-        return 0
-    raise AssertionError(f"unhandled command {type(args).__name__}")
-
-
-def _print_tasks(name: str) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    from ervla.sim.tasks import resolve_tasks
-
-    try:
-        tasks = resolve_tasks(name)
-    except KeyError as e:
-        raise ValueError(f"--tasks {name}: {e.args[0]}") from None
-    table = Table(title="embedded tabletop tasks")
-    for col in ("task id", "tier", "instruction"):
-        table.add_column(col)
-    for t in tasks:
-        table.add_row(t.task_id, t.task_id.split("/")[1], t.instruction)
-    Console().print(table)
+    run = RUNNERS.get(type(args))
+    if run is None:
+        raise AssertionError(f"unhandled command {type(args).__name__}")
+    if isinstance(run, str):
+        module, name = run.split(":")
+        run = getattr(importlib.import_module(module), name)
+    rc = run(args)
+    return rc if isinstance(rc, int) else 0  # a runner that returns nothing (or a result) succeeded
