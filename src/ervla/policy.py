@@ -821,7 +821,8 @@ class ErvlaPolicy:
             )
         # ERVLA or the AR CoT+FAST baseline, whichever the checkpoint's config names
         model = model_class(model_cfg).from_pretrained(path, torch_dtype=torch_dtype)
-        processor = ErvlaProcessor.from_pretrained(path / BACKBONE_DIR)
+        # T is the model config's; the processor's saved copy is checked against it, never trusted alone
+        processor = ErvlaProcessor.from_pretrained(path / BACKBONE_DIR, action_horizon=model_cfg.horizon)
         return cls(
             model,
             processor,

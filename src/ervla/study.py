@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import re
 from dataclasses import dataclass, replace
@@ -190,11 +189,12 @@ def run_study(args: StudyArgs) -> dict:
         from ervla.study_backbones import run_backbone_study
 
         return run_backbone_study(args)
-    if not (math.isfinite(args.noise_scale) and args.noise_scale >= 0):
-        raise ValueError(
-            f"--noise-scale {args.noise_scale!r}: give a finite number >= 0 (1 = a flow sample, 0 = the ODE "
-            "from zero noise)"
-        )
+    from ervla.policy import PolicyConfig
+
+    try:  # PolicyConfig validates the field (one place), before any row trains
+        PolicyConfig(noise_scale=args.noise_scale)
+    except ValueError as e:
+        raise ValueError(f"--noise-scale {args.noise_scale!r}: {e}") from None
     unknown = [r for r in args.rows if r not in ROWS]
     if unknown:
         raise ValueError(f"--rows {unknown} unknown; choose from {list(ROWS)}")

@@ -212,6 +212,16 @@ def test_save_and_load_round_trip(tiny_processor, make_sample, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_a_saved_horizon_that_contradicts_the_models_is_refused(tiny_processor, tmp_path):
+    """The horizon is the model config's (ErvlaPolicy.load passes it); the processor's saved copy is checked
+    against it, never silently believed."""
+    tiny_processor.save_pretrained(tmp_path)
+    assert ErvlaProcessor.from_pretrained(tmp_path, action_horizon=T).action_horizon == T
+    with pytest.raises(ValueError, match=rf"action_horizon={T}, but the model's is {T + 1}") as e:
+        ErvlaProcessor.from_pretrained(tmp_path, action_horizon=T + 1)
+    assert str(tmp_path / "ervla_processor.json") in str(e.value)
+
+
 def test_prompt_pieces_are_tokenized_once_and_batches_do_not_change(tiny_processor, make_sample, monkeypatch):
     import ervla.model.adapters.base as adapters
 

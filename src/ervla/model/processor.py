@@ -245,8 +245,13 @@ class ErvlaProcessor:
         if cfg is None:
             fields = meta.get("config", {})
             cfg = ProcessorConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
-        if action_horizon is None:
+        if action_horizon is None:  # a bare hub folder has no saved T: the paper's 30
             action_horizon = meta.get("action_horizon", 30)
+        elif meta.get("action_horizon", action_horizon) != action_horizon:
+            raise ValueError(
+                f"{saved} says action_horizon={meta['action_horizon']}, but the model's is {action_horizon} "
+                "(BackboneConfig.action_horizon); the processor and the model must come from one checkpoint"
+            )
         folder = Path(model_id)
         config = load_config(model_id) if (folder / "config.json").is_file() or not folder.exists() else None
         adapter = adapter_for(config) if config is not None else None  # refuses a family by name first
