@@ -42,6 +42,32 @@ def test_rows_without_cot_are_evaluated_only_in_no_cot():
     assert row_modes("No CoT", StudyArgs("ablations", modes=("cot",))) == ()  # not trained, not in the table
 
 
+def test_rows_train_the_ablations_of_the_one_table():
+    """Each row's overrides come from ervla.train.config.ABLATIONS (what `ervla train --ablation` reads), in
+    the order earlier runs recorded in their study_done.json recipes, so their caches stay valid."""
+    from ervla.experiments.stages import BASE_OVERRIDES
+    from ervla.study import StudyArgs, _row_overrides
+    from ervla.train.config import ABLATIONS
+
+    args = StudyArgs("ablations", set=("optim.lr=0.01",))
+    expected = {
+        "ERVLA": (),
+        "No Choice (E2E)": ("model.choice=false",),
+        "No CoT": ("model.cot=false",),
+        "No Choice + KI": ("model.choice=false", "model.knowledge_insulation=true"),
+        "Choice w/o KT": ("model.knowledge_truncation=false",),
+        "AR CoT+FAST": ("model.model_type=ar_fast",),
+    }
+    assert {row: _row_overrides(row, args) for row in ROWS} == {
+        row: [*BASE_OVERRIDES, *ov, "optim.lr=0.01"] for row, ov in expected.items()
+    }
+    assert {r: v for r, v in ROWS.items() if isinstance(v, str)} == {
+        "ERVLA": "full", "No Choice (E2E)": "no-choice", "No CoT": "no-cot",
+        "No Choice + KI": "no-choice-insulation", "Choice w/o KT": "no-truncation",
+    }  # fmt: skip
+    assert {v for v in ROWS.values() if isinstance(v, str)} <= set(ABLATIONS)
+
+
 def test_table_resolves_only_non_overlapping_intervals():
     def s(k, n):
         return {"no_cot": {"success_rate": k / n, "ci95": wilson(k, n), "progress": 0.0, "by_tier": {}}}

@@ -36,13 +36,15 @@ from ervla.io_utils import atomic_write_json
 
 log = logging.getLogger(__name__)
 
-# row -> overrides of the preset (on top of BASE_OVERRIDES)
-ROWS: dict[str, tuple[str, ...]] = {
-    "ERVLA": (),
-    "No Choice (E2E)": ("model.choice=false",),
-    "No CoT": ("model.cot=false",),
-    "No Choice + KI": ("model.choice=false", "model.knowledge_insulation=true"),
-    "Choice w/o KT": ("model.knowledge_truncation=false",),
+# row -> the ablation it trains, by its name in `ervla.train.config.ABLATIONS` (the one table of the paper's
+# ablations, which `ervla train --ablation` reads too), on top of BASE_OVERRIDES; the AR baseline is another
+# model family rather than an ablation, so its row names its override itself
+ROWS: dict[str, str | tuple[str, ...]] = {
+    "ERVLA": "full",
+    "No Choice (E2E)": "no-choice",
+    "No CoT": "no-cot",
+    "No Choice + KI": "no-choice-insulation",
+    "Choice w/o KT": "no-truncation",
     "AR CoT+FAST": ("model.model_type=ar_fast",),
 }
 # the paper's LIBERO-Plus totals (Table 2); the AR row is its ECoT entry (autoregressive CoT + action tokens)
@@ -119,7 +121,10 @@ def _train(args: StudyArgs, row: str, seed: int, corpus: str, steps: int, run: P
 
 def _row_overrides(row: str, args: StudyArgs) -> list[str]:
     """The overrides that make `row` (the trainer applies them in order: the last one of a key wins)."""
-    return [*BASE_OVERRIDES, *ROWS[row], *args.set]
+    from ervla.train.config import ABLATIONS  # on first use: `ervla --help` does not load the trainer
+
+    spec = ROWS[row]
+    return [*BASE_OVERRIDES, *(ABLATIONS[spec] if isinstance(spec, str) else spec), *args.set]
 
 
 def row_modes(row: str, args: StudyArgs) -> tuple[str, ...]:
