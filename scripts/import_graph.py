@@ -55,8 +55,6 @@ LAYERS: dict[str, int] = {
     "ervla.specs": 5,
     # 6 commands: parse arguments and dispatch; nothing imports them but other commands
     "ervla.cli": 6,
-    "ervla.corpus_cli": 6,
-    "ervla.fast_cli": 6,
     "ervla.__main__": 6,
 }
 COMMAND_LAYER = 6  # a module named `cli` (or `*_cli`) inside any room is a command: it sits in this layer

@@ -22,15 +22,15 @@ from typing import Annotated, Any, Union
 import tyro
 
 from ervla.annotate.cli import AnnotateArgs, AnnotateVizArgs
-from ervla.corpus_cli import CorpusArgs
+from ervla.data.cli import CorpusArgs
 from ervla.data.report import InspectArgs, StatsArgs  # an argument dataclass lives with its code
 from ervla.demo import DemoArgs
 from ervla.eval.cli import EvalArgs
-from ervla.fast_cli import FastArgs
 from ervla.serve.cli import ServeArgs
 from ervla.sim.cli import SimArgs
 from ervla.study import StudyArgs
 from ervla.train.cli import TrainArgs
+from ervla.train.fast_cli import FastArgs
 from ervla.train.plan import PlanArgs
 from ervla.view import ViewArgs
 from ervla.vlm.pretrain import VlmEvalArgs, VlmPretrainArgs
@@ -118,10 +118,10 @@ COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec("demo", DemoArgs, "ervla.demo:run_demo"),
     CommandSpec("sim", SimArgs, "ervla.sim.cli:run_sim"),
     CommandSpec("annotate", AnnotateArgs, "ervla.annotate.cli:run_annotate", ANNOTATE_HELP),
-    CommandSpec("corpus", CorpusArgs, "ervla.corpus_cli:run_corpus"),
+    CommandSpec("corpus", CorpusArgs, "ervla.data.cli:run_corpus"),
     CommandSpec("train", TrainArgs, "ervla.train.cli:run_train"),
     CommandSpec("plan", PlanArgs, "ervla.train.plan:run_plan"),
-    CommandSpec("fast", FastArgs, "ervla.fast_cli:run_fast"),
+    CommandSpec("fast", FastArgs, "ervla.train.fast_cli:run_fast"),
     CommandSpec("eval", EvalArgs, "ervla.eval.cli:run_eval"),
     CommandSpec("serve", ServeArgs, "ervla.serve.cli:run_serve"),
     CommandSpec("view", ViewArgs, "ervla.view:run_view"),

@@ -1,5 +1,5 @@
 """Fitting the AR CoT+FAST baseline's FAST tokenizer on corpora's real action dims (paper: the baseline
-tokenizes the embodiment's actions, not the 60-d padding); `ervla fast fit` (`ervla.fast_cli`) and the
+tokenizes the embodiment's actions, not the 60-d padding); `ervla fast fit` (`ervla.train.fast_cli`) and the
 trainer (`fit_fast_for_run`, on a fresh `model_type="ar_fast"` run without `model.fast.tokenizer_path`) both
 call it.
 
