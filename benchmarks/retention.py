@@ -2,9 +2,10 @@
 insulation keep it; the end-to-end No-Choice variant forgets most).
 
     python benchmarks/retention.py --vlm runs/vlm                      # rows full, no-choice, no-choice-ki
-    python benchmarks/retention.py --vlm runs/vlm --rows full --seeds 0,1,2 --steps 800 --episodes 10
+    python benchmarks/retention.py --vlm runs/vlm --rows full,full+vqa --seeds 0,1,2 --steps 800 --episodes 10
 
-For every row (an ablation of `ervla.train.config.ABLATIONS` or one given by overrides) and seed: train
+For every row (an ablation of `ervla.train.config.ABLATIONS`; a '+vqa' suffix co-trains the pre-training's
+knowledge questions at --vqa-weight beside the actions, LM loss only) and seed: train
 learn-cpu on the fixed-layout task (clearing/basic/red_can, 8 demonstrations, as benchmarks/learning.py
 --target fixed) starting from the pre-trained VLM of `ervla vlm pretrain` (its `backbone/` folder), then
   - evaluate that checkpoint's VLM on the pre-training's held-out knowledge splits (scenes, compositions):
@@ -105,6 +106,12 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=800, help="learn-cpu steps per row")
     p.add_argument("--episodes", type=int, default=10, help="closed-loop episodes per head (0 = none)")
     p.add_argument("--questions", type=int, default=600, help="held-out short questions per split")
+    p.add_argument(
+        "--vqa-weight",
+        type=float,
+        default=0.5,
+        help="mixture weight of the knowledge training split in rows named '<row>+vqa'",
+    )
     p.add_argument("--out", type=Path, default=Path("runs/retention"))
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
@@ -113,7 +120,7 @@ def main() -> None:
     from learning import train
 
     rows = [r.strip() for r in args.rows.split(",") if r.strip()]
-    bad = [r for r in rows if r not in ROWS]
+    bad = [r for r in rows if r.removesuffix("+vqa") not in ROWS]
     if bad:
         p.error(f"--rows {bad}: choose from {sorted(ROWS)}")
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
@@ -135,9 +142,15 @@ def main() -> None:
     for row in rows:
         for seed in seeds:
             run = out / f"{row}-s{seed}"
-            overrides = [*ROWS[row], f"seed={seed}", f"model.backbone.model_id={backbone}"]
+            overrides = [
+                *ROWS[row.removesuffix("+vqa")],
+                f"seed={seed}",
+                f"model.backbone.model_id={backbone}",
+            ]
+            # '+vqa': the VLM's own knowledge questions co-trained beside the actions (LM loss only)
+            vqa = (str(args.vlm / "corpora" / "train"), args.vqa_weight) if row.endswith("+vqa") else None
             ckpt, wall = train(
-                corpus, run / "train", out / "unused-tiny-backbone", args.steps, overrides, None
+                corpus, run / "train", out / "unused-tiny-backbone", args.steps, overrides, vqa
             )
             after = knowledge(ckpt / "backbone", args.vlm, args.questions, run / "knowledge_after.json")
             has_choice = get_train_preset("learn-cpu", overrides).model.choice

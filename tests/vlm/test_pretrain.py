@@ -138,8 +138,8 @@ def test_majority_is_the_most_frequent_training_answer(knowledge):
 @pytest.mark.parametrize("insulated", [False, True])
 def test_retention_moves_only_when_action_training_reaches_the_vlm(tiny_backbone_dir, knowledge, insulated):
     """ERVLA without a choice head, trained on the flow loss alone: end to end the VLM's answers change
-    (the retention metric moves); with knowledge insulation and no CoT no gradient reaches the VLM and the
-    metric is bit-identical."""
+    (the retention metric moves); with knowledge insulation and no CoT no gradient reaches the VLM, so it
+    is frozen (not decayed by AdamW through a zero gradient) and the metric is bit-identical."""
     from transformers import AutoImageProcessor
 
     from ervla.model.backbone import VLMBackbone
@@ -158,6 +158,7 @@ def test_retention_moves_only_when_action_training_reaches_the_vlm(tiny_backbone
     with torch.no_grad():  # a fresh AdaLN-zero DiT passes no gradient to what it reads
         for p in model.dit.parameters():
             p.add_(0.05 * torch.randn_like(p))
+    assert model.freeze_untrained_vlm(vlm_data=False) == insulated  # what the trainer does first
     proc = ErvlaProcessor.from_pretrained(tiny_backbone_dir, ProcessorConfig(), 4)
     vlm = Vlm.from_backbone(model.backbone, AutoImageProcessor.from_pretrained(tiny_backbone_dir))
     corpus = VqaCorpus(knowledge)
@@ -170,12 +171,13 @@ def test_retention_moves_only_when_action_training_reaches_the_vlm(tiny_backbone
     g = torch.Generator().manual_seed(0)
     actions, state = torch.randn(2, 4, 60, generator=g), torch.randn(2, 60, generator=g)
     mask = action_mask((2, 4, 60), torch.arange(60) < 7, torch.ones(2, 4, dtype=torch.bool))
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2, weight_decay=0.0)
+    # the trainer's weight decay: under insulation it must not erode a VLM that no loss reaches either
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2, weight_decay=0.1)
     model.train()
     for step in range(3):
         losses = model(batch, state, actions, mask, generator=torch.Generator().manual_seed(step))
         opt.zero_grad()
-        losses["flow"].backward()
+        losses["loss"].backward()  # the total, as the trainer steps it
         opt.step()
     after = evaluate(vlm, corpus, ecfg, {})["answer_nll"]
     if insulated:

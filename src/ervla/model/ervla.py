@@ -86,6 +86,18 @@ class ERVLA(nn.Module):
             cfg.knowledge_truncation, cfg.knowledge_insulation,
         )  # fmt: skip
 
+    def freeze_untrained_vlm(self, vlm_data: bool) -> bool:
+        """Freeze the VLM's weights when no loss can reach them: no choice branch, knowledge insulation, no
+        CoT and no action-free VLM data (`vlm_data`, e.g. a VQA corpus in the mixture). Otherwise AdamW's
+        decoupled weight decay still shrinks every VLM matrix by lr x wd per step through the zero-gradient
+        LM term that keeps DDP graphs alike (measured: docs/results/knowledge.md). Returns True if frozen."""
+        cfg = self.cfg
+        if cfg.choice or not cfg.knowledge_insulation or cfg.cot or vlm_data:
+            return False
+        self.backbone.vlm.requires_grad_(False)
+        logger.info("the VLM receives no gradient (no choice, insulation, no CoT, no VQA data): frozen")
+        return True
+
     @classmethod
     def from_config(cls, cfg: ERVLAConfig) -> ERVLA:
         """Load the backbone named by cfg.backbone (hub id or folder) and build fresh heads."""

@@ -41,6 +41,7 @@ import torch
 
 from ervla.data.corpus import MixtureDataset, hash_key, open_corpus
 from ervla.data.embodiments import EmbodimentStats
+from ervla.data.vqa import KIND as VQA_KIND
 from ervla.io_utils import atomic_write_text
 from ervla.model.ar import model_class
 from ervla.model.choice import candidate_errors
@@ -392,6 +393,8 @@ class Trainer:
         corpora = [open_corpus(e.path, cache) for e in d.corpora]  # shard folders and action-free VQA corpora
         if not corpora:
             raise ValueError("data.corpora is empty; give at least one CorpusEntry(name, path, weight)")
+        if isinstance(self.model, ERVLA):  # before the optimizer is built: a frozen VLM is not decayed
+            self.model.freeze_untrained_vlm(any(c.kind == VQA_KIND for c in corpora))
         sample_cfg = cfg.sample_config()  # the image cap resolved to the processor's
         names = [e.embodiment or e.name for e in d.corpora]  # per-embodiment normalization groups
         self.data = MixtureDataset(corpora, [e.weight for e in d.corpora], sample_cfg, cfg.seed, stats, names)
