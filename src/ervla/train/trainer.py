@@ -394,7 +394,7 @@ class Trainer:
         if not corpora:
             raise ValueError("data.corpora is empty; give at least one CorpusEntry(name, path, weight)")
         if isinstance(self.model, ERVLA):  # before the optimizer is built: a frozen VLM is not decayed
-            self.model.freeze_untrained_vlm(any(c.kind == VQA_KIND for c in corpora))
+            self.model.freeze_untrained_vlm(any(getattr(c, "kind", None) == VQA_KIND for c in corpora))
         sample_cfg = cfg.sample_config()  # the image cap resolved to the processor's
         names = [e.embodiment or e.name for e in d.corpora]  # per-embodiment normalization groups
         self.data = MixtureDataset(corpora, [e.weight for e in d.corpora], sample_cfg, cfg.seed, stats, names)
