@@ -69,7 +69,7 @@ VLM_PRETRAIN_HELP = (
     "Pre-train a (small) HF VLM on simulator knowledge questions (identity, colour, category, attributes, "
     "relations, counting, gripper, boxes; exact labels) or on your own LLaVA-layout VQA data, and report "
     "held-out accuracy per question type beside chance and the majority answer; writes a HF folder that "
-    "--set model.backbone.model_id=... trains ERVLA on. The default run takes ~1 h on one CPU core."
+    "--set model.backbone.model_id=... trains ERVLA on. The default run takes ~50 min on one CPU core."
 )
 
 

@@ -38,8 +38,8 @@ KNOWLEDGE_FORMAT = "ervla.knowledge/1"  # vqa_meta.json "format" of a knowledge 
 class KnowledgeDataConfig:
     """Which scenes each split renders."""
 
-    train_scenes: int = 3000  # scenes of the training split
-    eval_scenes: int = 200  # scenes of each held-out split (`scenes`, `compositions`)
+    train_scenes: int = 2000  # scenes of the training split (~0.33 s each on one core)
+    eval_scenes: int = 150  # scenes of each held-out split (`scenes`, `compositions`)
     seed: int = 300_000  # seed of scene 0 (away from demonstration, evaluation and `sim vqa` seeds)
     scene: SceneConfig = field(default_factory=SceneConfig)  # sampling and rendering of a scene
     jpeg_quality: int = 95  # stored frames (colour questions need faithful colours)

@@ -83,7 +83,7 @@ class PretrainConfig:
     data: KnowledgeDataConfig = field(default_factory=KnowledgeDataConfig)  # the rendered corpora
     train_corpus: str | None = None  # a VQA folder to train on instead of rendering (LLaVA layout)
     eval_corpora: tuple[str, ...] = ()  # VQA folders to evaluate on instead of the rendered held-out splits
-    steps: int = 3000  # optimizer steps
+    steps: int = 1500  # optimizer steps
     batch_size: int = 16  # records (multi-turn sequences) per step
     lr: float = 1e-3  # peak AdamW learning rate (a random-init tiny VLM trains from scratch)
     min_lr: float = 1e-4  # cosine floor at the last step
@@ -92,8 +92,8 @@ class PretrainConfig:
     grad_clip: float = 1.0  # global gradient-norm clip
     max_pixels: int = 128 * 128  # image cap per view (the learn-cpu policy's 16 tokens per 128 x 128 view)
     max_questions: int = 8  # answers trained per record (the rest of a record's turns are dropped)
-    eval_every: int = 1000  # steps between held-out evaluations (0 = only at the end)
-    eval_questions: int = 600  # short-answer questions per held-out split per evaluation (0 = all)
+    eval_every: int = 500  # steps between held-out evaluations (0 = only at the end)
+    eval_questions: int = 400  # short-answer questions per held-out split per evaluation (0 = all)
     eval_boxes: int = 100  # box questions decoded per held-out split per evaluation (0 = none)
     eval_batch: int = 32  # sequences per evaluation forward
     seed: int = 0  # init of a tiny base, the record order and the evaluation subsets
@@ -628,13 +628,13 @@ class VlmPretrainArgs:
     base: str = TINY_BASE  # hub id / folder of the VLM, or "tiny-knowledge" (random tiny Qwen3-VL)
     train_corpus: str | None = None  # your VQA folder (LLaVA layout) instead of rendered simulator scenes
     eval_corpus: tuple[str, ...] = ()  # your held-out VQA folders (repeatable) instead of the rendered ones
-    train_scenes: int = 3000  # simulator scenes of the training split
-    eval_scenes: int = 200  # simulator scenes of each held-out split
-    steps: int = 3000  # optimizer steps
+    train_scenes: int = 2000  # simulator scenes of the training split
+    eval_scenes: int = 150  # simulator scenes of each held-out split
+    steps: int = 1500  # optimizer steps (the measured run: ~38 min on one core, docs/results/knowledge.md)
     batch_size: int = 16  # records per step
     lr: float = 1e-3  # peak learning rate
-    eval_every: int = 1000  # steps between held-out evaluations (0 = only before and after)
-    eval_questions: int = 600  # short-answer questions per split and evaluation (0 = all)
+    eval_every: int = 500  # steps between held-out evaluations (0 = only before and after)
+    eval_questions: int = 400  # short-answer questions per split and evaluation (0 = all)
     seed: int = 0  # init, data order and evaluation subsets
     threads: int | None = None  # torch threads (1 when another job shares the machine)
     workers: int = 1  # scene-rendering processes
