@@ -184,3 +184,11 @@ def test_retention_moves_only_when_action_training_reaches_the_vlm(tiny_backbone
         assert after == before
     else:
         assert abs(after - before) > 1e-3
+
+
+def test_vlm_eval_names_the_fix_for_a_folder_that_is_no_vlm(tmp_path, capsys):
+    from ervla.cli import main
+
+    assert main(["vlm", "eval", "--backbone", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "config.json" in err and "ERVLA checkpoint" in err

@@ -593,16 +593,19 @@ def format_report(report: dict[str, Any]) -> str:
     after = report.get("after") or {}
     before = report.get("before") or {}
     for split, res in after.items():
-        lines.append(
-            f"held-out split {split!r} (after {report['config']['steps']} steps; before training in ()):"
-        )
-        lines.append(f"  {'type':<10} {'n':>5} {'accuracy':>9} {'(before)':>9} {'chance':>7} {'majority':>9}")
+        prior = before.get(split, {}).get("types")
+        title = f"held-out split {split!r}"
+        if "steps" in report.get("config", {}):
+            title += f" (after {report['config']['steps']} steps; before training in ())"
+        lines.append(title + ":")
+        head = f"  {'type':<10} {'n':>5} {'accuracy':>9} " + (f"{'(before)':>9} " if prior else "")
+        lines.append(head + f"{'chance':>7} {'majority':>9}")
         for t, s in res["types"].items():
-            b = before.get(split, {}).get("types", {}).get(t, {}).get("accuracy", float("nan"))
-            lines.append(
-                f"  {t:<10} {s['n']:>5} {s['accuracy']:>9.3f} {f'({b:.3f})':>9} {s['chance']:>7.3f} "
-                f"{s['majority']:>9.3f}"
-            )
+            row = f"  {t:<10} {s['n']:>5} {s['accuracy']:>9.3f} "
+            if prior:
+                b = prior.get(t, {}).get("accuracy", float("nan"))
+                row += f"{f'({b:.3f})':>9} "
+            lines.append(row + f"{s['chance']:>7.3f} {s['majority']:>9.3f}")
         bx = res["box"]
         if bx["n"]:
             lines.append(
@@ -706,5 +709,5 @@ class VlmEvalArgs:
 
 def run_eval(args: VlmEvalArgs) -> int:
     res = args.run()
-    print(format_report({"after": res, "config": {"steps": "?"}}))
+    print(format_report({"after": res}))
     return 0
