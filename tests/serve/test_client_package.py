@@ -4,6 +4,7 @@ its wire format with it by import, not by copy (issue 25 item 3)."""
 from __future__ import annotations
 
 import ast
+import os
 import subprocess
 import sys
 import tomllib
@@ -36,6 +37,18 @@ def test_importing_the_client_loads_neither_torch_nor_ervla():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_the_libero_plus_driver_starts_as_a_file_with_the_client_on_its_path():
+    """plus_client.py runs as a file in LIBERO-Plus's own environment: its imports at start (numpy and the
+    client package, nothing else of ervla) resolve with the environment plus.run_client gives it."""
+    from ervla.eval.libero import plus, plus_client
+
+    env = plus.client_env()
+    assert env["PYTHONPATH"].split(os.pathsep)[0] == str((CLIENT / "src").resolve())
+    out = subprocess.run([sys.executable, plus_client.__file__, "--help"], env=env, capture_output=True,
+                         text=True, check=True, cwd=CLIENT)  # fmt: skip
+    assert "--suite" in out.stdout
 
 
 def test_the_server_speaks_the_clients_wire_format_by_import():

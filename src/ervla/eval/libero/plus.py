@@ -189,9 +189,20 @@ def policy_layout(policy) -> tuple[tuple[tuple[str, str], ...], str]:
     )
 
 
+def client_env() -> dict[str, str]:
+    """The environment plus_client.py runs in: ours, rendering headless, and the torch-free ervla_client
+    package (its only ervla import) first on PYTHONPATH, wherever this ervla is installed."""
+    import ervla_client
+
+    env = dict(os.environ)
+    env.setdefault("MUJOCO_GL", "egl")
+    client_root = str(Path(ervla_client.__file__).resolve().parents[1])
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (client_root, env.get("PYTHONPATH")) if p)
+    return env
+
+
 def run_client(cfg: LiberoPlusEvalConfig, port: int, out_json: Path, timeout_s: float | None = None) -> dict:
     """Run plus_client.py against a server on `port` (a child that dies with this process); -> its report."""
-    import ervla_client
     from ervla.eval.libero import plus_client
     from ervla.eval.libero.worker import preexec_die_with_parent
 
@@ -204,11 +215,7 @@ def run_client(cfg: LiberoPlusEvalConfig, port: int, out_json: Path, timeout_s: 
            "--views", ",".join(f"{a}={b}" for a, b in cfg.views), "--state", cfg.state]  # fmt: skip
     if cfg.max_steps is not None:
         cmd += ["--max-steps", str(cfg.max_steps)]
-    env = dict(os.environ)
-    env.setdefault("MUJOCO_GL", "egl")
-    # the client's only ervla import is the torch-free ervla_client package: the folder that holds it
-    client_root = str(Path(ervla_client.__file__).resolve().parents[1])
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (client_root, env.get("PYTHONPATH")) if p)
+    env = client_env()
     log.info("LIBERO-Plus client: %s", " ".join(cmd))
     tail: deque[str] = deque(maxlen=30)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
