@@ -1,7 +1,7 @@
 """Knowledge retention: what action training does to what the VLM knew (paper: knowledge truncation /
 insulation keep it; the end-to-end No-Choice variant forgets most).
 
-    python benchmarks/retention.py --vlm runs/vlm                      # rows full, no-choice, no-choice-ki
+    python benchmarks/retention.py --vlm runs/vlm   # rows full, no-choice, no-choice-insulation
     python benchmarks/retention.py --vlm runs/vlm --rows full,full+vqa --seeds 0,1,2 --steps 800 --episodes 10
 
 For every row (an ablation of `ervla.train.config.ABLATIONS`; a '+vqa' suffix co-trains the pre-training's
@@ -30,13 +30,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 log = logging.getLogger("retention")
 
-ROWS = {  # row name -> learn-cpu overrides (the paper's ablations, as in ervla.train.config.ABLATIONS)
-    "full": (),
-    "no-choice": ("model.choice=false",),
-    "no-choice-ki": ("model.choice=false", "model.knowledge_insulation=true"),
-    "full-ki": ("model.knowledge_insulation=true",),
-    "no-truncation": ("model.knowledge_truncation=false",),
-}
+
+def _rows() -> dict[str, tuple[str, ...]]:
+    """Row name -> learn-cpu overrides: the paper's ablations (`ervla.train.config.ABLATIONS`, the one table
+    `ervla train --ablation` and the studies read) plus choice with knowledge insulation."""
+    from ervla.train.config import ABLATIONS
+
+    return {**ABLATIONS, "full-insulation": ("model.knowledge_insulation=true",)}
 
 
 def paired_ci(a: list[int], b: list[int], n_boot: int = 2000, seed: int = 0) -> tuple[float, float, float]:
@@ -100,7 +100,10 @@ def main() -> None:
         "--vlm", type=Path, required=True, help="an `ervla vlm pretrain` folder (backbone/, corpora/)"
     )
     p.add_argument(
-        "--rows", default="full,no-choice,no-choice-ki", help=f"rows joined by ',' from {sorted(ROWS)}"
+        "--rows",
+        default="full,no-choice,no-choice-insulation",
+        help="rows joined by ',': an ablation of ervla.train.config.ABLATIONS or full-insulation, "
+        "each optionally with a '+vqa' suffix",
     )
     p.add_argument("--seeds", default="0", help="training seeds joined by ','")
     p.add_argument("--steps", type=int, default=800, help="learn-cpu steps per row")
@@ -119,10 +122,11 @@ def main() -> None:
     from ervla.train.config import get_train_preset
     from learning import train
 
+    table = _rows()
     rows = [r.strip() for r in args.rows.split(",") if r.strip()]
-    bad = [r for r in rows if r.removesuffix("+vqa") not in ROWS]
+    bad = [r for r in rows if r.removesuffix("+vqa") not in table]
     if bad:
-        p.error(f"--rows {bad}: choose from {sorted(ROWS)}")
+        p.error(f"--rows {bad}: choose from {sorted(table)}")
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     backbone = args.vlm / "backbone"
     if not (backbone / "config.json").is_file():
@@ -143,7 +147,7 @@ def main() -> None:
         for seed in seeds:
             run = out / f"{row}-s{seed}"
             overrides = [
-                *ROWS[row.removesuffix("+vqa")],
+                *table[row.removesuffix("+vqa")],
                 f"seed={seed}",
                 f"model.backbone.model_id={backbone}",
             ]
