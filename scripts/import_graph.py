@@ -39,10 +39,10 @@ LAYERS: dict[str, int] = {
     "ervla.sim": 2,
     "ervla.envs": 2,
     "ervla.model": 2,
-    "ervla.vlm": 2,
     # 3 a trained model as a policy, and the trainer that makes one
     "ervla.policy": 3,
     "ervla.train": 3,
+    "ervla.vlm": 3,  # a trainer of the VLM alone (the trainer's optimizer groups and schedule)
     # 4 what runs a policy: closed-loop evaluation, the policy server
     "ervla.eval": 4,
     "ervla.serve": 4,

@@ -73,6 +73,23 @@ def test_teacher_forced_exact_match_is_greedy_decoding(tiny_backbone_dir, knowle
     assert any(agree), "the overfitted model should answer some of its own questions"
 
 
+def test_box_prior_is_the_mean_training_centre_per_view(knowledge):
+    from ervla.vlm.pretrain import BOX_RE, VIEW_RE, box_prior
+
+    corpus = VqaCorpus(knowledge)
+    prior = box_prior(corpus)
+    assert set(prior) <= {"front", "wrist"} and prior
+    for view, (cx, cy) in prior.items():
+        xs = []
+        for r in range(corpus.num_records):
+            rec = corpus.record(r, images=False)
+            for (q, a), t in zip(rec["qa"], rec["types"], strict=True):
+                if t == "box" and VIEW_RE.search(q).group(1) == view:
+                    x1, y1, x2, y2 = map(float, BOX_RE.match(a).groups())
+                    xs.append(((x1 + x2) / 2, (y1 + y2) / 2))
+        assert (cx, cy) == pytest.approx(tuple(np.mean(xs, 0)))
+
+
 def test_box_centre_error_and_normalise():
     assert box_centre_error("[0, 0, 100, 100]", "[100, 0, 200, 100]") == pytest.approx(100.0)
     assert box_centre_error("[10, 20, 30, 40]", "[10, 20, 30, 40]") == 0.0
@@ -109,6 +126,8 @@ def test_pretrain_learns_and_saves_a_dropin_backbone(tiny_backbone_dir, tmp_path
         for t, s in split["types"].items():
             assert 0.0 <= s["accuracy"] <= 1.0 and 0.0 < s["chance"] <= 1.0 and 0.0 <= s["majority"] <= 1.0, t
         assert split["box"]["n"] == 2
+        # the boxes' constant baseline (training mean centre per view) is scored beside the model
+        assert split["box"]["baseline_error_mean"] is not None and split["box"]["baseline_error_mean"] >= 0
     assert report["after"]["scenes"]["answer_nll"] < report["before"]["scenes"]["answer_nll"]
     folder = Path(report["backbone"])
     backbone = VLMBackbone.from_pretrained(

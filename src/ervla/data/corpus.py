@@ -217,6 +217,8 @@ def convert_dataset(
 class Corpus:
     """A shard folder: `len` frames, `frame(row)` decoded, `episode_arrays(e)` numeric, `sample_rows(cfg)`."""
 
+    kind = "actions"  # what a mixture entry holds (`ervla.data.vqa.VqaCorpus.kind` is "vqa")
+
     def __init__(self, url: str | Path, cache_mib: float = 512.0):
         self.url = str(url)  # where the shards live (path or fsspec URL)
         self._fs, self._root = fsspec.core.url_to_fs(self.url)
@@ -544,7 +546,7 @@ class MixtureDataset:
             raise ValueError(f"mixture: {len(self.corpora)} corpora but {len(names)} embodiment names")
         # per corpus: the embodiment (stats group) it is normalized with; None: action-free (VQA) corpora
         self.embodiment_of: list[str | None] = [
-            None if getattr(c, "kind", "actions") == "vqa" else check_embodiment_name(n or c.name, c.url)
+            None if c.kind == "vqa" else check_embodiment_name(n or c.name, c.url)
             for n, c in zip(names, self.corpora, strict=True)
         ]
         groups = [g for g in dict.fromkeys(self.embodiment_of) if g is not None]

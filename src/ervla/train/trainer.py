@@ -78,19 +78,20 @@ CONFIG_DIR = Path(__file__).parent / "accelerate_configs"  # shipped accelerate 
 BatchHook = Callable[[int, int, dict[str, Any]], dict[str, Any]]  # (step, micro, batch) -> batch (tests)
 
 
+def warmup_cosine(s: int, steps: int, warmup: int, floor: float) -> float:
+    """Multiplier of the peak LR at step s: linear warmup over `warmup` steps, then cosine down to `floor`
+    (min_lr / lr) at `steps` (also `ervla vlm pretrain`'s schedule)."""
+    if s < warmup:
+        return (s + 1) / warmup
+    progress = min(1.0, (s - warmup) / max(1, steps - warmup))
+    return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
 def lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
     """Multiplier of the peak LR at scheduler step s: linear warmup, then cosine to min_lr at cfg.steps."""
     o = cfg.optim
     floor = o.min_lr / o.lr if o.lr > 0 else 0.0
-
-    def f(s: int) -> float:
-        if s < o.warmup_steps:
-            return (s + 1) / o.warmup_steps
-        span = max(1, cfg.steps - o.warmup_steps)
-        progress = min(1.0, (s - o.warmup_steps) / span)
-        return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
-
-    return f
+    return lambda s: warmup_cosine(s, cfg.steps, o.warmup_steps, floor)
 
 
 def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict[str, Any]]:
@@ -394,7 +395,7 @@ class Trainer:
         if not corpora:
             raise ValueError("data.corpora is empty; give at least one CorpusEntry(name, path, weight)")
         if isinstance(self.model, ERVLA):  # before the optimizer is built: a frozen VLM is not decayed
-            self.model.freeze_untrained_vlm(any(getattr(c, "kind", None) == VQA_KIND for c in corpora))
+            self.model.freeze_untrained_vlm(any(c.kind == VQA_KIND for c in corpora))
         sample_cfg = cfg.sample_config()  # the image cap resolved to the processor's
         names = [e.embodiment or e.name for e in d.corpora]  # per-embodiment normalization groups
         self.data = MixtureDataset(corpora, [e.weight for e in d.corpora], sample_cfg, cfg.seed, stats, names)

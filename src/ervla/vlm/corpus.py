@@ -27,7 +27,7 @@ import numpy as np
 
 from ervla.data.vqa import VQA_FILE, VQA_META_FILE, write_record
 from ervla.io_utils import atomic_directory
-from ervla.vlm.scenes import QA, SPLITS, SceneConfig, render_scene, scene_questions, select_questions
+from ervla.vlm.scenes import SPLITS, SceneConfig, render_scene, scene_questions, select_questions
 
 log = logging.getLogger(__name__)
 
@@ -146,12 +146,3 @@ def typed_record(corpus: Any, r: int, images: bool = True) -> dict[str, Any]:
         )
     rec["options"] = [int(o) for o in rec["options"]]
     return rec
-
-
-def qa_of(records: list[dict[str, Any]]) -> list[QA]:
-    """Every (type, question, answer, options) of typed records, flattened (for baselines)."""
-    return [
-        QA(t, qq, a, o)
-        for r in records
-        for (qq, a), t, o in zip(r["qa"], r["types"], r["options"], strict=True)
-    ]

@@ -297,8 +297,15 @@ def _questions(corpus: Any, limit: int, boxes: int, seed: int) -> tuple[list[tup
 
 
 @torch.no_grad()
-def evaluate(vlm: Vlm, corpus: Any, cfg: PretrainConfig, majority: dict[str, str]) -> dict[str, Any]:
-    """Held-out accuracy per question type (with chance and majority), box-centre error; see module doc."""
+def evaluate(
+    vlm: Vlm,
+    corpus: Any,
+    cfg: PretrainConfig,
+    majority: dict[str, str],
+    prior: dict[str, tuple[float, float]] | None = None,
+) -> dict[str, Any]:
+    """Held-out accuracy per question type (with chance and majority), box-centre error (beside the error
+    of `prior`, the training boxes' mean centre per view, when given); see the module docstring."""
     was_training = vlm.model.training
     vlm.model.eval()
     short, box = _questions(corpus, cfg.eval_questions, cfg.eval_boxes, cfg.seed)
@@ -306,7 +313,8 @@ def evaluate(vlm: Vlm, corpus: Any, cfg: PretrainConfig, majority: dict[str, str
 
     def rec(r: int) -> dict:
         if r not in cache:
-            cache.clear() if len(cache) > 256 else None
+            if len(cache) > 256:  # questions come record by record: a small cache bounds the memory
+                cache.clear()
             cache[r] = typed_record(corpus, r)
         return cache[r]
 
@@ -335,7 +343,7 @@ def evaluate(vlm: Vlm, corpus: Any, cfg: PretrainConfig, majority: dict[str, str
             s["correct"] += bool(good)
             s["chance"] += 1.0 / o if o > 0 else 0.0
             s["majority"] += normalise(rec(r)["qa"][k][1]) == majority.get(t)
-    errors, unparsed = [], 0
+    errors, unparsed, baseline = [], 0, []
     for i in range(0, len(box), cfg.eval_batch):
         chunk = box[i : i + cfg.eval_batch]
         recs, truths = [], []
@@ -343,6 +351,10 @@ def evaluate(vlm: Vlm, corpus: Any, cfg: PretrainConfig, majority: dict[str, str
             full = rec(r)
             recs.append({"images": full["images"], "views": full["views"], "qa": [full["qa"][k]]})
             truths.append(full["qa"][k][1])
+            view = VIEW_RE.search(full["qa"][k][0])
+            if prior and view and view.group(1) in prior:
+                cx, cy = (round(c) for c in prior[view.group(1)])
+                baseline.append(box_centre_error(f"[{cx}, {cy}, {cx}, {cy}]", full["qa"][k][1]))
         for text, truth in zip(generate(vlm, recs, cfg.max_pixels, max_new_tokens=32), truths, strict=True):
             e = box_centre_error(text, truth)
             unparsed += e is None
@@ -371,6 +383,7 @@ def evaluate(vlm: Vlm, corpus: Any, cfg: PretrainConfig, majority: dict[str, str
             "unparsed": unparsed,
             "centre_error_mean": float(np.mean(errors)) if errors else None,
             "centre_error_median": float(np.median(errors)) if errors else None,
+            "baseline_error_mean": float(np.mean(baseline)) if baseline else None,
         },
     }
     vlm.model.train(was_training)
@@ -398,6 +411,23 @@ def generate(vlm: Vlm, recs: list[dict[str, Any]], max_pixels: int, max_new_toke
     return texts
 
 
+VIEW_RE = re.compile(r" in the (\S+) view")
+
+
+def box_prior(corpus: Any) -> dict[str, tuple[float, float]]:
+    """Per view, the mean centre of a (training) corpus's box answers: the constant a box answer must
+    beat (the boxes' counterpart of the majority answer)."""
+    centres: dict[str, list[tuple[float, float]]] = defaultdict(list)
+    for r in range(corpus.num_records):
+        rec = typed_record(corpus, r, images=False)
+        for (q_, a), t in zip(rec["qa"], rec["types"], strict=True):
+            m, v = BOX_RE.match(a.strip()), VIEW_RE.search(q_)
+            if t == "box" and m and v:
+                x1, y1, x2, y2 = (float(g) for g in m.groups())
+                centres[v.group(1)].append(((x1 + x2) / 2, (y1 + y2) / 2))
+    return {v: tuple(np.mean(c, 0).tolist()) for v, c in centres.items()}
+
+
 def majority_answers(corpus: Any) -> dict[str, str]:
     """Per question type, the most frequent (normalised) answer of a (training) corpus."""
     counts: dict[str, Counter] = defaultdict(Counter)
@@ -412,20 +442,10 @@ def majority_answers(corpus: Any) -> dict[str, str]:
 # the run
 
 
-def _lr_at(step: int, cfg: PretrainConfig) -> float:
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    frac = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
-    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * min(1.0, frac)))
-
-
 def _optimizer(model: Any, cfg: PretrainConfig) -> torch.optim.Optimizer:
-    decay, no_decay = [], []
-    for n, p in model.named_parameters():
-        if p.requires_grad:
-            (decay if p.ndim >= 2 and "embed" not in n else no_decay).append(p)
-    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-    return torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95))
+    from ervla.train.trainer import param_groups
+
+    return torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95))
 
 
 def _base_folder(cfg: PretrainConfig, out: Path, train: Any) -> str:
@@ -481,6 +501,7 @@ def pretrain(cfg: PretrainConfig) -> dict[str, Any]:
     from tqdm import tqdm
 
     from ervla.data.vqa import VqaCorpus
+    from ervla.train.trainer import warmup_cosine
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -495,7 +516,7 @@ def pretrain(cfg: PretrainConfig) -> dict[str, Any]:
     t_data = time.perf_counter() - t0
     train = VqaCorpus(train_path)
     evals = {name: VqaCorpus(p) for name, p in eval_paths.items()}
-    majority = majority_answers(train)
+    majority, prior = majority_answers(train), box_prior(train)
     torch.manual_seed(cfg.seed)
     vlm = Vlm.load(_base_folder(cfg, out, train))
     n_params = sum(p.numel() for p in vlm.model.parameters())
@@ -515,7 +536,7 @@ def pretrain(cfg: PretrainConfig) -> dict[str, Any]:
     }
 
     def run_eval(step: int) -> dict[str, Any]:
-        res = {name: evaluate(vlm, c, cfg, majority) for name, c in evals.items()}
+        res = {name: evaluate(vlm, c, cfg, majority, prior) for name, c in evals.items()}
         report["curve"].append(
             {
                 "step": step,
@@ -555,8 +576,8 @@ def pretrain(cfg: PretrainConfig) -> dict[str, Any]:
             keep = rng.permutation(len(rec["qa"]))[: cfg.max_questions]
             recs.append({"images": rec["images"], "views": rec["views"], "qa": [rec["qa"][i] for i in keep]})
         batch = collate(vlm, recs, cfg.max_pixels)
-        for g in opt.param_groups:
-            g["lr"] = _lr_at(step, cfg)
+        for g in opt.param_groups:  # the trainer's schedule: linear warmup, cosine to min_lr
+            g["lr"] = cfg.lr * warmup_cosine(step, cfg.steps, cfg.warmup_steps, cfg.min_lr / cfg.lr)
         loss = lm_loss(forward_logits(vlm, batch), batch["labels"])
         opt.zero_grad(set_to_none=True)
         if not torch.isfinite(loss):
@@ -611,6 +632,11 @@ def format_report(report: dict[str, Any]) -> str:
             lines.append(
                 f"  {'box':<10} {bx['n']:>5} centre error mean {bx['centre_error_mean']:.1f} / median "
                 f"{bx['centre_error_median']:.1f} (0-1000 grid), {bx['unparsed']} unparsed"
+                + (
+                    f"; the training mean centre: {bx['baseline_error_mean']:.1f}"
+                    if bx.get("baseline_error_mean") is not None
+                    else ""
+                )
             )
         lines.append(f"  short answers overall: {res['short_accuracy']:.3f} on {res['short_n']}")
     if "train_seconds" in report:
@@ -699,12 +725,13 @@ class VlmEvalArgs:
         if self.threads:
             torch.set_num_threads(self.threads)
         corpora_ = self.corpus or tuple(str(self.out / "corpora" / s) for s in ("scenes", "compositions"))
-        majority = majority_answers(VqaCorpus(self.train_corpus or self.out / "corpora" / "train"))
+        train = VqaCorpus(self.train_corpus or self.out / "corpora" / "train")
+        majority, prior = majority_answers(train), box_prior(train)
         cfg = PretrainConfig(
             out=str(self.out), eval_questions=self.eval_questions, eval_boxes=self.eval_boxes, seed=self.seed
         )
         vlm = Vlm.load(folder)
-        return {Path(c).name: evaluate(vlm, VqaCorpus(c), cfg, majority) for c in corpora_}
+        return {Path(c).name: evaluate(vlm, VqaCorpus(c), cfg, majority, prior) for c in corpora_}
 
 
 def run_eval(args: VlmEvalArgs) -> int:

@@ -146,7 +146,7 @@ class QA:
     about: tuple[str, ...] = ()  # object names the question concerns (held-out filtering)
 
 
-def _kinds_for(split: str, cfg: SceneConfig) -> tuple[list[ObjectKind], list[ObjectKind]]:
+def _kinds_for(cfg: SceneConfig) -> tuple[list[ObjectKind], list[ObjectKind]]:
     held = [CATALOG[k] for k in cfg.heldout_kinds]
     seen = [k for k in CATALOG.values() if k.key not in cfg.heldout_kinds]
     return seen, held
@@ -157,7 +157,7 @@ def sample_kinds(split: str, index: int, seed: int, cfg: SceneConfig) -> list[Ob
     if split not in SPLITS:
         raise ValueError(f"split={split!r}; use one of {SPLITS}")
     rng = stream(seed + index, f"vlm/{split}/kinds")
-    seen, held = _kinds_for(split, cfg)
+    seen, held = _kinds_for(cfg)
     lo, hi = cfg.objects
     n = int(rng.integers(lo, hi + 1))
     out: list[ObjectKind] = []
