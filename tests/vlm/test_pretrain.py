@@ -211,3 +211,10 @@ def test_vlm_eval_names_the_fix_for_a_folder_that_is_no_vlm(tmp_path, capsys):
     assert main(["vlm", "eval", "--backbone", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error:") and "config.json" in err and "ERVLA checkpoint" in err
+
+
+def test_pretrain_config_refuses_a_floor_above_the_peak():
+    with pytest.raises(ValueError, match="min_lr"):
+        PretrainConfig(lr=1e-4, min_lr=1e-3)
+    with pytest.raises(ValueError, match="steps"):
+        PretrainConfig(steps=0)
