@@ -107,7 +107,7 @@ class PretrainConfig:
                 raise ValueError(f"{name}={getattr(self, name)}; use >= 1")
         if self.eval_every < 0 or self.eval_questions < 0 or self.eval_boxes < 0:
             raise ValueError("eval_every, eval_questions and eval_boxes must be >= 0 (0 = off / all)")
-        if not self.lr > 0 and 0 <= self.min_lr <= self.lr:
+        if not (self.lr > 0 and 0 <= self.min_lr <= self.lr):
             raise ValueError(f"lr={self.lr}, min_lr={self.min_lr}; use 0 <= min_lr <= lr, lr > 0")
 
 
