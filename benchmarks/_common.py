@@ -13,3 +13,19 @@ def pin_one_core() -> str:
         os.sched_setaffinity(0, {cpu})
         return f"pinned to cpu {cpu}"
     return "not pinned (no sched_setaffinity)"
+
+
+def synthetic_stats(action_dim: int, state_dim: int):
+    """Normalization stats of a unit-Gaussian action / state (a fixed seed): what a policy built from a
+    random model needs to run, in the benchmarks that time it (inference, serving, the GPU check)."""
+    import numpy as np
+
+    from ervla.data.stats import DatasetStats, RunningStats
+
+    rng = np.random.default_rng(0)
+    feats = {}
+    for key, d in (("action", action_dim), ("observation.state", state_dim)):
+        rs = RunningStats(key, d)
+        rs.update(rng.normal(0.0, 1.0, (256, d)))
+        feats[key] = rs.result()
+    return DatasetStats.build(feats)

@@ -73,7 +73,7 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from ervla.data.stats import DatasetStats, RunningStats  # noqa: E402
+from _common import synthetic_stats  # noqa: E402
 from ervla.model.backbone import (  # noqa: E402
     VLMBackbone,
     add_special_tokens,
@@ -295,7 +295,7 @@ def _sync(ctx: Context) -> None:
 
 def _reset_peak(ctx: Context) -> None:
     if ctx.cuda:
-        torch.cuda.reset_peak_memory_stats()
+        torch.cuda.reset_peak_memorysynthetic_stats(ACTION_DIM, STATE_DIM)
 
 
 def _peak(ctx: Context) -> float | str:
@@ -325,16 +325,6 @@ def p95(xs: list[float]) -> float:
 # inference rows
 
 
-def _stats() -> DatasetStats:
-    rng = np.random.default_rng(0)
-    feats = {}
-    for key, d in (("action", ACTION_DIM), ("observation.state", STATE_DIM)):
-        rs = RunningStats(key, d)
-        rs.update(rng.normal(0.0, 1.0, (256, d)))
-        feats[key] = rs.result()
-    return DatasetStats.build(feats)
-
-
 def image_side(cfg: ERVLAConfig) -> int:
     """The largest square at the preset's pixel cap that fills whole merged patches (32 px on Qwen3-VL),
     so the image-token count is the one `ervla plan` computes (90,000 pixels -> 288 px, 81 tokens)."""
@@ -353,7 +343,7 @@ def policy(ctx: Context, mode: str) -> ErvlaPolicy:
     processor = ErvlaProcessor.for_backbone(model.backbone, model.cfg.processor_config())
     n = ctx.scale.cot_tokens
     cfg = PolicyConfig(mode=mode, seed=0, max_cot_tokens=max(n, 1), min_cot_tokens=n if mode == "cot" else 0)
-    return ErvlaPolicy(model, processor, _stats(), cfg=cfg, device=ctx.device)
+    return ErvlaPolicy(model, processor, synthetic_stats(ACTION_DIM, STATE_DIM), cfg=cfg, device=ctx.device)
 
 
 def check_build(ctx: Context) -> Row:

@@ -39,7 +39,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from ervla.data.stats import DatasetStats, RunningStats  # noqa: E402
+from _common import synthetic_stats  # noqa: E402
 from ervla.model.ar import ARFast  # noqa: E402
 from ervla.model.backbone import VLMBackbone  # noqa: E402
 from ervla.model.config import tiny  # noqa: E402
@@ -50,16 +50,6 @@ from ervla.model.tiny import build_tiny_checkpoint, tiny_backbone_cfg  # noqa: E
 from ervla.policy import ErvlaPolicy, PolicyConfig  # noqa: E402
 
 ACTION_DIM, STATE_DIM = 7, 8  # a single-arm embodiment inside the 60-wide padding
-
-
-def _stats() -> DatasetStats:
-    rng = np.random.default_rng(0)
-    feats = {}
-    for key, d in (("action", ACTION_DIM), ("observation.state", STATE_DIM)):
-        rs = RunningStats(key, d)
-        rs.update(rng.normal(0.0, 1.0, (256, d)))
-        feats[key] = rs.result()
-    return DatasetStats.build(feats)
 
 
 def _obs() -> dict:
@@ -119,8 +109,12 @@ def main() -> None:
         ar.min_action_tokens = n_fast  # an untrained model: force exactly n_fast tokens per call
         ar_processor = ErvlaProcessor.for_backbone(ar.backbone)
     base = PolicyConfig(mode="no_cot", num_steps=args.steps, seed=0)
-    policy = ErvlaPolicy(model, processor, _stats(), cfg=base, device=args.device)
-    ar_policy = ErvlaPolicy(ar, ar_processor, _stats(), cfg=base, device=args.device)
+    policy = ErvlaPolicy(
+        model, processor, synthetic_stats(ACTION_DIM, STATE_DIM), cfg=base, device=args.device
+    )
+    ar_policy = ErvlaPolicy(
+        ar, ar_processor, synthetic_stats(ACTION_DIM, STATE_DIM), cfg=base, device=args.device
+    )
     obs = _obs()
     n_prompt = int(
         processor([{k: obs[k] for k in ("images", "instruction")}], train=False)["input_ids"].shape[1]

@@ -36,8 +36,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from _common import pin_one_core  # noqa: E402
-from ervla.data.stats import DatasetStats, RunningStats  # noqa: E402
+from _common import pin_one_core, synthetic_stats  # noqa: E402
 from ervla.model.backbone import VLMBackbone  # noqa: E402
 from ervla.model.config import tiny  # noqa: E402
 from ervla.model.ervla import ERVLA  # noqa: E402
@@ -47,16 +46,6 @@ from ervla.policy import ErvlaPolicy, ObservationSpec, PolicyConfig  # noqa: E40
 from ervla.serve import PolicyServer, WebsocketClientPolicy  # noqa: E402
 
 ACTION_DIM, STATE_DIM, VIEWS = 7, 8, ("cam0", "cam1")
-
-
-def _stats() -> DatasetStats:
-    rng = np.random.default_rng(0)
-    feats = {}
-    for key, d in (("action", ACTION_DIM), ("observation.state", STATE_DIM)):
-        rs = RunningStats(key, d)
-        rs.update(rng.normal(0.0, 1.0, (256, d)))
-        feats[key] = rs.result()
-    return DatasetStats.build(feats)
 
 
 class ConstantPolicy:
@@ -139,7 +128,13 @@ def main() -> None:
         processor = ErvlaProcessor.from_pretrained(ckpt, action_horizon=bcfg.action_horizon)
     size = (args.image, args.image)
     spec = ObservationSpec(state_dim=STATE_DIM, action_dim=ACTION_DIM, views=VIEWS, image_size=size)
-    policy = ErvlaPolicy(model, processor, _stats(), cfg=PolicyConfig(num_steps=args.steps), observation=spec)
+    policy = ErvlaPolicy(
+        model,
+        processor,
+        synthetic_stats(ACTION_DIM, STATE_DIM),
+        cfg=PolicyConfig(num_steps=args.steps),
+        observation=spec,
+    )
     rng = np.random.default_rng(0)
     obs = {
         "images": {v: rng.integers(0, 256, (*size, 3), dtype=np.uint8) for v in VIEWS},
