@@ -218,3 +218,25 @@ def test_pretrain_config_refuses_a_floor_above_the_peak():
         PretrainConfig(lr=1e-4, min_lr=1e-3)
     with pytest.raises(ValueError, match="steps"):
         PretrainConfig(steps=0)
+
+
+def test_tiny_patch_size_sets_the_tokens_per_view_and_refuses_a_mismatched_base(tmp_path):
+    """tiny_patch_size=8 builds a tiny-knowledge base with 64 image tokens per 128 x 128 view (16 with the
+    default 16); an output folder whose base was built with another patch size is refused by name."""
+    import json
+
+    data = KnowledgeDataConfig(train_scenes=3, eval_scenes=1, seed=41)
+    cfg = PretrainConfig(
+        out=str(tmp_path / "vlm"), data=data, steps=1, batch_size=2, warmup_steps=1, eval_every=0,
+        eval_questions=4, eval_boxes=0, eval_batch=4, tiny_patch_size=8,
+    )  # fmt: skip
+    report = pretrain(cfg)
+    base = tmp_path / "vlm" / "base"
+    assert json.loads((base / "config.json").read_text())["vision_config"]["patch_size"] == 8
+    vlm = Vlm.load(report["backbone"])
+    rec = VqaCorpus(str(tmp_path / "vlm" / "corpora" / "scenes")).record(0)
+    batch = collate(vlm, [rec], 128 * 128)
+    image_id = vlm.model.config.image_token_id
+    assert int((batch["input_ids"] == image_id).sum()) == 64 * len(rec["images"])
+    with pytest.raises(ValueError, match="patch size 8"):
+        pretrain(dataclasses.replace(cfg, tiny_patch_size=16, overwrite=True))

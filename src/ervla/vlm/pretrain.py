@@ -91,6 +91,9 @@ class PretrainConfig:
     weight_decay: float = 0.01  # decoupled weight decay on matrices
     grad_clip: float = 1.0  # global gradient-norm clip
     max_pixels: int = 128 * 128  # image cap per view (the learn-cpu policy's 16 tokens per 128 x 128 view)
+    # patch size of a "tiny-knowledge" base: 16 gives 16 tokens per 128 x 128 view, 8 gives 64 (each token
+    # then covers 16 x 16 pixels, about one object in the front view); ignored for any other base
+    tiny_patch_size: int = 16
     max_questions: int = 8  # answers trained per record (the rest of a record's turns are dropped)
     eval_every: int = 500  # steps between held-out evaluations (0 = only at the end)
     eval_questions: int = 400  # short-answer questions per held-out split per evaluation (0 = all)
@@ -102,7 +105,7 @@ class PretrainConfig:
     overwrite: bool = False  # replace an existing output folder's corpora and backbone
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "max_questions", "eval_batch", "max_pixels"):
+        for name in ("steps", "batch_size", "max_questions", "eval_batch", "max_pixels", "tiny_patch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)}; use >= 1")
         if self.eval_every < 0 or self.eval_questions < 0 or self.eval_boxes < 0:
@@ -457,13 +460,22 @@ def _base_folder(cfg: PretrainConfig, out: Path, train: Any) -> str:
     from ervla.model.tiny import build_tiny_checkpoint
 
     folder = out / "base"
-    if not (folder / "config.json").is_file():
+    if (folder / "config.json").is_file():
+        built = json.loads((folder / "config.json").read_text())["vision_config"]["patch_size"]
+        if built != cfg.tiny_patch_size:
+            raise ValueError(
+                f"{folder} holds a tiny base with patch size {built}, not tiny_patch_size="
+                f"{cfg.tiny_patch_size}; use another --out or --tiny-patch-size {built}"
+            )
+    else:
         texts = tuple(
             f"{q_} {a}"
             for r in range(min(2000, train.num_records))
             for q_, a in train.record(r, images=False)["qa"]
         )
-        tcfg = replace(tiny_knowledge_vlm(), seed=cfg.seed, tokenizer_corpus=texts)
+        tcfg = replace(
+            tiny_knowledge_vlm(), seed=cfg.seed, tokenizer_corpus=texts, patch_size=cfg.tiny_patch_size
+        )
         with atomic_directory(folder, overwrite=True) as tmp:
             build_tiny_checkpoint(tmp, tcfg)
     return str(folder)
@@ -662,6 +674,7 @@ class VlmPretrainArgs:
     steps: int = 1500  # optimizer steps (the measured run: ~38 min on one core, docs/results/knowledge.md)
     batch_size: int = 16  # records per step
     lr: float = 1e-3  # peak learning rate
+    tiny_patch_size: int = 16  # patch size of a tiny-knowledge base (8 = 64 tokens per 128-px view)
     eval_every: int = 500  # steps between held-out evaluations (0 = only before and after)
     eval_questions: int = 400  # short-answer questions per split and evaluation (0 = all)
     seed: int = 0  # init, data order and evaluation subsets
@@ -682,6 +695,7 @@ class VlmPretrainArgs:
             steps=self.steps,
             batch_size=self.batch_size,
             lr=self.lr,
+            tiny_patch_size=self.tiny_patch_size,
             eval_every=self.eval_every,
             eval_questions=self.eval_questions,
             seed=self.seed,
