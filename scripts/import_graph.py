@@ -30,6 +30,7 @@ LAYERS: dict[str, int] = {
     "ervla.geometry": 0,
     "ervla.overrides": 0,
     "ervla.hub": 0,
+    "ervla.paths": 0,
     "ervla.stats": 0,
     # 1 the one in-memory episode format, its readers/writers, corpora and normalization
     "ervla.data": 1,

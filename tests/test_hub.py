@@ -96,3 +96,40 @@ def test_push_uploads_the_folder(tmp_path, monkeypatch):
     monkeypatch.setattr(huggingface_hub, "HfApi", FakeApi)
     assert push(tmp_path, "someone/x", "dataset").endswith("/commit/1")
     assert calls == [("create", "someone/x", "dataset"), ("upload", "someone/x", str(tmp_path))]
+
+
+@pytest.mark.parametrize(
+    "ref",
+    [
+        "someone/tiny-set@../../../evil",  # the issue's example: a ref file read outside the cache
+        "someone/tiny-set@refs/../../../../evil",
+        "someone/tiny-set@..\\..\\evil",
+        "some..one/tiny-set",
+        "someone/tiny..set@main",
+    ],
+)
+def test_hub_ref_that_climbs_is_a_named_error_before_any_path(offline_cache, tmp_path, ref, monkeypatch):
+    """A revision (or repo id) with '..' is refused before huggingface_hub builds a path from it; on the old
+    code the revision below read tmp/evil as the ref and returned a folder outside the cache."""
+    snap = cached_repo(offline_cache, "dataset", "someone/tiny-set")
+    (tmp_path / "evil").write_text("../../../outside")  # what the climbing revision reads as a commit
+    (tmp_path / "outside").mkdir()
+    (snap.parent.parent / "refs").mkdir(exist_ok=True)
+    import huggingface_hub
+
+    called = []
+    real = huggingface_hub.snapshot_download
+    monkeypatch.setattr(
+        huggingface_hub, "snapshot_download", lambda *a, **k: called.append(a) or real(*a, **k)
+    )
+    with pytest.raises(ValueError, match=r"'\.\.'"):
+        resolve(ref)
+    assert called == []
+
+
+def test_revision_that_is_a_ref_name_still_resolves(offline_cache):
+    """Branch names with '/' (feature/x, refs/pr/1) are revisions the Hub accepts: they are kept."""
+    snap = cached_repo(offline_cache, "dataset", "someone/tiny-set")
+    (snap.parent.parent / "refs" / "feature").mkdir()
+    (snap.parent.parent / "refs" / "feature" / "x").write_text(COMMIT)
+    assert resolve("someone/tiny-set@feature/x") == snap

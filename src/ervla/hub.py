@@ -18,11 +18,15 @@ import re
 from pathlib import Path
 from typing import Literal
 
+from ervla.paths import contained
+
 logger = logging.getLogger(__name__)
 
 RepoType = Literal["model", "dataset"]
 # what the Hub accepts as a repo id: one '/', letters, digits, '-', '_', '.', no leading '.' or '-'
 _REPO_ID = re.compile(r"^[A-Za-z0-9][\w.-]{0,95}/[A-Za-z0-9][\w.-]{0,95}(@[\w./-]+)?$")
+# a ref that could look like a Hub id with a revision: checked by `check_hub_ref` before any path is built
+_LOOSE_REF = re.compile(r"^[A-Za-z0-9][^/@\s]{0,95}/[^/@\s]{1,96}@")
 # first path components that mean "a folder of this project", never a Hub organisation
 _LOCAL_ROOTS = {"runs", "data", "outputs", "tmp", "checkpoints"}
 # files a model repo needs here (safetensors only: .bin / .pt pickles are never fetched, never loaded)
@@ -35,6 +39,27 @@ def is_repo_id(ref: str | os.PathLike) -> bool:
     if Path(s).expanduser().exists() or s.startswith((".", "/", "~")) or not _REPO_ID.match(s):
         return False
     return s.split("/", 1)[0] not in _LOCAL_ROOTS
+
+
+def check_hub_ref(ref: str, arg: str) -> None:
+    """Refuse a repo id or revision that could climb out of the Hugging Face cache, before any path is built
+    from it: huggingface_hub joins the revision under <cache>/<repo>/refs/ and the ref's content under
+    snapshots/, so a `..` (or a backslash, an empty or absolute component) would read outside the cache.
+    A revision may hold '/' (branch names such as feature/x, refs/pr/1), never a '..' component."""
+    from ervla.paths import quote
+
+    repo_id, at, revision = ref.partition("@")
+    if ".." in repo_id or "\\" in repo_id or repo_id.count("/") != 1:
+        raise ValueError(
+            f"{arg}: repo id {quote(repo_id)} contains '..', a backslash or more than one '/'; a Hub id is "
+            "owner/name"
+        )
+    parts = revision.split("/")
+    if at and (".." in revision or "\\" in revision or "" in parts or any(p in (".", "~") for p in parts)):
+        raise ValueError(
+            f"{arg}: revision {quote(revision)} contains '..', a backslash or an empty or '.' path part; "
+            "give a branch, tag or commit hash (owner/name@main, @v1.0, @<40-hex commit>)"
+        )
 
 
 def offline() -> bool:
@@ -62,6 +87,8 @@ def resolve(
     if path.exists():
         return path
     arg = f"{flag}{s}" if flag.endswith("=") else f"{flag} {s}"  # how the user wrote it
+    if _LOOSE_REF.match(s) or is_repo_id(s):
+        check_hub_ref(s, arg)
     if not is_repo_id(s):
         raise FileNotFoundError(
             f"{arg}: this {what} does not exist locally (and is not a Hub id org/name); "
@@ -103,6 +130,13 @@ def resolve(
         ) from None
     except RevisionNotFoundError:
         raise FileNotFoundError(f"{arg}: repo {repo_id!r} has no revision {revision!r}") from None
+    root = cache_dir()
+    if root is None:
+        from huggingface_hub import constants
+
+        root = constants.HF_HUB_CACHE
+    # what came back must be a folder of the cache (a symlinked cache folder is fine: resolved both sides)
+    contained(root, os.path.relpath(Path(local).resolve(), Path(root).resolve()), f"{arg}: the snapshot")
     logger.info("%s %s -> %s", what, s, local)
     return Path(local)
 
@@ -117,6 +151,7 @@ def push(
     """Upload `folder` to `repo_id` (created when missing); returns the commit URL."""
     if not _REPO_ID.match(repo_id) or "@" in repo_id:
         raise ValueError(f"--push-to-hub {repo_id!r}: expected a Hub repo id org/name")
+    check_hub_ref(repo_id, f"--push-to-hub {repo_id}")
     if offline():
         raise ValueError(f"--push-to-hub {repo_id}: HF_HUB_OFFLINE=1 forbids uploads; unset it to push")
     from huggingface_hub import HfApi

@@ -34,6 +34,7 @@ from ervla.data.video import (
     probe_video,
 )
 from ervla.geometry import ROTATION_WIDTH, rotation_to_matrix
+from ervla.paths import PathEscapeError, contained, expand_template
 
 logger = logging.getLogger(__name__)
 
@@ -174,6 +175,7 @@ class LeRobotSource:
                     f"{self.path}/meta/info.json is missing {key!r}; restore it from the original"
                 )
         self.features: dict[str, dict[str, Any]] = self.info["features"]
+        self._checked: dict[str, Path] = {}  # relative path -> its checked location (`_inside`)
         meta = self.path / ERVLA_META
         self.ervla = _load_json(meta) if meta.exists() else None
         self.spec = self._resolve(spec)
@@ -189,6 +191,14 @@ class LeRobotSource:
         self._unknown_tasks: set[str] = set()  # tasks without a scene, warned about once
 
     # ---- set-up --------------------------------------------------------------------------------------
+    def _inside(self, template: Any, field: str, **values: Any) -> Path:
+        """A path template of the dataset's metadata, filled in and checked to stay inside the dataset
+        (once per distinct file: v3 episodes share their files, and the check resolves symlinks)."""
+        rel = expand_template(template, field, ("video_key",), **values)
+        if rel not in self._checked:
+            self._checked[rel] = contained(self.path, rel, field)
+        return self._checked[rel]
+
     def _resolve(self, spec: EmbodimentSpec | str | Path | None) -> EmbodimentSpec:
         if spec is not None:
             return resolve_spec(spec)
@@ -293,21 +303,21 @@ class LeRobotSource:
                     int(r["episode_index"]),
                     int(r["length"]),
                     list(r.get("tasks") or []),
-                    self.path / self.info["data_path"].format(**loc),
+                    self._inside(self.info["data_path"], "meta/info.json data_path", **loc),
                 )
                 for k in vkeys:
-                    p = self.info["video_path"].format(
+                    p = self._inside(
+                        self.info["video_path"],
+                        "meta/info.json video_path",
                         video_key=k,
                         chunk_index=r[f"videos/{k}/chunk_index"],
                         file_index=r[f"videos/{k}/file_index"],
                     )
-                    rec.videos[k] = (
-                        self.path / p,
-                        float(r[f"videos/{k}/from_timestamp"]),
-                        r.get(f"videos/{k}/to_timestamp"),
-                    )
+                    t0, t1 = float(r[f"videos/{k}/from_timestamp"]), r.get(f"videos/{k}/to_timestamp")
+                    rec.videos[k] = (p, t0, t1)
                 if self.ervla is not None:
-                    rec.boxes = self.path / self.ervla.get("boxes_path", BOXES_PATH).format(**loc)
+                    boxes = self.ervla.get("boxes_path", BOXES_PATH)
+                    rec.boxes = self._inside(boxes, f"{ERVLA_META} boxes_path", **loc)
                 recs.append(rec)
         return tasks, sorted(recs, key=lambda r: r.index)
 
@@ -323,10 +333,11 @@ class LeRobotSource:
                 i,
                 int(e["length"]),
                 list(e.get("tasks") or []),
-                self.path / self.info["data_path"].format(**loc),
+                self._inside(self.info["data_path"], "meta/info.json data_path", **loc),
             )
             for k in vkeys:
-                rec.videos[k] = (self.path / self.info["video_path"].format(video_key=k, **loc), 0.0, None)
+                p = self._inside(self.info["video_path"], "meta/info.json video_path", video_key=k, **loc)
+                rec.videos[k] = (p, 0.0, None)
             recs.append(rec)
         return tasks, recs
 
@@ -522,12 +533,19 @@ class LeRobotSource:
                 else:
                     items = t[c.key].combine_chunks()
                     paths = items.field("path").to_pylist() if "path" in items.type.names else [None] * T
+                    data = items.field("bytes").to_pylist()
+                    # rows without bytes read their file: a path the row supplies, so it must stay inside
+                    files = {
+                        k: contained(self.path, paths[k], f"{rel} column {c.key!r} row {k} path")
+                        for k in range(T)
+                        if data[k] is None and paths[k] is not None
+                    }
                     fr = ImageFrames(
-                        items.field("bytes").to_pylist(),
+                        data,
                         width=W,
                         height=H,
                         flip=c.flip,
-                        loader=lambda k, paths=paths: (self.path / paths[k]).read_bytes(),
+                        loader=lambda k, files=files: files[k].read_bytes(),
                         camera=cname,
                         episode=eid,
                     )
@@ -567,7 +585,12 @@ class LeRobotSource:
             return None, probs, where
         masks = labels = None
         if ex.get("masks"):
-            with np.load(self.path / ex["masks"], allow_pickle=False) as z:
+            try:
+                masks_file = contained(self.path, ex["masks"], f"{ERVLA_META} episode {rec.index} masks")
+            except PathEscapeError as e:
+                bad("masks", str(e), "restore meta/ervla.json from the original dataset")
+                return None, probs, where
+            with np.load(masks_file, allow_pickle=False) as z:
                 masks = {k: z[k] for k in z.files}
             labels = {int(k): v for k, v in (ex.get("mask_labels") or {}).items()}
         ep = Episode(

@@ -1,0 +1,151 @@
+"""A dataset cannot make ervla read outside its folder: every path its metadata supplies (info.json
+templates, meta/ervla.json side tables, image paths in rows, the values filled into templates) goes
+through `ervla.paths.contained`, and escapes are one named error (issue 28 item 3)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from ervla.cli import main
+from ervla.data.lerobot import LeRobotSource, write_lerobot_dataset
+from ervla.data.synthetic import make_episode
+from ervla.paths import PathEscapeError, contained, expand_template
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("paths") / "ds"
+    eps = [make_episode(seed=i, length=8, image_size=(32, 32), episode_id=f"e{i}") for i in range(2)]
+    return write_lerobot_dataset(eps, root, progress=False)
+
+
+def copy_of(clean: Path, tmp_path: Path) -> Path:
+    import shutil
+
+    dst = tmp_path / "ds"
+    shutil.copytree(clean, dst)
+    return dst
+
+
+def edit_info(root: Path, **fields) -> None:
+    p = root / "meta" / "info.json"
+    info = json.loads(p.read_text())
+    info.update(fields)
+    p.write_text(json.dumps(info))
+
+
+def outside_copy(root: Path, tmp_path: Path) -> Path:
+    """The dataset's data files placed outside the dataset, as a hostile template would reach them."""
+    import shutil
+
+    out = tmp_path / "outside"
+    shutil.copytree(root / "data", out / "data")
+    return out
+
+
+@pytest.mark.parametrize(
+    "template",
+    [
+        "../outside/data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "ABSOLUTE",  # replaced by the absolute path of the outside copy
+        "data/../../outside/data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+    ],
+)
+def test_data_path_outside_the_root_is_a_named_error(clean, tmp_path, template):
+    root = copy_of(clean, tmp_path)
+    out = outside_copy(root, tmp_path)
+    if template == "ABSOLUTE":
+        template = str(out / "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet")
+    edit_info(root, data_path=template)
+    with pytest.raises(PathEscapeError, match=r"meta/info.json data_path = .*(absolute|'\.\.')"):
+        LeRobotSource(root)
+
+
+def test_video_path_through_a_symlink_out_is_a_named_error(clean, tmp_path):
+    root = copy_of(clean, tmp_path)
+    out = tmp_path / "elsewhere"
+    os.rename(root / "videos", out)
+    os.symlink(out, root / "videos")  # every component is inside, but the folder is a link out
+    with pytest.raises(PathEscapeError, match=r"meta/info.json video_path = .*resolves .*outside"):
+        LeRobotSource(root)
+
+
+def test_template_placeholders_are_bounded(clean, tmp_path):
+    root = copy_of(clean, tmp_path)
+    edit_info(root, data_path="data/{chunk_index:>1000000000}/f.parquet")  # a 1 GB padding request
+    with pytest.raises(ValueError, match=r"data_path .* placeholder"):
+        LeRobotSource(root)
+    edit_info(root, data_path="data/{chunk_index.__class__}/f.parquet")
+    with pytest.raises(ValueError, match=r"data_path .* placeholder"):
+        LeRobotSource(root)
+
+
+def test_episode_metadata_values_cannot_climb(clean, tmp_path):
+    """The values filled into a template come from meta/episodes: a string there is refused too."""
+    root = copy_of(clean, tmp_path)
+    edit_info(root, data_path="data/{chunk_index}/{file_index}.parquet")
+    f = next((root / "meta" / "episodes").glob("*/*.parquet"))
+    t = pq.read_table(f)
+    i = t.column_names.index("data/chunk_index")
+    t = t.set_column(i, "data/chunk_index", pa.array(["../.."] * t.num_rows))
+    pq.write_table(t, f)
+    with pytest.raises(ValueError, match=r"chunk_index = '\.\./\.\.' is not an integer"):
+        LeRobotSource(root)
+
+
+def test_ervla_meta_paths_are_contained(clean, tmp_path):
+    root = copy_of(clean, tmp_path)
+    p = root / "meta" / "ervla.json"
+    meta = json.loads(p.read_text())
+    meta["boxes_path"] = "/etc/{chunk_index}{file_index}"
+    p.write_text(json.dumps(meta))
+    with pytest.raises(PathEscapeError, match=r"meta/ervla.json boxes_path = '/etc/.*absolute"):
+        LeRobotSource(root)
+
+
+def test_inspect_and_corpus_build_refuse_by_name(clean, tmp_path, capsys):
+    root = copy_of(clean, tmp_path)
+    outside_copy(root, tmp_path)
+    edit_info(root, data_path="../outside/data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet")
+    assert main(["inspect", str(root)]) != 0
+    err = capsys.readouterr().err
+    assert "data_path" in err and "'..'" in err and "Traceback" not in err
+    assert main(["corpus", "build", str(root), "--out", str(tmp_path / "c"), "--no-annotations"]) != 0
+    err = capsys.readouterr().err
+    assert "data_path" in err and "Traceback" not in err
+    assert not (tmp_path / "c").exists()
+
+
+def test_contained_helper(tmp_path):
+    (tmp_path / "root" / "a").mkdir(parents=True)
+    os.symlink("/", tmp_path / "root" / "up")
+    assert contained(tmp_path / "root", "a/b.txt", "f") == tmp_path / "root" / "a" / "b.txt"
+    # percent-encoding is not decoded: a folder literally named "%2e%2e" is inside the root
+    assert contained(tmp_path / "root", "%2e%2e/x", "f") == tmp_path / "root" / "%2e%2e" / "x"
+    for bad, why in [
+        ("/etc/passwd", "absolute"),
+        ("a/../../x", r"'\.\.'"),
+        ("..\\x", r"'\.\.'"),
+        ("up/etc/passwd", "outside"),
+        ("a/\x00", "NUL"),
+        ("~/x", "absolute"),
+    ]:
+        with pytest.raises(PathEscapeError, match=why):
+            contained(tmp_path / "root", bad, "meta/info.json data_path")
+    with pytest.raises(PathEscapeError) as e:
+        contained(tmp_path / "root", "../" * 1000, "field")
+    assert len(str(e.value)) < 600  # the value is quoted as a bounded prefix
+
+
+def test_expand_template():
+    assert expand_template("c-{chunk_index:03d}/{file_index}", "f", chunk_index=3, file_index=7) == "c-003/7"
+    with pytest.raises(ValueError, match="placeholder"):
+        expand_template("{0}", "f", chunk_index=1)
+    with pytest.raises(ValueError, match="placeholder"):
+        expand_template("{other}", "f", chunk_index=1)
