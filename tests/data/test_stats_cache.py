@@ -242,3 +242,26 @@ def test_concurrent_ranks_compute_once_and_agree_bitwise(corpus_dir, monkeypatch
     assert len(os.listdir(marks)) == 1  # the other rank waited on the lock and read the file
     monkeypatch.undo()
     _assert_bitwise(MixtureDataset([Corpus(corpus_dir)], [1.0], cfg).stats, _fresh_stats(corpus_dir, cfg))
+
+
+def test_an_edit_keeping_size_and_mtime_misses(episodes, corpus_dir, tmp_path):
+    """What `cp -p` / `rsync -a` of an edited file produce: same size, same mtime, other content. The caches
+    are keyed on the bytes of episodes.parquet, so neither the stats nor the episode arrays are served stale
+    (the old key, size + mtime, served both)."""
+    import dataclasses
+    import shutil
+
+    cfg = SampleConfig(horizon=4)
+    before = MixtureDataset([Corpus(corpus_dir)], [1.0], cfg).stats
+    flipped = [dataclasses.replace(ep, actions=-ep.actions) for ep in episodes]
+    other = write_corpus(flipped, str(tmp_path / "other"), "syn", frames_per_shard=16)
+    target = f"{corpus_dir}/episodes.parquet"
+    st = os.stat(target)
+    assert os.path.getsize(f"{other}/episodes.parquet") == st.st_size  # the edit keeps the size ...
+    shutil.copyfile(f"{other}/episodes.parquet", target)
+    os.utime(target, ns=(st.st_atime_ns, st.st_mtime_ns))  # ... and the mtime
+    c = Corpus(corpus_dir)
+    np.testing.assert_array_equal(c.episode_arrays(1)[0], -episodes[1].actions.astype(np.float32))
+    after = MixtureDataset([c], [1.0], cfg).stats
+    _assert_bitwise(after, _fresh_stats(corpus_dir, cfg))
+    assert after.to_dict() != before.to_dict()

@@ -254,22 +254,23 @@ class Corpus:
 
         cols = ["instruction", "length"]
         with self._fs.open(f"{self._root}/{EPISODES_FILE}", "rb") as f:
-            eps = pq.read_table(f, columns=cols)
+            raw = f.read()  # read once: the caches' key hashes the very bytes parsed here
+        eps = pq.read_table(pa.BufferReader(raw), columns=cols)
         self.instructions: list[str] = eps["instruction"].to_pylist()
         self.lengths = np.asarray(eps["length"].to_pylist(), dtype=np.int64)  # (E,)
         self.offsets = np.concatenate([[0], np.cumsum(self.lengths)])  # (E + 1,) first row of each episode
         A, S, n = self.meta["action_dim"], self.meta["state_dim"], int(self.offsets[-1])
-        # corpus.json + episodes.parquet size/mtime: what the caches of this folder must have been built from
-        self.identity = stats_cache.corpus_identity(self._fs, self._root, self.meta, EPISODES_FILE)
+        # corpus.json + episodes.parquet content: what the caches of this folder must have been built from
+        self.identity = stats_cache.corpus_identity(self.meta, raw)
+        self.fingerprint = stats_cache.identity_fingerprint(self.identity)  # recorded by training runs
         self._episode_npy: tuple[str, str] | None = None  # the memory-mapped cache files, when used
         folder = stats_cache.local_folder(self.url)
         cached = None if folder is None else stats_cache.load_episode_cache(folder, self.identity, n, A, S)
         if cached is None:
-            with self._fs.open(f"{self._root}/{EPISODES_FILE}", "rb") as f:
-                eps = pq.read_table(f, columns=["actions", "states"])
+            eps = pq.read_table(pa.BufferReader(raw), columns=["actions", "states"])
             actions = self._flat_column(eps, "actions", n, A)
             states = self._flat_column(eps, "states", n, S)
-            del eps
+            del eps, raw
             if folder is None:
                 stats_cache._warn_once(self.url, "not a local folder")
             elif stats_cache.write_episode_cache(folder, self.identity, actions, states):

@@ -9,12 +9,17 @@
     episodes.states.npy          the same for the states (num_frames, S) float32
     episodes.cache.json          format + the corpus identity the .npy files were built from (written last)
 
-A corpus's identity is the SHA-256 of its corpus.json content plus the size and mtime of episodes.parquet:
-a corpus rewritten in place gets new caches. Caches live only in local folders; a remote (fsspec URL) or
-read-only folder computes in memory as before (logged once per folder). Every write is atomic (temporary
-sibling + rename), a stats computation runs under an flock so concurrent ranks compute once and the others
-read the file, and a corrupted or partial cache file is ignored and rewritten. The cached stats are the JSON
-of `DatasetStats.to_dict` (float64 written with repr, so they read back bit for bit).
+A corpus's identity is the SHA-256 of its corpus.json content plus the SHA-256 of the bytes of
+episodes.parquet (read once: the same bytes are parsed): a corpus rewritten or edited in place gets new
+caches, also when the edit keeps the file's size and mtime (`cp -p`, `rsync -a`, `os.utime`). The hash
+costs less than parsing the table (one core of the 2-core dev machine: 0.1 ms for the demo's 4 episodes of
+300 steps, 9 ms for 120 episodes (3.6 MB), 51 ms for 1000 (22 MB); parsing took 14 / 24 / 140 ms).
+
+Caches live only in local folders; a remote (fsspec URL) or read-only folder computes in memory as before
+(logged once per folder). Every write is atomic (temporary sibling + rename), a stats computation runs under
+an flock so concurrent ranks compute once and the others read the file, and a corrupted or partial cache
+file is ignored and rewritten. The cached stats are the JSON of `DatasetStats.to_dict` (float64 written with
+repr, so they read back bit for bit).
 """
 
 from __future__ import annotations
@@ -64,15 +69,19 @@ def local_folder(url: str) -> Path | None:
     return Path(root) if _is_local(fs) else None
 
 
-def corpus_identity(fs: Any, root: str, meta: dict[str, Any], episodes_file: str) -> dict[str, Any]:
-    """What a cache built from this corpus is valid for: corpus.json content + episodes.parquet size/mtime."""
-    info = fs.info(f"{root}/{episodes_file}")
-    if _is_local(fs):
-        mtime: Any = os.stat(f"{root}/{episodes_file}").st_mtime_ns
-    else:  # only informative: remote folders keep no caches
-        mtime = str(info.get("mtime", info.get("LastModified", info.get("created"))))
+def corpus_identity(meta: dict[str, Any], episodes: bytes) -> dict[str, Any]:
+    """What a cache built from this corpus is valid for: corpus.json content + the episodes.parquet bytes."""
     meta_sha = hashlib.sha256(json.dumps(meta, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
-    return {"meta_sha256": meta_sha, "episodes_size": int(info["size"]), "episodes_mtime": mtime}
+    return {
+        "meta_sha256": meta_sha,
+        "episodes_sha256": hashlib.sha256(episodes).hexdigest(),
+        "episodes_size": len(episodes),
+    }
+
+
+def identity_fingerprint(identity: dict[str, Any]) -> str:
+    """One hex digest of a corpus identity (what a training run records of each corpus it started on)."""
+    return hashlib.sha256(json.dumps(identity, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def _read_json(path: Path) -> Any:
