@@ -45,6 +45,9 @@ class EvalArgs:
     references: str = "expert,random"  # reference policies on the same seeds and budget ("" = none)
     image_size: tuple[int, int] = (128, 128)  # (H, W) of the rendered cameras
     layout_spread: float = 1.0  # object placement: 0 = one fixed layout per task (the demo's), 1 = random
+    # "shuffled": the instruction-shuffled control (each episode told another evaluated task's instruction,
+    # success judged on its own task): an instruction-following policy should fall to chance
+    instructions: Literal["own", "shuffled"] = "own"
     out: Path | None = None  # output folder (report.json, sr_ps_by_tier.png, videos/); default: a new one
     overwrite: bool = False  # allow --out to replace an earlier report
     save_videos: bool = False  # one mp4 per episode under <out>/videos

@@ -62,6 +62,7 @@ def run_eval(args: EvalArgs) -> int:
         executor=args.executor,
         ensemble_decay=args.ensemble_decay,
         layout_spread=args.layout_spread,
+        instructions=args.instructions,
     )
     refs = [r for r in split_list(args.references) if not (args.expert and r == "expert")]
     est = estimate_cost(policy, cfg)
@@ -76,5 +77,10 @@ def run_eval(args: EvalArgs) -> int:
     name = "scripted expert" if args.expert else f"{args.checkpoint} ({args.head} head)"
     paths = write_report(result, out, references=references, title=f"SR / PS: {name}")
     print(format_summary(result.summary(), {n: r.summary() for n, r in references.items()}))
+    if cfg.instructions == "shuffled":
+        print(
+            "instruction-shuffled control: every episode was told another task's instruction (told_task in "
+            "report.json) and judged on its own task; the references read simulator state, not instructions"
+        )
     log.info("wrote %s and %s (%.1f s)", paths["report"], paths.get("plot"), result.wall_s)
     return 0

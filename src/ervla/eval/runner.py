@@ -45,6 +45,8 @@ import numpy as np
 
 from ervla_client.executor import EXEC_MODES  # the chunk execution modes, defined once with them
 
+INSTRUCTION_MODES = ("own", "shuffled")  # `EvalConfig.instructions`: the task's own, or the shuffled control
+
 log = logging.getLogger(__name__)
 
 ACTION_DIM = 7
@@ -115,6 +117,11 @@ class EvalConfig:
     num_envs: int = 1  # episodes run in lockstep; their policy queries share one batched forward
     executor: str = "broker"  # chunk execution (`ervla.serve.executor`): "broker", "ensemble" or "async"
     ensemble_decay: float = 0.01  # "ensemble": ACT's m in w_i = exp(-m i) over overlapping chunks
+    # "own": each episode's policy is told its task's instruction. "shuffled": the instruction-shuffled
+    # control: told the canonical instruction of another evaluated task (one whose instruction differs),
+    # drawn from the episode seed, while success is still judged on the real task. A policy that follows
+    # its instruction then drops to the rate of one that ignores it (`shuffled_instructions`)
+    instructions: str = "own"
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -134,6 +141,10 @@ class EvalConfig:
             raise ValueError(f"--executor {self.executor!r} unknown; choose from {', '.join(EXEC_MODES)}")
         if self.num_envs < 1:
             raise ValueError(f"num_envs={self.num_envs}; run at least 1 environment")
+        if self.instructions not in INSTRUCTION_MODES:
+            raise ValueError(
+                f"instructions={self.instructions!r} unknown; choose from {', '.join(INSTRUCTION_MODES)}"
+            )
         if self.cameras is not None:
             from ervla.sim.scene import CAMERAS
 
@@ -205,6 +216,8 @@ class EpisodeRecord:
     steps: int  # environment steps taken
     perturbations: str  # canonical setting label, "none" or "camera=0.5,..."
     instruction: str = ""  # what the policy was told (paraphrased under the language perturbation)
+    # under the instruction-shuffled control: the task whose instruction the policy was told ("" = its own)
+    told_task: str = ""
     max_progress: float = 0.0  # best progress reached during the episode
     queries: int = 0  # policy.infer calls
     video: str | None = None  # path of the episode's mp4, if saved
@@ -405,11 +418,14 @@ class _Episode:
             self.video_path = Path(cfg.video_dir) / _safe(self.label) / spec.task_id / f"seed{seed}.mp4"
             self.frames = [_frame(self.obs)]
 
+    told: tuple[str, str] | None = None  # (task id, instruction) under the shuffled control (set by evaluate)
+
     def policy_obs(self) -> dict[str, Any]:
         imgs = self.obs.get("images", {})
         if self.cfg.cameras is not None:
             imgs = {c: imgs[c] for c in self.cfg.cameras if c in imgs}
-        return {"images": imgs, "instruction": self.info["instruction"], "state": self.obs["state"]}
+        text = self.info["instruction"] if self.told is None else self.told[1]
+        return {"images": imgs, "instruction": text, "state": self.obs["state"]}
 
     def give(self, out: Mapping[str, Any]) -> None:
         chunk = checked_actions(out)
@@ -445,10 +461,11 @@ class _Episode:
         if self.ex is not None:
             self.ex.close()
             self.queries = self.ex.queries
+        told = ("", self.info["instruction"]) if self.told is None else self.told
         return EpisodeRecord(
             task_id=self.spec.task_id, family=self.spec.family, tier=self.spec.tier, seed=self.seed,
             success=bool(self.info["success"]), progress=float(self.info["progress"]), steps=self.steps,
-            perturbations=self.label, instruction=self.info["instruction"], max_progress=self.best,
+            perturbations=self.label, instruction=told[1], told_task=told[0], max_progress=self.best,
             queries=self.queries, video=video, stop=self.stop or "budget", budget=budget,
         )  # fmt: skip
 
@@ -519,6 +536,7 @@ def evaluate(policy: Policy | PolicyFactory, cfg: EvalConfig = EvalConfig()) -> 
         env_kw["cameras"] = CAMERAS  # the video shows every camera; the policy still gets cfg.cameras
     elif cfg.cameras is not None:
         env_kw["cameras"] = tuple(cfg.cameras)
+    told = shuffled_instructions(jobs) if cfg.instructions == "shuffled" else {}
     queries = _Queries(policy, cfg.num_envs)
     records: list[EpisodeRecord | None] = [None] * len(jobs)
     pending = deque(enumerate(jobs))
@@ -532,6 +550,7 @@ def evaluate(policy: Policy | PolicyFactory, cfg: EvalConfig = EvalConfig()) -> 
             while pending and len(active) < cfg.num_envs:
                 i, (setting, spec, seed) = pending.popleft()
                 ep = _Episode(i, setting, spec, seed, cfg, env_kw)
+                ep.told = told.get(i)
                 active.append(ep)
                 queries.start(ep)
             need = [e for e in active if e.ex is None and not e.queue]
@@ -558,6 +577,30 @@ def evaluate(policy: Policy | PolicyFactory, cfg: EvalConfig = EvalConfig()) -> 
     result.records = [r for r in records if r is not None]
     result.wall_s = time.perf_counter() - t0
     return result
+
+
+def shuffled_instructions(jobs: list[tuple[str, Any, int]]) -> dict[int, tuple[str, str]]:
+    """The instruction-shuffled control: job index -> (task id, canonical instruction) of another evaluated
+    task whose instruction text differs, drawn uniformly from the job's episode seed and task id (the same
+    episode gets the same instruction in every run). Raises when no job has such a task."""
+    import zlib
+
+    specs = {spec.task_id: spec for _, spec, _ in jobs}
+    out: dict[int, tuple[str, str]] = {}
+    for i, (_, spec, seed) in enumerate(jobs):
+        others = sorted(
+            (t.task_id, t.instruction)
+            for t in specs.values()
+            if t.instruction.strip() != spec.instruction.strip()
+        )
+        if not others:
+            raise ValueError(
+                f"instructions='shuffled' needs another evaluated task with a different instruction than "
+                f"{spec.task_id!r}; evaluate several tasks (e.g. --tasks clearing/distractors)"
+            )
+        rng = np.random.default_rng([seed, zlib.crc32(spec.task_id.encode())])
+        out[i] = others[int(rng.integers(len(others)))]
+    return out
 
 
 def estimate_cost(policy: Policy | PolicyFactory, cfg: EvalConfig, probe_steps: int = 5) -> dict[str, float]:
