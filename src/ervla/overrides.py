@@ -27,6 +27,8 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+from ervla.untrusted import quote
+
 _TRUE = {"true", "yes", "on", "1"}
 _FALSE = {"false", "no", "off", "0"}
 _NONE = {"null", "None"}
@@ -41,12 +43,17 @@ def apply_overrides(cfg: Any, overrides: Sequence[str]) -> Any:
     for item in overrides:
         if "=" not in item:
             raise OverrideError(
-                f"override {item!r} has no '='; write dotted.field=value (e.g. model.choice=false)"
+                f"override {quote(item)} has no '='; write dotted.field=value (e.g. model.choice=false)"
             )
         key, raw = item.split("=", 1)
         key = key.strip()
         cfg = _set(cfg, key.split("."), raw, key)
     return cfg
+
+
+def _shown(raw: str, limit: int = 80) -> str:
+    """The override as an error repeats it: the first `limit` characters (the value is quoted after it)."""
+    return raw if len(raw) <= limit else f"{raw[:limit]}..."
 
 
 @cache
@@ -58,19 +65,22 @@ def _set(obj: Any, parts: list[str], raw: str, key: str) -> Any:
     names = [f.name for f in dataclasses.fields(obj)]
     if parts[0] not in names:
         raise OverrideError(
-            f"override {key!r}: {type(obj).__name__} has no field {parts[0]!r}; known {sorted(names)}"
+            f"override {quote(key)}: {type(obj).__name__} has no field {quote(parts[0])}; "
+            f"known {sorted(names)}"
         )
     current = getattr(obj, parts[0])
     if len(parts) == 1:
         if dataclasses.is_dataclass(current):
             fields = sorted(f.name for f in dataclasses.fields(current))
             raise OverrideError(
-                f"override {key!r} names a whole section; set one of its fields instead: {fields}"
+                f"override {quote(key)} names a whole section; set one of its fields instead: {fields}"
             )
         value = parse_value(_hints(type(obj))[parts[0]], raw, key)
         return dataclasses.replace(obj, **{parts[0]: value})
     if not dataclasses.is_dataclass(current):
-        raise OverrideError(f"override {key!r}: {parts[0]!r} is a {type(current).__name__}, not a section")
+        raise OverrideError(
+            f"override {quote(key)}: {quote(parts[0])} is a {type(current).__name__}, not a section"
+        )
     return dataclasses.replace(obj, **{parts[0]: _set(current, parts[1:], raw, key)})
 
 
@@ -94,7 +104,7 @@ def parse_value(tp: Any, raw: str, key: str) -> Any:
     """The text `raw` of override `key` as a value of type `tp` (raises OverrideError naming all three)."""
 
     def bad(why: str = "") -> OverrideError:
-        return OverrideError(f"--set {key}={raw}: expected {type_name(tp)}, got {raw!r}{why}")
+        return OverrideError(f"--set {key}={_shown(raw)}: expected {type_name(tp)}, got {quote(raw)}{why}")
 
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     text = raw.strip()
@@ -143,7 +153,9 @@ def parse_value(tp: Any, raw: str, key: str) -> Any:
         else:
             raise bad()
         return coerce(tp, value, key, raw)
-    raise OverrideError(f"--set {key}={raw}: a {type_name(tp)} field cannot be set from the command line")
+    raise OverrideError(
+        f"--set {key}={_shown(raw)}: a {type_name(tp)} field cannot be set from the command line"
+    )
 
 
 def _scalar_text(v: str) -> Any:
@@ -158,7 +170,7 @@ def coerce(tp: Any, value: Any, key: str, raw: str) -> Any:
     """A JSON value as type `tp`, strictly: no bool for int, no float for int, lists -> tuples."""
 
     def bad(why: str = "") -> OverrideError:
-        return OverrideError(f"--set {key}={raw}: expected {type_name(tp)}, got {value!r}{why}")
+        return OverrideError(f"--set {key}={_shown(raw)}: expected {type_name(tp)}, got {quote(value)}{why}")
 
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):
@@ -206,7 +218,8 @@ def coerce(tp: Any, value: Any, key: str, raw: str) -> Any:
         unknown = sorted(set(value) - set(fields))
         if unknown:
             raise OverrideError(
-                f"--set {key}={raw}: {tp.__name__} has no field(s) {unknown}; known {sorted(fields)}"
+                f"--set {key}={_shown(raw)}: {tp.__name__} has no field(s) {quote(unknown)}; "
+                f"known {sorted(fields)}"
             )
         missing = dataclasses.MISSING
         required = [
@@ -215,7 +228,7 @@ def coerce(tp: Any, value: Any, key: str, raw: str) -> Any:
             if f.default is missing and f.default_factory is missing and n not in value
         ]
         if required:
-            raise OverrideError(f"--set {key}={raw}: {tp.__name__} needs field(s) {required}")
+            raise OverrideError(f"--set {key}={_shown(raw)}: {tp.__name__} needs field(s) {required}")
         return tp(**{k: coerce(hints[k], v, f"{key}.{k}", raw) for k, v in value.items()})
     if isinstance(value, tp):
         return value

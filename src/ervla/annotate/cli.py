@@ -90,9 +90,9 @@ def load_config(path: str | Path) -> AnnotateConfig:
     if not p.exists():
         raise FileNotFoundError(f"annotate config file {p} does not exist")
     if p.suffix in (".yaml", ".yml"):
-        import yaml
+        from ervla.untrusted import load_yaml
 
-        d = yaml.safe_load(p.read_text())
+        d = load_yaml(p.read_text(), str(p))  # alias bombs refused, malformed YAML one line
     else:
         d = json.loads(p.read_text())
     return config_from_dict(d)

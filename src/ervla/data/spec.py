@@ -45,10 +45,10 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-import yaml
 
 from ervla.data.episode import ActionSpec
 from ervla.geometry import ROTATION_WIDTH, RotationFormat, opengl_to_opencv, rotation_to_matrix
+from ervla.untrusted import load_yaml, quote
 
 _REF = re.compile(r"^(?P<col>[^\[\]]+?)(?:\[(?P<a>-?\d*)(?::(?P<b>-?\d*))?\])?$")
 
@@ -67,17 +67,17 @@ class ColumnRef:
         """Parse "col", "col[i]" or "col[a:b]"; `where` names the spec field in errors."""
         if not isinstance(text, str):
             raise ValueError(
-                f"{where}: expected a column reference like 'observation.state[0:3]', got {text!r}"
+                f"{where}: expected a column reference like 'observation.state[0:3]', got {quote(text)}"
             )
         m = _REF.match(text.strip())
         if not m:
             raise ValueError(
-                f"{where}: cannot parse column reference {text!r}; write 'col', 'col[i]' or 'col[a:b]'"
+                f"{where}: cannot parse column reference {quote(text)}; write 'col', 'col[i]' or 'col[a:b]'"
             )
         a, b = m.group("a"), m.group("b")
         if a == "" and b is None:
             raise ValueError(
-                f"{where}: empty index in {text!r}; write 'col[i]' or 'col[a:b]', or drop the brackets"
+                f"{where}: empty index in {quote(text)}; write 'col[i]' or 'col[a:b]', or drop the brackets"
             )
         if a is None:
             return cls(m.group("col"))
@@ -296,7 +296,7 @@ class EmbodimentSpec:
             )
             fmt = a["ee_rot_format"]
             if fmt not in ROTATION_WIDTH:
-                raise ValueError(f"{w}.ee_rot_format is {fmt!r}; use one of {sorted(ROTATION_WIDTH)}")
+                raise ValueError(f"{w}.ee_rot_format is {quote(fmt)}; use one of {sorted(ROTATION_WIDTH)}")
             arms[arm_name] = ArmSpec(
                 ee_pos=ColumnRef.parse(a["ee_pos"], f"{w}.ee_pos"),
                 ee_rot=ColumnRef.parse(a["ee_rot"], f"{w}.ee_rot"),
@@ -387,8 +387,8 @@ class EmbodimentSpec:
         for task, scene in (d.get("scene_by_task") or {}).items():
             if scene not in scenes:
                 raise ValueError(
-                    f"{where}.scene_by_task[{task!r}] is {scene!r}, not one of the scenes {sorted(scenes)}; "
-                    "add the scene or fix the name"
+                    f"{where}.scene_by_task[{quote(task)}] is {quote(scene)}, not one of the scenes "
+                    f"{sorted(scenes)}; add the scene or fix the name"
                 )
             by_task[normalize_task(task)] = str(scene)
         return cls(
@@ -472,7 +472,7 @@ class EmbodimentSpec:
                 f"embodiment spec {path} does not exist; pass a YAML/JSON file or a built-in name"
             )
         text = path.read_text()
-        d = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+        d = json.loads(text) if path.suffix == ".json" else load_yaml(text, str(path))
         if not isinstance(d, dict):
             raise ValueError(f"embodiment spec {path} must be a mapping at the top level")
         return cls.from_dict(d, where=str(path))
@@ -489,12 +489,14 @@ def resolve_spec(spec: EmbodimentSpec | str | Path | None) -> EmbodimentSpec | N
         return spec
     text = str(spec)
     if text in builtin_specs():
-        d = yaml.safe_load(resources.files("ervla.specs").joinpath(f"{text}.yaml").read_text())
+        d = load_yaml(
+            resources.files("ervla.specs").joinpath(f"{text}.yaml").read_text(), f"built-in spec {text}"
+        )
         return EmbodimentSpec.from_dict(d, where=f"built-in spec {text!r}")
     if Path(text).exists():
         return EmbodimentSpec.load(text)
     raise ValueError(
-        f"unknown embodiment spec {text!r}: not a file and not one of the built-ins {builtin_specs()}"
+        f"unknown embodiment spec {quote(text)}: not a file and not one of the built-ins {builtin_specs()}"
     )
 
 
@@ -505,7 +507,7 @@ def pose_width(fmt: str) -> int:
     rot = fmt.removeprefix("pos_")
     if not fmt.startswith("pos_") or rot not in ROTATION_WIDTH:
         allowed = ["matrix"] + [f"pos_{r}" for r in sorted(ROTATION_WIDTH) if r != "matrix"]
-        raise ValueError(f"pose format {fmt!r} is not known; use one of {allowed}")
+        raise ValueError(f"pose format {quote(fmt)} is not known; use one of {allowed}")
     return 3 + ROTATION_WIDTH[rot]
 
 
@@ -520,7 +522,7 @@ def _scenes(d: Any, cams: dict[str, CameraSpec], where: str) -> dict[str, dict[s
         for cam, cal in per_cam.items():
             w = f"{where}.{scene}.{cam}"
             if cam not in cams:
-                raise ValueError(f"{w}: {cam!r} is not one of the spec's cameras {sorted(cams)}")
+                raise ValueError(f"{w}: {quote(cam)} is not one of the spec's cameras {sorted(cams)}")
             _check_keys(cal, {"K", "T_world_cam", "image_size"}, set(), w)
             pose = _matrix(cal.get("T_world_cam"), (4, 4), f"{w}.T_world_cam")
             if pose is not None and cams[cam].is_wrist:
@@ -533,7 +535,7 @@ def _scenes(d: Any, cams: dict[str, CameraSpec], where: str) -> dict[str, dict[s
                     and all(isinstance(x, int) for x in size)
                 )
                 if not ok or min(size) <= 0:
-                    raise ValueError(f"{w}.image_size is {size!r}; give [width, height] in pixels")
+                    raise ValueError(f"{w}.image_size is {quote(size)}; give [width, height] in pixels")
                 size = (int(size[0]), int(size[1]))
             out[str(scene)][cam] = SceneCamera(_matrix(cal.get("K"), (3, 3), f"{w}.K"), pose, size)
     return out
@@ -541,7 +543,7 @@ def _scenes(d: Any, cams: dict[str, CameraSpec], where: str) -> dict[str, dict[s
 
 def _choice(value: Any, allowed: tuple[str, ...], where: str) -> Any:
     if value not in allowed:
-        raise ValueError(f"{where} is {value!r}; use one of {list(allowed)}")
+        raise ValueError(f"{where} is {quote(value)}; use one of {list(allowed)}")
     return value
 
 
@@ -572,7 +574,7 @@ def _vector3(value: Any, where: str) -> tuple[float, float, float]:
     try:
         v = tuple(float(x) for x in value)
     except (TypeError, ValueError) as e:
-        raise ValueError(f"{where} must be 3 numbers (x, y, z in metres), got {value!r}") from e
+        raise ValueError(f"{where} must be 3 numbers (x, y, z in metres), got {quote(value)}") from e
     if len(v) != 3:
         raise ValueError(f"{where} must be 3 numbers (x, y, z in metres), got {len(v)}")
     return v  # type: ignore[return-value]
