@@ -6,8 +6,9 @@ field pruning. Episode-level stages run once; frame-level stages are vectorized 
 
 A dataset run (see `annotate_dataset`) is resumable: workers return each episode's serialised document,
 the driver writes it atomically to `episodes/episode_XXXXXX.json` and then appends one line to
-`manifest.jsonl` (fsynced). A killed run restarted with the same config skips the manifest's episodes and
-rewrites any episode whose file landed without its manifest line (same content: every stage is
+`manifest.jsonl` (fsynced). A killed run restarted with the same config skips the manifest's episodes (those
+whose source episode is unchanged: `ervla.annotate.provenance`) and rewrites any episode whose file landed
+without its manifest line (same content: every stage is
 deterministic), so nothing is lost or duplicated. A different config in the same folder is refused.
 """
 
@@ -43,6 +44,7 @@ from ervla.annotate.schema import build_frames, episode_document, episode_path, 
 from ervla.annotate.segment import segment_episode
 from ervla.annotate.trajectory import future_points
 from ervla.data.episode import Episode, EpisodeError
+from ervla.data.fingerprint import episode_fingerprint
 from ervla.io_utils import atomic_write_json
 
 logger = logging.getLogger(__name__)
@@ -67,6 +69,7 @@ class EpisodeResult:
     gripper_labels: dict[str, int] = field(default_factory=dict)  # static view -> frames with a gripper label
     gripper_missing: dict[str, str] = field(default_factory=dict)  # static view -> why it has none
     seconds: float = 0.0  # wall time in the worker
+    source_fingerprint: str | None = None  # content fingerprint of the episode annotated (done/filtered)
 
 
 def episode_key(ep: Episode) -> str:
@@ -111,11 +114,17 @@ def annotate_episode(
     t0 = time.perf_counter()
     words = words or (AxisWords.of(cfg.movement.axis_words) if cfg.movement.axis_words else AxisWords())
     pos = episode_index if position is None else position
+    source = episode_fingerprint(ep)  # what a resumed run and `ervla corpus build` check the episode against
     problems = check_episode(ep, cfg.quality)
     if problems:
         counts = Counter(k for k, _ in problems[:1])  # one episode, one reason counted
         return EpisodeResult(
-            pos, episode_index, "filtered", counts=dict(counts), reasons=[m for _, m in problems]
+            pos,
+            episode_index,
+            "filtered",
+            counts=dict(counts),
+            reasons=[m for _, m in problems],
+            source_fingerprint=source,
         )
     T = ep.length
     counts: Counter = Counter()
@@ -207,6 +216,7 @@ def annotate_episode(
         vocabulary=list(vocab),
         segments=[[s.start, s.end, s.cause] for s in seg.segments],
         plan={"source": plan.source, "backend": plan.backend, "reason": plan.reason},
+        source_fingerprint=source,
     )
     for rec in doc["frames"]:
         rec["plan_source"] = plan.source  # provenance of Planning.* on every frame: vlm / rule / fallback
@@ -224,6 +234,7 @@ def annotate_episode(
         gripper_labels=labels,
         gripper_missing=missing,
         seconds=time.perf_counter() - t0,
+        source_fingerprint=source,
     )
 
 
@@ -393,4 +404,5 @@ def manifest_entry(res: EpisodeResult) -> dict[str, Any]:
         "gripper_missing": res.gripper_missing,
         "reasons": [r[:1000] for r in res.reasons[:5]],
         "seconds": round(res.seconds, 4),
+        "source_fingerprint": res.source_fingerprint,
     }

@@ -2,7 +2,9 @@
 
 Output folder (default `<dataset>/annotations/ecot`, see `ervla.annotate.schema`): run.json (config
 fingerprint), config.json (the resolved config, axis words and dataset), manifest.jsonl (one line per
-finished episode), episodes/*.json, frames.parquet (written once every selected episode is done),
+finished episode, with the content fingerprint of the episode it was made from: a resumed run re-annotates
+the episodes whose content changed, `ervla.annotate.provenance`), episodes/*.json, frames.parquet (written
+once every selected episode is done),
 report.json (counts over the whole folder) and frame.schema.json. The planner cache lives beside it in
 `<dataset>/annotations/.cache/planner`, so it survives --overwrite.
 """
@@ -31,6 +33,7 @@ from ervla.annotate.pipeline import (
     run_task,
     source_for,
 )
+from ervla.annotate.provenance import changed_episodes
 from ervla.annotate.quality import by_family, total
 from ervla.annotate.schema import default_out, episode_path, write_index
 from ervla.io_utils import atomic_write_bytes, atomic_write_json
@@ -45,7 +48,7 @@ class RunSummary:
     out: Path  # output folder
     episodes: int  # episodes selected
     annotated: int  # episodes annotated by this run
-    resumed: int  # episodes found finished by an earlier run and skipped
+    resumed: int  # episodes found finished by an earlier run and skipped (their source unchanged)
     filtered: int  # selected episodes removed by quality family 1 (all runs)
     frames: int  # annotated frames of the selected episodes (all runs)
     planner_calls: int  # planner requests made by this run
@@ -124,6 +127,21 @@ def annotate_dataset(
         "axis_words": dict(zip(("+x", "-x", "+y", "-y", "+z", "-z"), words.as_tuple(), strict=True)),
     }
     done = prepare_out(out, cfg, meta, overwrite)
+    changed, unrecorded = changed_episodes(src, done, positions, indices)
+    if changed:
+        logger.warning(
+            "%s: %d episode(s) changed since they were annotated (content fingerprint differs: episode_index "
+            "%s); re-annotating exactly those",
+            out, len(changed), ", ".join(map(str, changed[:10])) + (" ..." if len(changed) > 10 else ""),
+        )  # fmt: skip
+        for i in changed:
+            del done[i]
+    if unrecorded:
+        logger.warning(
+            "%s: %d finished episode(s) were annotated by an older ervla and record no source fingerprint, "
+            "so a change of the dataset since cannot be seen; they are kept (--overwrite redoes them)",
+            out, len(unrecorded),
+        )  # fmt: skip
     todo = [p for p in positions if indices[p] not in done]
     resumed = len(positions) - len(todo)
     if resumed:

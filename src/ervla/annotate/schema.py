@@ -18,8 +18,10 @@ Storage, next to the dataset (LeRobot folder: `<dataset>/annotations/ecot/`; HDF
     episodes/episode_XXXXXX.json   {"format", "episode_index", "episode_id", "num_frames", "frames":
                                     [{"frame_index": t, "ecot": <frame>}, ...]}  (one per episode)
     frames.parquet                 episode_index int64, episode_id string, frame_index int64, ecot string
-                                   (the frame JSON); the trainer joins on (episode_index, frame_index),
-                                   or (episode_id, frame_index) via load_annotations(out, by="id")
+                                   (the frame JSON), source_fingerprint string (of the episode it was made
+                                   from; null before fingerprints existed, see `ervla.annotate.provenance`);
+                                   the trainer joins on (episode_index, frame_index), or (episode_id,
+                                   frame_index) via load_annotations(out, by="id")
     manifest.jsonl, run.json, config.json, report.json, frame.schema.json
 """
 
@@ -220,12 +222,28 @@ def load_annotations(out: str | Path, by: str = "index") -> dict[tuple[Any, int]
     return {(d[col], r["frame_index"]): r["ecot"] for d in iter_documents(out) for r in d["frames"]}
 
 
+def annotation_fingerprints(out: str | Path, by: str = "id") -> dict[Any, str | None]:
+    """episode_id (by="index": episode_index) -> the source fingerprint its annotation recorded (None: made
+    before fingerprints existed), read from where `load_annotations` reads the annotations themselves."""
+    col = "episode_index" if by == "index" else "episode_id"
+    idx = Path(out) / INDEX_FILE
+    if idx.exists():
+        import pyarrow.parquet as pq
+
+        names = pq.read_schema(idx).names
+        t = pq.read_table(idx, columns=[c for c in (col, "source_fingerprint") if c in names])
+        keys = t[col].to_pylist()
+        fps = t["source_fingerprint"].to_pylist() if "source_fingerprint" in names else [None] * len(keys)
+        return dict(zip(keys, fps, strict=True))
+    return {d[col]: d.get("source_fingerprint") for d in iter_documents(out)}
+
+
 def write_index(out: str | Path, episode_indices: Sequence[int]) -> Path:
     """frames.parquet from the episode files (atomic), one row per (episode_index, frame_index)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    eps, ids, fr, js = [], [], [], []
+    eps, ids, fr, js, fps = [], [], [], [], []
     for i in sorted(episode_indices):
         doc = load_episode(out, i)
         for rec in doc["frames"]:
@@ -233,12 +251,14 @@ def write_index(out: str | Path, episode_indices: Sequence[int]) -> Path:
             ids.append(doc["episode_id"])
             fr.append(rec["frame_index"])
             js.append(json.dumps(rec["ecot"], separators=(",", ":")))
+            fps.append(doc.get("source_fingerprint"))
     table = pa.table(
         {
             "episode_index": pa.array(eps, pa.int64()),
             "episode_id": pa.array(ids, pa.string()),
             "frame_index": pa.array(fr, pa.int64()),
             "ecot": pa.array(js, pa.string()),
+            "source_fingerprint": pa.array(fps, pa.string()).dictionary_encode(),
         }
     )
     target = Path(out) / INDEX_FILE

@@ -2,7 +2,9 @@
 annotations) from any dataset `ervla.data.source.open_source` reads, ready for `ervla train --corpus DIR`.
 
 The annotations default to the ones `ervla annotate DATASET` writes (`<dataset>/annotations/ecot`); frames
-without one get a null CoT (they still train the action expert, /no_cot).
+without one get a null CoT (they still train the action expert, /no_cot). Annotations made from other
+content than the dataset's episodes now hold (an edit after annotation, another dataset's folder) are
+refused by name (`ervla.annotate.provenance`); corpus.json records the fingerprints of both sources.
 """
 
 from __future__ import annotations
@@ -130,6 +132,15 @@ def run_corpus_build(args: CorpusBuildArgs) -> int:
         raise FileNotFoundError(f"DATASET {args.dataset} does not exist; give a LeRobot folder or HDF5 file")
     ann_dir = annotations_dir(args)
     annotations = load_annotations(ann_dir, by="id") if ann_dir is not None else None
+    source = {}
+    if ann_dir is not None:  # annotations join by (episode_id, frame): they must be of these very episodes
+        from ervla.annotate.provenance import annotations_digest, check_annotations_match
+        from ervla.annotate.schema import annotation_fingerprints
+        from ervla.data.source import open_source
+
+        recorded = annotation_fingerprints(ann_dir)
+        check_annotations_match(open_source(args.dataset, args.spec), recorded, ann_dir, args.dataset)
+        source["annotations_fingerprint"] = annotations_digest(ann_dir)
     if annotations is None:
         logger.warning(
             "no annotations for %s (run `ervla annotate %s` first for CoT); shards carry actions only",
@@ -137,7 +148,7 @@ def run_corpus_build(args: CorpusBuildArgs) -> int:
             args.dataset,
         )
     name = args.name or args.dataset.stem
-    kwargs: dict = {"annotations": annotations, "image_format": args.image_format}
+    kwargs: dict = {"annotations": annotations, "image_format": args.image_format, "source": source}
     if args.views:
         kwargs["views"] = args.views
     out = convert_dataset(

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from ervla.data.episode import Episode
+from ervla.data.fingerprint import combined_fingerprint, episode_fingerprint
 from ervla.data.outliers import DEFAULT_THRESHOLD, OutlierError, dataset_outliers
 from ervla.io_utils import hold_directory_lock
 
@@ -138,16 +139,19 @@ def staged_directory(target: str | os.PathLike) -> Iterator[Path]:
 
 # ---- conversion -------------------------------------------------------------------------------------
 def checked_episodes(
-    src: Any, report: ConversionReport, skip_invalid: bool, arrays: list
+    src: Any, report: ConversionReport, skip_invalid: bool, arrays: list, fingerprints: list | None = None
 ) -> Iterator[Episode]:
     """Each readable episode with its frames decoded in full; failures are skipped (counted) or raised.
 
     `arrays` collects (episode id, actions, states) for the outlier screen; states use the continuous
     rot6d rotation (axis-angle jumps by 2 pi near half turns, which would look like outliers).
+    `fingerprints` collects (episode id, `episode_fingerprint`) of the episodes converted (the source the
+    corpus records).
     """
     for i in range(len(src)):
         try:
             ep = src.episode(i)
+            fp = episode_fingerprint(ep) if fingerprints is not None else None  # before the frames decode
             frames = {v: np.ascontiguousarray(np.asarray(f[:], dtype=np.uint8)) for v, f in ep.frames.items()}
             for v, f in frames.items():
                 if f.shape[0] != ep.length:
@@ -164,6 +168,8 @@ def checked_episodes(
                 f.close()
         ep = dataclasses.replace(ep, frames=frames)
         arrays.append((ep.episode_id, np.asarray(ep.actions), ep.state_vector("rot6d")))
+        if fingerprints is not None:
+            fingerprints.append((ep.episode_id, fp))
         report.converted += 1
         yield ep
 
@@ -186,6 +192,9 @@ def convert(
     src = open_source(path, spec)
     report = ConversionReport(out=str(out), episodes=len(src))
     arrays: list[tuple[str, np.ndarray, np.ndarray]] = []
+    fingerprints: list[tuple[str, str]] = []  # (episode id, content fingerprint) of the converted episodes
+    given = dict(kwargs.pop("source", None) or {})
+    kwargs["source"] = lambda: {**given, "dataset_fingerprint": combined_fingerprint(fingerprints)}
     local = "://" not in str(out) or str(out).startswith("file://")
     target = Path(str(out).removeprefix("file://"))
     with staged_directory(target) if local else contextlib.nullcontext(None) as tmp:
@@ -197,7 +206,8 @@ def convert(
             if fs.exists(root):
                 fs.rm(root, recursive=True)
         try:
-            write_corpus(checked_episodes(src, report, skip_invalid, arrays), where, name, **kwargs)
+            episodes = checked_episodes(src, report, skip_invalid, arrays, fingerprints)
+            write_corpus(episodes, where, name, **kwargs)
         except ValueError as e:
             if report.converted == 0:
                 first = "; ".join(f"#{k}: {v[:200]}" for k, v in list(report.skipped.items())[:3])

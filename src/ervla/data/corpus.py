@@ -95,9 +95,12 @@ def write_corpus(
     jpeg_quality: int = 95,
     frames_per_shard: int = 2048,
     row_group_size: int = 64,
+    source: Mapping[str, Any] | Callable[[], Mapping[str, Any]] | None = None,
 ) -> str:
     """Episodes -> a shard folder at `out` (path or fsspec URL). annotations: (episode_id, frame) -> frame
-    JSON (a callable or a mapping); frames without one get a null `cot`. Returns `out`."""
+    JSON (a callable or a mapping); frames without one get a null `cot`. source: the fingerprints of what
+    the corpus was built from (or a callable giving them once every episode is read), recorded in corpus.json
+    (part of the corpus identity a training run checks on --resume). Returns `out`."""
     fs, root = fsspec.core.url_to_fs(out)
     fs.makedirs(root, exist_ok=True)
     ep_rows: dict[str, list] = {k: [] for k in ("episode", "episode_id", "instruction", "length")}
@@ -187,6 +190,8 @@ def write_corpus(
         "image_format": image_format,
         "shards": shards,
     }
+    if source is not None:
+        meta["source"] = dict(source() if callable(source) else source)
     # corpus.json last: a folder without it is an unfinished write and is refused by `Corpus`
     with fs.open(f"{root}/{META_FILE}", "w") as f:
         f.write(json.dumps(meta, indent=2))

@@ -21,6 +21,7 @@ Nothing is ever unpickled: only numeric datasets, strings and JSON are read.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -118,6 +119,14 @@ class Hdf5Frames:
 
     def __repr__(self) -> str:
         return f"Hdf5Frames({self.path.name}:{self.dataset}, shape={self.shape}, flip={self.flip!r})"
+
+    def content_digest(self) -> str:
+        """What `ervla.data.fingerprint` records of these frames: the stored pixels of the episode's steps."""
+        h = hashlib.sha256(f"hdf5:{self.shape}:{self.dtype}:{self.flip}".encode())
+        ds = _open(self.path)[self.dataset]
+        for lo in range(0, self.shape[0], 64):  # a bounded slab at a time
+            h.update(np.ascontiguousarray(ds[lo : min(lo + 64, self.shape[0])]).tobytes())
+        return f"hdf5:{h.hexdigest()}"
 
     def _read(self, idx: np.ndarray) -> np.ndarray:
         """steps (k,) -> frames (k, H, W, 3), un-flipped."""

@@ -12,6 +12,7 @@ PNG/JPEG bytes stored in parquet ("image" features).
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import logging
 import math
@@ -419,6 +420,14 @@ class VideoFrames(_LazyFrames):
         self._container: Any = None
         self._cache: tuple[int, np.ndarray] | None = None  # (first index, frames) of the last decoded run
 
+    def content_digest(self) -> str:
+        """What `ervla.data.fingerprint` records of these frames: the video file's bytes and the episode's
+        place in it (no decoding)."""
+        from ervla.data.fingerprint import file_digest
+
+        place = [self.start_s, self._segment, self.length, self.fps, self.flip, self._size]
+        return f"video:{file_digest(self.path)}:{place}"
+
     # ---- header ---------------------------------------------------------------------------------------
     def _probe(self) -> None:
         info = probe_video(self.path)
@@ -572,6 +581,15 @@ class ImageFrames(_LazyFrames):
         self.flip: Flip = flip
         self.camera, self.episode = camera, episode
         self.shape = (len(self._items), int(height), int(width), 3)
+
+    def content_digest(self) -> str:
+        """What `ervla.data.fingerprint` records of these frames: every encoded image's bytes."""
+        h = hashlib.sha256(f"images:{self.shape}:{self.flip}".encode())
+        for i, data in enumerate(self._items):
+            data = data if data is not None else self._loader(i) if self._loader is not None else b""
+            h.update(len(data).to_bytes(8, "little"))
+            h.update(data)
+        return f"images:{h.hexdigest()}"
 
     def _get(self, idx: np.ndarray) -> np.ndarray:
         from PIL import Image
