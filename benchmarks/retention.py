@@ -24,8 +24,6 @@ import logging
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 log = logging.getLogger("retention")
@@ -37,33 +35,6 @@ def _rows() -> dict[str, tuple[str, ...]]:
     from ervla.train.config import ABLATIONS
 
     return {**ABLATIONS, "full-insulation": ("model.knowledge_insulation=true",)}
-
-
-def paired_ci(a: list[int], b: list[int], n_boot: int = 2000, seed: int = 0) -> tuple[float, float, float]:
-    """mean(b) - mean(a) over paired questions, with a 95% percentile-bootstrap interval."""
-    x = np.asarray(b, float) - np.asarray(a, float)
-    rng = np.random.default_rng(seed)
-    boots = x[rng.integers(0, len(x), (n_boot, len(x)))].mean(1)
-    return float(x.mean()), float(np.quantile(boots, 0.025)), float(np.quantile(boots, 0.975))
-
-
-def knowledge(backbone: Path, vlm_dir: Path, questions: int, cache: Path) -> dict:
-    """Held-out knowledge of one VLM folder (cached as JSON beside it)."""
-    from ervla.data.vqa import VqaCorpus
-    from ervla.io_utils import atomic_write_json
-    from ervla.vlm.pretrain import PretrainConfig, Vlm, evaluate, majority_answers
-
-    if cache.is_file():
-        return json.loads(cache.read_text())
-    majority = majority_answers(VqaCorpus(vlm_dir / "corpora" / "train"))
-    cfg = PretrainConfig(eval_questions=questions, eval_boxes=0, seed=0)
-    vlm = Vlm.load(backbone)
-    out = {
-        s: evaluate(vlm, VqaCorpus(vlm_dir / "corpora" / s), cfg, majority)
-        for s in ("scenes", "compositions")
-    }
-    atomic_write_json(cache, out, indent=None)
-    return out
 
 
 def closed_loop(ckpt: Path, heads: dict[str, dict], episodes: int, cache: Path) -> dict:
@@ -120,6 +91,7 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     from ervla.experiments.stages import build_sim_corpus
     from ervla.train.config import get_train_preset
+    from ervla.vlm.retention import knowledge, retention
     from learning import train
 
     table = _rows()
@@ -163,16 +135,9 @@ def main() -> None:
             )
             cl = closed_loop(ckpt, heads, args.episodes, run / "closed_loop.json") if args.episodes else {}
             res = {"train_min": wall / 60, "closed_loop": cl}
-            for s in ("scenes", "compositions"):
-                a, b = before[s], after[s]
-                assert a["questions"] == b["questions"], "the same questions before and after"
-                d, lo, hi = paired_ci(a["correct"], b["correct"])
-                res[s] = {
-                    "accuracy": b["short_accuracy"],
-                    "delta": d,
-                    "delta_ci95": [lo, hi],
-                    "answer_nll": b["answer_nll"],
-                    "nll_delta": b["answer_nll"] - a["answer_nll"],
+            for s, r in retention(before, [after]).items():
+                res[s] = {"accuracy": r["after"], "answer_nll": after[s]["answer_nll"]} | {
+                    k: r[k] for k in ("delta", "delta_ci95", "nll_delta")
                 }
             report["rows"][f"{row}/s{seed}"] = res
             (out / "retention.json").write_text(json.dumps(report, indent=2))

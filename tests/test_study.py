@@ -159,3 +159,37 @@ def test_study_caches_runs_and_evaluations_and_refuses_a_changed_recipe(tmp_path
     assert rows.keys() == first["rows"].keys()
     for row, modes in rows.items():
         assert modes["no_cot"]["episodes"] == first["rows"][row]["no_cot"]["episodes"] == 1
+
+
+def test_quick_study_reports_knowledge_retention_per_row(tmp_path, tiny_backbone_dir):
+    """--knowledge: the rows start from a `vlm pretrain` folder's backbone and each reports its held-out VQA
+    accuracy before -> after action training, paired over the same questions; end-to-end flow gradients
+    move the backbone's answers (the NLL changes), and the table shows the column."""
+    from ervla.vlm.corpus import KnowledgeDataConfig
+    from ervla.vlm.pretrain import PretrainConfig, pretrain
+
+    vlm = tmp_path / "vlm"
+    data = KnowledgeDataConfig(train_scenes=3, eval_scenes=2, seed=5)
+    pretrain(PretrainConfig(
+        out=str(vlm), base=str(tiny_backbone_dir), data=data, steps=1, batch_size=2, warmup_steps=1,
+        eval_every=0, eval_questions=8, eval_boxes=0, eval_batch=8,
+    ))  # fmt: skip
+    out = tmp_path / "study"
+    argv = ["study", "ablations", "--quick", "--out", str(out), "--rows", "No Choice (E2E)",
+            "--knowledge", str(vlm), "--knowledge-questions", "12"]  # fmt: skip
+    assert main(argv) == 0
+    result = json.loads((out / "study.json").read_text())
+    before = json.loads((out / "knowledge_before-q12.json").read_text())
+    after = json.loads(next((out / "runs").glob("*/seed-0/knowledge_after-q12.json")).read_text())
+    r = result["retention"]["No Choice (E2E)"]
+    for split in ("scenes", "compositions"):
+        assert after[split]["questions"] == before[split]["questions"]  # paired: the same questions
+        assert r[split]["before"] == before[split]["short_accuracy"]
+        assert r[split]["after"] == after[split]["short_accuracy"]
+        assert r[split]["delta"] == pytest.approx(r[split]["after"] - r[split]["before"])
+        assert r[split]["delta_ci95"][0] <= r[split]["delta"] <= r[split]["delta_ci95"][1]
+    assert r["scenes"]["nll_delta"] != 0.0  # end-to-end action gradients reached the VLM
+    assert "VQA scenes before -> after" in (out / "table.md").read_text()
+    bad = ["study", "ablations", "--quick", "--out", str(tmp_path / "s2"), "--knowledge", str(tmp_path)]
+    assert main([*bad, "--rows", "ERVLA"]) != 0
+    assert not (tmp_path / "s2" / "data").exists()  # refused before any work

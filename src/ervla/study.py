@@ -91,6 +91,10 @@ class StudyArgs:
     quick: bool = False  # seconds: 1 demo at 64 px, 2 steps, 1 short episode, 1 seed (a smoke run)
     # backbones study: tiny family names or model ids (hub id / folder / preset); () = every tiny family
     families: tuple[str, ...] = ()
+    # an `ervla vlm pretrain` folder: every row starts from its backbone/ (unless --backbone) and reports the
+    # backbone's held-out VQA accuracy before / after action training beside its SR (knowledge retention)
+    knowledge: Path | None = None
+    knowledge_questions: int = 600  # held-out short-answer questions per split for retention (0 = all)
 
 
 def _train(args: StudyArgs, row: str, seed: int, corpus: str, steps: int, run: Path) -> Path:
@@ -147,18 +151,25 @@ def _run_one(job: tuple[StudyArgs, str, int, str, int, Path, int, int | None, in
 
         torch.set_num_threads(threads)
     ckpt = _train(args, row, seed, corpus, steps, run)
-    return (
-        row,
-        seed,
-        {mode: evaluate_checkpoint(args, ckpt, mode, episodes, max_steps) for mode in row_modes(row, args)},
-    )
+    evals = {
+        mode: evaluate_checkpoint(args, ckpt, mode, episodes, max_steps) for mode in row_modes(row, args)
+    }
+    after = None
+    if args.knowledge is not None:
+        from ervla.vlm.retention import knowledge
+
+        q = args.knowledge_questions
+        after = knowledge(ckpt / "backbone", args.knowledge, q, run / f"knowledge_after-q{q}.json")
+    return row, seed, evals, after
 
 
 def format_table(result: dict) -> str:
     """Markdown: one line per (row, mode), the paper's number and both rankings, then what it resolves."""
+    ret = result.get("retention") or {}
     lines = [
-        "| row | mode | SR | 95% CI | progress | SR by tier | paper LIBERO-Plus | rank (ours / paper) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| row | mode | SR | 95% CI | progress | SR by tier | paper LIBERO-Plus | rank (ours / paper) |"
+        + (" VQA scenes before -> after (change, 95% CI) |" if ret else ""),
+        "|---|---|---|---|---|---|---|---|" + ("---|" if ret else ""),
     ]
     entries = [(row, mode, s) for row, modes in result["rows"].items() for mode, s in modes.items()]
     sr = {row: max(m["success_rate"] for m in modes.values()) for row, modes in result["rows"].items()}
@@ -172,6 +183,7 @@ def format_table(result: dict) -> str:
             f"| {row} | {mode} | {s['success_rate']:.2f} | [{lo:.2f}, {hi:.2f}] | {s['progress']:.2f} | "
             f"{tiers} | {PAPER_LIBERO_PLUS.get(row, float('nan')):.1f} | "
             f"{rank_ours[row]} / {rank_paper.get(row, '-')} |"
+            + (f" {_retention_cell(ret[row]['scenes'])} |" if ret else "")
         )
     best = {
         row: max(modes.values(), key=lambda m: m["success_rate"]) for row, modes in result["rows"].items()
@@ -188,6 +200,11 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _retention_cell(r: dict) -> str:
+    lo, hi = r["delta_ci95"]
+    return f"{r['before']:.2f} -> {r['after']:.2f} ({r['delta']:+.2f} [{lo:+.2f}, {hi:+.2f}])"
+
+
 def run_study(args: StudyArgs) -> dict:
     """Train and evaluate every row; writes out/study.json and out/table.md; returns the result."""
     if args.study == "backbones":
@@ -195,11 +212,17 @@ def run_study(args: StudyArgs) -> dict:
 
         return run_backbone_study(args)
     from ervla.policy import PolicyConfig
+    from ervla.vlm.retention import retention
 
     try:  # PolicyConfig validates the field (one place), before any row trains
         PolicyConfig(noise_scale=args.noise_scale)
     except ValueError as e:
         raise ValueError(f"--noise-scale {args.noise_scale!r}: {e}") from None
+    if args.knowledge is not None and not (Path(args.knowledge) / "backbone" / "config.json").is_file():
+        raise ValueError(
+            f"--knowledge {args.knowledge} has no backbone/config.json; give the folder "
+            "`ervla vlm pretrain --out` wrote"
+        )
     unknown = [r for r in args.rows if r not in ROWS]
     if unknown:
         raise ValueError(f"--rows {unknown} unknown; choose from {list(ROWS)}")
@@ -212,6 +235,15 @@ def run_study(args: StudyArgs) -> dict:
     corpus = str(args.corpus) if args.corpus is not None else build_sim_corpus(
         out / "data", args.tasks, args.layout_spread, demos, expert_seed=args.expert_seed, image_size=size
     )  # fmt: skip
+    before = None
+    if args.knowledge is not None:
+        from ervla.vlm.retention import knowledge
+
+        kb = Path(args.knowledge) / "backbone"
+        if args.backbone is None:
+            args = replace(args, backbone=str(kb))
+        q = args.knowledge_questions
+        before = knowledge(Path(args.backbone), args.knowledge, q, out / f"knowledge_before-q{q}.json")
     if args.backbone is None:
         from ervla.model.config import TINY_BACKBONE_DIR
         from ervla.train.config import get_train_preset
@@ -236,17 +268,18 @@ def run_study(args: StudyArgs) -> dict:
     threads = max(1, len(os.sched_getaffinity(0)) // n_par) if n_par > 1 else 0
     payload = [(args, row, seed, corpus, steps, run, episodes, max_steps, threads) for row, seed, run in jobs]
     done: dict[tuple[str, int], dict[str, list[dict]]] = {}
+    afters: dict[tuple[str, int], dict] = {}
     if n_par == 1:
         for job in payload:
-            row, seed, res = _run_one(job)
-            done[(row, seed)] = res
+            row, seed, res, after = _run_one(job)
+            done[(row, seed)], afters[(row, seed)] = res, after
     else:
         from ervla.annotate.executors import PoolExecutor
 
         pool = PoolExecutor(n_par)  # spawned workers that die with this process
         try:
-            for row, seed, res in pool.map_unordered(_run_one, payload):
-                done[(row, seed)] = res
+            for row, seed, res, after in pool.map_unordered(_run_one, payload):
+                done[(row, seed)], afters[(row, seed)] = res, after
                 log.info("%s seed %d done (%d of %d runs)", row, seed, len(done), len(payload))
         finally:
             pool.close()
@@ -264,6 +297,10 @@ def run_study(args: StudyArgs) -> dict:
         "perturbations": args.perturbations, "overrides": [*BASE_OVERRIDES, *args.set],
         "noise_scale": args.noise_scale,
         "rows": rows,
+        "knowledge": None if args.knowledge is None else str(args.knowledge),
+        "retention": {} if before is None else {
+            row: retention(before, [afters[(row, seed)] for seed in seeds]) for row in rows
+        },
         "note": (f"{len(seeds)} seed(s) x {episodes} episode(s) per row and mode, {steps} steps each, "
                  f"the DiT sampled at noise scale {args.noise_scale:g}; the paper's numbers are LIBERO-Plus "
                  "totals of Qwen3-VL-4B runs, so only orderings compare."),
