@@ -4,7 +4,10 @@ arrow keys), the actions (and the EE state) as line charts with a cursor at the 
 labelled colour per dimension, and the Embodied-CoT fields of the frame (from `ervla annotate`).
 
 No server and no network: frames are embedded as JPEG data URIs, the charts are inline SVG, the script
-is a few lines of plain JavaScript. The page is written atomically and honours the umask.
+is a few lines of plain JavaScript. The page is written atomically and honours the umask. Text from the
+dataset (its path, camera names, tasks, CoT) is data, never markup: escaped where it is HTML, and the
+embedded JSON has no `<` (`ervla.untrusted.json_for_html`), so a `</script>` or `<!--<script>` in it
+cannot end or swallow a script.
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ from typing import Any
 
 import numpy as np
 import tyro
+
+from ervla.untrusted import json_for_html
 
 logger = logging.getLogger(__name__)
 
@@ -215,11 +220,11 @@ def episode_section(ep: Any, doc: dict | None, views: list[str], args: ViewArgs)
         for v in views
     )
     annotated = f"{len(by_frame)} of {T} frames annotated" if doc else "not annotated"
-    blob = json.dumps(data).replace("</", "<\\/")
+    blob = json_for_html(data)  # no '<' at all: '</script>' and '<!--<script>' in CoT text stay data
     return (
         f'<section class="episode" tabindex="0"><h2>episode {html.escape(ep.episode_id)}: '
         f"{html.escape(ep.instruction)}</h2><p>{T} steps at {ep.fps:g} Hz, {annotated}; "
-        f"views: {', '.join(views)}. Drag the slider or use the arrow keys. {LEGEND}</p>"
+        f"views: {html.escape(', '.join(views))}. Drag the slider or use the arrow keys. {LEGEND}</p>"
         f'<div class="views">{figures}</div><div class="controls"><button class="play">play</button>'
         f'<input class="t" type="range" min="0" max="{len(ts) - 1}" value="0"><span class="tlabel"></span>'
         f"</div><div>{''.join(charts)}</div><h3>Embodied-CoT of this frame</h3><table>"
