@@ -31,6 +31,8 @@ LAYERS: dict[str, int] = {
     "ervla.overrides": 0,
     "ervla.hub": 0,
     "ervla.paths": 0,
+    "ervla.integrity": 0,
+    "ervla.locks": 0,
     "ervla.untrusted": 0,  # hostile text made inert: bounded quotes, bounded YAML, JSON inside HTML
     "ervla.stats": 0,
     # 1 the one in-memory episode format, its readers/writers, corpora and normalization

@@ -55,6 +55,7 @@ from ervla.data.normalize import Normalizer, NormMode, PaddedNormalizer
 from ervla.data.samples import DeltaConfig
 from ervla.data.stats import DatasetStats, FeatureStats
 from ervla.geometry import wrap_angle
+from ervla.integrity import verify_checkpoint, write_manifest
 from ervla.io_utils import atomic_write_json
 from ervla.model.ar import model_class
 from ervla.model.config import ERVLAConfig
@@ -435,6 +436,8 @@ class ErvlaPolicy:
         observation spec of the others, used by `with_embodiment` and `save`); source: the folder it was
         loaded from (errors name it)."""
         self.source = source
+        # sha256 over the folder's files (`ervla.integrity`): set by `load` and `save`, None in memory only
+        self.fingerprint: str | None = None
         name = embodiment or (observation.embodiment if observation is not None else None)
         name = name or (embodiments.default if embodiments is not None else DEFAULT_EMBODIMENT)
         if embodiments is None:
@@ -531,7 +534,7 @@ class ErvlaPolicy:
         else:
             entry = self._embodiment_meta.get(name, {})
             limits, obs = _embodiment_entry(entry, stats, (self.state_key, self.action_key), name, "policy")
-        return ErvlaPolicy(
+        other = ErvlaPolicy(
             self.model,
             self.processor,
             stats,
@@ -548,6 +551,8 @@ class ErvlaPolicy:
             embodiment_meta=self._embodiment_meta,
             source=self.source,
         )
+        other.fingerprint = self.fingerprint  # the same folder's files
+        return other
 
     def new_session(self) -> PolicySession:
         """A client session sharing this model with its own episode state (what `ervla serve` uses)."""
@@ -740,6 +745,7 @@ class ErvlaPolicy:
             delta=self.delta,
             per_embodiment=per,
         )
+        self.fingerprint = write_manifest(path)  # last: it covers every file written above
 
     def _head_chunk(self, out: Mapping[str, Any]) -> torch.Tensor:
         """The chunk of the head `cfg.use_choice` picks (B, T, D); a missing choice branch is an error,
@@ -759,9 +765,15 @@ class ErvlaPolicy:
         torch_dtype: str | None = None,
         action_limits: str | Path | None = None,
         embodiment: str | None = None,
+        verify: bool = True,
         **cfg_overrides: Any,
     ) -> ErvlaPolicy:
         """Config, weights, processor and normalization stats from one folder written by `save`.
+
+        verify: check every file against the folder's manifest first (`ervla.integrity`): a missing,
+        added, truncated or altered file is a `CheckpointError` naming it; a folder saved before manifests
+        existed loads with a warning that it is unverified. False skips the check (the fingerprint is
+        then computed over the files as they are). Either way `policy.fingerprint` is the folder's.
 
         embodiment: which of the checkpoint's embodiments to act as (None = its default); a folder of one
         unnamed embodiment (written before embodiments.json) takes the name given here.
@@ -776,6 +788,7 @@ class ErvlaPolicy:
             raise FileNotFoundError(
                 f"{path} has no {POLICY_FILE}; point to a folder written by ErvlaPolicy.save"
             )
+        fingerprint = verify_checkpoint(path, verify)  # before any file of it is read
         meta = json.loads((path / POLICY_FILE).read_text())
         if meta.get("format") != POLICY_FORMAT:
             raise ValueError(
@@ -823,7 +836,7 @@ class ErvlaPolicy:
         model = model_class(model_cfg).from_pretrained(path, torch_dtype=torch_dtype)
         # T is the model config's; the processor's saved copy is checked against it, never trusted alone
         processor = ErvlaProcessor.from_pretrained(path / BACKBONE_DIR, action_horizon=model_cfg.horizon)
-        return cls(
+        policy = cls(
             model,
             processor,
             stats,
@@ -840,6 +853,8 @@ class ErvlaPolicy:
             embodiment_meta=per_meta,
             source=str(path),
         )
+        policy.fingerprint = fingerprint
+        return policy
 
 
 def no_choice_head_error(model: Any, where: str) -> str:

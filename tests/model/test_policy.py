@@ -11,6 +11,7 @@ import torch
 
 from ervla.data.normalize import Normalizer
 from ervla.data.stats import DatasetStats, RunningStats
+from ervla.integrity import write_manifest
 from ervla.model.config import tiny
 from ervla.model.ervla import ERVLA
 from ervla.policy import ActionLimits, ErvlaPolicy, NonFiniteActionError, PolicyConfig
@@ -233,6 +234,7 @@ def test_stats_of_another_width_fail_before_the_weights_load(policy, tmp_path, m
         rs.update(rng.normal(size=(100, d)))
         feats[key] = rs.result()
     DatasetStats.build(feats).save(tmp_path / "p" / "stats.json")
+    write_manifest(tmp_path / "p")  # recorded, so the stats check (not the manifest's) refuses it
 
     def no_weights(*a, **k):
         raise AssertionError("weights were loaded before the stats were checked")

@@ -208,6 +208,7 @@ def test_a_folder_written_before_embodiments_loads_as_one_named_embodiment(tiny_
     one = _dataset_single()
     ErvlaPolicy(model, proc, one, cfg=PolicyConfig(seed=0)).save(tmp_path / "p")
     (tmp_path / "p" / EMBODIMENTS_FILE).unlink()  # the layout of before: stats.json + policy.json only
+    (tmp_path / "p" / "ervla_manifest.json").unlink()  # (and no manifest)
     meta = json.loads((tmp_path / "p" / "policy.json").read_text())
     for k in ("embodiment", "embodiments"):
         meta.pop(k)

@@ -49,6 +49,13 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
+from ervla.integrity import (
+    RESAVE_HINT,
+    CheckpointError,
+    check_safetensors,
+    check_state_dict,
+    state_dict_problems,
+)
 from ervla.model import kv_checkpoint
 from ervla.model.adapters import adapter_for, load_config, resolve_model_id
 from ervla.model.packing import is_packed, packed_attention_mask, segment_positions
@@ -290,7 +297,7 @@ class VLMBackbone(nn.Module):
     @classmethod
     def from_pretrained(cls, cfg: BackboneConfig) -> VLMBackbone:
         """Load `cfg.model_id` (hub id or folder), add the special tokens, restore our parameters if saved."""
-        from transformers import AutoModelForImageTextToText, AutoTokenizer
+        from transformers import AutoTokenizer
 
         model_id = resolve_model_id(cfg.model_id)
         config = load_config(model_id)  # refuses an unsupported family by name before any weights are read
@@ -299,7 +306,9 @@ class VLMBackbone(nn.Module):
         impl = adapter_for(config).attn_implementation(cfg.attn_implementation)
         if impl is not None:
             kwargs["attn_implementation"] = impl
-        vlm = AutoModelForImageTextToText.from_pretrained(model_id, **kwargs)
+        # a folder ervla saved holds every weight its config names: anything else is damage, never noise
+        strict = (Path(model_id) / EXTRAS_CONFIG).is_file()
+        vlm = load_checked_vlm(model_id, kwargs, strict)
         n_base = len(tokenizer)
         new = add_special_tokens(tokenizer, cfg.action_horizon)
         init_new_token_rows(vlm, tokenizer, new, n_base)
@@ -310,6 +319,11 @@ class VLMBackbone(nn.Module):
         extras = Path(cfg.model_id) / EXTRAS_WEIGHTS
         if extras.is_file():
             model._load_extras(Path(cfg.model_id))
+        elif strict:
+            raise CheckpointError(
+                f"{extras} is missing but {Path(cfg.model_id) / EXTRAS_CONFIG} says ERVLA saved this folder: "
+                f"the control-token parameters are gone; {RESAVE_HINT}"
+            )
         elif not new:
             logger.warning(
                 "%s already has ERVLA's special tokens but no %s; the control-token parameters start fresh",
@@ -389,11 +403,16 @@ class VLMBackbone(nn.Module):
                     f"BackboneConfig.{field}={getattr(self.cfg, field)} but the checkpoint {path} was saved "
                     f"with {field}={meta[field]}; set {field}={meta[field]} or start from the base VLM"
                 )
+        check_safetensors(path / EXTRAS_WEIGHTS)
         tensors = load_file(path / EXTRAS_WEIGHTS)
-        missing, unexpected = self.load_state_dict(tensors, strict=False)
-        missing = [k for k in missing if not k.startswith("vlm.")]
-        if missing or unexpected:
-            raise ValueError(f"{path / EXTRAS_WEIGHTS}: missing {missing}, unexpected {unexpected}")
+        expected = {k: tuple(v.shape) for k, v in self.extra_state_dict().items()}
+        check_state_dict(
+            path / EXTRAS_WEIGHTS,
+            {k: tuple(v.shape) for k, v in tensors.items()},
+            expected,
+            str(path / EXTRAS_CONFIG),
+        )
+        self.load_state_dict(tensors, strict=False)  # the VLM's own weights came through transformers
 
     # ------------------------------------------------------------------------------------------------
     # forward
@@ -594,6 +613,39 @@ class VLMBackbone(nn.Module):
             **kwargs,
         )
         return out[:, prompt["input_ids"].shape[1] :]
+
+
+def load_checked_vlm(model_id: str, kwargs: dict[str, Any], strict: bool) -> nn.Module:
+    """The HF model of `model_id` with its weights checked: every safetensors file whole (a one-line error
+    naming a truncated one), no weight of another shape than the config gives; with `strict` (a folder
+    ervla saved) also none missing or unexpected, so an edited config.json (num_hidden_layers) or a removed
+    tensor is refused. transformers' own report is a log line that TRANSFORMERS_VERBOSITY=error hides, so
+    the loading info is read here. A base VLM (strict False) only warns about missing/unexpected keys."""
+    from safetensors import SafetensorError
+    from transformers import AutoModelForImageTextToText
+
+    folder = Path(model_id)
+    files = sorted(folder.glob("*.safetensors")) if folder.is_dir() else []
+    for f in files:
+        check_safetensors(f)
+    try:
+        vlm, info = AutoModelForImageTextToText.from_pretrained(
+            model_id, output_loading_info=True, ignore_mismatched_sizes=True, **kwargs
+        )
+    except SafetensorError as e:
+        raise CheckpointError(f"{folder}: its weights cannot be read ({e}); {RESAVE_HINT}") from None
+    mismatched = [(k, tuple(a), tuple(b)) for k, a, b in info.get("mismatched_keys", ())]
+    why = state_dict_problems(info.get("missing_keys", ()), info.get("unexpected_keys", ()), mismatched)
+    single = folder / "model.safetensors"
+    weights = single if single.is_file() else folder / "model.safetensors.index.json"
+    if why is not None and (strict or mismatched):
+        raise CheckpointError(
+            f"{weights}: {why}; the weights do not fit {folder / 'config.json'} (an edited config or a "
+            f"damaged weights file); {RESAVE_HINT}"
+        )
+    if why is not None:
+        logger.warning("%s: %s; those weights start from their initialization", model_id, why)
+    return vlm
 
 
 def _full_cache() -> Any:

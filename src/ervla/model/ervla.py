@@ -22,6 +22,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
+from ervla.integrity import check_safetensors, check_state_dict
 from ervla.io_utils import honour_umask
 from ervla.model.backbone import BackboneOutput, VLMBackbone
 from ervla.model.choice import ChoiceHead, candidate_errors, choice_loss, score_loss, select
@@ -347,12 +348,13 @@ class ERVLA(nn.Module):
             bb_cfg = replace(bb_cfg, torch_dtype=torch_dtype)
         cfg = replace(cfg, backbone=bb_cfg)
         model = cls(cfg, VLMBackbone.from_pretrained(bb_cfg))
+        check_safetensors(path / HEADS_FILE)  # a truncated file is one line naming it
         heads = load_file(path / HEADS_FILE)
-        expected = set(model.heads_state_dict())
-        if set(heads) != expected:
-            raise ValueError(
-                f"{path / HEADS_FILE}: missing {sorted(expected - set(heads))}, unexpected "
-                f"{sorted(set(heads) - expected)}; the config and weights disagree (re-save the checkpoint)"
-            )
-        model.load_state_dict(heads, strict=False)
+        check_state_dict(  # keys and shapes, before load_state_dict would raise through torch internals
+            path / HEADS_FILE,
+            {k: tuple(v.shape) for k, v in heads.items()},
+            {k: tuple(v.shape) for k, v in model.heads_state_dict().items()},
+            str(path / CONFIG_FILE),
+        )
+        model.load_state_dict(heads, strict=False)  # the backbone's weights came through its own loader
         return model

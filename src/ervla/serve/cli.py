@@ -13,15 +13,12 @@ From the robot, with the unmodified openpi-client:
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 log = logging.getLogger(__name__)
-
-_HASHED = ("ervla_config.json", "ervla_heads.safetensors", "stats.json", "embodiments.json", "policy.json")
 
 
 @dataclass(frozen=True)
@@ -48,20 +45,6 @@ class ServeArgs:
     max_connections: int = 8  # concurrent connections (more get HTTP 503)
     max_message_mb: float | None = None  # frame cap in MiB; None = sized from the views and image size
     request_timeout_s: float = 60.0  # per-request deadline (an error reply after it)
-
-
-def checkpoint_fingerprint(path: Path) -> str:
-    """sha256 over the policy folder's config, heads, stats, policy.json and backbone weights (names +
-    bytes, sorted), so a robot can tell which checkpoint answers without learning where it lies."""
-    h = hashlib.sha256()
-    files = [path / n for n in _HASHED] + sorted((path / "backbone").glob("*.safetensors"))
-    for f in files:
-        if f.is_file():
-            h.update(f.relative_to(path).as_posix().encode() + b"\0")
-            with open(f, "rb") as fh:
-                for block in iter(lambda fh=fh: fh.read(1 << 22), b""):
-                    h.update(block)
-    return h.hexdigest()
 
 
 def run_serve(args: ServeArgs) -> int:
@@ -115,7 +98,7 @@ def run_serve(args: ServeArgs) -> int:
         "policy": "ervla",
         "checkpoint": {
             "name": args.checkpoint.resolve().name,
-            "sha256": checkpoint_fingerprint(args.checkpoint),
+            "sha256": policy.fingerprint,  # over every file it loaded, checked against its manifest
         },
         "mode": policy.cfg.mode,
         "action_horizon": int(policy.model.cfg.backbone.action_horizon),

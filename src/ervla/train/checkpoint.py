@@ -4,6 +4,8 @@
         ervla_config.json, ervla_heads.safetensors, backbone/ (+ processor), stats.json, policy.json
                                    the `ErvlaPolicy.load` layout: a checkpoint is directly a policy
         train_config.json          the resolved TrainConfig
+        ervla_manifest.json        bytes + sha256 of every file above, written last (`ervla.integrity`):
+                                   `ErvlaPolicy.load` and `--resume` refuse a folder that differs from it
         train_state/
             optimizer.safetensors  every optimizer state tensor ("state.<param index>.<name>")
             optimizer.json         param groups and non-tensor state
@@ -40,6 +42,7 @@ from safetensors.torch import load_file, save_file
 from ervla.data.embodiments import EmbodimentStats
 from ervla.data.samples import DeltaConfig
 from ervla.data.stats import DatasetStats
+from ervla.integrity import check_safetensors, write_manifest
 from ervla.io_utils import atomic_directory, atomic_write_json, atomic_write_text, remove_stale_directories
 from ervla.model.ervla import BACKBONE_DIR, ERVLA
 from ervla.policy import PolicyConfig, write_policy_files
@@ -190,6 +193,7 @@ def save_checkpoint(
         if sharded_state is not None:
             name, staged = sharded_state
             shutil.move(str(staged), str(sd / name))
+        write_manifest(tmp)  # every file but train_state/ (the policy folder + train_config.json)
     atomic_write_text(root / LATEST_FILE, target.name + "\n")
     prune_checkpoints(root, keep_last)
     logger.info("checkpoint step %d -> %s", step, target)
@@ -249,6 +253,7 @@ def load_train_state(
             )
         logger.warning("checkpoint %s has no optimizer state; the optimizer starts fresh", ckpt)
     elif optimizer is not None:
+        check_safetensors(sd / "optimizer.safetensors")
         optimizer_from_files(
             optimizer,
             load_file(sd / "optimizer.safetensors"),
@@ -259,6 +264,7 @@ def load_train_state(
     trainer = json.loads((sd / "trainer.json").read_text())
     rng_meta = json.loads((sd / "rng.json").read_text())
     if rank < len(rng_meta):
+        check_safetensors(sd / "rng.safetensors")
         tensors = load_file(sd / "rng.safetensors")
         m = rng_meta[rank]
         set_rng_state(

@@ -42,6 +42,7 @@ import torch
 from ervla.data.corpus import MixtureDataset, hash_key, open_corpus
 from ervla.data.embodiments import EmbodimentStats
 from ervla.data.vqa import KIND as VQA_KIND
+from ervla.integrity import verify_manifest
 from ervla.io_utils import atomic_write_text
 from ervla.model.ar import model_class
 from ervla.model.choice import candidate_errors
@@ -370,6 +371,7 @@ class Trainer:
         model_cls = model_class(mcfg)  # ERVLA, or the AR CoT+FAST baseline for model_type="ar_fast"
         with _built_whole(self.acc):
             if self.ckpt is not None:
+                verify_manifest(self.ckpt)  # its files match its manifest (a CheckpointError names one)
                 self.model = model_cls.from_pretrained(self.ckpt, torch_dtype=mcfg.backbone.torch_dtype)
                 stats: EmbodimentStats | None = EmbodimentStats.load(self.ckpt)  # every embodiment's
             else:  # the AR baseline without a tokenizer gets FAST fitted on the corpora's real action dims
