@@ -72,6 +72,7 @@ from ervla.train.config import TrainConfig
 from ervla.train.ema import EMA, LIVE_FILE, restore_live
 from ervla.train.fast_fit import fit_fast_for_run
 from ervla.train.plan import FIT_MARGIN, GIB
+from ervla.train.provenance import check_resume_corpora, corpus_records
 
 logger = logging.getLogger(__name__)
 
@@ -449,6 +450,9 @@ class Trainer:
         if self.ckpt is not None:
             opt = None if self._sharded else self.optimizer
             state = load_train_state(self.ckpt, opt, self.scheduler, self.rank)
+            # the saved stats and the sampler's size belong to the corpora the run started on
+            now = corpus_records(self.data.corpora, d.corpora)
+            check_resume_corpora(state.get("corpora"), now, self.ckpt)
             self._load_sharded_state(self.ckpt)
             self.start_step = int(state["step"])
             if decay:  # the loaded weights are the EMA; the live ones come from train_state/
@@ -828,6 +832,7 @@ class Trainer:
                     "skipped_steps": self.skipped,
                     "last": self.history[-1] if self.history else None,
                     "ema_updates": self.ema.updates if self.ema is not None else None,
+                    "corpora": corpus_records(self.data.corpora, self.cfg.data.corpora),  # checked on resume
                 },
                 keep_last=self.cfg.checkpoint.keep_last,
                 extra_state={LIVE_FILE: live} if live is not None else None,
