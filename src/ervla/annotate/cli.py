@@ -19,6 +19,7 @@ from typing import Any, Literal
 import tyro
 
 from ervla.annotate.config import PRESETS, AnnotateConfig
+from ervla.locks import output_lock
 
 logger = logging.getLogger(__name__)
 
@@ -124,20 +125,24 @@ def run_annotate(args: AnnotateArgs) -> int:
     were; 1 when episodes failed, the run is incomplete, no frame was annotated, or (with
     --require-calibration) a static view got no gripper labels."""
     from ervla.annotate.runner import annotate_dataset
+    from ervla.annotate.schema import default_out
 
-    s = annotate_dataset(
-        args.dataset,
-        resolve_config(args),
-        spec=args.spec,
-        out=args.out,
-        overwrite=args.overwrite,
-        executor=args.executor,
-        workers=args.workers,
-        address=args.address,
-        episodes=list(args.episodes) or None,
-        progress=args.progress,
-        require_calibration=args.require_calibration,
-    )
+    out = args.out if args.out is not None else default_out(args.dataset)
+    # one writer per output folder: taken before --overwrite removes it, held until the index is written
+    with output_lock(out, "ervla annotate", flag="--out"):
+        s = annotate_dataset(
+            args.dataset,
+            resolve_config(args),
+            spec=args.spec,
+            out=out,
+            overwrite=args.overwrite,
+            executor=args.executor,
+            workers=args.workers,
+            address=args.address,
+            episodes=list(args.episodes) or None,
+            progress=args.progress,
+            require_calibration=args.require_calibration,
+        )
     if args.require_calibration and s.views_without_gripper_labels:
         logger.error(
             "--require-calibration: views without gripper labels: %s", s.views_without_gripper_labels

@@ -16,6 +16,8 @@ from typing import Annotated, Literal
 
 import tyro
 
+from ervla.locks import output_lock
+
 logger = logging.getLogger(__name__)
 
 DEFAULT_ANNOTATIONS = Path("annotations") / "ecot"  # where `ervla annotate` writes, inside the dataset
@@ -151,13 +153,16 @@ def run_corpus_build(args: CorpusBuildArgs) -> int:
     kwargs: dict = {"annotations": annotations, "image_format": args.image_format, "source": source}
     if args.views:
         kwargs["views"] = args.views
-    out = convert_dataset(
-        args.dataset, str(args.out), name, spec=args.spec, skip_invalid=args.skip_invalid, **kwargs
-    )
-    if args.push_to_hub:
-        from ervla.hub import push
+    # one writer per shard folder: two builds there would race on its temporary and its final rename
+    with output_lock(args.out, "ervla corpus build", flag="--out"):
+        out = convert_dataset(
+            args.dataset, str(args.out), name, spec=args.spec, skip_invalid=args.skip_invalid, **kwargs
+        )
+        if args.push_to_hub:
+            from ervla.hub import push
 
-        logger.info("pushed to %s", push(out, args.push_to_hub, "dataset", message=f"ervla corpus {name}"))
+            msg = f"ervla corpus {name}"
+            logger.info("pushed to %s", push(out, args.push_to_hub, "dataset", message=msg))
     n = len(annotations) if annotations else 0
     logger.info(
         "corpus %r written to %s (%d annotated frames); train with: ervla train --corpus %s",

@@ -5,12 +5,22 @@ from __future__ import annotations
 import logging
 
 from ervla.eval.args import EvalArgs, check_args, load_policy, output_dir, split_list
+from ervla.locks import output_lock
 
 log = logging.getLogger(__name__)
 
 
 def run_eval(args: EvalArgs) -> int:
-    """Run the evaluation of `args`; returns the exit code (0 ok; user errors raise ValueError/OSError)."""
+    """Run the evaluation of `args`; returns the exit code (0 ok; user errors raise ValueError/OSError).
+    An --out folder has one writer at a time (`ervla.locks`), taken before --overwrite clears it; a
+    default folder is new (timestamped)."""
+    if args.out is None:
+        return _run_eval(args)
+    with output_lock(args.out, "ervla eval", flag="--out"):
+        return _run_eval(args)
+
+
+def _run_eval(args: EvalArgs) -> int:
     from ervla.eval.libero.suites import is_libero_selector
 
     if args.benchmark == "libero-plus":  # LIBERO-Plus through the policy server: ervla.eval.libero.plus

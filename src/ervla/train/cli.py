@@ -16,11 +16,14 @@ from __future__ import annotations
 import json
 import logging
 import os
+from contextlib import nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import tyro
+
+from ervla.locks import output_lock
 
 if TYPE_CHECKING:
     from ervla.train.config import TrainConfig
@@ -163,15 +166,19 @@ def check_inputs(cfg: TrainConfig, resuming: bool = False) -> None:
 def run_train(args: TrainArgs) -> list[dict]:
     """Resolve the config, check its inputs, train; returns the per-step records of this process."""
     cfg = resolve_config(args)
-    check_inputs(cfg, resuming=args.resume is not None)
-    from ervla.train.trainer import Trainer
+    main = int(os.environ.get("RANK", "0")) == 0  # the launcher's other ranks write through rank 0
+    # one writer per run folder: two trainers there would interleave metrics.jsonl and checkpoints
+    lock = output_lock(cfg.output_dir, "ervla train", flag="--output-dir") if main else nullcontext()
+    with lock:
+        check_inputs(cfg, resuming=args.resume is not None)
+        from ervla.train.trainer import Trainer
 
-    source = args.config or ("resumed run" if args.resume else f"preset {args.preset}")
-    logger.info("training (%s) for %d steps -> %s", source, cfg.steps, cfg.output_dir)
-    records = Trainer(cfg, resume=args.resume).fit()
-    if args.push_to_hub and int(os.environ.get("RANK", "0")) == 0:
-        from ervla.hub import push
-        from ervla.train.checkpoint import resolve_checkpoint
+        source = args.config or ("resumed run" if args.resume else f"preset {args.preset}")
+        logger.info("training (%s) for %d steps -> %s", source, cfg.steps, cfg.output_dir)
+        records = Trainer(cfg, resume=args.resume).fit()
+        if args.push_to_hub and main:
+            from ervla.hub import push
+            from ervla.train.checkpoint import resolve_checkpoint
 
-        push(resolve_checkpoint("latest", cfg.output_dir), args.push_to_hub, "model")
+            push(resolve_checkpoint("latest", cfg.output_dir), args.push_to_hub, "model")
     return records
