@@ -28,7 +28,9 @@ class EvalArgs:
     # LIBERO-Plus families (--perturbations camera=2,robot) of one suite (--tasks libero_object) through the
     # policy server, in LIBERO-Plus's own environment (ervla.eval.libero.plus)
     benchmark: Literal["auto", "libero-plus"] = "auto"
-    checkpoint: Path | None = None  # a policy folder written by ErvlaPolicy.save (or a training checkpoint)
+    # a policy folder written by ErvlaPolicy.save (or a training checkpoint), checked against its
+    # ervla_manifest.json before it loads (one saved before manifests loads with an "unverified" warning)
+    checkpoint: Path | None = None
     expert: bool = False  # evaluate the scripted expert instead (a sanity check of the benchmark)
     tasks: str = "all"  # "all", a family, "<family>/<tier>", task ids; several joined by ","
     episodes: int = 10  # episodes per task and perturbation setting

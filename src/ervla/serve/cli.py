@@ -25,7 +25,9 @@ log = logging.getLogger(__name__)
 class ServeArgs:
     """Serve a policy folder (written by ErvlaPolicy.save or a training checkpoint) to robots."""
 
-    checkpoint: Path  # a policy folder (holds policy.json)
+    # a policy folder (holds policy.json); its files are checked against its ervla_manifest.json first (one
+    # saved before manifests existed serves with an "unverified" warning)
+    checkpoint: Path
     host: str = "127.0.0.1"  # interface to bind; "0.0.0.0" exposes it to the network (use a token)
     port: int = 8000  # TCP port (openpi's default); 0 picks a free one
     # shared secret clients send as "Authorization: Api-Key ..."; else $ERVLA_SERVE_TOKEN
