@@ -18,10 +18,11 @@ class EvalArgs:
     """Roll a policy out in the embedded MuJoCo benchmark and write SR/PS report, plot and videos.
 
     Each run writes to its own folder (runs/eval/<policy>-<time>) unless --out names one; an --out that
-    already holds a report is refused without --overwrite. Before starting, a measured cost estimate is
-    logged. The scripted expert and a random policy run on the same tasks, seeds and step budget as
-    references (--references ""  skips them). Note: --expert reads simulator state, not images, so its
-    results under perturbations say nothing about perception.
+    already holds a report is refused without --overwrite, which replaces the whole folder (the new run is
+    written first, then the old run's files, videos included, are removed). Before starting, a measured
+    cost estimate is logged. The scripted expert and a random policy run on the same tasks, seeds and step
+    budget as references (--references ""  skips them). Note: --expert reads simulator state, not images,
+    so its results under perturbations say nothing about perception.
     """
 
     # "auto": the tabletop, or LIBERO / LIBERO-PRO when --tasks names libero_* suites; "libero-plus": the
@@ -51,7 +52,7 @@ class EvalArgs:
     # success judged on its own task): an instruction-following policy should fall to chance
     instructions: Literal["own", "shuffled"] = "own"
     out: Path | None = None  # output folder (report.json, sr_ps_by_tier.png, videos/); default: a new one
-    overwrite: bool = False  # allow --out to replace an earlier report
+    overwrite: bool = False  # replace an earlier run in --out (its old files go once the new run is written)
     save_videos: bool = False  # one mp4 per episode under <out>/videos
     device: str = "cpu"  # torch device for the checkpoint policy
     mode: str | None = None  # checkpoint policy mode override: "no_cot", "cot", "refresh=k"

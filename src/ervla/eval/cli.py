@@ -6,6 +6,7 @@ import logging
 
 from ervla.eval.args import EvalArgs, check_args, load_policy, output_dir, split_list
 from ervla.locks import output_lock
+from ervla.paths import files_of, remove_leftovers
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +46,7 @@ def _run_eval(args: EvalArgs) -> int:
     check_args(args)
     max_steps = parse_max_steps(args.max_steps)
     out = output_dir(args)
+    before = files_of(out) if args.overwrite else {}  # the old run's files, removed after the new one
     policy = ExpertPolicy if args.expert else load_policy(args)
     if args.cameras != "auto":
         cameras: tuple[str, ...] | None = tuple(split_list(args.cameras))
@@ -86,6 +88,7 @@ def _run_eval(args: EvalArgs) -> int:
     references = evaluate_references(cfg, refs) if refs else {}
     name = "scripted expert" if args.expert else f"{args.checkpoint} ({args.head} head)"
     paths = write_report(result, out, references=references, title=f"SR / PS: {name}")
+    remove_leftovers(out, before)  # --overwrite replaces the whole folder: no old video stays beside it
     print(format_summary(result.summary(), {n: r.summary() for n, r in references.items()}))
     if cfg.instructions == "shuffled":
         print(

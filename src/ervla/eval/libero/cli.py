@@ -23,6 +23,7 @@ def run_libero_eval(args) -> int:
     from ervla.eval.libero.expert import LiberoExpertPolicy
     from ervla.eval.libero.protocol import LiberoEvalConfig, evaluate_libero
     from ervla.eval.report import format_summary, write_report
+    from ervla.paths import files_of, remove_leftovers
 
     if args.expert == (args.checkpoint is not None):
         raise ValueError("give exactly one of --checkpoint PATH or --expert")
@@ -57,6 +58,7 @@ def run_libero_eval(args) -> int:
     )
     tasks = cfg.task_list()  # fails on an unknown suite before loading a model
     out = output_dir(args)
+    before = files_of(out) if args.overwrite else {}  # the old run's files, removed after the new one
     if args.save_videos:
         from dataclasses import replace
 
@@ -68,6 +70,7 @@ def run_libero_eval(args) -> int:
     result = evaluate_libero(policy, cfg)
     name = "LIBERO scripted expert" if args.expert else f"LIBERO {args.checkpoint}"
     paths = write_report(result, out, title=f"SR / PS: {name}")
+    remove_leftovers(out, before)  # --overwrite replaces the whole folder: no old video stays beside it
     print(format_summary(result.summary()))
     log.info("wrote %s (%.1f s)", paths["report"], result.wall_s)
     return 0

@@ -299,6 +299,7 @@ def run_libero_plus_eval(args) -> int:
     from ervla.eval.args import load_policy, output_dir
     from ervla.eval.report import format_summary, write_report
     from ervla.io_utils import atomic_write_json
+    from ervla.paths import files_of, remove_leftovers
 
     if args.checkpoint is None:
         raise ValueError(
@@ -321,6 +322,7 @@ def run_libero_plus_eval(args) -> int:
                 execute_steps=args.execute_steps or 5, max_steps=max_steps)  # fmt: skip
     LiberoPlusEvalConfig(**base)  # flag errors before loading a model
     out = output_dir(args)
+    before = files_of(out) if args.overwrite else {}  # the old run's files, removed after the new one
     policy = load_policy(args)
     views, state = policy_layout(policy)
     if args.cameras != "auto":
@@ -340,6 +342,7 @@ def run_libero_plus_eval(args) -> int:
         "errors": [{k: e[k] for k in ("task", "family", "error")} for e in report["errors"]],
     }
     atomic_write_json(paths["report"], rep)
+    remove_leftovers(out, before)  # --overwrite replaces the whole folder
     print(format_summary(result.summary()))
     print(paper_comparison(cfg.suite, report["by_family"]))
     if report["missing_families"]:
