@@ -149,3 +149,28 @@ def test_expand_template():
         expand_template("{0}", "f", chunk_index=1)
     with pytest.raises(ValueError, match="placeholder"):
         expand_template("{other}", "f", chunk_index=1)
+
+
+def test_image_paths_in_rows_are_contained(tmp_path):
+    """An image feature whose row has no bytes reads its `path`: one pointing out is a problem of that
+    episode (the old code read the outside file as the frame)."""
+    from test_lerobot import LIBERO_SPEC, build_foreign_v3
+
+    from ervla.data.spec import EmbodimentSpec
+
+    root = tmp_path / "libero"
+    build_foreign_v3(root)
+    (tmp_path / "secret.png").write_bytes(b"outside the dataset")
+    f = root / "data/chunk-000/file-000.parquet"
+    t = pq.read_table(f)
+    key = "observation.images.wrist_image"
+    rows = t[key].to_pylist()
+    eps = t["episode_index"].to_pylist()
+    rows = [{"bytes": None, "path": "../secret.png"} if e == 1 else r for r, e in zip(rows, eps, strict=True)]
+    t = t.set_column(t.column_names.index(key), key, pa.array(rows, t.schema.field(key).type))
+    pq.write_table(t, f)
+    src = LeRobotSource(root, spec=EmbodimentSpec.from_dict(LIBERO_SPEC))
+    probs = src.problems()
+    assert probs[0] == []
+    assert [p.field for p in probs[1]] == ["frames.wrist"]
+    assert "path = '../secret.png' climbs out with '..'" in probs[1][0].value
