@@ -55,6 +55,7 @@ LAYERS: dict[str, int] = {
     "ervla.demo": 5,
     "ervla.study": 5,
     "ervla.study_backbones": 5,
+    "ervla.study_fields": 5,
     "ervla.view": 5,
     "ervla.specs": 5,
     # 6 commands: parse arguments and dispatch; nothing imports them but other commands

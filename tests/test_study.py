@@ -25,6 +25,11 @@ def test_quick_ablation_study_writes_one_table(tmp_path):
     for row, paper in PAPER_LIBERO_PLUS.items():
         assert f"| {row} | no_cot |" in table and f"{paper:.1f}" in table
     assert "Resolved at 95%" in table
+    # the paper's headline comparisons as differences with an interval, beside the paper's difference
+    assert (
+        "- ERVLA (no_cot) - No Choice (E2E) (no_cot): " in table
+        and "paper (LIBERO-Plus total): +25.0 points" in table
+    )
 
 
 def test_rows_without_cot_are_evaluated_only_in_no_cot():
@@ -193,3 +198,52 @@ def test_quick_study_reports_knowledge_retention_per_row(tmp_path, tiny_backbone
     bad = ["study", "ablations", "--quick", "--out", str(tmp_path / "s2"), "--knowledge", str(tmp_path)]
     assert main([*bad, "--rows", "ERVLA"]) != 0
     assert not (tmp_path / "s2" / "data").exists()  # refused before any work
+
+
+def test_quick_fields_study_trains_the_ar_model_on_each_rows_cot_fields(tmp_path, capsys):
+    """`study fields`: every row is the AR CoT+FAST model trained on its CoT fields (read back from the run's
+    train_config.json); a dropout row is evaluated with and without CoT, an always-reasoning row with it;
+    the table gives the change against No CoT with an interval and the paper's change for those fields."""
+    from ervla.study_fields import FIELD_ROWS, PAPER_DROPOUT_DELTA, PAPER_NO_PRETRAIN
+
+    out = tmp_path / "fields"
+    rows = ["No CoT", "Movement + dropout", "Point traj."]
+    assert main(["study", "fields", "--quick", "--out", str(out), "--rows", *rows]) == 0
+    result = json.loads((out / "study.json").read_text())
+    assert {r: sorted(m) for r, m in result["rows"].items()} == {
+        "No CoT": ["no_cot"], "Movement + dropout": ["cot", "no_cot"], "Point traj.": ["cot"],
+    }  # fmt: skip
+    want = {
+        "no-cot": (False, None),
+        "movement-plus-dropout": (True, ["movement"]),
+        "point-traj": (True, ["trajectory"]),
+    }
+    for slug, (cot, fields) in want.items():
+        cfg = json.loads((out / "runs" / slug / "seed-0" / "train_config.json").read_text())["model"]
+        assert cfg["model_type"] == "ar_fast" and cfg["cot"] is cot
+        if fields:
+            assert cfg["processor"]["cot_fields"] == fields
+            assert cfg["processor"]["p_cot"] == (0.5 if "dropout" in slug else 1.0)
+    assert len(result["successes"]["Movement + dropout"]["cot"]) == 1  # one list per training seed
+    table = (out / "table.md").read_text()
+    assert f"{PAPER_DROPOUT_DELTA['Movement']:+.1f}" in table
+    assert f"{PAPER_NO_PRETRAIN['Point traj.'] - PAPER_NO_PRETRAIN['No CoT']:+.1f}" in table
+    assert "| Point traj. | cot |" in table and "change vs No CoT" in capsys.readouterr().out
+    assert len(FIELD_ROWS) == 29  # No CoT + 14 field settings, each with and without dropout
+
+
+def test_sr_difference_widens_with_seed_to_seed_variation():
+    from ervla.eval.metrics import sr_difference
+
+    same = [[True] * 10 + [False] * 10] * 3
+    d, lo, hi = sr_difference(same, same)
+    assert d == 0.0 and lo <= 0.0 <= hi
+    steady = [[True] * 14 + [False] * 6] * 3  # three seeds at 0.7
+    swinging = [[True] * 20, [True] * 14 + [False] * 6, [True] * 8 + [False] * 12]  # 1.0, 0.7, 0.4
+    base = [[True] * 6 + [False] * 14] * 3  # 0.3
+    d1, lo1, hi1 = sr_difference(steady, base)
+    d2, lo2, hi2 = sr_difference(swinging, base)
+    assert d1 == pytest.approx(0.4) and d2 == pytest.approx(0.4) and lo1 > 0
+    assert hi2 - lo2 > 1.3 * (hi1 - lo1)  # the same mean, a wider interval when seeds disagree
+    with pytest.raises(ValueError, match="needs >= 1 seed"):
+        sr_difference([], base)

@@ -1,4 +1,5 @@
-"""`ervla study ablations`: the paper's ablation rows, trained and evaluated on one corpus, seeds, budget.
+"""`ervla study ablations`: the paper's ablation rows, trained and evaluated on one corpus, seeds, budget
+(`ervla study fields`, the ECoT field ablation, and `ervla study backbones` run through the same stages).
 
 Rows (paper Tables 2-3, appendix C "ERVLA Ablations"), each one override set of the same preset:
     ERVLA               choice + knowledge truncation + end-to-end flow gradients + CoT (p_cot 0.5)
@@ -31,6 +32,7 @@ from typing import Literal
 
 import tyro
 
+from ervla.eval.metrics import sr_difference
 from ervla.experiments.stages import BASE_OVERRIDES, build_sim_corpus, evaluate_checkpoint, summarize
 from ervla.io_utils import atomic_write_json
 
@@ -58,18 +60,23 @@ PAPER_LIBERO_PLUS = {
 }
 
 
+# the comparisons the paper headlines (row a minus row b), each printed with its interval under the table
+HEADLINE_PAIRS = (("ERVLA", "No Choice (E2E)"), ("ERVLA", "No CoT"), ("No Choice + KI", "No Choice (E2E)"))
+
+
 @dataclass(frozen=True)
 class StudyArgs:
     """Train + evaluate the paper's ablation rows on one corpus with the same seeds and budget; one table."""
 
     # which study: the paper's ablation table, or its VLM-to-VLA backbone study (ervla.study_backbones)
-    study: tyro.conf.Positional[Literal["ablations", "backbones"]]
+    # "fields": the paper's ECoT field ablation with the AR CoT+FAST model (ervla.study_fields)
+    study: tyro.conf.Positional[Literal["ablations", "backbones", "fields"]]
     preset: str = "learn-cpu"  # training preset of every row (GPU scale: libero-post)
     corpus: Path | None = None  # shard folder; None = build one from the simulator under out/data
     backbone: str | None = None  # model.backbone.model_id; None = the preset's (learn-cpu: a tiny local one)
     steps: int = 2000  # training steps of every run (the same budget for every row)
     seeds: tuple[int, ...] = (0, 1)  # training seeds per row
-    rows: tuple[str, ...] = tuple(ROWS)  # which rows (names as in the table)
+    rows: tuple[str, ...] = ()  # which rows (names as in the table); () = every row of the study
     tasks: str = "clearing/basic/red_can"  # simulator tasks of the data and the evaluation
     layout_spread: float = 0.0  # object placement: 0 one fixed layout, 1 fully randomized
     demos: int = 10  # demonstrations generated when no --corpus is given
@@ -123,11 +130,20 @@ def _train(args: StudyArgs, row: str, seed: int, corpus: str, steps: int, run: P
     return resolve_checkpoint("latest", run)
 
 
+def _table(args: StudyArgs) -> dict[str, str | tuple[str, ...]]:
+    """The study's rows: the paper's ablations, or the ECoT field settings of `study fields`."""
+    if args.study == "fields":
+        from ervla.study_fields import FIELD_ROWS
+
+        return dict(FIELD_ROWS)
+    return dict(ROWS)
+
+
 def _row_overrides(row: str, args: StudyArgs) -> list[str]:
     """The overrides that make `row` (the trainer applies them in order: the last one of a key wins)."""
     from ervla.train.config import ABLATIONS  # on first use: `ervla --help` does not load the trainer
 
-    spec = ROWS[row]
+    spec = _table(args)[row]
     return [*BASE_OVERRIDES, *(ABLATIONS[spec] if isinstance(spec, str) else spec), *args.set]
 
 
@@ -137,6 +153,10 @@ def row_modes(row: str, args: StudyArgs) -> tuple[str, ...]:
     cot mode for such a model). Read from the config the trainer builds, not from the override strings."""
     from ervla.train.config import get_train_preset
 
+    if args.study == "fields":
+        from ervla.study_fields import field_row_modes
+
+        return field_row_modes(row)
     if get_train_preset(args.preset, _row_overrides(row, args)).model.cot:
         return args.modes
     return tuple(m for m in args.modes if m == "no_cot")
@@ -191,6 +211,22 @@ def format_table(result: dict) -> str:
     resolved = [
         f"{a} > {b}" for a in best for b in best if a != b and best[a]["ci95"][0] > best[b]["ci95"][1]
     ]
+    runs = result.get("successes") or {}
+    pairs = [(a, b) for a, b in HEADLINE_PAIRS if a in runs and b in runs]
+    if pairs:
+        # each row in its best mode (as the ranking reads it); the interval resamples seeds, then episodes
+        mode = {row: max(ms, key=lambda m: ms[m]["success_rate"]) for row, ms in result["rows"].items()}
+        lines += [
+            "",
+            "Differences the paper headlines (two-stage bootstrap over training seeds, then episodes):",
+        ]
+        for a, b in pairs:
+            d, lo, hi = sr_difference(runs[a][mode[a]], runs[b][mode[b]])
+            paper = PAPER_LIBERO_PLUS[a] - PAPER_LIBERO_PLUS[b]
+            lines.append(
+                f"- {a} ({mode[a]}) - {b} ({mode[b]}): {d:+.2f} [{lo:+.2f}, {hi:+.2f}]; paper (LIBERO-Plus "
+                f"total): {paper:+.1f} points"
+            )
     lines.append("")
     lines.append(
         "Resolved at 95% (non-overlapping intervals): "
@@ -223,9 +259,11 @@ def run_study(args: StudyArgs) -> dict:
             f"--knowledge {args.knowledge} has no backbone/config.json; give the folder "
             "`ervla vlm pretrain --out` wrote"
         )
-    unknown = [r for r in args.rows if r not in ROWS]
+    table_rows = _table(args)
+    unknown = [r for r in args.rows if r not in table_rows]
     if unknown:
-        raise ValueError(f"--rows {unknown} unknown; choose from {list(ROWS)}")
+        raise ValueError(f"--rows {unknown} unknown; choose from {list(table_rows)}")
+    args = replace(args, rows=tuple(args.rows) or tuple(table_rows))
     steps, seeds, episodes, max_steps = args.steps, args.seeds, args.episodes, args.max_steps
     size, demos = (128, 128), args.demos
     if args.quick:
@@ -297,16 +335,28 @@ def run_study(args: StudyArgs) -> dict:
         "perturbations": args.perturbations, "overrides": [*BASE_OVERRIDES, *args.set],
         "noise_scale": args.noise_scale,
         "rows": rows,
+        "successes": {  # episode successes per training seed: the differences' two-stage bootstrap
+            row: {m: [[bool(r["success"]) for r in done[(row, seed)][m]] for seed in seeds] for m in ms}
+            for row, ms in rows.items()
+        },
         "knowledge": None if args.knowledge is None else str(args.knowledge),
         "retention": {} if before is None else {
             row: retention(before, [afters[(row, seed)] for seed in seeds]) for row in rows
         },
-        "note": (f"{len(seeds)} seed(s) x {episodes} episode(s) per row and mode, {steps} steps each, "
-                 f"the DiT sampled at noise scale {args.noise_scale:g}; the paper's numbers are LIBERO-Plus "
-                 "totals of Qwen3-VL-4B runs, so only orderings compare."),
+        "note": f"{len(seeds)} seed(s) x {episodes} episode(s) per row and mode, {steps} steps each, " + (
+            f"the DiT sampled at noise scale {args.noise_scale:g}; the paper's numbers are LIBERO-Plus "
+            "totals of Qwen3-VL-4B runs, so only orderings compare." if args.study != "fields" else
+            "the AR CoT+FAST model in every row; the paper's are VLABench averages of Qwen3-VL-4B "
+            "runs, so only signs and orderings compare."),
     }  # fmt: skip
     (out / "study.json").write_text(json.dumps(result, indent=2))
-    table = format_table(result)
+    if args.study == "fields":
+        from ervla.study_fields import format_fields_table
+
+        table = format_fields_table(result)
+    else:
+        table = format_table(result)
     (out / "table.md").write_text(table + "\n")
-    log.info("ablation table written to %s:\n%s", out / "table.md", table)
+    log.info("table written to %s", out / "table.md")
+    print(table)  # the result, as a table on stdout (not wrapped inside a log line)
     return result

@@ -14,3 +14,34 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     c = (p + z * z / (2 * n)) / d
     h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
     return (max(0.0, c - h), min(1.0, c + h))
+
+
+def sr_difference(
+    a: list[list[bool]], b: list[list[bool]], n_boot: int = 4000, seed: int = 0
+) -> tuple[float, float, float]:
+    """SR(a) - SR(b) with a 95% two-stage bootstrap interval: training seeds are resampled, then episodes
+    within each seed, so seed-to-seed variation (runs of one recipe differ by more than their episodes'
+    interval) widens the interval instead of hiding in pooled episodes. `a`, `b`: one list of episode
+    successes per training seed. -> (difference, low, high)."""
+    import numpy as np
+
+    for name, runs in (("a", a), ("b", b)):
+        if not runs or any(len(r) == 0 for r in runs):
+            raise ValueError(f"sr_difference: {name} needs >= 1 seed, each with >= 1 episode")
+    rng = np.random.default_rng(seed)
+
+    def boot(runs: list[list[bool]]) -> np.ndarray:
+        arrs = [np.asarray(r, float) for r in runs]
+        picks = rng.integers(0, len(arrs), (n_boot, len(arrs)))
+        out = np.zeros(n_boot)
+        for j, arr in enumerate(arrs):  # the episodes of seed j, resampled once per bootstrap draw
+            means = arr[rng.integers(0, len(arr), (n_boot, len(arr)))].mean(1)
+            out += (picks == j).sum(1) * means
+        return out / len(arrs)
+
+    def mean(runs: list[list[bool]]) -> float:
+        return float(np.mean([np.mean(r) for r in runs]))
+
+    d = mean(a) - mean(b)
+    diffs = boot(a) - boot(b)
+    return d, float(np.quantile(diffs, 0.025)), float(np.quantile(diffs, 0.975))
