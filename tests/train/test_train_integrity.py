@@ -34,3 +34,22 @@ def test_resume_refuses_an_altered_checkpoint(train_config, tmp_path):
     optimizer.write_bytes(optimizer.read_bytes()[:-64])
     with pytest.raises(CheckpointError, match=rf"^{optimizer}: not a whole safetensors file"):
         Trainer(cfg, resume="latest")
+
+
+def test_the_ema_live_weights_are_checked_whole_and_by_shape(tmp_path):
+    import torch
+    from safetensors.torch import save_file
+
+    from ervla.train.ema import LIVE_FILE, restore_live
+
+    model = torch.nn.Linear(3, 2)
+    path = tmp_path / LIVE_FILE
+    save_file({"weight": torch.zeros(2, 4), "bias": torch.zeros(2)}, path)  # weight of another shape
+    with pytest.raises(
+        CheckpointError, match=r"1 key\(s\) of another shape: weight \(2, 4\) in the file vs \(2, 3\)"
+    ):
+        restore_live(model, tmp_path, 0.9, 0)
+    save_file({"weight": torch.zeros(2, 3), "bias": torch.zeros(2)}, path)
+    path.write_bytes(path.read_bytes()[:-4])
+    with pytest.raises(CheckpointError, match=rf"^{path}: not a whole safetensors file"):
+        restore_live(model, tmp_path, 0.9, 0)

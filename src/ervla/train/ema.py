@@ -20,6 +20,8 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file
 
+from ervla.integrity import check_safetensors, check_state_dict
+
 LIVE_FILE = "live_weights.safetensors"  # under the checkpoint's state/ folder
 
 
@@ -78,11 +80,15 @@ def restore_live(model: torch.nn.Module, state_dir: Path, decay: float, updates:
             f"{path} is missing: this checkpoint was written without optim.ema_decay (or by an older "
             "version); resume it with optim.ema_decay=0, or start the EMA run from scratch"
         )
+    check_safetensors(path)  # a truncated file is one line naming it
     live = load_file(path)
     params = dict(model.named_parameters())
-    missing = sorted(set(ema.shadow) - set(live))
-    if missing:
-        raise ValueError(f"{path} lacks {len(missing)} trainable parameters, e.g. {missing[:3]}")
+    check_state_dict(  # every trained parameter, of its shape (copy_ would raise through torch otherwise)
+        path,
+        {k: tuple(v.shape) for k, v in live.items() if k in ema.shadow},
+        {n: tuple(params[n].shape) for n in ema.shadow},
+        "the run's trainable parameters",
+    )
     for n in ema.shadow:
         params[n].copy_(live[n].to(params[n].device, params[n].dtype))
     return ema
