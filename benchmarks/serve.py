@@ -44,6 +44,7 @@ from ervla.model.processor import ErvlaProcessor  # noqa: E402
 from ervla.model.tiny import build_tiny_checkpoint, tiny_backbone_cfg  # noqa: E402
 from ervla.policy import ErvlaPolicy, ObservationSpec, PolicyConfig  # noqa: E402
 from ervla.serve import PolicyServer, WebsocketClientPolicy  # noqa: E402
+from ervla.serve.server import ServerLimits  # noqa: E402
 
 ACTION_DIM, STATE_DIM, VIEWS = 7, 8, ("cam0", "cam1")
 
@@ -150,7 +151,8 @@ def main() -> None:
     inproc: list[float] = []
     loop1: list[float] = []
     with (
-        PolicyServer(policy, port=0) as server,
+        # the 4-client round shares 127.0.0.1: no per-address cap
+        PolicyServer(policy, port=0, limits=ServerLimits(max_connections_per_address=None)) as server,
         WebsocketClientPolicy("127.0.0.1", server.port, connect_timeout_s=10) as client,
     ):
         for _ in range(3):  # warm-up both paths

@@ -11,6 +11,7 @@ import pytest
 
 from ervla.serve import PolicyServer, ServeError, WebsocketClientPolicy, validate_observation
 from ervla.serve import msgpack_numpy as mnp
+from ervla.serve.server import ServerLimits
 
 STATE_DIM = 8
 
@@ -57,7 +58,10 @@ def make_obs(seed: int = 0) -> dict:
 @pytest.fixture(scope="module")
 def served():
     policy = StubPolicy()
-    server = PolicyServer(policy, host="127.0.0.1", port=0, metadata={"policy": "stub", "horizon": 4}).start()
+    limits = ServerLimits(max_connections_per_address=4)  # the concurrency test's clients share 127.0.0.1
+    server = PolicyServer(
+        policy, host="127.0.0.1", port=0, metadata={"policy": "stub", "horizon": 4}, limits=limits
+    ).start()
     yield policy, server
     server.stop()
 
@@ -288,3 +292,47 @@ def test_serve_cli_passes_its_policy_overrides_to_the_loader(monkeypatch, tmp_pa
     assert main(argv) == 2  # the loader's error is an exit code, not a traceback
     assert {k: seen[k] for k in ("mode", "num_steps", "noise_scale")} == {
         "mode": "refresh=3", "num_steps": 3, "noise_scale": 0.25}  # fmt: skip
+
+
+def test_serve_cli_idle_timeout_and_address_cap_reach_the_server(monkeypatch, tmp_path):
+    """`--idle-timeout-s` / `--max-connections-per-address` reach ServerLimits; their defaults are the
+    library's (60 s, 2), not the 600 s idle timeout that let forgotten clients hold every slot."""
+    import types
+
+    import ervla.serve.server as server_mod
+    from ervla.cli import main
+    from ervla.policy import ErvlaPolicy, ObservationSpec
+    from ervla.serve.cli import ServeArgs
+
+    policy = types.SimpleNamespace(
+        observation=ObservationSpec(state_dim=STATE_DIM, action_dim=7, views=("cam0",)),
+        cfg=types.SimpleNamespace(mode="no_cot"),
+        model=types.SimpleNamespace(
+            cfg=types.SimpleNamespace(backbone=types.SimpleNamespace(action_horizon=4))
+        ),
+        fingerprint="0" * 64,
+    )
+    seen: list[ServerLimits] = []
+
+    class Recorder:
+        def __init__(self, policy, limits, **kw):
+            seen.append(limits)
+
+        def serve_forever(self):
+            pass
+
+    monkeypatch.setattr(ErvlaPolicy, "load", classmethod(lambda cls, path, **kw: policy))
+    monkeypatch.setattr(server_mod, "PolicyServer", Recorder)
+    base = ["serve", "--checkpoint", str(tmp_path), "--port", "0"]
+    assert main([*base, "--idle-timeout-s", "5", "--max-connections-per-address", "3"]) == 0
+    assert main(base) == 0
+    assert main([*base, "--idle-timeout-s", "0"]) == 0
+    assert [(s.idle_timeout_s, s.max_connections_per_address) for s in seen] == [
+        (5.0, 3),
+        (60.0, 2),
+        (None, 2),
+    ]
+    defaults = ServerLimits()
+    assert (ServeArgs.idle_timeout_s, ServeArgs.max_connections_per_address) == (
+        defaults.idle_timeout_s, defaults.max_connections_per_address)  # fmt: skip
+    assert main([*base, "--max-connections-per-address", "0"]) == 2

@@ -480,3 +480,118 @@ def test_two_clients_do_not_see_each_others_cot_or_resets(tiny_parts):
     np.testing.assert_array_equal(b1["actions"], want_b["actions"])
     np.testing.assert_array_equal(a1["actions"], want_a[0]["actions"])
     np.testing.assert_array_equal(a2["actions"], want_a[1]["actions"])  # A's noise stream went on
+
+
+# ---- slots: a cap per address, an idle timeout, a log a flood cannot fill ----------------------------------
+
+
+def connect_from(source: str, port: int, **kw):
+    """A websocket connection to 127.0.0.1:port from the loopback address `source` (127.0.0.2, ...)."""
+    sock = socket.create_connection(("127.0.0.1", port), timeout=5, source_address=(source, 0))
+    return connect(f"ws://127.0.0.1:{port}", sock=sock, compression=None, max_size=None, **kw)
+
+
+def test_a_third_connection_from_one_address_is_refused_saying_why():
+    with PolicyServer(SpecStub(), port=0, limits=ServerLimits(max_connections_per_address=2)) as srv:
+        held = [WebsocketClientPolicy("127.0.0.1", srv.port, connect_timeout_s=5) for _ in range(2)]
+        with pytest.raises(InvalidStatus) as e:
+            WebsocketClientPolicy("127.0.0.1", srv.port, connect_timeout_s=5)
+        assert e.value.response.status_code == 429
+        assert "127.0.0.1 already holds 2 connection(s)" in str(e.value)
+        assert "--max-connections-per-address" in str(e.value)
+        with connect_from("127.0.0.2", srv.port) as other:  # another machine still gets a slot
+            assert mnp.unpackb(other.recv(timeout=5))["protocol"]
+        held.pop().close()
+        deadline = time.monotonic() + 5
+        while True:  # the server frees the slot once it has seen the close
+            try:
+                with WebsocketClientPolicy("127.0.0.1", srv.port, connect_timeout_s=5) as c:
+                    assert c.infer(good_obs())["actions"].shape == (4, 7)
+                break
+            except InvalidStatus:
+                assert time.monotonic() < deadline, "the closed connection's slot was not freed"
+                time.sleep(0.05)
+        held[0].close()
+
+
+def test_an_idle_client_is_dropped_and_its_slot_freed():
+    limits = ServerLimits(idle_timeout_s=0.3, max_connections_per_address=1)
+    with PolicyServer(SpecStub(), port=0, limits=limits) as srv:
+        idle = connect(f"ws://127.0.0.1:{srv.port}", compression=None, max_size=None, legacy=True)
+        idle.recv(timeout=5)  # the metadata; then nothing (a forgotten notebook kernel)
+        with pytest.raises(InvalidStatus):  # it holds its address's one slot
+            connect(f"ws://127.0.0.1:{srv.port}", legacy=True)
+        with pytest.raises(ConnectionClosed) as e:
+            idle.recv(timeout=10)
+        assert e.value.rcvd is not None and (e.value.rcvd.code, e.value.rcvd.reason) == (1000, "idle timeout")
+        deadline = time.monotonic() + 5
+        while True:
+            try:
+                with WebsocketClientPolicy("127.0.0.1", srv.port, connect_timeout_s=5) as c:
+                    assert c.infer(good_obs())["actions"].shape == (4, 7)  # a request in time is answered
+                break
+            except InvalidStatus:
+                assert time.monotonic() < deadline, "the idle connection's slot was not freed"
+                time.sleep(0.05)
+
+
+def handshake(port: int, token: str | None) -> bytes:
+    auth = f"Authorization: Api-Key {token}\r\n" if token is not None else ""
+    return (
+        f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+        f"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n{auth}\r\n"
+    ).encode()
+
+
+def test_a_flood_of_bad_handshakes_writes_a_few_lines_and_no_traceback(caplog):
+    """Before: one websockets line per refused handshake, and a traceback for each client that left
+    before the metadata (~300 KB/s of log under a flood)."""
+    import logging
+    import struct
+
+    caplog.set_level(logging.INFO)
+    limits = ServerLimits(handshake_log_s=60.0)  # one window for the whole flood
+    srv = PolicyServer(SpecStub(), port=0, token="s3cret", limits=limits).start()
+    kinds = [
+        handshake(srv.port, None),  # unauthenticated
+        handshake(srv.port, "wrong"),
+        b"GET / HTTP/1.1\r\nHost: x\r\n\r\n",  # not a websocket request
+        b"\x16\x03\x01\x00\xa5" + b"\x00" * 64,  # TLS to a plain port
+        handshake(srv.port, "s3cret"),  # authenticated, then reset before the metadata
+    ]
+    n = 200
+    try:
+        caplog.clear()
+        for i in range(n):
+            s = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
+            s.sendall(kinds[i % len(kinds)])
+            kind = i % len(kinds)
+            if kind == 4:
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # RST on close
+            elif kind != 3:  # garbage gets no answer: just hang up
+                assert s.recv(4096).startswith(b"HTTP/1.1 401")
+            s.close()
+        assert healthz_ms(srv.port) < 1000
+    finally:
+        srv.stop()
+    records = [r for r in caplog.records if r.levelno >= logging.INFO and "listening" not in r.getMessage()]
+    assert not any(r.exc_info for r in records) and "Traceback" not in caplog.text
+    assert len(records) <= 3, [r.getMessage() for r in records[:10]]
+    first, *summary = [r.getMessage() for r in records]
+    assert first.startswith("refused a handshake from 127.0.0.1: HTTP 401")
+    counted = sum(int(m.split()[1]) for m in summary)
+    assert 0.6 * n <= 1 + counted <= n  # 401s and 400s are counted; garbage and resets may close silently
+
+
+def test_the_client_connects_again_after_the_idle_timeout(caplog):
+    """A robot that paused past the idle timeout gets its next chunk on a new connection (a new session)."""
+    limits = ServerLimits(idle_timeout_s=0.2, max_connections_per_address=1)
+    with (
+        PolicyServer(SpecStub(), port=0, limits=limits) as srv,
+        WebsocketClientPolicy("127.0.0.1", srv.port, connect_timeout_s=5) as c,
+    ):
+        assert c.infer(good_obs())["calls"] == 1
+        time.sleep(1.0)  # the pause: the server closes the connection after 0.2 s of it
+        out = c.infer(good_obs())
+        assert out["calls"] == 1 and out["actions"].tobytes() == expected(good_obs()).tobytes()
+    assert "reconnecting (a new session" in caplog.text

@@ -30,7 +30,8 @@ class ServeArgs:
     checkpoint: Path
     host: str = "127.0.0.1"  # interface to bind; "0.0.0.0" exposes it to the network (use a token)
     port: int = 8000  # TCP port (openpi's default); 0 picks a free one
-    # shared secret clients send as "Authorization: Api-Key ..."; else $ERVLA_SERVE_TOKEN
+    # shared secret clients send as "Authorization: Api-Key ..."; prefer $ERVLA_SERVE_TOKEN: a --token value
+    # is visible to every user of this machine in `ps`, the environment is not
     token: str | None = None
     mode: str | None = None  # policy mode override: "no_cot", "cot", "refresh=k" (None = the saved one)
     num_steps: int | None = None  # Euler steps override (None = the checkpoint's)
@@ -45,6 +46,12 @@ class ServeArgs:
     # a checkpoint of one unnamed embodiment advertises this name
     embodiment: str | None = None
     max_connections: int = 8  # concurrent connections (more get HTTP 503)
+    # connections one client address may hold (more get HTTP 429 saying so), so a few forgotten notebook
+    # kernels on one machine cannot take every slot; raise it when clients share an address (proxy, NAT)
+    max_connections_per_address: int = 2
+    # close a connection that sends no request for this long, freeing its slot: a robot asks every chunk
+    # (well under a second apart), a forgotten kernel never again and would hold it; 0 = never
+    idle_timeout_s: float = 60.0
     max_message_mb: float | None = None  # frame cap in MiB; None = sized from the views and image size
     request_timeout_s: float = 60.0  # per-request deadline (an error reply after it)
 
@@ -58,6 +65,10 @@ def run_serve(args: ServeArgs) -> int:
         raise ValueError(f"port={args.port}; use 0..65535 (0 = a free port)")
     if args.max_connections < 1:
         raise ValueError(f"max_connections={args.max_connections}; use >= 1")
+    if args.max_connections_per_address < 1:
+        raise ValueError(f"max_connections_per_address={args.max_connections_per_address}; use >= 1")
+    if args.idle_timeout_s < 0:
+        raise ValueError(f"idle_timeout_s={args.idle_timeout_s}; use seconds >= 0 (0 = never)")
     overrides: dict[str, object] = {"clip_actions": args.clip_actions}
     if args.mode is not None:
         overrides["mode"] = args.mode
@@ -108,7 +119,9 @@ def run_serve(args: ServeArgs) -> int:
     limits = ServerLimits(
         max_message_bytes=None if args.max_message_mb is None else int(args.max_message_mb * 2**20),
         max_connections=args.max_connections,
+        max_connections_per_address=args.max_connections_per_address,
         request_timeout_s=args.request_timeout_s,
+        idle_timeout_s=args.idle_timeout_s or None,
     )
     server = PolicyServer(
         policy, host=args.host, port=args.port, metadata=metadata, limits=limits, token=token

@@ -26,9 +26,13 @@ Inference runs one at a time under a lock in a worker thread; decoding, validati
 request logging also run off the event loop, so a hostile request cannot delay `GET /healthz`.
 
 Bounds (`ServerLimits`): websocket frame size (default sized for the advertised views and image size at
-the largest accepted scale), a connection cap (HTTP 503 beyond it), per-request and idle timeouts, at most
-2 queued frames per connection, bounded error text. Access: bind 127.0.0.1 by default; with a token,
-the handshake needs "Authorization: Api-Key <token>" (what openpi-client sends for `api_key=`), else 401.
+the largest accepted scale), a connection cap (HTTP 503 beyond it) and a per-address one (HTTP 429: one
+machine cannot hold every slot), per-request and idle timeouts (a silent client is closed after 60 s by
+default, freeing its slot), at most 2 queued frames per connection, bounded error text. Access: bind
+127.0.0.1 by default; with a token, the handshake needs "Authorization: Api-Key <token>" (what
+openpi-client sends for `api_key=`), else 401. Refused and failed handshakes are logged one line each,
+without a traceback, at most once per address per `handshake_log_s` (`ervla.serve.slots.HandshakeLog`);
+websockets' own per-connection lines are DEBUG.
 
 Images: with a recorded training size (H, W), each image side must be within `image_scale_range` times
 it (default 0.5..2); the processor resizes what it accepts (at most `max_image_pixels`), so any size in
@@ -53,6 +57,7 @@ import numpy as np
 import websockets.asyncio.server as ws_server
 from websockets.exceptions import ConnectionClosed
 
+from ervla.serve.slots import AddressSlots, HandshakeLog, address_of
 from ervla_client import msgpack_numpy
 from ervla_client.protocol import CONTROL_KEY
 
@@ -76,7 +81,12 @@ class ServerLimits:
     max_message_bytes: int | None = None  # frame cap; None = sized from the observation spec (see below)
     max_connections: int = 8  # concurrent connections; more get HTTP 503
     request_timeout_s: float = 60.0  # a request not answered in time gets a RequestTimeout error reply
-    idle_timeout_s: float | None = 600.0  # close a connection silent this long (frees its slot)
+    # close a connection silent this long (frees its slot): a robot asks every chunk, well under a second
+    # apart, while a forgotten notebook kernel never asks again; None = never
+    idle_timeout_s: float | None = 60.0
+    # open connections one client address may hold (more get HTTP 429); None = no per-address cap
+    max_connections_per_address: int | None = 2
+    handshake_log_s: float = 10.0  # a refused handshake is logged once per address per this many seconds
     max_error_chars: int = 400  # error replies and log lines are cut to this length
     max_views: int = 8  # camera views per request when the spec records none
     min_image_side: int = 16  # image side bounds when the spec records no training size
@@ -247,6 +257,14 @@ def error_reply(exc: BaseException, max_chars: int = 400) -> str:
     return json.dumps({"error": {"type": kind, "field": field, "message": message}})
 
 
+class _DebugChatter(logging.LoggerAdapter):
+    """websockets' own per-connection INFO lines ("connection open", "connection rejected (401 ...)") at
+    DEBUG: one per connection, they let a flood write the log; `HandshakeLog` reports refusals instead."""
+
+    def log(self, level: int, msg: object, *args: Any, **kwargs: Any) -> None:
+        super().log(logging.DEBUG if level == logging.INFO else level, msg, *args, **kwargs)
+
+
 class _Session:
     """One connection's state: its policy session, the views it fixed, its last round trip time."""
 
@@ -296,6 +314,8 @@ class PolicyServer:
         msgpack_numpy.packb(self.metadata)  # fail now, not at the first connection
         self._lock = threading.Lock()  # one inference / reset at a time on the shared model
         self._active = 0  # open connections (event-loop thread only)
+        self._slots = AddressSlots()  # open connections per client address (event-loop thread only)
+        self._handshakes = HandshakeLog(logger, every_s=limits.handshake_log_s)
         self._ready = threading.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._server: ws_server.Server | None = None
@@ -346,12 +366,24 @@ class PolicyServer:
             max_queue=2,  # frames buffered per connection: memory <= connections x 2 x max_size
             open_timeout=10,
             process_request=self._process_request,
+            process_response=self._process_response,
+            logger=_DebugChatter(logging.getLogger("websockets.server")),
         ) as server:
             self._server = server
             self.port = next(iter(server.sockets)).getsockname()[1]
             logger.info("policy server listening on ws://%s:%d", self.host, self.port)
             self._ready.set()
-            await server.serve_forever()
+            flusher = asyncio.create_task(self._flush_handshake_log())
+            try:
+                await server.serve_forever()
+            finally:
+                flusher.cancel()
+                self._handshakes.flush()
+
+    async def _flush_handshake_log(self) -> None:
+        while True:  # the counted refusals of each window are written when it ends, not at the next one
+            await asyncio.sleep(self.limits.handshake_log_s)
+            self._handshakes.flush()
 
     def start(self, timeout_s: float = 10.0) -> PolicyServer:
         """Serve from a daemon thread; returns once the port is bound (self.port is then the real one)."""
@@ -403,24 +435,63 @@ class PolicyServer:
                 http.HTTPStatus.SERVICE_UNAVAILABLE,
                 f"server full ({self.limits.max_connections} connections); retry later\n",
             )
+        address = address_of(connection)
+        if self._over_address_cap(address):
+            return connection.respond(http.HTTPStatus.TOO_MANY_REQUESTS, self._address_cap_text(address))
         return None  # continue with the websocket handshake
+
+    def _process_response(self, connection: ws_server.ServerConnection, request: Any, response: Any) -> None:
+        # every refusal passes here, ours (401, 429, 503) and websockets' (400, 426, ...), /healthz excepted
+        if response.status_code != http.HTTPStatus.SWITCHING_PROTOCOLS and request.path != "/healthz":
+            self._handshakes.note(
+                address_of(connection), f"HTTP {response.status_code} {response.reason_phrase}"
+            )
+
+    def _over_address_cap(self, address: str) -> bool:
+        cap = self.limits.max_connections_per_address
+        return cap is not None and self._slots.held(address) >= cap
+
+    def _address_cap_text(self, address: str) -> str:
+        return (
+            f"{address} already holds {self._slots.held(address)} connection(s), this server's cap per "
+            "address (ervla serve --max-connections-per-address); close an idle client (a forgotten "
+            "notebook kernel?) or wait for the idle timeout, then retry\n"
+        )
 
     # ---- one connection -------------------------------------------------------------------------------
 
     async def _handler(self, ws: ws_server.ServerConnection) -> None:
+        address = address_of(ws)
         if self._active >= self.limits.max_connections:  # two handshakes raced past _process_request
+            self._handshakes.note(address, "server full")
             await ws.close(1013, "server full; retry later")
             return
+        if self._over_address_cap(address):  # the same race, from one address
+            self._handshakes.note(address, "per-address cap")
+            await ws.close(1013, self._address_cap_text(address)[:120])
+            return
         self._active += 1
+        self._slots.take(address)
         peer = str(ws.remote_address)
+        opened = False
         try:
-            logger.info("connection from %s", peer)
             session = await asyncio.to_thread(_Session, self.policy, peer)
-            await ws.send(msgpack_numpy.packb(self.metadata))
+            try:
+                await ws.send(msgpack_numpy.packb(self.metadata))
+            except ConnectionClosed:  # gone before the metadata: a failed handshake, not a traceback
+                self._handshakes.note(address, "closed before the metadata was sent")
+                return
+            logger.info("connection from %s", peer)
+            opened = True
             while True:
                 try:
                     message = await asyncio.wait_for(ws.recv(), self.limits.idle_timeout_s)
                 except TimeoutError:
+                    logger.info(
+                        "closing the connection from %s: no request for %g s (idle timeout)",
+                        peer,
+                        self.limits.idle_timeout_s,
+                    )
                     await ws.close(1000, "idle timeout")
                     break
                 except ConnectionClosed:
@@ -446,7 +517,9 @@ class PolicyServer:
                 session.prev_total_ms = (time.perf_counter() - t0) * 1e3
         finally:
             self._active -= 1
-            logger.info("connection from %s closed", peer)
+            self._slots.give_back(address)
+            if opened:
+                logger.info("connection from %s closed", peer)
 
     def _answer(
         self, session: _Session, message: bytes | str, t0: float, cancelled: threading.Event

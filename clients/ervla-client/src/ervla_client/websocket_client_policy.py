@@ -5,7 +5,8 @@
     policy.reset()          # on an ervla server; a no-op on a server that does not advertise "reset"
 Works against an ervla `PolicyServer` or an openpi `WebsocketPolicyServer`. Each connection is its own
 session on an ervla server: `reset()` restarts only this client's episode. With a server token, pass
-`api_key=` (or set $ERVLA_SERVE_TOKEN). Execute chunks with `ervla_client.executor.ChunkExecutor`.
+`api_key=` (or set $ERVLA_SERVE_TOKEN). A connection the server closed after its idle timeout is opened
+again on the next request (a new session). Execute chunks with `ervla_client.executor.ChunkExecutor`.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import logging
 import os
 import time
 
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from ervla_client import msgpack_numpy
@@ -30,6 +32,15 @@ class ServeError(RuntimeError):
         super().__init__(message)
         self.field = field
         self.kind = kind
+
+
+class RefusedError(InvalidStatus):
+    """The server answered the handshake with an HTTP error (401 token, 429 per-address cap, 503 full); the
+    message says what the server said. An `InvalidStatus`, as openpi-client would raise."""
+
+    def __str__(self) -> str:
+        body = (self.response.body or b"").decode("utf-8", "replace").strip()
+        return f"{super().__str__()}: {body[:300]}" if body else super().__str__()
 
 
 class WebsocketClientPolicy:
@@ -48,6 +59,7 @@ class WebsocketClientPolicy:
             self._uri += f":{port}"
         api_key = api_key or os.environ.get("ERVLA_SERVE_TOKEN") or None
         self._headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
+        self._connect_timeout_s = connect_timeout_s
         self._ws, self._metadata = self._connect(connect_timeout_s)
 
     def _connect(self, timeout_s: float | None) -> tuple[ClientConnection, dict]:
@@ -59,6 +71,8 @@ class WebsocketClientPolicy:
                     self._uri, compression=None, max_size=None, additional_headers=self._headers, legacy=True
                 )
                 break
+            except InvalidStatus as e:  # refused by the server, not absent: retrying would not help
+                raise RefusedError(e.response) from None
             except (ConnectionRefusedError, TimeoutError, OSError) as e:
                 if deadline is not None and time.monotonic() > deadline:
                     raise ConnectionError(
@@ -83,8 +97,22 @@ class WebsocketClientPolicy:
             self._request({CONTROL_KEY: "reset"})
 
     def _request(self, payload: dict) -> dict:
-        self._ws.send(msgpack_numpy.packb(payload))
-        response = self._ws.recv()
+        frame = msgpack_numpy.packb(payload)
+        try:
+            self._ws.send(frame)
+            response = self._ws.recv()
+        except ConnectionClosed as e:
+            if e.rcvd is None or e.rcvd.reason != "idle timeout":
+                raise
+            # an ervla server closes a connection silent past its idle timeout (ervla serve
+            # --idle-timeout-s) to free the slot: a robot that paused that long connects again
+            logger.warning(
+                "the server closed this connection after its idle timeout; reconnecting (a new session: "
+                "this episode's CoT cache and refresh counter start over)"
+            )
+            self._ws, self._metadata = self._connect(self._connect_timeout_s)
+            self._ws.send(frame)
+            response = self._ws.recv()
         if isinstance(response, str):
             try:
                 err = json.loads(response)["error"]

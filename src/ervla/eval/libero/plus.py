@@ -277,12 +277,16 @@ def evaluate_libero_plus(policy, cfg: LiberoPlusEvalConfig, work_dir: Path, time
     -> (`ervla.eval.runner.EvalResult`, the client's report dict). The server stops when the client ends.
     """
     from ervla.eval.runner import EvalResult
-    from ervla.serve.server import PolicyServer
+    from ervla.serve.server import PolicyServer, ServerLimits
 
     work_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    server = PolicyServer(
-        policy, host="127.0.0.1", port=0, metadata={"policy": "ervla", "benchmark": cfg.benchmark}
+    server = PolicyServer(  # one local client, which builds each task's env between requests: no idle cut
+        policy,
+        host="127.0.0.1",
+        port=0,
+        metadata={"policy": "ervla", "benchmark": cfg.benchmark},
+        limits=ServerLimits(idle_timeout_s=None),
     )
     server.start()
     try:
