@@ -24,6 +24,9 @@ def test_quick_ablation_study_writes_one_table(tmp_path):
     table = (out / "table.md").read_text()
     for row, paper in PAPER_LIBERO_PLUS.items():
         assert f"| {row} | no_cot |" in table and f"{paper:.1f}" in table
+    # the AR row is not Table 2's ECoT (24.3) nor pi0-FAST (61.6): no paper figure beside it
+    ar = next(line for line in table.splitlines() if line.startswith("| AR CoT+FAST | no_cot |"))
+    assert "24.3" not in ar and "61.6" not in ar and "| - |" in ar
     assert "Resolved at 95%" in table
     # the paper's headline comparisons as differences with an interval, beside the paper's difference
     assert (

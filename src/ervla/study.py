@@ -49,14 +49,15 @@ ROWS: dict[str, str | tuple[str, ...]] = {
     "Choice w/o KT": "no-truncation",
     "AR CoT+FAST": ("model.model_type=ar_fast",),
 }
-# the paper's LIBERO-Plus totals (Table 2); the AR row is its ECoT entry (autoregressive CoT + action tokens)
+# the paper's LIBERO-Plus totals (Table 2) of the same experiments. The AR CoT+FAST row has none: Table 2's
+# autoregressive entries are other models (ECoT 24.3, pi0-FAST 61.6), and the paper's own CoT+FAST variant
+# appears only in its VLM-to-VLA study, so a figure beside it would compare different experiments
 PAPER_LIBERO_PLUS = {
     "ERVLA": 86.9,
     "Choice w/o KT": 84.7,
     "No Choice + KI": 76.5,
     "No CoT": 70.8,
     "No Choice (E2E)": 61.9,
-    "AR CoT+FAST": 24.3,
 }
 
 
@@ -201,7 +202,7 @@ def format_table(result: dict) -> str:
         tiers = ", ".join(f"{t} {v:.2f}" for t, v in s["by_tier"].items())
         lines.append(
             f"| {row} | {mode} | {s['success_rate']:.2f} | [{lo:.2f}, {hi:.2f}] | {s['progress']:.2f} | "
-            f"{tiers} | {PAPER_LIBERO_PLUS.get(row, float('nan')):.1f} | "
+            f"{tiers} | {f'{PAPER_LIBERO_PLUS[row]:.1f}' if row in PAPER_LIBERO_PLUS else '-'} | "
             f"{rank_ours[row]} / {rank_paper.get(row, '-')} |"
             + (f" {_retention_cell(ret[row]['scenes'])} |" if ret else "")
         )
