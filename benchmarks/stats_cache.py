@@ -11,7 +11,10 @@ CPU times are this process's (`time.process_time`, pinned to one core).
 
 Measured (defaults, 1M frames, 14-d + 20-d, 130 MiB table; shared 2-core dev machine, 2026-12-15): open
 0.871 s cold vs 0.003 s warm; sample stats 2.825 s cold vs 0.010 s warm (282x), bitwise equal; 2 processes:
-private 713 vs 160 MiB (4.46x), PSS 737 vs 317 MiB (2.32x) in memory vs mmap.
+private 713 vs 160 MiB (4.46x), PSS 737 vs 317 MiB (2.32x) in memory vs mmap. Since the cache key hashes
+the bytes of episodes.parquet instead of trusting its size + mtime (issue 28, 2026-12-23): open 0.699 s
+cold vs 0.201 s warm (the warm open reads and hashes the 130 MiB file once per process), sample stats
+4.047 s cold vs 0.014 s warm, memory unchanged (713 vs 160 MiB private).
 
     .venv/bin/python benchmarks/stats_cache.py [--frames 1000000] [--episode-length 500] [--adim 14]
 """

@@ -13,7 +13,9 @@ A corpus's identity is the SHA-256 of its corpus.json content plus the SHA-256 o
 episodes.parquet (read once: the same bytes are parsed): a corpus rewritten or edited in place gets new
 caches, also when the edit keeps the file's size and mtime (`cp -p`, `rsync -a`, `os.utime`). The hash
 costs less than parsing the table (one core of the 2-core dev machine: 0.1 ms for the demo's 4 episodes of
-300 steps, 9 ms for 120 episodes (3.6 MB), 51 ms for 1000 (22 MB); parsing took 14 / 24 / 140 ms).
+300 steps, 9 ms for 120 episodes (3.6 MB), 51 ms for 1000 (22 MB); parsing took 14 / 24 / 140 ms). At 1M
+frames (130 MiB) a warm open takes 0.20 s instead of the 0.003 s of the old size + mtime key
+(benchmarks/stats_cache.py), once per process.
 
 Caches live only in local folders; a remote (fsspec URL) or read-only folder computes in memory as before
 (logged once per folder). Every write is atomic (temporary sibling + rename), a stats computation runs under
