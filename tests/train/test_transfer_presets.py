@@ -36,3 +36,13 @@ def test_transfer_presets_follow_the_protocol_table(name, steps, data_of):
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg
     no_cot = get_train_preset(name, ablation="no-cot")
     assert no_cot.model.processor_config().p_cot == 0.0
+
+
+def test_libero_post_normalizes_the_four_suites_as_one_embodiment():
+    """The paper normalizes LIBERO as one robot: the four suites form one normalization group (the trainer
+    groups corpora by `embodiment or name`), so evaluation on any suite acts with the stats it trained on."""
+    from ervla.train.config import get_train_preset
+
+    corpora = get_train_preset("libero-post").data.corpora
+    assert len(corpora) == 4
+    assert {e.embodiment or e.name for e in corpora} == {"libero"}

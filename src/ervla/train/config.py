@@ -317,7 +317,10 @@ def libero_post() -> TrainConfig:
     return TrainConfig(
         model=_paper_model(10),
         data=DataConfig(
-            corpora=tuple(CorpusEntry(s, f"data/corpus/{s}", 1.0) for s in suites),
+            # one embodiment (the paper normalizes LIBERO as one robot): per-suite groups would give each suite
+            # its own stats, and evaluation would act with one suite's on all four (the scenes mount the
+            # Panda at different heights, so another suite's states land standard deviations off)
+            corpora=tuple(CorpusEntry(s, f"data/corpus/{s}", 1.0, embodiment="libero") for s in suites),
             sample=SampleConfig(horizon=10, width=PAD_WIDTH),
         ),
         optim=OptimConfig(warmup_steps=1000),
