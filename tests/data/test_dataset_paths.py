@@ -174,3 +174,38 @@ def test_image_paths_in_rows_are_contained(tmp_path):
     assert probs[0] == []
     assert [p.field for p in probs[1]] == ["frames.wrist"]
     assert "path = '../secret.png' climbs out with '..'" in probs[1][0].value
+
+
+@pytest.mark.parametrize("how", ["external_link", "virtual", "external_storage"])
+def test_hdf5_links_out_of_the_folder_are_refused(tmp_path, how):
+    """HDF5 can make h5py read other files (external links, virtual datasets, external raw storage): a demo
+    file whose data comes from outside its folder is refused by name (the old code read the outside file)."""
+    import h5py
+    import numpy as np
+    from test_hdf5 import libero_file, spec_with
+
+    from ervla.data.hdf5 import Hdf5Source
+
+    (tmp_path / "outside").mkdir()
+    secret = tmp_path / "outside" / "secret.hdf5"
+    with h5py.File(secret, "w") as f:
+        f["rgb"] = np.zeros((5, 12, 16, 3), np.uint8)
+    raw = tmp_path / "outside" / "raw.bin"
+    raw.write_bytes(bytes(5 * 12 * 16 * 3))
+    (tmp_path / "ds").mkdir()
+    path = libero_file(tmp_path / "ds" / "x_demo.hdf5", T=5)
+    with h5py.File(path, "a") as f:
+        name = "data/demo_0/obs/agentview_rgb"
+        del f[name]
+        if how == "external_link":
+            f[name] = h5py.ExternalLink("../outside/secret.hdf5", "/rgb")
+        elif how == "virtual":
+            layout = h5py.VirtualLayout(shape=(5, 12, 16, 3), dtype=np.uint8)
+            layout[:] = h5py.VirtualSource(str(secret), "rgb", shape=(5, 12, 16, 3))
+            f.create_virtual_dataset(name, layout)
+        else:
+            f.create_dataset(
+                name, shape=(5, 12, 16, 3), dtype=np.uint8, external=[(str(raw), 0, h5py.h5f.UNLIMITED)]
+            )
+    with pytest.raises(PathEscapeError, match=r"x_demo.hdf5: .*agentview_rgb.* climbs out with '\.\.'"):
+        Hdf5Source(path, spec_with("libero_hdf5"))

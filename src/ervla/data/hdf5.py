@@ -40,6 +40,7 @@ from ervla.geometry import (
     ROTATION_WIDTH,
     rotation_to_matrix,
 )
+from ervla.paths import PathEscapeError, contained
 
 log = logging.getLogger(__name__)
 
@@ -78,8 +79,41 @@ def _open(path: Path) -> h5py.File:
         if f is not None and f.id.valid:
             f.close()
         f = h5py.File(path, "r")
+        try:
+            check_self_contained(f, Path(path))
+        except PathEscapeError:
+            f.close()
+            raise
         _OPEN[key] = (f, stamp)
     return f
+
+
+def check_self_contained(f: h5py.File, path: Path) -> None:
+    """Refuse a demo file that makes h5py read other files outside its folder: external links, virtual
+    datasets and external raw storage each name a file, which must stay inside the file's own folder
+    (`ervla.paths.contained`); a dataset may not pull local files into a corpus."""
+    named: list[tuple[str, str]] = []  # (file named, where): collected, since h5py mangles a raise in a visit
+
+    def link(name: str, lk: Any) -> None:
+        if isinstance(lk, h5py.ExternalLink):
+            named.append((lk.filename, f"{path.name}: external link {name} -> file"))
+
+    def obj(name: str, o: Any) -> None:
+        if isinstance(o, h5py.Dataset) and o.is_virtual:
+            for vs in o.virtual_sources():
+                if vs.file_name != ".":  # "." is this file
+                    named.append((vs.file_name, f"{path.name}: virtual dataset {name} -> source file"))
+        if isinstance(o, h5py.Dataset):
+            for ext in o.external or ():
+                named.append((os.fsdecode(ext[0]), f"{path.name}: dataset {name} -> external storage file"))
+
+    f.visititems_links(link)
+    f.visititems(obj)
+    root = path.parent
+    for name, field in named:  # h5py writers often store absolute names: judge where they lead
+        if os.path.isabs(name):
+            field, name = f"{field} {name!r} (relative to {root})", os.path.relpath(name, root)
+        contained(root, name, field)
 
 
 def close_file(path: str | Path) -> None:
