@@ -278,3 +278,36 @@ def test_libero_plus_client_names_families_and_builds_the_servers_observation():
     obs = pc.observation(o, "go", {"agentview": "agentview"}, "ervla")
     assert list(obs["images"]) == ["agentview"] and obs["state"].shape == (7,)
     np.testing.assert_allclose(obs["state"][3:6], Rotation.from_quat(q).as_rotvec(), atol=1e-6)
+
+
+def test_one_canonical_axis_angle_for_every_7d_state_path_including_w_below_zero():
+    """The 7-D ervla state's axis-angle is canonical (angle <= pi) on every path: the shared function equals
+    scipy's as_rotvec and ervla.geometry on quaternions with w < 0 (where robosuite's quat2axisangle, the
+    LIBERO-dataset form, names the same rotation with the flipped vector), and the LIBERO-Plus client's
+    observation uses it (it used robosuite's form, so half of a top-down Panda's frames flipped sign)."""
+    from scipy.spatial.transform import Rotation
+
+    from ervla.eval.libero import plus_client as pc
+    from ervla.geometry import matrix_to_rotation
+    from ervla_client.rotations import quat_xyzw_to_matrix, quat_xyzw_to_rotvec, robosuite_quat2axisangle
+
+    rng = np.random.default_rng(0)
+    qs = rng.normal(size=(200, 4))
+    qs[:100, 3] = -np.abs(qs[:100, 3])  # half with w < 0
+    qs[0] = [1.0, 0.0, 0.0, -1e-3]  # a near half turn, as a top-down gripper has
+    qs /= np.linalg.norm(qs, axis=1, keepdims=True)  # unit quaternions, as robots report them
+    for q in qs:
+        rv = Rotation.from_quat(q).as_rotvec()
+        np.testing.assert_allclose(quat_xyzw_to_rotvec(q), rv, atol=1e-9)
+        np.testing.assert_allclose(quat_xyzw_to_rotvec(-q), rv, atol=1e-9)  # q and -q: one rotation
+        np.testing.assert_allclose(matrix_to_rotation(quat_xyzw_to_matrix(q), "axis_angle"), rv, atol=1e-7)
+        # robosuite's form: the same rotation, but not the canonical vector when w < 0
+        np.testing.assert_allclose(Rotation.from_rotvec(robosuite_quat2axisangle(q)).as_matrix(),
+                                   Rotation.from_quat(q).as_matrix(), atol=1e-9)  # fmt: skip
+    assert not np.allclose(robosuite_quat2axisangle(qs[0]), quat_xyzw_to_rotvec(qs[0]), atol=1e-3)
+    np.testing.assert_allclose(quat_xyzw_to_rotvec(np.array([0, 0, 0, 1.0])), 0.0)
+    img = np.zeros((4, 4, 3), np.uint8)
+    o = {"robot0_gripper_qpos": np.array([0.04, -0.04]), "robot0_eef_quat": qs[0],
+         "robot0_eef_pos": np.ones(3), "agentview_image": img, "robot0_eye_in_hand_image": img}  # fmt: skip
+    state = pc.observation(o, "go", {"agentview": "front"}, "ervla")["state"]
+    np.testing.assert_allclose(state[3:6], Rotation.from_quat(qs[0]).as_rotvec(), atol=1e-6)

@@ -29,6 +29,8 @@ import numpy as np
 
 from ervla.eval.libero.suites import SETTLE_STEPS, LiberoTask, ensure_config_path
 from ervla.geometry import intrinsics_from_fovy, matrix_to_rotation, opengl_to_opencv, pose_matrix
+from ervla_client.rotations import quat_xyzw_to_matrix
+from ervla_client.rotations import robosuite_quat2axisangle as quat2axisangle
 
 log = logging.getLogger(__name__)
 
@@ -91,23 +93,6 @@ class LiberoEnvConfig:
             LiberoControl(**d["control"]) if isinstance(d.get("control"), dict) else LiberoControl()
         )
         return cls(**d)
-
-
-def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
-    """robosuite quaternion (x, y, z, w) -> rotation matrix (3, 3)."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_quat(np.asarray(q, dtype=np.float64)).as_matrix()
-
-
-def quat2axisangle(q: np.ndarray) -> np.ndarray:
-    """robosuite's `transform_utils.quat2axisangle` (x, y, z, w) -> (3,), as LIBERO's datasets store it."""
-    q = np.asarray(q, dtype=np.float64).copy()
-    q[3] = np.clip(q[3], -1.0, 1.0)
-    den = np.sqrt(1.0 - q[3] * q[3])
-    if np.isclose(den, 0.0):
-        return np.zeros(3)
-    return q[:3] * 2.0 * np.arccos(q[3]) / den
 
 
 _ARTICULATION_GOALS = ("open", "close", "turnon", "turnoff")  # unary bddl predicates on joints

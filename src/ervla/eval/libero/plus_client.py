@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from ervla_client import WebsocketClientPolicy
+from ervla_client.rotations import quat_xyzw_to_matrix, quat_xyzw_to_rotvec
 
 FAMILIES = ("camera", "robot", "noise", "language", "light", "background", "layout")
 STEP_CAPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
@@ -104,22 +105,6 @@ def pick_tasks(names: list[str], families: tuple[str, ...], per_family) -> dict[
 
 
 # --- one episode --------------------------------------------------------------------------------------------
-def _quat2axisangle(q: np.ndarray) -> np.ndarray:
-    q = np.asarray(q, np.float64).copy()
-    q[3] = np.clip(q[3], -1.0, 1.0)
-    den = np.sqrt(1.0 - q[3] * q[3])
-    return np.zeros(3) if np.isclose(den, 0.0) else q[:3] * 2.0 * np.arccos(q[3]) / den
-
-
-def _quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
-
-
 def observation(o: dict, instruction: str, views: dict[str, str], state: str = "ervla") -> dict:
     """The server's observation: images under the policy's view names, the state layout it was trained on.
 
@@ -129,10 +114,10 @@ def observation(o: dict, instruction: str, views: dict[str, str], state: str = "
     q = np.asarray(o["robot0_gripper_qpos"], np.float64)
     closure = float(np.clip(1.0 - abs(q[0] - q[1]) / 0.08, 0.0, 1.0))
     if state == "rot6d":
-        R = _quat_xyzw_to_matrix(o["robot0_eef_quat"])
+        R = quat_xyzw_to_matrix(o["robot0_eef_quat"])
         rot = np.concatenate([R[:, 0], R[:, 1]])
     else:
-        rot = _quat2axisangle(o["robot0_eef_quat"])
+        rot = quat_xyzw_to_rotvec(o["robot0_eef_quat"])  # canonical, as LiberoEnv and training write it
     raw = {"agentview": o["agentview_image"], "wrist": o["robot0_eye_in_hand_image"]}
     return {
         "images": {
