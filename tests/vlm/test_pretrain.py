@@ -240,3 +240,14 @@ def test_tiny_patch_size_sets_the_tokens_per_view_and_refuses_a_mismatched_base(
     assert int((batch["input_ids"] == image_id).sum()) == 64 * len(rec["images"])
     with pytest.raises(ValueError, match="patch size 8"):
         pretrain(dataclasses.replace(cfg, tiny_patch_size=16, overwrite=True))
+
+
+def test_vlm_pretrain_args_render_and_feed_the_image_size_they_name():
+    """--image-size 256 256: scenes rendered at 256 x 256 and the VLM's image cap lets all of it through
+    (64 tokens per view with patch 16); the default stays the learn-cpu policy's 128 x 128."""
+    from ervla.vlm.pretrain import VlmPretrainArgs
+
+    cfg = VlmPretrainArgs(image_size=(256, 256)).config()
+    assert cfg.data.scene.image_size == (256, 256) and cfg.max_pixels == 256 * 256
+    base = VlmPretrainArgs().config()
+    assert base.data.scene.image_size == (128, 128) and base.max_pixels == 128 * 128

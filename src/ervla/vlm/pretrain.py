@@ -675,6 +675,9 @@ class VlmPretrainArgs:
     batch_size: int = 16  # records per step
     lr: float = 1e-3  # peak learning rate
     tiny_patch_size: int = 16  # patch size of a tiny-knowledge base (8 = 64 tokens per 128-px view)
+    # (H, W) the scenes are rendered at and the VLM sees (its image cap is H * W): objects are ~8 px wide in
+    # a 128-px front view; a policy trained on this backbone must use the same size
+    image_size: tuple[int, int] = (128, 128)
     eval_every: int = 500  # steps between held-out evaluations (0 = only before and after)
     eval_questions: int = 400  # short-answer questions per split and evaluation (0 = all)
     seed: int = 0  # init, data order and evaluation subsets
@@ -684,7 +687,9 @@ class VlmPretrainArgs:
 
     def config(self) -> PretrainConfig:
         data = KnowledgeDataConfig(
-            train_scenes=self.train_scenes, eval_scenes=self.eval_scenes, scene=SceneConfig()
+            train_scenes=self.train_scenes,
+            eval_scenes=self.eval_scenes,
+            scene=SceneConfig(image_size=tuple(self.image_size)),
         )
         return PretrainConfig(
             out=str(self.out),
@@ -696,6 +701,7 @@ class VlmPretrainArgs:
             batch_size=self.batch_size,
             lr=self.lr,
             tiny_patch_size=self.tiny_patch_size,
+            max_pixels=int(self.image_size[0] * self.image_size[1]),
             eval_every=self.eval_every,
             eval_questions=self.eval_questions,
             seed=self.seed,
