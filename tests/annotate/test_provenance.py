@@ -112,8 +112,12 @@ def test_a_video_edit_keeping_size_and_mtime_changes_the_fingerprint(annotated, 
     video = next((root / "videos").rglob("*.mp4"))
     fp = episode_fingerprint(LeRobotSource(root).episode(0))
     st = os.stat(video)
+    import av
+
+    with av.open(str(video)) as c:  # where episode 0's first packet lies in the file
+        pos = next(p.pos for p in c.demux(c.streams.video[0]) if p.size > 20)
     data = bytearray(video.read_bytes())
-    data[-100] ^= 0xFF  # one byte of the last packet
+    data[pos + 10] ^= 0xFF  # one byte of its compressed data
     video.write_bytes(bytes(data))
     os.utime(video, ns=(st.st_atime_ns, st.st_mtime_ns))
     assert os.stat(video).st_size == st.st_size

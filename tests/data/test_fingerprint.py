@@ -50,3 +50,30 @@ def test_hdf5_frames_fingerprint_their_stored_pixels(tmp_path):
     with h5py.File(path, "a") as f:
         f["data/demo_0/obs/agentview_rgb"][2, 0, 0, 0] ^= 1
     assert fingerprint() != fp
+
+
+def test_editing_one_episode_of_a_shared_video_file_changes_only_its_fingerprint(tmp_path):
+    """v3 files hold many episodes: the fingerprint digests an episode's own packets, so another episode's
+    re-encoded segment (same lengths, other frames) leaves it unchanged, and a resumed annotation redoes
+    exactly the edited episode."""
+    import hashlib
+
+    def build(root, seeds):
+        eps = [
+            make_episode(seed=s, length=20, image_size=(32, 32), episode_id=str(i))
+            for i, s in enumerate(seeds)
+        ]
+        return write_lerobot_dataset(eps, root, progress=False)
+
+    a, b = build(tmp_path / "a", (0, 1, 2)), build(tmp_path / "b", (0, 7, 2))  # episode 1 differs
+    again = build(tmp_path / "again", (0, 1, 2))
+    videos = sorted(p.relative_to(a) for p in a.rglob("*.mp4"))
+    digest = lambda root, v: hashlib.sha256((root / v).read_bytes()).hexdigest()  # noqa: E731
+    assert [digest(a, v) for v in videos] == [
+        digest(again, v) for v in videos
+    ]  # the encoder is deterministic
+    before = [episode_fingerprint(ep) for ep in LeRobotSource(a)]
+    for v in videos:  # the videos of b (episode 1 re-encoded from other frames) over a's
+        shutil.copyfile(b / v, a / v)
+    after = [episode_fingerprint(ep) for ep in LeRobotSource(a)]
+    assert [x == y for x, y in zip(before, after, strict=True)] == [True, False, True]

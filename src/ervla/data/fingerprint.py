@@ -5,9 +5,11 @@ instruction, fps, timestamps, actions and their spec, every arm's state, every c
 ground-truth boxes and masks, and the frames. It leaves out `metadata` (it names the dataset's folder: a
 copied or moved dataset keeps its fingerprints) and is computed without decoding a pixel:
 
-- video frames (`VideoFrames`): the SHA-256 of the bytes of the video file that holds them plus the
-  episode's time range in it. A LeRobot v3 file holds many episodes, so re-encoding one file marks every
-  episode in it as changed: conservative (those episodes are redone), never stale;
+- video frames (`VideoFrames.content_digest`): the compressed packets of the episode's segment of its video
+  file (from the keyframe it decodes from, times relative to its start) and the codec parameters, so an
+  edit of one episode of a many-episode LeRobot v3 file changes that episode's fingerprint only (a whole
+  re-encode changes every packet, hence every episode); a file without segment bounds (v2.1) or that
+  cannot be demuxed is digested whole (conservative: more is redone, never less);
 - encoded images (`ImageFrames`): the bytes of every image; HDF5 frames: the stored pixel bytes;
 - in-memory arrays: their bytes.
 

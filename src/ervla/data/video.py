@@ -421,12 +421,42 @@ class VideoFrames(_LazyFrames):
         self._cache: tuple[int, np.ndarray] | None = None  # (first index, frames) of the last decoded run
 
     def content_digest(self) -> str:
-        """What `ervla.data.fingerprint` records of these frames: the video file's bytes and the episode's
-        place in it (no decoding)."""
+        """What `ervla.data.fingerprint` records of these frames, without decoding: the compressed packets of
+        the episode's segment (from the keyframe at or before its start, the frames it decodes from, up to
+        its end; times relative to its start) and the stream's codec parameters. An edit of one episode of
+        a many-episode v3 file changes that episode's digest only; a file without a segment end (v2.1: one
+        file per episode), or one the demuxer cannot seek, is digested whole."""
         from ervla.data.fingerprint import file_digest
 
-        place = [self.start_s, self._segment, self.length, self.fps, self.flip, self._size]
-        return f"video:{file_digest(self.path)}:{place}"
+        shape = [self._segment, self.length, self.fps, self.flip, self._size]
+        if self._segment is None:
+            return f"video:{file_digest(self.path)}:{shape}"
+        try:
+            return f"video-packets:{self._packet_digest()}:{shape}"
+        except (av.error.FFmpegError, OSError, ValueError, IndexError):
+            return f"video:{file_digest(self.path)}:{self.start_s}:{shape}"
+
+    def _packet_digest(self) -> str:
+        with av.open(str(self.path)) as c:
+            st = c.streams.video[0]
+            cc = st.codec_context
+            tb = float(st.time_base)
+            # not the decoder's name: which decoder PyAV picks depends on the machine, the content does not
+            h = hashlib.sha256(repr([cc.width, cc.height, str(st.time_base)]).encode())
+            h.update(bytes(cc.extradata or b""))
+            start = round(self.start_s / tb)
+            end = round((self.start_s + self._segment / self.fps) / tb) - round(0.5 / self.fps / tb)
+            c.seek(start, stream=st, backward=True, any_frame=False)
+            for pkt in c.demux(st):
+                t = pkt.dts if pkt.dts is not None else pkt.pts
+                if t is None:  # the demuxer's end-of-stream marker
+                    break
+                if t >= end:  # decode order: every later packet belongs to a later episode
+                    break
+                rel = [None if pkt.pts is None else pkt.pts - start, t - start, bool(pkt.is_keyframe)]
+                h.update(repr(rel).encode())
+                h.update(bytes(pkt))
+        return h.hexdigest()
 
     # ---- header ---------------------------------------------------------------------------------------
     def _probe(self) -> None:
