@@ -46,7 +46,7 @@ PIP_CONSTRAINT="$PWD/requirements-lock.txt" DS_BUILD_OPS=0 \
   "$VENV/bin/python" -m pip install --progress-bar off -e ".[sim,dev,dist]" 2>&1 | progress
 # pip's output is filtered above, so prove the install by importing what the suite needs.
 echo "setup: [3/3] checking the environment"
-check="import ervla, torch, transformers, mujoco, ray, accelerate, deepspeed"
+check="import ervla, torch, transformers, peft, mujoco, ray, accelerate, deepspeed"
 if ! "$VENV/bin/python" -c "$check" >/dev/null 2>&1; then
   echo "setup: the environment is incomplete:"; "$VENV/bin/python" -c "$check"; exit 1
 fi

@@ -41,6 +41,7 @@ from __future__ import annotations
 import json
 import logging
 from dataclasses import asdict, dataclass, replace
+from dataclasses import field as dataclass_field
 from pathlib import Path
 from typing import Any
 
@@ -56,8 +57,9 @@ from ervla.integrity import (
     check_state_dict,
     state_dict_problems,
 )
-from ervla.model import kv_checkpoint
+from ervla.model import kv_checkpoint, lora
 from ervla.model.adapters import adapter_for, load_config, resolve_model_id
+from ervla.model.lora import LoRAConfig, as_lora_config
 from ervla.model.packing import is_packed, packed_attention_mask, segment_positions
 
 logger = logging.getLogger(__name__)
@@ -192,8 +194,10 @@ class BackboneConfig:
     torch_dtype: str = "bfloat16"  # weights dtype; "float32" on CPU tests
     attn_implementation: str | None = None  # e.g. "sdpa", "flash_attention_2"; None = transformers' default
     gradient_checkpointing: bool = False  # recompute VLM layers in backward, keeping the DiT's K/V
+    lora: LoRAConfig = dataclass_field(default_factory=LoRAConfig)  # VLM adapters (ervla.model.lora)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "lora", as_lora_config(self.lora))  # a saved config's dict form too
         if self.action_horizon < 1:
             raise ValueError(f"BackboneConfig.action_horizon={self.action_horizon}; it must be >= 1")
         if self.state_dim < 1:
@@ -258,6 +262,8 @@ class VLMBackbone(nn.Module):
         self.vlm = vlm  # the HF *ForConditionalGeneration model
         self.tokenizer = tokenizer  # with ERVLA's special tokens
         self.adapter = adapter_for(vlm.config)  # what differs between VLM families (ervla.model.adapters)
+        # the VLM's weights came from here: what a LoRA backbone's adapter folder names as its base
+        self.base_model_id: str = resolve_model_id(cfg.model_id)
         self.token_ids = special_token_ids(tokenizer, cfg.action_horizon)  # token string -> id
         text = vlm.config.get_text_config()
         self.hidden_size: int = text.hidden_size
@@ -299,6 +305,9 @@ class VLMBackbone(nn.Module):
         """Load `cfg.model_id` (hub id or folder), add the special tokens, restore our parameters if saved."""
         from transformers import AutoTokenizer
 
+        saved = lora.adapter_folder(cfg.model_id)
+        if saved is not None:  # a LoRA backbone's folder names its base
+            return cls._from_adapter(cfg, saved)
         model_id = resolve_model_id(cfg.model_id)
         config = load_config(model_id)  # refuses an unsupported family by name before any weights are read
         tokenizer = AutoTokenizer.from_pretrained(model_id)
@@ -344,10 +353,15 @@ class VLMBackbone(nn.Module):
         return cls.from_pretrained(cfg)
 
     def apply_freeze(self) -> None:
-        """requires_grad from cfg.freeze_vision / cfg.freeze_llm; our control parameters stay trainable."""
+        """requires_grad from cfg.freeze_vision / cfg.freeze_llm; our control parameters stay trainable.
+        With cfg.lora.enabled the adapters are injected on the first call (`ervla.model.lora`): the VLM's
+        weights are frozen, its adapters and the new tokens' rows trained."""
         inner = self.vlm.model if hasattr(self.vlm, "model") else self.vlm
         vision = _find_child(inner, ("visual", "vision_tower", "vision_model"), "vision tower")
         llm = _find_child(inner, ("language_model", "text_model"), "language model")
+        if self.cfg.lora.enabled:
+            self._apply_lora(llm, vision)
+            return
         vision.requires_grad_(not self.cfg.freeze_vision)
         for name in ("multi_modal_projector", "connector", "mlp1"):  # projectors outside the tower
             projector = getattr(inner, name, None)
@@ -381,14 +395,54 @@ class VLMBackbone(nn.Module):
         return out, self._cache(cache.seal())
 
     def extra_state_dict(self) -> dict[str, Tensor]:
-        """Our parameters only (state projection, action queries, score query)."""
-        return {k: v for k, v in self.state_dict().items() if not k.startswith("vlm.")}
+        """Our parameters only (state projection, action queries, score query); a LoRA backbone's
+        token-row delta is saved with its adapters (`ervla.model.lora`)."""
+        return {k: v for k, v in self.state_dict().items() if not k.startswith(("vlm.", "token_delta."))}
+
+    def _apply_lora(self, llm: nn.Module, vision: nn.Module) -> None:
+        """Inject cfg.lora's adapters once; later calls re-freeze everything but them (idempotent)."""
+        if lora.has_lora(self):
+            for name, p in self.vlm.named_parameters():
+                p.requires_grad_(lora.is_adapter_param(name))
+            return
+        c = self.cfg.lora
+        towers = [(llm, c.target_modules)] + ([(vision, c.vision_target_modules)] if c.vision else [])
+        new_ids = [self.token_ids[t] for t in special_tokens(self.cfg.action_horizon)]
+        lora.apply_lora(self, towers, new_ids)
+
+    @classmethod
+    def _from_adapter(cls, cfg: BackboneConfig, saved: dict[str, Any]) -> VLMBackbone:
+        """A LoRA adapter folder (`ervla.model.lora`): its base, the same adapters, their saved weights."""
+        path = Path(cfg.model_id)
+        want = as_lora_config(saved["lora"])
+        if cfg.lora != want:
+            raise ValueError(
+                f"{path} holds LoRA adapters saved with model.backbone.lora={want}, but it is loaded with "
+                f"{cfg.lora}; load it with its saved config (VLMBackbone.load, ERVLA.from_pretrained) or "
+                "merge it first (ervla merge-lora)"
+            )
+        base = saved["base_model_id"]
+        try:
+            model = cls.from_pretrained(replace(cfg, model_id=base))
+        except OSError as e:  # a moved folder or an unreachable hub id: transformers' error, shortened
+            raise ValueError(
+                f"{path / lora.LORA_CONFIG}: the base VLM {base!r} the adapters were trained on cannot be "
+                f"loaded ({str(e).splitlines()[0]}); put it back there, or merge the checkpoint where it "
+                "loads (ervla merge-lora)"
+            ) from None
+        lora.load_adapter(model, path)
+        model._load_extras(path)
+        model.cfg = replace(model.cfg, model_id=cfg.model_id)
+        return model
 
     def save_pretrained(self, path: str | Path) -> None:
         """HF checkpoint (safetensors) + tokenizer + our parameters; `from_pretrained(folder)` restores."""
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
-        self.vlm.save_pretrained(path)
+        if lora.has_lora(self):  # adapters + the base's name, not the frozen base again
+            lora.save_adapter(self, path, self.base_model_id)
+        else:
+            self.vlm.save_pretrained(path)
         self.tokenizer.save_pretrained(path)
         extras = {k: v.detach().cpu().contiguous() for k, v in self.extra_state_dict().items()}
         save_file(extras, path / EXTRAS_WEIGHTS)

@@ -108,6 +108,14 @@ class ERVLAConfig:
             )
         if self.action_dim < 1:
             raise ValueError(f"action_dim={self.action_dim}; it must be >= 1 (paper: 60)")
+        if self.model_type == "ar_fast" and self.backbone.lora.enabled:
+            # its 1024 <fast_i> tokens are rows added to the embedding table after the backbone is built:
+            # LoRA's frozen table would keep them at their initial mean row (only ERVLA's own tokens have
+            # a trainable delta, ervla.model.lora)
+            raise ValueError(
+                "model.backbone.lora.enabled with model_type='ar_fast': its FAST action tokens would stay "
+                "frozen at their initial rows; fine-tune the AR baseline without LoRA"
+            )
 
     @property
     def horizon(self) -> int:
