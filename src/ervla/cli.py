@@ -26,11 +26,13 @@ from ervla.data.cli import CorpusArgs
 from ervla.data.report import InspectArgs, StatsArgs  # an argument dataclass lives with its code
 from ervla.demo import DemoArgs
 from ervla.eval.cli import EvalArgs
+from ervla.progress import on_terminal, quiet_library_bars
 from ervla.serve.cli import ServeArgs
 from ervla.sim.cli import SimArgs
 from ervla.study import StudyArgs
 from ervla.train.cli import TrainArgs
 from ervla.train.fast_cli import FastArgs
+from ervla.train.lora_cli import MergeLoraArgs
 from ervla.train.plan import PlanArgs
 from ervla.view import ViewArgs
 from ervla.vlm.pretrain import VlmEvalArgs, VlmPretrainArgs
@@ -121,6 +123,7 @@ COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec("corpus", CorpusArgs, "ervla.data.cli:run_corpus"),
     CommandSpec("train", TrainArgs, "ervla.train.cli:run_train"),
     CommandSpec("plan", PlanArgs, "ervla.train.plan:run_plan"),
+    CommandSpec("merge-lora", MergeLoraArgs, "ervla.train.lora_cli:run_merge_lora"),
     CommandSpec("fast", FastArgs, "ervla.train.fast_cli:run_fast"),
     CommandSpec("eval", EvalArgs, "ervla.eval.cli:run_eval"),
     CommandSpec("serve", ServeArgs, "ervla.serve.cli:run_serve"),
@@ -155,12 +158,16 @@ def setup_logging(verbose: int = 0) -> None:
     root = logging.getLogger()
     for h in [h for h in root.handlers if getattr(h, "_ervla", False)]:  # a second main() in-process
         root.removeHandler(h)
-    rich = RichHandler(show_path=False, console=Console(stderr=True))
-    rich.addFilter(_BelowError())
+    if on_terminal():
+        info: logging.Handler = RichHandler(show_path=False, console=Console(stderr=True))
+    else:  # a log file: rich would wrap every line at 80 columns; one unwrapped line per message instead
+        info = logging.StreamHandler(sys.stderr)
+        info.setFormatter(logging.Formatter("%(asctime)s %(levelname)-7s %(message)s", "%Y-%m-%d %H:%M:%S"))
+    info.addFilter(_BelowError())
     plain = logging.StreamHandler(sys.stderr)  # one unwrapped line per error: grep-able, copy-able
     plain.setLevel(logging.ERROR)
     plain.setFormatter(logging.Formatter("error: %(message)s"))
-    for h in (rich, plain):
+    for h in (info, plain):
         h._ervla = True  # type: ignore[attr-defined]
         root.addHandler(h)
     root.setLevel(logging.INFO)
@@ -174,6 +181,7 @@ def setup_logging(verbose: int = 0) -> None:
             lg.addFilter(_DropNoise())  # DeepSpeed resets its logger's level on import, not its filters
     if not verbose:
         os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
+    quiet_library_bars()  # transformers' and huggingface_hub's own bars: only on a terminal
 
 
 def _version() -> str:

@@ -153,19 +153,31 @@ _STATE_BYTES: dict[tuple[str, bool], tuple[tuple[int, int], tuple[int, int]]] = 
 }
 
 
-def model_state_bytes(n_params: int, n_trainable: int, strategy: str, world: int, bf16: bool) -> float:
-    """Per-GPU bytes of weights + gradients + AdamW state (no activations) of `strategy` on `world` ranks."""
+def model_state_bytes(
+    n_params: int, n_trainable: int, strategy: str, world: int, bf16: bool, weight_bytes: float | None = None
+) -> float:
+    """Per-GPU bytes of weights + gradients + AdamW state (no activations) of `strategy` on `world` ranks.
+    weight_bytes: the weights' real bytes instead of the table's (a LoRA run keeps its frozen base in bf16
+    beside fp32 trainable weights; unsharded strategies only)."""
     (w_rep, w_sh), (t_rep, t_sh) = _STATE_BYTES[(strategy, bf16)]
-    return n_params * (w_rep + w_sh / world) + n_trainable * (t_rep + t_sh / world)
+    weights = n_params * (w_rep + w_sh / world) if weight_bytes is None else weight_bytes
+    return weights + n_trainable * (t_rep + t_sh / world)
 
 
 def check_strategy_fits(
-    n_params: int, n_trainable: int, strategy: str, world: int, bf16: bool, card_bytes: float, card: str
+    n_params: int,
+    n_trainable: int,
+    strategy: str,
+    world: int,
+    bf16: bool,
+    card_bytes: float,
+    card: str,
+    weight_bytes: float | None = None,
 ) -> None:
     """Refuse a strategy whose weights + gradients + AdamW state alone exceed FIT_MARGIN of the card (it
     would run out of memory at the first step, before activations), naming the bytes, the card and which
     strategies fit instead."""
-    need = model_state_bytes(n_params, n_trainable, strategy, world, bf16)
+    need = model_state_bytes(n_params, n_trainable, strategy, world, bf16, weight_bytes)
     usable = FIT_MARGIN * card_bytes
     if need <= usable:
         return
@@ -187,6 +199,27 @@ def check_strategy_fits(
     )
 
 
+def check_lora_strategy(cfg: TrainConfig, strategy: str) -> None:
+    """LoRA runs in one process or under DDP: the frozen base is replicated in its own dtype beside fp32
+    trained weights, a mix the sharded strategies' flat parameter groups do not take (and no test covers)."""
+    if strategy != "ddp":
+        raise ValueError(
+            f"model.backbone.lora.enabled with distributed={cfg.distributed!r} ({strategy}): LoRA trains in "
+            "one process or under DDP; set distributed='ddp' (or 'auto' in one process), or turn LoRA off"
+        )
+
+
+def trained_in_fp32(model: torch.nn.Module) -> int:
+    """Cast every trained parameter to fp32 (master weights under bf16 autocast) and leave the frozen ones
+    in their dtype: a LoRA run's bf16 base is never stepped, so it needs no fp32 copy. Returns the count."""
+    n = 0
+    for p in model.parameters():
+        if p.requires_grad and p.dtype != torch.float32:
+            p.data = p.data.float()
+            n += 1
+    return n
+
+
 def training_threads(workers: int) -> int:
     """Intra-op threads for a one-process CPU run beside `workers` loader processes: the cores this process
     may use minus one per worker (at least 1). A worker decodes and augments on a core of its own, and
@@ -206,7 +239,10 @@ def cpu_threads_beside_loader(device: torch.device, workers: int, world: int):
     lower = device.type == "cpu" and workers > 0 and world == 1 and n < before
     if lower:
         torch.set_num_threads(n)
-        logger.info("training on %d thread(s) beside %d loader worker(s) (was %d)", n, workers, before)
+        logger.info(
+            "training on %d torch thread(s) instead of %d, leaving cores to %d data loader worker(s)",
+            n, before, workers,
+        )  # fmt: skip
     try:
         yield
     finally:
@@ -367,7 +403,12 @@ class Trainer:
         self.per = cfg.micro_batch(self.world)
         torch.manual_seed(cfg.seed)  # the same initial heads on every rank (DDP also broadcasts them)
         mcfg = cfg.model
-        if cfg.mixed_precision != "no":  # fp32 master weights under bf16 autocast
+        lora_on = mcfg.backbone.lora.enabled
+        if lora_on:
+            check_lora_strategy(cfg, strategy_of(self.acc, self._cpu_fsdp))
+        # fp32 master weights under bf16 autocast; LoRA keeps its frozen base in the configured dtype and
+        # only the trained parameters in fp32 (`trained_in_fp32` below)
+        if cfg.mixed_precision != "no" and not lora_on:
             mcfg = replace(mcfg, backbone=replace(mcfg.backbone, torch_dtype="float32"))
         model_cls = model_class(mcfg)  # ERVLA, or the AR CoT+FAST baseline for model_type="ar_fast"
         with _built_whole(self.acc):
@@ -380,6 +421,8 @@ class Trainer:
                 self.model = model_cls.from_config(mcfg)
                 stats = None
         self.model.train()
+        if lora_on and cfg.mixed_precision != "no":
+            trained_in_fp32(self.model)
         if self.acc.device.type == "cuda":  # before prepare() moves (and replicates) the model
             dev = self.acc.device
             check_strategy_fits(
@@ -390,6 +433,7 @@ class Trainer:
                 cfg.mixed_precision == "bf16",
                 torch.cuda.get_device_properties(dev).total_memory,
                 torch.cuda.get_device_name(dev),
+                sum(p.numel() * p.element_size() for p in self.model.parameters()) if lora_on else None,
             )
         self.processor = ErvlaProcessor.for_backbone(self.model.backbone, cfg.model.processor_config())
         d = cfg.data
@@ -559,14 +603,14 @@ class Trainer:
             self.start_step * A,
             cfg.steps * A,
         )
-        from tqdm.auto import tqdm
+        from ervla.progress import progress_bar
 
-        bar = tqdm(
+        bar = progress_bar(
             total=cfg.steps,
             initial=self.start_step,
             desc="train",
             unit="step",
-            disable=not (acc.is_main_process and cfg.log.progress),
+            enabled=acc.is_main_process and cfg.log.progress,
         )
         it = iter(loader)
         for step in range(self.start_step, cfg.steps):
