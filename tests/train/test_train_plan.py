@@ -90,3 +90,57 @@ def test_logits_count_the_labelled_tokens_only():
     assert default.total - p0.total == pytest.approx(default.logits)
     with pytest.raises(ValueError, match=r"label_tokens=500; labelled tokens are part of the text"):
         plan(PlanArgs(label_tokens=500))
+
+
+LORA_24 = PlanArgs(preset="libero-post", gpus=1, gpu_mem=24, set=("model.backbone.lora.enabled=true",))
+
+
+def test_lora_plan_trains_adapters_and_heads_and_freezes_the_vlm():
+    p = plan(LORA_24)
+    tc = QWEN3_VL_4B["text_config"]
+    h, q, kv, inter, r = tc["hidden_size"], 32 * 128, 8 * 128, tc["intermediate_size"], 16
+    per_layer = r * (2 * (h + q) + 2 * (h + kv) + 3 * (h + inter))  # q, o; k, v; gate, up, down
+    rows = (10 + 6) * h  # <state>, <a_0..9>, <score>, /cot, /no_cot, <cot>, </cot>: the token-row delta
+    assert p.lora and p.strategy == "ddp" and p.adapters == 36 * per_layer + rows
+    control = 60 * h + h + h * h + h + 10 * h + h  # state MLP, action queries, score query
+    assert p.trained == p.adapters + control + p.params_heads
+    assert p.frozen == p.params_backbone - control
+    assert p.params == 2 * p.frozen + 4 * p.trained  # bf16 frozen base, fp32 masters of what trains
+    assert p.grads == 4 * p.trained and p.optim == 8 * p.trained  # nothing for the frozen base
+    full = plan(replace(LORA_24, set=()))
+    assert p.optim < full.optim / 7 and p.activations_ckpt < full.activations_ckpt  # no vision graph
+    # libero-post's batch of 64 on one card does not fit; the plan names what does, with its figure
+    assert not p.fits(checkpointing=True)
+    fixes = dict(p.fixes)
+    micro = fixes["micro-batch 1 (--set grad_accum=64)"]
+    one = plan(replace(LORA_24, set=(*LORA_24.set, "grad_accum=64")))
+    assert micro == pytest.approx(one.total_ckpt) and one.fits(checkpointing=True) and not one.fixes
+    eight = next(v for k, v in fixes.items() if "8-bit Adam m, v" in k)
+    assert micro - eight == pytest.approx(6 * p.trained)  # m, v: 8 bytes -> 2 per trained parameter
+    assert any("LoRA r=16 on the DiT" in k for k in fixes) and any(
+        "model.dit.num_layers=" in k for k in fixes
+    )
+
+
+def test_lora_trained_count_equals_the_built_tiny_model(tiny_backbone_dir):
+    from ervla.model.lora import LoRAConfig
+    from ervla.train.plan import lora_counts
+
+    bcfg = replace(
+        tiny_backbone_cfg(tiny_backbone_dir, action_horizon=4), lora=LoRAConfig(enabled=True, rank=4)
+    )
+    cfg = tiny(backbone=bcfg)
+    trained, _, adapters = lora_counts(cfg)
+    model = ERVLA(cfg, VLMBackbone.from_pretrained(bcfg))
+    assert trained == sum(p.numel() for p in model.parameters() if p.requires_grad)
+    bb = model.backbone
+    assert adapters == sum(p.numel() for n, p in bb.named_parameters() if "lora_" in n or "token_delta" in n)
+
+
+def test_cli_plans_lora_on_a_24gb_card(capsys):
+    args = ["plan", "--preset", "libero-post", "--gpus", "1", "--gpu-mem", "24"]
+    assert main([*args, "--set", "model.backbone.lora.enabled=true"]) == 0
+    out = capsys.readouterr().out
+    assert "LoRA              trained 724.2 M (adapters + token rows 33.1 M)" in out
+    assert "fits 24 GB: False" in out and "to fit 24 GB (20.12 GiB usable)" in out and "8-bit Adam" in out
+    torch.manual_seed(0)
