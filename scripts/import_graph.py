@@ -34,6 +34,7 @@ LAYERS: dict[str, int] = {
     "ervla.integrity": 0,
     "ervla.locks": 0,
     "ervla.untrusted": 0,  # hostile text made inert: bounded quotes, bounded YAML, JSON inside HTML
+    "ervla.progress": 0,  # progress bars only on a terminal
     "ervla.stats": 0,
     # 1 the one in-memory episode format, its readers/writers, corpora and normalization
     "ervla.data": 1,

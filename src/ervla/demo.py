@@ -23,7 +23,6 @@ from typing import Literal
 
 import numpy as np
 from PIL import Image
-from tqdm import tqdm
 
 from ervla.annotate.project import tool_points
 from ervla.annotate.viz import draw_overlay
@@ -33,6 +32,7 @@ from ervla.data.source import open_source
 from ervla.data.synthetic import make_episode
 from ervla.geometry import project_points
 from ervla.io_utils import atomic_path
+from ervla.progress import progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +101,7 @@ def _write_source(args: DemoArgs, root: Path) -> Path:
 
     episodes = [
         validate(make_episode(args.seed + i, length=args.length, episode_id=str(i)))
-        for i in tqdm(range(args.episodes), desc="generate episodes")
+        for i in progress_bar(range(args.episodes), desc="generate episodes")
     ]
     return write_lerobot_dataset(episodes, root, overwrite=args.overwrite)
 
@@ -132,7 +132,6 @@ def run_demo(args: DemoArgs) -> None:
     s = annotate_dataset(root, workers=args.workers, overwrite=True)
     if not s.complete:
         raise RuntimeError(f"annotation of {root} did not finish; see {s.out}/report.json")
-    log.info("Embodied-CoT annotations: %d episodes, %d frames -> %s", s.annotated, s.frames, s.out)
     write_episode_pictures(root, episodes=(0,), mp4=False, out=out / "annotations")
     log.info("annotation contact sheet written to %s", out / "annotations")
 
@@ -160,8 +159,7 @@ def learn_and_evaluate(args: DemoArgs) -> None:
     """Scripted demonstrations of one fixed-layout task -> learn-cpu for `train_steps` -> the checkpoint
     (choice head, gripper snapped) closed loop on unseen seeds beside the scripted expert and a random
     policy under the same step budget and stop rule; report.json + plot under out/eval."""
-    from ervla.eval.metrics import wilson
-    from ervla.eval.report import format_summary, write_report
+    from ervla.eval.report import write_report
     from ervla.eval.runner import EvalConfig, evaluate, evaluate_references
     from ervla.experiments.stages import build_sim_corpus
     from ervla.model.tiny import build_tiny_checkpoint
@@ -197,11 +195,20 @@ def learn_and_evaluate(args: DemoArgs) -> None:
                       progress=True)  # fmt: skip
     result = evaluate(policy, ecfg)
     refs = evaluate_references(ecfg)
-    ref_summaries = {n: r.summary() for n, r in refs.items()}
     paths = write_report(result, args.out / "eval", references=refs, title=f"demo: {LEARN_TASK}")
-    log.info(
-        "closed-loop rollout of the trained policy:\n%s", format_summary(result.summary(), ref_summaries)
-    )
+    report_rollout(result, refs)
+    log.info("evaluation report and SR/PS plot written to %s", paths["report"].parent)
+
+
+def report_rollout(result, refs) -> None:
+    """The table of the trained policy beside the references, on stdout, then one log line of the result."""
+    from ervla.eval.metrics import wilson
+    from ervla.eval.report import format_summary
+
+    ref_summaries = {n: r.summary() for n, r in refs.items()}
+    # a table goes to stdout whole: inside a log line it was prefixed, wrapped at 80 columns and unreadable
+    print(f"closed-loop rollout of the trained policy (SR = success rate, PS = progress score):\n"
+          f"{format_summary(result.summary(), ref_summaries)}", flush=True)  # fmt: skip
     ok = sum(r.success for r in result.records)
     n = len(result.records)
     lo, hi = wilson(ok, n)
@@ -211,7 +218,6 @@ def learn_and_evaluate(args: DemoArgs) -> None:
         ok, n, DEMO_START_JITTER, ok / n, lo, hi, ref_summaries["expert"]["overall"]["success_rate"],
         ref_summaries["random"]["overall"]["success_rate"],
     )  # fmt: skip
-    log.info("evaluation report and SR/PS plot written to %s", paths["report"].parent)
 
 
 def train_tiny(args: DemoArgs, corpus: str) -> Path:

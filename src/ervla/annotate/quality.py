@@ -35,6 +35,30 @@ FAMILIES: dict[str, tuple[str, ...]] = {
         "grounding_unknown_view",
     ),
 }
+# what each counter counts, in words for the run summary (the counter names stay in report.json)
+MEANING: dict[str, str] = {
+    "invalid_episode": "episodes dropped as invalid (states, actions or lengths)",
+    "too_short": "episodes dropped as too short",
+    "no_static_view": "episodes dropped for having no static camera",
+    "missing_images": "episodes dropped for missing images",
+    "gripper_behind": "gripper points dropped: behind the camera",
+    "gripper_outside": "gripper points dropped: outside the image",
+    "gripper_jump": "gripper points dropped: jumping between adjacent frames",
+    "box_invalid": "boxes dropped: invalid geometry",
+    "box_small": "boxes dropped: too small",
+    "box_ambiguous": "boxes dropped: ambiguous category",
+    "reasoning_missing": "frames without subtask reasoning",
+    "movement_missing": "frames without a movement description",
+    "gripper_pose_empty": "frames with no gripper point in any view",
+    "waypoint_empty": "frames with no future waypoints in any view",
+    "subtask_end_inconsistent": "frames whose subtask end lay before the frame (clamped to it)",
+    "grounding_unknown_view": "box sets dropped: a view the episode does not have",
+}
+
+
+def describe(counts: Mapping[str, int]) -> str:
+    """'28 gripper points dropped: outside the image (gripper_outside); ...' for the non-zero counters."""
+    return "; ".join(f"{n} {MEANING.get(k, k)} ({k})" for k, n in counts.items() if n)
 
 
 def check_episode(ep: Episode, cfg: QualityConfig) -> list[tuple[str, str]]:

@@ -19,8 +19,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tqdm.auto import tqdm
-
 from ervla.annotate.config import AnnotateConfig, AxisWords
 from ervla.annotate.executors import make_executor
 from ervla.annotate.pipeline import (
@@ -34,9 +32,10 @@ from ervla.annotate.pipeline import (
     source_for,
 )
 from ervla.annotate.provenance import changed_episodes
-from ervla.annotate.quality import by_family, total
+from ervla.annotate.quality import by_family, describe, total
 from ervla.annotate.schema import default_out, episode_path, write_index
 from ervla.io_utils import atomic_write_bytes, atomic_write_json
+from ervla.progress import progress_bar
 
 logger = logging.getLogger(__name__)
 
@@ -151,7 +150,7 @@ def annotate_dataset(
     calls = hits = fallbacks = annotated = failed_now = 0
     manifest = out / "manifest.jsonl"
     try:
-        with tqdm(total=len(todo), desc="annotate", unit="ep", disable=not progress) as bar:
+        with progress_bar(total=len(todo), desc="annotate", unit="ep", enabled=progress) as bar:
             for res in ex.map_unordered(run_task, tasks) if ex else ():
                 if res.document is not None:
                     atomic_write_bytes(episode_path(out, res.episode_index), res.document)
@@ -278,9 +277,8 @@ def log_summary(s: RunSummary) -> None:
         s.planner_calls, s.calls_per_episode, s.planner_cache_hits, s.planner_fallbacks, s.seconds,
     )  # fmt: skip
     for fam, c in s.quality.items():
-        nz = {k: v for k, v in c.items() if v}
-        if nz:
-            logger.info("quality %s: %s", fam, ", ".join(f"{k}={v}" for k, v in nz.items()))
+        if any(c.values()):
+            logger.info("quality checks (%s): %s", fam, describe(c))
     for v, why in s.views_without_gripper_labels.items():
         logger.warning("view %r got NO gripper labels in this run: %s", v, why)
     if s.failed:

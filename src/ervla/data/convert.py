@@ -207,7 +207,7 @@ def convert(
                 fs.rm(root, recursive=True)
         try:
             episodes = checked_episodes(src, report, skip_invalid, arrays, fingerprints)
-            write_corpus(episodes, where, name, **kwargs)
+            write_corpus(episodes, where, name, final=str(out), **kwargs)  # the log names `out`
         except ValueError as e:
             if report.converted == 0:
                 first = "; ".join(f"#{k}: {v[:200]}" for k, v in list(report.skipped.items())[:3])

@@ -96,6 +96,7 @@ def write_corpus(
     frames_per_shard: int = 2048,
     row_group_size: int = 64,
     source: Mapping[str, Any] | Callable[[], Mapping[str, Any]] | None = None,
+    final: str | None = None,  # the folder the log names when `out` is a staging folder renamed there
 ) -> str:
     """Episodes -> a shard folder at `out` (path or fsspec URL). annotations: (episode_id, frame) -> frame
     JSON (a callable or a mapping); frames without one get a null `cot`. source: the fingerprints of what
@@ -196,8 +197,9 @@ def write_corpus(
     with fs.open(f"{root}/{META_FILE}", "w") as f:
         f.write(json.dumps(meta, indent=2))
     logger.info(
-        "corpus %s: %d episodes, %d frames, %d shards -> %s", name, len(all_eps), n_frames, len(shards), out
-    )
+        "corpus %s: %d episodes, %d frames, %d shards -> %s",
+        name, len(all_eps), n_frames, len(shards), final or out,
+    )  # fmt: skip
     return out
 
 

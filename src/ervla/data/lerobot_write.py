@@ -30,7 +30,6 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from tqdm.auto import tqdm
 
 from ervla.data.episode import (
     ActionSpec,
@@ -46,6 +45,7 @@ from ervla.data.video import (
     probe_video,
 )
 from ervla.io_utils import atomic_directory, atomic_write_json
+from ervla.progress import progress_bar
 
 logger = logging.getLogger(__name__)
 
@@ -397,7 +397,7 @@ class _Writer:
         total = len(episodes) if hasattr(episodes, "__len__") else None
         try:
             for i, ep in enumerate(
-                tqdm(episodes, total=total, desc="LeRobot v3", unit="ep", disable=not progress)
+                progress_bar(episodes, total=total, desc="LeRobot v3", unit="ep", enabled=progress)
             ):
                 validate(ep)
                 if lay is None:

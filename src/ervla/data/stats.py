@@ -30,11 +30,11 @@ from typing import Any
 
 import numpy as np
 from datasketches import kll_doubles_sketch
-from tqdm.auto import tqdm
 
 from ervla.data.episode import ActionSpec, Episode
 from ervla.geometry import RotationFormat
 from ervla.io_utils import atomic_write_json
+from ervla.progress import progress_bar
 
 logger = logging.getLogger(__name__)
 
@@ -525,7 +525,7 @@ def accumulate_stats(
 
     extractors = extractors or {}
     running: dict[str, RunningStats] = {key: ColumnarStats(key, k=k) for key in keys}
-    for ep in tqdm(episodes, total=total, disable=not progress, desc="stats", unit="ep"):
+    for ep in progress_bar(episodes, total=total, enabled=progress, desc="stats", unit="ep"):
         for key, rs in running.items():
             rows, names = _rows_and_names(ep, key, state_rotation, extractors)
             if names is not None:

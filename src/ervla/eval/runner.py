@@ -748,10 +748,6 @@ def _safe(label: str) -> str:
 
 
 def _bar(total: int, enabled: bool):
-    if not enabled:
-        return None
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # pragma: no cover - tqdm comes with the project's dependencies
-        return None
-    return tqdm(total=total, desc="eval", unit="ep")
+    from ervla.progress import progress_bar
+
+    return progress_bar(total=total, desc="eval", unit="ep") if enabled else None

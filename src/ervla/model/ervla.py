@@ -80,11 +80,13 @@ class ERVLA(nn.Module):
             for lin in heads:
                 nn.init.zeros_(lin.weight)
                 nn.init.zeros_(lin.bias)
+        on = {True: "on", False: "off"}
         logger.info(
-            "ERVLA: DiT %d blocks over %d VLM layers (map %s, kv projection %s), choice=%s, truncation=%s, "
-            "insulation=%s",
-            cfg.dit.num_layers, backbone.num_layers, self.dit.layer_map, self.dit.project_kv, cfg.choice,
-            cfg.knowledge_truncation, cfg.knowledge_insulation,
+            "ERVLA: action DiT of %d blocks reading VLM layers %s (kv projection %s); choice head %s; "
+            "knowledge truncation (the DiT reads only the prompt's semantic prefix, not the CoT) %s; "
+            "knowledge insulation (the flow loss does not train the VLM) %s",
+            cfg.dit.num_layers, self.dit.layer_map, on[bool(self.dit.project_kv)], on[bool(cfg.choice)],
+            on[bool(cfg.knowledge_truncation)], on[bool(cfg.knowledge_insulation)],
         )  # fmt: skip
 
     def freeze_untrained_vlm(self, vlm_data: bool) -> bool:

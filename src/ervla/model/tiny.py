@@ -152,8 +152,11 @@ def sincos_2d(side: int, dim: int) -> torch.Tensor:
     return out
 
 
-def build_tiny_checkpoint(path: str | Path, cfg: TinyVLMConfig = TinyVLMConfig()) -> Path:
-    """Write a tiny random Qwen3-VL checkpoint (model + tokenizer + image processor) to `path`."""
+def build_tiny_checkpoint(
+    path: str | Path, cfg: TinyVLMConfig = TinyVLMConfig(), final: str | Path | None = None
+) -> Path:
+    """Write a tiny random Qwen3-VL checkpoint (model + tokenizer + image processor) to `path`; `final` is
+    the folder the log names when `path` is a temporary one that is renamed there afterwards."""
     from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
@@ -215,7 +218,7 @@ def build_tiny_checkpoint(path: str | Path, cfg: TinyVLMConfig = TinyVLMConfig()
     image_processor.save_pretrained(path)
     honour_umask(path)  # safetensors' save_file writes 0600 files
     n_params = sum(p.numel() for p in model.parameters())
-    logger.info("tiny Qwen3-VL (%d params, vocab %d) written to %s", n_params, len(tok), path)
+    logger.info("tiny Qwen3-VL (%d params, vocab %d) written to %s", n_params, len(tok), final or path)
     return path
 
 

@@ -191,9 +191,8 @@ def _episodes(args: GenerateArgs, bar) -> Iterator[Episode]:
 
 def generate(args: GenerateArgs) -> Path:
     """Write `args.episodes` expert demonstrations as a LeRobot v3 dataset at `args.out`; returns the path."""
-    from tqdm.auto import tqdm
-
     from ervla.data.lerobot import write_lerobot_dataset
+    from ervla.progress import progress_bar
     from ervla.sim.record import ROBOT_TYPE
 
     _check(args)
@@ -203,7 +202,7 @@ def generate(args: GenerateArgs) -> Path:
         args.episodes, args.tasks or f"{args.family}/{args.tier}", args.seed, args.workers,
         f", action noise {args.action_noise * 1000:g} mm" if args.action_noise else "", args.out,
     )  # fmt: skip
-    with tqdm(
+    with progress_bar(
         total=args.episodes, desc=f"sim {args.tasks or args.family + '/' + args.tier}", unit="ep"
     ) as bar:
         out = write_lerobot_dataset(

@@ -77,8 +77,7 @@ def build_scene_vqa(args: SceneVqaArgs) -> dict[str, int]:
     """Write `args.scenes` records (images of every view + their box questions) to `args.out`, whole and
     atomically. Returns counts {"scenes", "records", "samples", "empty"} (empty: scenes where no object
     was visible enough to ask about; they are not written)."""
-    from tqdm import tqdm
-
+    from ervla.progress import progress_bar
     from ervla.sim.env import EnvConfig, TabletopEnv
     from ervla.sim.perturb import Perturbations
 
@@ -94,7 +93,7 @@ def build_scene_vqa(args: SceneVqaArgs) -> dict[str, int]:
     try:
         with atomic_directory(args.out, overwrite=args.overwrite) as tmp:
             (tmp / "images").mkdir()
-            for i in tqdm(range(args.scenes), desc=f"vqa scenes {args.tasks}", unit="scene"):
+            for i in progress_bar(range(args.scenes), desc=f"vqa scenes {args.tasks}", unit="scene"):
                 obs, _ = env.reset(seed=args.seed + i)
                 w = env.world
                 names, objects = list(w.entity_names), set(w.objects)

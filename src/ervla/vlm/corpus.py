@@ -85,7 +85,7 @@ def build_split(
     """Render the scenes of `split` into folder `out` (LLaVA layout + types); returns the meta written.
     Held-out splits keep every question a scene supports (the evaluation set); train keeps
     `scene.max_questions` per scene, types balanced."""
-    from tqdm import tqdm
+    from ervla.progress import progress_bar
 
     if split not in SPLITS:
         raise ValueError(f"split={split!r}; use one of {SPLITS}")
@@ -95,7 +95,7 @@ def build_split(
     records, types = [], Counter()
     with atomic_directory(out, overwrite=overwrite) as tmp:
         (tmp / "images").mkdir()
-        bar = tqdm(total=n, desc=f"knowledge scenes ({split})", unit="scene", disable=None)
+        bar = progress_bar(total=n, desc=f"knowledge scenes ({split})", unit="scene")
         for i, (images, views, qas) in enumerate(_records(split, n, data, workers, split != "train")):
             bar.update(1)
             if not qas:

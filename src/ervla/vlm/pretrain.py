@@ -42,6 +42,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ervla.io_utils import atomic_directory, atomic_write_json
+from ervla.progress import progress_bar
 from ervla.vlm.corpus import KnowledgeDataConfig, build_split, typed_record
 from ervla.vlm.scenes import SceneConfig
 
@@ -477,7 +478,7 @@ def _base_folder(cfg: PretrainConfig, out: Path, train: Any) -> str:
             tiny_knowledge_vlm(), seed=cfg.seed, tokenizer_corpus=texts, patch_size=cfg.tiny_patch_size
         )
         with atomic_directory(folder, overwrite=True) as tmp:
-            build_tiny_checkpoint(tmp, tcfg)
+            build_tiny_checkpoint(tmp, tcfg, final=folder)  # the log names the folder, not the temporary
     return str(folder)
 
 
@@ -510,8 +511,6 @@ def corpora(cfg: PretrainConfig) -> tuple[str, dict[str, str]]:
 def pretrain(cfg: PretrainConfig) -> dict[str, Any]:
     """Render (or read) the corpora, train, evaluate, save; returns the report (also written to
     <out>/pretrain_report.json). See the module docstring."""
-    from tqdm import tqdm
-
     from ervla.data.vqa import VqaCorpus
     from ervla.train.trainer import warmup_cosine
 
@@ -577,7 +576,7 @@ def pretrain(cfg: PretrainConfig) -> dict[str, Any]:
     rng = np.random.default_rng(cfg.seed)
     order = rng.permutation(train.num_records)
     pos, losses, t_train = 0, [], time.perf_counter()
-    bar = tqdm(range(cfg.steps), desc="vlm pretrain", unit="step", disable=None)
+    bar = progress_bar(range(cfg.steps), desc="vlm pretrain", unit="step")
     for step in bar:
         recs = []
         for _ in range(cfg.batch_size):

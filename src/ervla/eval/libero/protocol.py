@@ -214,8 +214,6 @@ def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_fact
 
 
 def _bar(total: int, enabled: bool):
-    if not enabled:
-        return None
-    from tqdm.auto import tqdm
+    from ervla.progress import progress_bar
 
-    return tqdm(total=total, desc="libero", unit="ep")
+    return progress_bar(total=total, desc="libero", unit="ep") if enabled else None
