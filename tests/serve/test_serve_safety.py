@@ -595,3 +595,73 @@ def test_the_client_connects_again_after_the_idle_timeout(caplog):
         out = c.infer(good_obs())
         assert out["calls"] == 1 and out["actions"].tobytes() == expected(good_obs()).tobytes()
     assert "reconnecting (a new session" in caplog.text
+
+
+def test_half_open_handshakes_from_one_address_cannot_take_the_sockets():
+    """A slowloris host (handshakes begun, never finished) keeps at most max_sockets_per_address sockets;
+    before, each held a file descriptor for the 10 s open timeout (~1000 of them stopped all accepts)."""
+    import select
+
+    with PolicyServer(SpecStub(), port=0, limits=ServerLimits(max_sockets_per_address=8)) as srv:
+        socks = []
+        for _ in range(40):
+            s = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
+            s.sendall(b"GET / HTTP/1.1\r\nHost: x\r\n")  # and never the blank line that ends it
+            socks.append(s)
+        closed: set[int] = set()
+        deadline = time.monotonic() + 5
+        while len(closed) < 32 and time.monotonic() < deadline:
+            readable, _, _ = select.select([s for i, s in enumerate(socks) if i not in closed], [], [], 0.5)
+            for s in readable:
+                try:
+                    data = s.recv(1)
+                except ConnectionResetError:
+                    data = b""
+                if data == b"":
+                    closed.add(socks.index(s))
+        try:
+            assert len(closed) == 32  # all but 8 closed by the server at once, not after the open timeout
+            with connect_from("127.0.0.2", srv.port) as robot:  # another host is served meanwhile
+                robot.recv(timeout=5)
+                robot.send(mnp.packb(good_obs()))
+                assert mnp.unpackb(robot.recv(timeout=5))["actions"].shape == (4, 7)
+        finally:
+            for s in socks:
+                s.close()
+        deadline = time.monotonic() + 5
+        while True:  # the attacker's address is served again once the server has seen its sockets close
+            try:
+                assert healthz_ms(srv.port) < 1000
+                break
+            except ConnectionResetError:
+                assert time.monotonic() < deadline
+                time.sleep(0.05)
+
+
+def test_the_handshake_log_is_bounded_however_many_addresses_flood():
+    import logging
+
+    from ervla.serve.slots import HandshakeLog
+
+    lines: list[str] = []
+
+    class Collect(logging.Handler):
+        def emit(self, record):
+            lines.append(record.getMessage())
+
+    log = logging.getLogger("test.handshakes")
+    log.addHandler(Collect())
+    log.propagate = False
+    now = [0.0]
+    hl = HandshakeLog(log, every_s=10.0, max_lines=20, clock=lambda: now[0])
+    for _ in range(5):
+        for a in range(1000):  # 1000 addresses, 5 refusals each, in one window
+            hl.note(f"10.0.{a // 256}.{a % 256}", "HTTP 401 Unauthorized")
+    assert len(lines) == 20  # one line for each of the first 20 addresses, the rest counted
+    now[0] = 10.0
+    hl.tick()  # the window ends: the 20 busiest addresses by name, one line for all the others
+    assert len(lines) == 20 + 20 + 1
+    counted = sum(int(m.split()[1]) for m in lines[20:])
+    assert 20 + counted == 5000 and "from 980 other address(es)" in lines[-1]
+    hl.note("10.0.0.1", "HTTP 401 Unauthorized")  # a new window: the address has a line again
+    assert lines[-1].startswith("refused a handshake from 10.0.0.1")

@@ -27,8 +27,10 @@ request logging also run off the event loop, so a hostile request cannot delay `
 
 Bounds (`ServerLimits`): websocket frame size (default sized for the advertised views and image size at
 the largest accepted scale), a connection cap (HTTP 503 beyond it) and a per-address one (HTTP 429: one
-machine cannot hold every slot), per-request and idle timeouts (a silent client is closed after 60 s by
-default, freeing its slot), at most 2 queued frames per connection, bounded error text. Access: bind
+machine cannot hold every slot), at most 16 TCP connections per address however far their handshakes
+got (half-open handshakes cannot take the file descriptors), per-request and idle timeouts (a silent
+client is closed after 60 s by default, freeing its slot), at most 2 queued frames per connection,
+bounded error text. Access: bind
 127.0.0.1 by default; with a token, the handshake needs "Authorization: Api-Key <token>" (what
 openpi-client sends for `api_key=`), else 401. Refused and failed handshakes are logged one line each,
 without a traceback, at most once per address per `handshake_log_s` (`ervla.serve.slots.HandshakeLog`);
@@ -86,6 +88,9 @@ class ServerLimits:
     idle_timeout_s: float | None = 60.0
     # open connections one client address may hold (more get HTTP 429); None = no per-address cap
     max_connections_per_address: int | None = 2
+    # TCP connections one address may have open, handshaking or not (more are closed at once): half-open
+    # handshakes from one host cannot take the server's file descriptors; None = no cap
+    max_sockets_per_address: int | None = 16
     handshake_log_s: float = 10.0  # a refused handshake is logged once per address per this many seconds
     max_error_chars: int = 400  # error replies and log lines are cut to this length
     max_views: int = 8  # camera views per request when the spec records none
@@ -315,6 +320,7 @@ class PolicyServer:
         self._lock = threading.Lock()  # one inference / reset at a time on the shared model
         self._active = 0  # open connections (event-loop thread only)
         self._slots = AddressSlots()  # open connections per client address (event-loop thread only)
+        self._sockets = AddressSlots()  # TCP connections per client address, handshaking or open (same)
         self._handshakes = HandshakeLog(logger, every_s=limits.handshake_log_s)
         self._ready = threading.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -368,6 +374,7 @@ class PolicyServer:
             process_request=self._process_request,
             process_response=self._process_response,
             logger=_DebugChatter(logging.getLogger("websockets.server")),
+            create_connection=self._connection_class(),
         ) as server:
             self._server = server
             self.port = next(iter(server.sockets)).getsockname()[1]
@@ -380,10 +387,32 @@ class PolicyServer:
                 flusher.cancel()
                 self._handshakes.flush()
 
+    def _connection_class(self) -> type[ws_server.ServerConnection]:
+        """websockets' connection, counted per address from the TCP accept on: one over the socket cap is
+        closed before it costs more than its accept (a slowloris host holding half-open handshakes)."""
+        outer = self
+
+        class Counted(ws_server.ServerConnection):
+            def connection_made(self, transport: asyncio.BaseTransport) -> None:
+                super().connection_made(transport)
+                peer = transport.get_extra_info("peername")
+                self._ervla_address = str(peer[0]) if isinstance(peer, tuple) and peer else "?"
+                outer._sockets.take(self._ervla_address)
+                cap = outer.limits.max_sockets_per_address
+                if cap is not None and outer._sockets.held(self._ervla_address) > cap:
+                    outer._handshakes.note(self._ervla_address, f"over {cap} sockets from one address")
+                    transport.abort()  # connection_lost follows and gives the count back
+
+            def connection_lost(self, exc: Exception | None) -> None:
+                outer._sockets.give_back(self._ervla_address)
+                super().connection_lost(exc)
+
+        return Counted
+
     async def _flush_handshake_log(self) -> None:
         while True:  # the counted refusals of each window are written when it ends, not at the next one
-            await asyncio.sleep(self.limits.handshake_log_s)
-            self._handshakes.flush()
+            await asyncio.sleep(self.limits.handshake_log_s / 4)
+            self._handshakes.tick()
 
     def start(self, timeout_s: float = 10.0) -> PolicyServer:
         """Serve from a daemon thread; returns once the port is bound (self.port is then the real one)."""

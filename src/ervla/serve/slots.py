@@ -68,8 +68,7 @@ class HandshakeLog:
 
     def note(self, address: str, reason: str) -> None:
         """One refused handshake from `address` (`reason`: a short text of ours, never client content)."""
-        if self._clock() - self._window_start >= self.every_s:
-            self.flush()
+        self.tick()
         if address not in self._seen and self._lines < self.max_lines:
             self._seen.add(address)
             self._lines += 1
@@ -84,6 +83,12 @@ class HandshakeLog:
             self._why[address] = reason
         else:
             self._untracked += 1
+
+    def tick(self) -> None:
+        """End the window if it is over (the server calls this periodically, so counts are not held back
+        until the next refusal)."""
+        if self._clock() - self._window_start >= self.every_s:
+            self.flush()
 
     def flush(self) -> None:
         """End the window: one line per address whose refusals were counted (the busiest first, at most
