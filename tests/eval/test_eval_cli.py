@@ -194,3 +194,37 @@ def test_report_json_is_plain(tmp_path):
     assert main(["eval", "--expert", "--tasks", CAN, *QUICK, "--out", str(tmp_path)]) == 0
     rep = json.loads((tmp_path / "report.json").read_text())
     assert set(rep) >= {"format", "config", "summary", "records", "references", "stops", "wall_s"}
+
+
+def test_snapping_and_clipping_are_flags_and_the_report_records_them(tiny_policy_dir, tmp_path):
+    """Snapping and clipping act as the checkpoint saved unless --snap-binary / --clip-actions say
+    otherwise, and report.json records what the policy acted with (head, mode, noise, snapping, clipping)."""
+    base = ["eval", "--checkpoint", str(tiny_policy_dir), "--tasks", CAN, *QUICK, "--references", ""]
+    assert main([*base, "--out", str(tmp_path / "saved")]) == 0
+    saved = load_report(tmp_path / "saved")["policy"]
+    assert saved["snap_binary"] is True and saved["clip_actions"] is True  # the fixture saved the defaults
+    assert saved["head"] == "flow" and saved["mode"] == "no_cot"
+    argv = [*base, "--out", str(tmp_path / "off"), "--snap-binary", "False", "--clip-actions", "False"]
+    assert main(argv) == 0
+    off = load_report(tmp_path / "off")["policy"]
+    assert off["snap_binary"] is False and off["clip_actions"] is False
+
+
+def test_paper_presets_write_no_snapping_or_clipping_and_cpu_recipes_keep_theirs():
+    """policy.json defaults come from the run's `deploy` section: the paper presets neither snap nor clip
+    (as the paper and openpi), the CPU recipes keep both; a config from before the section keeps both."""
+    import json
+
+    from ervla.train.checkpoint import policy_of_train_config
+    from ervla.train.config import get_train_preset
+
+    for name in ("libero-post", "vlabench-post", "pretrain-mixture", "ar-fast", "transfer-libero"):
+        p = policy_of_train_config(get_train_preset(name).to_json())
+        assert not p.snap_binary and not p.clip_actions, name
+    for name in ("learn-cpu", "debug-cpu"):
+        p = policy_of_train_config(get_train_preset(name).to_json())
+        assert p.snap_binary and p.clip_actions, name
+    old = json.loads(get_train_preset("libero-post").to_json())
+    del old["deploy"]
+    p = policy_of_train_config(json.dumps(old))
+    assert p.snap_binary and p.clip_actions

@@ -57,6 +57,10 @@ class EvalArgs:
     device: str = "cpu"  # torch device for the checkpoint policy
     mode: str | None = None  # checkpoint policy mode override: "no_cot", "cot", "refresh=k"
     noise_scale: float | None = None  # flow noise temperature (PolicyConfig.noise_scale; None = saved, 1)
+    # snap two-valued action dims (a gripper's open / close) to the nearer value; None = as the checkpoint
+    # saved (paper presets: off, as in the paper and openpi; the CPU recipes: on)
+    snap_binary: bool | None = None
+    clip_actions: bool | None = None  # clip chunks to the saved action limits; None = as the checkpoint saved
     # which embodiment of a multi-embodiment checkpoint acts (its stats, action layout, limits; None = the
     # default, the mixture's first corpus); `ervla serve --embodiment` picks the same way
     embodiment: str | None = None
@@ -157,5 +161,23 @@ def load_policy(args: EvalArgs):
         overrides["mode"] = args.mode
     if args.noise_scale is not None:
         overrides["noise_scale"] = args.noise_scale
+    for name in ("snap_binary", "clip_actions"):
+        if getattr(args, name) is not None:
+            overrides[name] = getattr(args, name)
     # a checkpoint without a choice head refuses --head choice itself (ErvlaPolicy names the folder)
     return ErvlaPolicy.load(args.checkpoint, device=args.device, embodiment=args.embodiment, **overrides)
+
+
+def policy_settings(policy) -> dict:
+    """What a policy acts with, for the report: an ErvlaPolicy's head, mode, noise scale, snapping and
+    clipping (from its PolicyConfig, after the CLI's overrides); the scripted expert's name otherwise."""
+    cfg = getattr(policy, "cfg", None)
+    if cfg is None:
+        return {"policy": getattr(policy, "__name__", type(policy).__name__)}
+    return {
+        "head": "choice" if cfg.use_choice else "flow",
+        "mode": cfg.mode,
+        "noise_scale": cfg.noise_scale,
+        "snap_binary": cfg.snap_binary,
+        "clip_actions": cfg.clip_actions,
+    }

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 
-from ervla.eval.args import EvalArgs, check_args, load_policy, output_dir, split_list
+from ervla.eval.args import EvalArgs, check_args, load_policy, output_dir, policy_settings, split_list
 from ervla.locks import output_lock
 from ervla.paths import files_of, remove_leftovers
 
@@ -87,7 +87,9 @@ def _run_eval(args: EvalArgs) -> int:
     result = evaluate(policy, cfg)
     references = evaluate_references(cfg, refs) if refs else {}
     name = "scripted expert" if args.expert else f"{args.checkpoint} ({args.head} head)"
-    paths = write_report(result, out, references=references, title=f"SR / PS: {name}")
+    paths = write_report(
+        result, out, references=references, title=f"SR / PS: {name}", policy=policy_settings(policy)
+    )
     remove_leftovers(out, before)  # --overwrite replaces the whole folder: no old video stays beside it
     print(format_summary(result.summary(), {n: r.summary() for n, r in references.items()}))
     if cfg.instructions == "shuffled":

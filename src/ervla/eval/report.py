@@ -91,10 +91,15 @@ def write_report(
     plot: bool = True,
     references: Mapping[str, Any] | None = None,
     title: str = "",
+    policy: Mapping[str, Any] | None = None,
 ) -> dict[str, Path]:
-    """Write report.json (and the SR/PS plot) under `out_dir`; -> {"report": path, "plot": path}."""
+    """Write report.json (and the SR/PS plot) under `out_dir`; -> {"report": path, "plot": path}.
+    `policy`: the settings the policy acted with (head, mode, noise scale, snapping, clipping), recorded
+    under "policy" so a figure can be told apart from one made with other eval-time settings."""
     out_dir = Path(out_dir)
     rep = build_report(result, references)
+    if policy is not None:
+        rep["policy"] = dict(policy)
     paths = {"report": out_dir / REPORT_FILE}
     atomic_write_json(paths["report"], rep)
     if plot:

@@ -126,9 +126,10 @@ def write_policy_folder(
     processor: Any,
     stats: DatasetStats | EmbodimentStats,
     delta: DeltaConfig | None = None,
+    policy: PolicyConfig | None = None,
 ) -> None:
     """The `ErvlaPolicy.save` layout, written without wrapping the training model in a policy (which would
-    switch it to eval mode and move it)."""
+    switch it to eval mode and move it); `policy`: the defaults policy.json records (None: PolicyConfig)."""
     model.save_pretrained(path)
     processor.save_pretrained(path / BACKBONE_DIR)
     # the trainer's normalization (paper: Gaussian for actions and states), per embodiment; action limits
@@ -136,7 +137,16 @@ def write_policy_folder(
     # ErvlaPolicy.save: stats.json (the default embodiment's), embodiments.json, policy.json
     views = getattr(getattr(processor, "cfg", None), "views", None)
     views = None if views is None else tuple(views)
-    write_policy_files(path, stats, "gaussian", PolicyConfig(), views=views, delta=delta)
+    write_policy_files(path, stats, "gaussian", policy or PolicyConfig(), views=views, delta=delta)
+
+
+def policy_of_train_config(train_config_json: str) -> PolicyConfig:
+    """The policy.json defaults of a resolved TrainConfig JSON: its `deploy` section (snapping, clipping).
+    A config written before that section existed keeps what every checkpoint then had (both on)."""
+    deploy = json.loads(train_config_json).get("deploy")
+    if deploy is None:
+        return PolicyConfig()
+    return PolicyConfig(snap_binary=bool(deploy["snap_binary"]), clip_actions=bool(deploy["clip_actions"]))
 
 
 def delta_of_train_config(train_config_json: str) -> DeltaConfig:
@@ -169,7 +179,10 @@ def save_checkpoint(
     target = root / step_dir_name(step)
     remove_stale_directories(root, ".step-")  # .step-*.tmp of killed runs (a live run's stay: flock-ed)
     with atomic_directory(target, overwrite=True) as tmp:
-        write_policy_folder(tmp, model, processor, stats, delta_of_train_config(train_config_json))
+        write_policy_folder(
+            tmp, model, processor, stats, delta_of_train_config(train_config_json),
+            policy_of_train_config(train_config_json),
+        )  # fmt: skip
         (tmp / TRAIN_CONFIG_FILE).write_text(train_config_json)
         sd = tmp / STATE_DIR
         sd.mkdir()

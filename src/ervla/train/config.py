@@ -120,6 +120,20 @@ class LogConfig:
 
 
 @dataclass(frozen=True)
+class DeployConfig:
+    """What the checkpoint's policy does to every chunk by default (written to policy.json; `ervla eval
+    --snap-binary/--clip-actions` and `ervla serve` override it). The paper does neither, nor does openpi;
+    the CPU recipes (debug-cpu, learn-cpu) keep both, and every report records which was in force."""
+
+    # snap dims the training data only ever held at two values (a gripper's open / close) to the nearer one
+    snap_binary: bool = False
+    clip_actions: bool = False  # clip chunks to the action limits derived from the training stats
+
+
+CPU_DEPLOY = DeployConfig(snap_binary=True, clip_actions=True)  # the CPU recipes' own (measured with it)
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """A training run."""
 
@@ -138,6 +152,7 @@ class TrainConfig:
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)  # interval, keep-last-k
     val: ValConfig = field(default_factory=ValConfig)  # interval and size of validation
     log: LogConfig = field(default_factory=LogConfig)  # TensorBoard, W&B, progress bar
+    deploy: DeployConfig = field(default_factory=DeployConfig)  # the policy's chunk post-processing default
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1 or self.grad_accum < 1:
@@ -250,6 +265,7 @@ def debug_cpu() -> TrainConfig:
         checkpoint=CheckpointConfig(every=10, keep_last=2),
         val=ValConfig(every=10, batches=1),
         log=LogConfig(every=1),
+        deploy=CPU_DEPLOY,
     )
 
 
@@ -301,6 +317,7 @@ def learn_cpu() -> TrainConfig:
         checkpoint=CheckpointConfig(every=1000, keep_last=2),
         val=ValConfig(every=500, batches=2),
         log=LogConfig(every=50),
+        deploy=CPU_DEPLOY,
     )
 
 
@@ -317,9 +334,9 @@ def libero_post() -> TrainConfig:
     return TrainConfig(
         model=_paper_model(10),
         data=DataConfig(
-            # one embodiment (the paper normalizes LIBERO as one robot): per-suite groups would give each suite
-            # its own stats, and evaluation would act with one suite's on all four (the scenes mount the
-            # Panda at different heights, so another suite's states land standard deviations off)
+            # one embodiment (the paper normalizes LIBERO as one robot): per-suite groups would give each
+            # suite its own stats, and evaluation would act with one suite's on all four (the scenes mount
+            # the Panda at different heights, so another suite's states land standard deviations off)
             corpora=tuple(CorpusEntry(s, f"data/corpus/{s}", 1.0, embodiment="libero") for s in suites),
             sample=SampleConfig(horizon=10, width=PAD_WIDTH),
         ),
