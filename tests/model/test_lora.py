@@ -221,3 +221,24 @@ def test_gradient_checkpointing_keeps_the_lora_gradients(tiny_backbone_cfg, batc
     assert grads[0].keys() == grads[1].keys() and any(g.abs().sum() > 0 for g in grads[0].values())
     for n, g in grads[0].items():
         torch.testing.assert_close(grads[1][n], g, atol=1e-6, rtol=1e-4, msg=n)
+
+
+def test_an_untied_lm_head_gets_its_own_rows_and_merges_exactly(tmp_path):
+    """Qwen3-VL-4B ties its head to the table; families that do not get a head delta of their own."""
+    from ervla.model.tiny import TinyVLMConfig, build_tiny_checkpoint, tiny_backbone_cfg
+
+    folder = build_tiny_checkpoint(tmp_path / "untied", TinyVLMConfig(tie_word_embeddings=False))
+    cfg = replace(tiny_backbone_cfg(folder, action_horizon=T), lora=LoRAConfig(enabled=True, rank=4))
+    bb = VLMBackbone.from_pretrained(cfg).eval()
+    assert bb.token_delta.head is not None
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for name, p in bb.named_parameters():
+            if ".lora_B." in name or name.startswith("token_delta."):
+                p.copy_(0.05 * torch.randn(p.shape, generator=g))
+        hidden = torch.randn(3, bb.hidden_size, generator=g)
+        ids = torch.tensor([[bb.token_ids[COT_CLOSE], 5, 7]])
+        logits, rows = bb.logits(hidden), bb.vlm.get_input_embeddings()(ids)
+        merge_backbone(bb)
+        torch.testing.assert_close(bb.logits(hidden), logits, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(bb.vlm.get_input_embeddings()(ids), rows, atol=0, rtol=0)
