@@ -292,6 +292,12 @@ def test_serve_cli_passes_its_policy_overrides_to_the_loader(monkeypatch, tmp_pa
     assert main(argv) == 2  # the loader's error is an exit code, not a traceback
     assert {k: seen[k] for k in ("mode", "num_steps", "noise_scale")} == {
         "mode": "refresh=3", "num_steps": 3, "noise_scale": 0.25}  # fmt: skip
+    seen.clear()
+    assert main(["serve", "--checkpoint", str(tmp_path), "--port", "0"]) == 2
+    assert "snap_binary" not in seen and seen["clip_actions"] is True  # snapping as saved; clipping on
+    seen.clear()
+    assert main(["serve", "--checkpoint", str(tmp_path), "--port", "0", "--snap-binary", "False"]) == 2
+    assert seen["snap_binary"] is False
 
 
 def test_serve_cli_idle_timeout_and_address_cap_reach_the_server(monkeypatch, tmp_path):

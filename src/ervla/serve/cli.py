@@ -38,7 +38,11 @@ class ServeArgs:
     noise_scale: float | None = None  # flow noise temperature (PolicyConfig.noise_scale; None = saved, 1)
     device: str = "cpu"  # torch device of the policy, e.g. "cuda"
     action_limits: Path | None = None  # JSON {"low": [...], "high": [...]} replacing the stored bounds
-    clip_actions: bool = True  # clip chunks to the action limits; --no-clip-actions turns it off
+    # clip chunks to the action limits (on for a robot whatever the checkpoint saved; --no-clip-actions off)
+    clip_actions: bool = True
+    # snap two-valued action dims (a gripper's open / close) to the nearer value; None = as the checkpoint
+    # saved (paper presets: off; the CPU recipes: on)
+    snap_binary: bool | None = None
     views: tuple[str, ...] | None = None  # camera views to require when the checkpoint records none
     image_size: tuple[int, int] | None = None  # training (H, W) when the checkpoint records none
     control_hz: float | None = None  # control rate to advertise when the checkpoint records none
@@ -76,6 +80,8 @@ def run_serve(args: ServeArgs) -> int:
         overrides["num_steps"] = args.num_steps
     if args.noise_scale is not None:
         overrides["noise_scale"] = args.noise_scale
+    if args.snap_binary is not None:
+        overrides["snap_binary"] = args.snap_binary
     policy = ErvlaPolicy.load(
         args.checkpoint,
         device=args.device,
