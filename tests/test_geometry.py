@@ -191,3 +191,22 @@ def test_intrinsics_match_mujoco_rendering():
     uv, z = project_points(data.geom_xpos[0], intrinsics_from_fovy(55.0, W, H), opengl_to_opencv(T_gl))
     assert z > 0
     np.testing.assert_allclose(uv, [xs.mean() + 0.5, ys.mean() + 0.5], atol=1.0)
+
+
+def test_continuous_rotation_has_no_jump_over_pi():
+    """A top-down gripper turning through angle pi: its axis-angle state flips sign (every component
+    jumps), euler angles wrap at +-pi; both plot without a jump once made continuous, and stay the same
+    rotations."""
+    from ervla.geometry import continuous_rotation, matrix_to_rotation, rotation_to_matrix
+
+    angles = np.linspace(np.pi - 0.4, np.pi + 0.4, 41)  # about a tilted axis, through pi
+    axis = np.array([0.6, 0.0, 0.8])
+    rv = angles[:, None] * axis
+    mats = rotation_to_matrix(rv, "axis_angle")
+    for fmt in ("axis_angle", "euler_xyz", "quat_xyzw"):
+        raw = matrix_to_rotation(mats, fmt)
+        smooth = continuous_rotation(raw, fmt)
+        if fmt != "quat_xyzw":
+            assert np.abs(np.diff(raw, axis=0)).max() > np.pi, fmt  # the stored form does jump
+        assert np.abs(np.diff(smooth, axis=0)).max() < 0.2, fmt
+        np.testing.assert_allclose(rotation_to_matrix(smooth, fmt), mats, atol=1e-6)

@@ -171,3 +171,33 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return pose_matrix(eye, np.stack([x, y, z], axis=-1))
+
+
+def continuous_rotation(values: np.ndarray, fmt: RotationFormat) -> np.ndarray:
+    """A (T, k) rotation series -> the same rotations written without jumps, for plotting over time.
+
+    Euler angles wrap at +-pi (np.unwrap). An axis-angle vector flips when its angle passes pi: r and
+    r - 2 pi r/|r| are one rotation, and every component jumps at once, not by 2 pi (np.unwrap cannot
+    see it); each step takes the representative (angle + 2 pi k along the same axis) nearest the previous
+    one. A quaternion q and -q are one rotation: the sign nearest the previous step. rot6d and matrices
+    are continuous already."""
+    v = np.asarray(values, dtype=np.float64).copy()
+    if len(v) < 2:
+        return v
+    if fmt == "euler_xyz":
+        return np.unwrap(v, axis=0)
+    if fmt in ("quat_xyzw", "quat_wxyz"):
+        for t in range(1, len(v)):
+            if np.dot(v[t], v[t - 1]) < 0:
+                v[t] = -v[t]
+        return v
+    if fmt == "axis_angle":
+        for t in range(1, len(v)):
+            angle = np.linalg.norm(v[t])
+            if not np.isfinite(angle) or angle < 1e-9:
+                continue
+            axis = v[t] / angle
+            options = [(angle + 2 * np.pi * k) * axis for k in (-2, -1, 0, 1, 2)]
+            v[t] = min(options, key=lambda r: float(np.linalg.norm(r - v[t - 1])))
+        return v
+    return v

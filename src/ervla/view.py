@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import tyro
 
+from ervla.geometry import ROTATION_WIDTH, continuous_rotation
 from ervla.untrusted import json_for_html
 
 logger = logging.getLogger(__name__)
@@ -71,6 +72,33 @@ def action_names(ep: Any) -> list[str]:
         names += [f"{f.arm}.{f.part}" if f.width == 1 else f"{f.arm}.{f.part}.{axes[i] if axes else i}"
                   for i in range(f.width)]  # fmt: skip
     return names[: ep.actions.shape[1]] + [f"a{i}" for i in range(len(names), ep.actions.shape[1])]
+
+
+def plotted_state(ep: Any) -> np.ndarray:
+    """The state as charted: axis-angle rotations made continuous (a top-down gripper sits at angle pi,
+    where the stored vector flips and every component jumped across the chart)."""
+    state = np.array(ep.state_vector(), dtype=np.float64)
+    width, start = ROTATION_WIDTH["axis_angle"], 0
+    for _ in ep.arms:  # per arm: pos(3), rot, gripper(1)
+        rot = slice(start + 3, start + 3 + width)
+        state[:, rot] = continuous_rotation(state[:, rot], "axis_angle")
+        start += 3 + width + 1
+    return state
+
+
+def plotted_actions(ep: Any) -> np.ndarray:
+    """The actions as charted: absolute rotation targets made continuous (euler angles wrap at +-pi)."""
+    actions = np.array(ep.actions, dtype=np.float64)
+    spec = ep.action_spec
+    if spec.kind == "delta_ee" or not spec.rotation:  # deltas are small: nothing wraps
+        return actions
+    start = 0
+    for f in spec.fields:
+        if f.part == "rot" and f.width == ROTATION_WIDTH.get(spec.rotation):
+            block = slice(start, start + f.width)
+            actions[:, block] = continuous_rotation(actions[:, block], spec.rotation)
+        start += f.width
+    return actions
 
 
 def svg_chart(values: np.ndarray, names: list[str], title: str, width: int = 640, height: int = 200) -> str:
@@ -141,10 +169,19 @@ for (const ep of document.querySelectorAll('.episode')) {
   const slider = ep.querySelector('input.t'), label = ep.querySelector('.tlabel');
   const imgs = ep.querySelectorAll('img.view'), cot = ep.querySelector('tbody.cot');
   const esc = s => String(s).replace(/[&<>]/g, c => ({'&': '&amp;', '<': '&lt;', '>': '&gt;'})[c]);
-  function show(i) {
-    slider.value = i;
-    const t = data.t[i];
-    label.textContent = `frame ${i + 1}/${data.t.length}  t=${t}  (${(t / data.fps).toFixed(2)} s)`;
+  // the slider runs over every step; beyond max_frames only some frames are embedded: show the latest
+  // embedded one at or before the step, and say so (it said "frame 1/200" of a 206-step episode)
+  const near = [];
+  for (let s = 0, i = 0; s < data.length; s++) {
+    while (i + 1 < data.t.length && data.t[i + 1] <= s) i++;
+    near.push(i);
+  }
+  function show(t) {
+    slider.value = t;
+    const i = near[t];
+    const shown = `  showing t=${data.t[i]} (${data.t.length} of ${data.length} frames embedded)`;
+    label.textContent = `step ${t + 1}/${data.length}  t=${t}  (${(t / data.fps).toFixed(2)} s)` +
+      (data.t[i] === t ? '' : shown);
     imgs.forEach((img, v) => { img.src = data.frames[v][i]; });
     for (const c of ep.querySelectorAll('line.cursor')) {
       const x = +c.dataset.x0 + (t / Math.max(1, data.length - 1)) * +c.dataset.w;
@@ -157,10 +194,10 @@ for (const ep of document.querySelectorAll('.episode')) {
   ep.querySelector('button.play').addEventListener('click', e => {
     if (timer) { clearInterval(timer); timer = null; e.target.textContent = 'play'; return; }
     e.target.textContent = 'pause';
-    timer = setInterval(() => show((+slider.value + 1) % data.t.length), 1000 / Math.min(data.fps, 15));
+    timer = setInterval(() => show((+slider.value + 1) % data.length), 1000 / Math.min(data.fps, 15));
   });
   ep.addEventListener('keydown', e => {
-    if (e.key === 'ArrowRight') show(Math.min(data.t.length - 1, +slider.value + 1));
+    if (e.key === 'ArrowRight') show(Math.min(data.length - 1, +slider.value + 1));
     if (e.key === 'ArrowLeft') show(Math.max(0, +slider.value - 1));
   });
   show(0);
@@ -211,9 +248,10 @@ def episode_section(ep: Any, doc: dict | None, views: list[str], args: ViewArgs)
         "frames": frames,
         "cot": [cot_rows(by_frame.get(int(t))) for t in ts],
     }
-    charts = [svg_chart(ep.actions, action_names(ep), "actions")]
-    state = ep.state_vector()
-    charts.append(svg_chart(state, ep.state_names(), "state (end effector)"))
+    charts = [svg_chart(plotted_actions(ep), action_names(ep), "actions")]
+    charts.append(
+        svg_chart(plotted_state(ep), ep.state_names(), "state (end effector, rotation as axis-angle)")
+    )
     figures = "".join(
         f'<figure><img class="view" width="{args.image_width}" alt="{html.escape(v)}">'
         f"<figcaption>{html.escape(v)}</figcaption></figure>"
@@ -226,7 +264,7 @@ def episode_section(ep: Any, doc: dict | None, views: list[str], args: ViewArgs)
         f"{html.escape(ep.instruction)}</h2><p>{T} steps at {ep.fps:g} Hz, {annotated}; "
         f"views: {html.escape(', '.join(views))}. Drag the slider or use the arrow keys. {LEGEND}</p>"
         f'<div class="views">{figures}</div><div class="controls"><button class="play">play</button>'
-        f'<input class="t" type="range" min="0" max="{len(ts) - 1}" value="0"><span class="tlabel"></span>'
+        f'<input class="t" type="range" min="0" max="{T - 1}" value="0"><span class="tlabel"></span>'
         f"</div><div>{''.join(charts)}</div><h3>Embodied-CoT of this frame</h3><table>"
         f'<tbody class="cot"></tbody></table><script class="data" type="application/json">{blob}</script>'
         "</section>"
