@@ -18,7 +18,7 @@ from ervla.policy import ErvlaPolicy, PolicyConfig
 from ervla.train.checkpoint import STATE_DIR
 from ervla.train.config import CheckpointConfig, ValConfig
 from ervla.train.lora_cli import merge_checkpoint
-from ervla.train.trainer import Trainer, check_lora_strategy, trained_in_fp32
+from ervla.train.trainer import Trainer, check_lora_strategy, check_strategy_fits, trained_in_fp32
 
 
 def lora_config(train_config, out, **kw):
@@ -101,3 +101,11 @@ def test_lora_refuses_sharded_strategies_and_keeps_a_frozen_base_in_its_dtype(tr
     trained = torch.nn.Linear(2, 2).to(torch.bfloat16)
     assert trained_in_fp32(torch.nn.Sequential(frozen, trained)) == 2
     assert frozen.weight.dtype == torch.bfloat16 and trained.weight.dtype == torch.float32
+
+
+def test_a_lora_run_too_big_for_its_card_names_the_planner_not_a_sharded_strategy():
+    n, trained, card = 5_100_000_000, 724_000_000, 16e9  # libero-post with LoRA on a 16 GB card
+    weights = 2 * (n - trained) + 4 * trained
+    with pytest.raises(ValueError, match=r"model\.backbone\.lora on L4: .*`ervla plan --gpus 1 --gpu-mem 16"):
+        check_strategy_fits(n, trained, "ddp", 1, True, card, "L4", weight_bytes=weights)
+    check_strategy_fits(n, trained, "ddp", 1, True, 24e9, "RTX 4090", weight_bytes=weights)  # 19.1 GiB fits

@@ -181,6 +181,14 @@ def check_strategy_fits(
     usable = FIT_MARGIN * card_bytes
     if need <= usable:
         return
+    if weight_bytes is not None:  # LoRA: unsharded by design, so a strategy is no way out
+        raise ValueError(
+            f"model.backbone.lora on {card}: the frozen base ({weight_bytes / GIB:.1f} GiB with the fp32 "
+            f"trained weights) + gradients + AdamW state of {n_trainable / 1e9:.2f} B trained need "
+            f"{need / GIB:.1f} GiB before activations, more than {FIT_MARGIN:.0%} of its "
+            f"{card_bytes / GIB:.1f} GiB; `ervla plan --gpus 1 --gpu-mem {card_bytes / 1e9:.0f} --set "
+            "model.backbone.lora.enabled=true` names what fits (a smaller DiT: model.dit.num_layers)"
+        )
     fixes = []
     for alt in ("fsdp", "deepspeed-zero2", "deepspeed-zero3"):
         b = model_state_bytes(n_params, n_trainable, alt, world, bf16)
