@@ -46,7 +46,7 @@ def check_hub_ref(ref: str, arg: str) -> None:
     from it: huggingface_hub joins the revision under <cache>/<repo>/refs/ and the ref's content under
     snapshots/, so a `..` (or a backslash, an empty or absolute component) would read outside the cache.
     A revision may hold '/' (branch names such as feature/x, refs/pr/1), never a '..' component."""
-    from ervla.paths import quote
+    from ervla.untrusted import quote
 
     repo_id, at, revision = ref.partition("@")
     if ".." in repo_id or "\\" in repo_id or repo_id.count("/") != 1:

@@ -25,20 +25,15 @@ from collections.abc import Collection
 from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any
 
+from ervla.untrusted import quote  # the one bounded quote of a hostile value
+
 logger = logging.getLogger(__name__)
 
-MAX_QUOTE = 120  # characters of a hostile value an error message quotes
 _SPEC = re.compile(r"^0?\d{0,2}d?$")  # the format specs LeRobot templates use ("03d", "06d", "")
 
 
 class PathEscapeError(ValueError):
     """A path a dataset or id supplies is absolute, climbs with `..`, or resolves outside its root."""
-
-
-def quote(value: object, limit: int = MAX_QUOTE) -> str:
-    """repr of `value`, cut to `limit` characters (with the full length said) for an error message."""
-    text = repr(value)
-    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
 def contained(root: str | os.PathLike, relative: str | os.PathLike, field: str) -> Path:
