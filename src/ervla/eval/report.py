@@ -148,6 +148,21 @@ def plot_by_tier(by_tier: Mapping[str, Mapping[str, Any]], path: str | Path) -> 
 
 
 SR_COLOR, PS_COLOR = (59, 111, 182), (227, 146, 58)
+INTERVAL_COLOR = (20, 20, 20)  # SR's 95% interval whiskers
+Y_LABEL = "success rate / progress (0-1)"
+
+
+def _y_label(img, text: str, font, x: int, y_mid: float) -> None:
+    """`text` written bottom-to-top left of a panel, centred on `y_mid`."""
+    from PIL import Image, ImageDraw
+
+    w = int(ImageDraw.Draw(img).textlength(text, font=font)) + 4
+    strip = Image.new("RGB", (w, font.size + 6), "white")
+    ImageDraw.Draw(strip).text((2, 1), text, fill=(60, 60, 60), font=font)
+    strip = strip.rotate(90, expand=True)
+    img.paste(strip, (x, int(y_mid - strip.height / 2)))
+
+
 REF_STYLE = {"expert": ((20, 20, 20), False), "random": ((150, 150, 150), True)}  # colour, dashed
 
 
@@ -165,9 +180,12 @@ def _budget_text(cfg: Mapping[str, Any], records: list[dict]) -> str:
 
 
 def plot_report(rep: Mapping[str, Any], path: str | Path, title: str = "") -> Path:
-    """The report as one PNG: SR and PS bars by tier and by perturbation setting, each reference policy's
-    SR as a line across its group, the step budget, episode counts and stop reasons; written atomically."""
+    """The report as one PNG: SR and PS bars by tier and by perturbation setting, SR with its 95% Wilson
+    interval, each reference policy's SR as a line across its group, the step budget, episode counts and
+    stop reasons; written atomically."""
     from PIL import Image, ImageDraw, ImageFont
+
+    from ervla.eval.metrics import wilson
 
     path = Path(path)
     summ = rep["summary"]
@@ -180,9 +198,9 @@ def plot_report(rep: Mapping[str, Any], path: str | Path, title: str = "") -> Pa
     small = ImageFont.load_default(size=13)
     big = ImageFont.load_default(size=19)
     n_groups = max((len(summ[k]) for _, k in panels), default=1)
-    slot, left, right = 150, 60, 20
+    slot, left, right = 150, 84, 20
     W = max(860, left + right + slot * n_groups)
-    ph, head, foot = 230, 110, 56  # panel plot height, header height, per-panel label space
+    ph, head, foot = 230, 132, 56  # panel plot height, header height, per-panel label space
     H = head + len(panels) * (ph + foot + 34) + 10
     img = Image.new("RGB", (W, H), "white")
     d = ImageDraw.Draw(img)
@@ -202,10 +220,14 @@ def plot_report(rep: Mapping[str, Any], path: str | Path, title: str = "") -> Pa
     d.text((left, 54), "  |  ".join(sub[2:]), fill=(60, 60, 60), font=small)
     # legend
     x, y = left, 80
-    for label, col in (("SR", SR_COLOR), ("PS", PS_COLOR)):
+    for label, col in (("SR = success rate", SR_COLOR), ("PS = progress score", PS_COLOR)):
         d.rectangle([x, y, x + 16, y + 14], fill=col)
         d.text((x + 22, y - 1), label, fill="black", font=font)
-        x += 70
+        x += 34 + int(d.textlength(label, font=font))
+    d.line([(x + 8, y), (x + 8, y + 14)], fill=INTERVAL_COLOR, width=2)
+    d.text((x + 16, y - 1), "95% interval of SR (Wilson)", fill="black", font=font)
+    x += 34 + int(d.textlength("95% interval of SR (Wilson)", font=font))
+    x, y = left, y + 20  # the references on a line of their own: the legend stays inside the picture
     for name in refs:
         col, dashed = REF_STYLE.get(name, ((120, 40, 160), False))
         _hline(d, x, x + 30, y + 7, col, dashed)
@@ -219,17 +241,27 @@ def plot_report(rep: Mapping[str, Any], path: str | Path, title: str = "") -> Pa
         for v in (0.0, 0.25, 0.5, 0.75, 1.0):
             yy = y1 - ph * v
             d.line([(left, yy), (W - right, yy)], fill=(225, 225, 225))
-            d.text((8, yy - 8), f"{v:.2f}", fill=(90, 90, 90), font=small)
+            d.text((left - 36, yy - 8), f"{v:.2f}", fill=(90, 90, 90), font=small)
+        _y_label(img, Y_LABEL, small, x=4, y_mid=y1 - ph / 2)
         d.line([(left, y1), (W - right, y1)], fill="black")
         sl = (W - left - right) / max(1, len(groups))
         for i, (g, st) in enumerate(groups.items()):
             gx = left + i * sl
             bw = min(48.0, sl * 0.3)
             x0 = gx + sl / 2 - bw - 2
+            lo, hi = wilson(
+                int(st.get("successes", round(st["success_rate"] * st["episodes"]))), st["episodes"]
+            )
             for j, (v, col) in enumerate(((st["success_rate"], SR_COLOR), (st["progress_score"], PS_COLOR))):
                 xa = x0 + j * (bw + 4)
                 d.rectangle([xa, y1 - ph * v, xa + bw, y1], fill=col)
-                d.text((xa + 2, y1 - ph * v - 17), f"{v:.2f}", fill="black", font=small)
+                top = v
+                if j == 0:  # SR's 95% interval: a whisker with caps, the value above it
+                    xc, top = xa + bw / 2, hi
+                    d.line([(xc, y1 - ph * hi), (xc, y1 - ph * lo)], fill=INTERVAL_COLOR, width=2)
+                    for yy in (y1 - ph * hi, y1 - ph * lo):
+                        d.line([(xc - 6, yy), (xc + 6, yy)], fill=INTERVAL_COLOR, width=2)
+                d.text((xa + 2, y1 - ph * top - 17), f"{v:.2f}", fill="black", font=small)
             for name, rs in refs.items():
                 r = rs.get(key, {}).get(g)
                 if r is None:
