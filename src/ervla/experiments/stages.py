@@ -68,10 +68,17 @@ def build_sim_corpus(
 
 
 def evaluate_checkpoint(
-    args: EvalSettings, ckpt: Path, mode: str, episodes: int, max_steps: int | None
+    args: EvalSettings,
+    ckpt: Path,
+    mode: str,
+    episodes: int,
+    max_steps: int | None,
+    head: str = "flow",
+    instructions: str = "own",
 ) -> list[dict]:
     """Episode records of one checkpoint in one mode, cached beside the run (keyed by every setting that
-    changes them): a study that is stopped, or rerun with more rows, does not evaluate a run twice."""
+    changes them): a study that is stopped, or rerun with more rows, does not evaluate a run twice.
+    head: "flow" (the DiT) or "choice"; instructions: "own" or "shuffled" (the control, `EvalConfig`)."""
     from ervla.eval.runner import EvalConfig, evaluate
     from ervla.policy import ErvlaPolicy, PolicyConfig
 
@@ -81,16 +88,22 @@ def evaluate_checkpoint(
                "num_envs": args.num_envs}  # fmt: skip
     if args.noise_scale != 1.0:  # keyed only off its default, so caches written before the field still hit
         setting["noise_scale"] = args.noise_scale
+    if head != "flow":  # the same: keyed only off the defaults
+        setting["head"] = head
+    if instructions != "own":
+        setting["instructions"] = instructions
     key = hashlib.sha256(json.dumps(setting, sort_keys=True).encode()).hexdigest()[:16]
     cache = ckpt.parent.parent / "eval" / f"{re.sub(r'[^a-z0-9]+', '-', mode)}-{key}.json"
     if cache.exists():
         return json.loads(cache.read_text())["records"]
-    policy = ErvlaPolicy.load(ckpt, cfg=PolicyConfig(mode=mode, noise_scale=args.noise_scale))
+    policy = ErvlaPolicy.load(
+        ckpt, cfg=PolicyConfig(mode=mode, noise_scale=args.noise_scale, use_choice=head == "choice")
+    )
     views = policy.processor.cfg.views
     cfg = EvalConfig(tasks=args.tasks, episodes=episodes, seed=100_000, layout_spread=args.layout_spread,
                      max_steps=max_steps, execute_steps=args.execute_steps, perturbations=args.perturbations,
                      num_envs=args.num_envs, cameras=tuple(views) if views else None,
-                     progress=False)  # fmt: skip
+                     progress=False, instructions=instructions)  # fmt: skip
     records = [r.to_dict() for r in evaluate(policy, cfg).records]
     cache.parent.mkdir(parents=True, exist_ok=True)
     # atomic: a killed study leaves no half-written cache

@@ -1,0 +1,151 @@
+"""Does a policy use what its VLM knows? The paper's thesis in miniature (issue 24, item 3).
+
+    python benchmarks/semantic.py --vlm runs/vlm --quick                 # a smoke run (minutes)
+    python benchmarks/semantic.py --vlm runs/vlm --seeds 0,1,2 --steps 3000 --episodes 20   # both rows
+
+Actions are learned only from tasks that name their target explicitly (the `basic` and `distractors`
+tiers of one family, --family, randomized layouts); the policy is then asked to do the `semantic` tier,
+whose instructions name the target by category, attribute or function ("the item made of aluminium",
+"the item that should be thrown away"). Those facts appear in the VLM pre-training data of
+`ervla vlm pretrain` and never in the action data, so a policy can only succeed there through knowledge
+its backbone kept. For every row (an ablation of `ervla.train.config.ABLATIONS`, or full-insulation) and
+seed, two backbones are trained the same way:
+  - "knowledge": the pre-trained VLM (`<vlm>/backbone`);
+  - "random": the same architecture and tokenizer at its random initialization (`<vlm>/base`, the
+    control: it knows nothing).
+Each checkpoint is evaluated closed loop on unseen seeds:
+  - trained: the training tiers (can it do the skill at all);
+  - paraphrased: the training tiers under the language perturbation (instructions never seen in training);
+  - semantic: the semantic tier;
+  - semantic, shuffled: the semantic tier with the instruction-shuffled control (each episode told another
+    task's instruction), which must fall to chance.
+Printed: SR with a 95% Wilson interval per (row, backbone, setting) over all seeds, and the differences
+the claim needs with two-stage bootstrap intervals (seeds, then episodes): knowledge - random on
+semantic, and semantic - shuffled per backbone. Every training run and evaluation is cached under --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+log = logging.getLogger("semantic")
+
+SETTINGS = ("trained", "paraphrased", "semantic", "semantic, shuffled")
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What `ervla.experiments.stages.evaluate_checkpoint` reads (its `EvalSettings`)."""
+
+    tasks: str  # simulator tasks of the evaluation
+    layout_spread: float  # object placement: 1 = fully randomized
+    execute_steps: int  # actions executed per chunk
+    perturbations: str  # e.g. "language=1"
+    num_envs: int  # episodes in lockstep
+    noise_scale: float  # the DiT's flow noise
+
+
+def settings(family: str, execute: int, num_envs: int, noise: float) -> dict[str, tuple[Settings, str]]:
+    """Setting name -> (what to evaluate, instructions "own" / "shuffled")."""
+    trained = f"{family}/basic,{family}/distractors"
+    semantic = f"{family}/semantic"
+    return {
+        "trained": (Settings(trained, 1.0, execute, "", num_envs, noise), "own"),
+        "paraphrased": (Settings(trained, 1.0, execute, "language=1", num_envs, noise), "own"),
+        "semantic": (Settings(semantic, 1.0, execute, "", num_envs, noise), "own"),
+        "semantic, shuffled": (Settings(semantic, 1.0, execute, "", num_envs, noise), "shuffled"),
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument(
+        "--vlm", type=Path, required=True, help="an `ervla vlm pretrain` folder (backbone/, base/)"
+    )
+    p.add_argument("--family", choices=("clearing", "drawer"), default="clearing", help="task family")
+    p.add_argument("--rows", default="full,full-insulation", help="ablations joined by ','")
+    p.add_argument("--seeds", default="0", help="training seeds joined by ','")
+    p.add_argument("--steps", type=int, default=3000, help="learn-cpu steps per run")
+    p.add_argument("--demos", type=int, default=60, help="demonstrations of the training tiers")
+    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task and setting")
+    p.add_argument("--head", choices=("flow", "choice"), default="choice", help="action head evaluated")
+    p.add_argument("--noise-scale", type=float, default=0.0, help="flow noise of the flow head")
+    p.add_argument("--execute", type=int, default=4, help="actions executed per chunk")
+    p.add_argument("--num-envs", type=int, default=8, help="evaluation episodes in lockstep")
+    p.add_argument("--quick", action="store_true", help="a smoke run: 4 demos, 20 steps, 1 episode")
+    p.add_argument("--out", type=Path, default=Path("runs/semantic"))
+    args = p.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    from ervla.eval.metrics import sr_difference, wilson
+    from ervla.experiments.stages import build_sim_corpus, evaluate_checkpoint
+    from ervla.train.config import ABLATIONS
+    from learning import train
+
+    table = {**ABLATIONS, "full-insulation": ("model.knowledge_insulation=true",)}
+    rows = [r.strip() for r in args.rows.split(",") if r.strip()]
+    bad = [r for r in rows if r not in table]
+    if bad:
+        p.error(f"--rows {bad}: choose from {sorted(table)}")
+    backbones = {"knowledge": args.vlm / "backbone", "random": args.vlm / "base"}
+    for name, folder in backbones.items():
+        if not (folder / "config.json").is_file():
+            p.error(f"{folder} has no config.json ({name} backbone); run `ervla vlm pretrain --out "
+                    f"{args.vlm}` with the tiny-knowledge base first")  # fmt: skip
+    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    demos, steps, episodes, max_steps = args.demos, args.steps, args.episodes, None
+    if args.quick:
+        demos, steps, episodes, max_steps = 4, 20, 1, 40
+    tiers = f"{args.family}/basic,{args.family}/distractors"
+    corpus = build_sim_corpus(args.out / "train_data", tiers, 1.0, demos, 0, None, workers=1)
+    evals = settings(args.family, args.execute, args.num_envs, args.noise_scale)
+    runs: dict[tuple[str, str, str], list[list[bool]]] = {}
+    for row in rows:
+        for arm, backbone in backbones.items():
+            for seed in seeds:
+                run = args.out / f"{row}-{arm}-s{seed}"
+                overrides = [*table[row], f"seed={seed}", "data.num_workers=0"]
+                ckpt, _ = train(corpus, run / "train", backbone, steps, overrides, None)
+                for name, (st, instr) in evals.items():
+                    recs = evaluate_checkpoint(st, ckpt, "no_cot", episodes, max_steps, args.head, instr)
+                    runs.setdefault((row, arm, name), []).append([bool(r["success"]) for r in recs])
+    report: dict = {"vlm": str(args.vlm), "family": args.family, "steps": steps, "demos": demos,
+                    "episodes_per_task": episodes, "head": args.head, "seeds": seeds, "rows": {}}  # fmt: skip
+    print(f"\nSR on unseen seeds after {steps} learn-cpu steps on {tiers} ({demos} demos), {args.head} head, "
+          f"seeds {seeds}:")  # fmt: skip
+    print(f"  {'row':<18} {'backbone':<10} " + " ".join(f"{s:>22}" for s in SETTINGS))
+    for row in rows:
+        for arm in backbones:
+            cells = []
+            for name in SETTINGS:
+                flat = [x for run in runs[(row, arm, name)] for x in run]
+                k, n = sum(flat), len(flat)
+                lo, hi = wilson(k, n)
+                cells.append(f"{k / n:.2f} [{lo:.2f}, {hi:.2f}]")
+                report["rows"].setdefault(f"{row}/{arm}", {})[name] = {
+                    "success_rate": k / n,
+                    "ci95": [lo, hi],
+                    "episodes": n,
+                    "by_seed": runs[(row, arm, name)],
+                }
+            print(f"  {row:<18} {arm:<10} " + " ".join(f"{c:>22}" for c in cells))
+    print("\ndifferences (two-stage bootstrap over seeds, then episodes):")
+    for row in rows:
+        d = sr_difference(runs[(row, "knowledge", "semantic")], runs[(row, "random", "semantic")])
+        print(f"  {row}: semantic, knowledge - random: {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")
+        report["rows"][f"{row}/knowledge"]["semantic_vs_random"] = list(d)
+        for arm in backbones:
+            d = sr_difference(runs[(row, arm, "semantic")], runs[(row, arm, "semantic, shuffled")])
+            print(f"  {row}: {arm}, semantic - shuffled control: {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")
+            report["rows"][f"{row}/{arm}"]["semantic_vs_shuffled"] = list(d)
+    (args.out / "semantic.json").write_text(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
