@@ -59,3 +59,20 @@ def test_table_formats_numbers_and_refusals():
     line = "| gemma3 | gemma3 | 2.50 | 2.00 | 101 | 0.250 | 3.000 -> 1.500 | 1.000 | 0.500 | 0.50 |"
     assert line + " [0.24, 0.76] | 0.75 |" in table
     assert "| gemma4 | gemma4 | refused: no |" in table and table.endswith("n")
+
+
+def test_an_ar_backbone_study_with_and_without_cot(tmp_path):
+    """The AR CoT+FAST model has no flow or choice loss (the table shows '-', where it raised KeyError:
+    'flow' after training); --arms cot no_cot adds the paper's F (w/o CoT) row beside C+F, trained with
+    model.cot=false and evaluated in no_cot only."""
+    out = tmp_path / "ar"
+    argv = ["study", "backbones", "--quick", "--out", str(out), "--families", "qwen3_vl", "--set",
+            "model.model_type=ar_fast", "--arms", "cot", "no_cot", "--modes", "no_cot", "cot"]  # fmt: skip
+    assert main(argv) == 0
+    rows = json.loads((out / "study.json").read_text())["rows"]
+    assert list(rows) == ["qwen3_vl", "qwen3_vl w/o CoT"]
+    assert rows["qwen3_vl"]["last_flow"] is None and rows["qwen3_vl"]["episodes"] == 2  # two modes
+    assert rows["qwen3_vl w/o CoT"]["episodes"] == 1  # no_cot only
+    cfg = json.loads((out / "runs" / "qwen3_vl-no-cot" / "seed-0" / "train_config.json").read_text())["model"]
+    assert cfg["cot"] is False and cfg["model_type"] == "ar_fast"
+    assert "| qwen3_vl w/o CoT |" in (out / "table.md").read_text()

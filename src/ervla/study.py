@@ -103,6 +103,9 @@ class StudyArgs:
     # backbone's held-out VQA accuracy before / after action training beside its SR (knowledge retention)
     knowledge: Path | None = None
     knowledge_questions: int = 600  # held-out short-answer questions per split for retention (0 = all)
+    # backbones study: "cot" trains each backbone with the preset's CoT (C+F for the AR preset), "no_cot"
+    # without (F); both give the paper's VLM-to-VLA comparison of the two
+    arms: tuple[str, ...] = ("cot",)
 
 
 def _train(args: StudyArgs, row: str, seed: int, corpus: str, steps: int, run: Path) -> Path:

@@ -61,9 +61,13 @@ def _backbone(family: str, out: Path) -> str:
     return str(folder)
 
 
-def _train(args: Any, family: str, model_id: str, seed: int, corpus: str, steps: int, run: Path) -> dict:
-    """Train one (backbone, seed) run -> measurements + the checkpoint path (cached in run/)."""
+def _train(
+    args: Any, family: str, model_id: str, seed: int, corpus: str, steps: int, run: Path, arm: str = "cot"
+) -> dict:
+    """Train one (backbone, seed) run -> measurements + the checkpoint path (cached in run/). arm "no_cot"
+    trains without CoT supervision (model.cot=false): the paper's F against C+F."""
     from ervla.experiments.stages import BASE_OVERRIDES
+    from ervla.io_utils import atomic_write_json
     from ervla.train.checkpoint import resolve_checkpoint
     from ervla.train.config import CorpusEntry, get_train_preset
     from ervla.train.trainer import Trainer
@@ -74,6 +78,8 @@ def _train(args: Any, family: str, model_id: str, seed: int, corpus: str, steps:
     ov = [*BASE_OVERRIDES, *args.set, f"model.backbone.model_id={model_id}", f"seed={seed}", f"steps={steps}",
           f"output_dir={run}", f"checkpoint.every={steps}", "checkpoint.keep_last=1", "val.every=0",
           "log.progress=false", "log.tensorboard=false"]  # fmt: skip
+    if arm == "no_cot":
+        ov.append("model.cot=false")
     cfg = get_train_preset(args.preset, ov)
     cfg = replace(cfg, data=replace(cfg.data, corpora=(CorpusEntry("study", corpus, 1.0),)))
     stamps: list[float] = []
@@ -106,11 +112,12 @@ def _train(args: Any, family: str, model_id: str, seed: int, corpus: str, steps:
         "vlm_params": n_vlm,
         "tokens_per_sample": statistics.fmean(tokens) if tokens else 0.0,
         "step_s": statistics.median(gaps),
-        "first": {k: records[0][k] for k in ("loss", "flow", "vlm", "choice")},
-        "last": {k: records[-1][k] for k in ("loss", "flow", "vlm", "choice")},
+        # an AR CoT+FAST model has no flow or choice loss: those are None in its rows
+        "first": {k: records[0].get(k) for k in ("loss", "flow", "vlm", "choice")},
+        "last": {k: records[-1].get(k) for k in ("loss", "flow", "vlm", "choice")},
         "checkpoint": str(resolve_checkpoint("latest", run)),
     }
-    done.write_text(json.dumps(result, indent=2))
+    atomic_write_json(done, result)  # the marker a rerun trusts: written whole or not at all
     return result
 
 
@@ -129,12 +136,22 @@ def format_table(result: dict) -> str:
         lines.append(
             f"| {name} | {row['model_type']} | {row['params'] / 1e6:.2f} | {row['vlm_params'] / 1e6:.2f} | "
             f"{row['tokens_per_sample']:.0f} | {row['step_s']:.3f} | {row['first_loss']:.3f} -> "
-            f"{row['last_loss']:.3f} | {row['last_flow']:.3f} | {row['last_vlm']:.3f} | "
+            f"{row['last_loss']:.3f} | {_num(row['last_flow'])} | {_num(row['last_vlm'])} | "
             f"{row['success_rate']:.2f} | [{lo:.2f}, {hi:.2f}] | {row['progress']:.2f} |"
         )
     lines.append("")
     lines.append(result["note"])
     return "\n".join(lines)
+
+
+def _num(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def _mean(values: list) -> float | None:
+    """Mean of the values that exist (None where a model has no such loss)."""
+    xs = [float(v) for v in values if v is not None]
+    return sum(xs) / len(xs) if xs else None
 
 
 def run_backbone_study(args: Any) -> dict:
@@ -154,23 +171,32 @@ def run_backbone_study(args: Any) -> dict:
     corpus = str(args.corpus) if args.corpus is not None else build_sim_corpus(
         out / "data", args.tasks, args.layout_spread, demos, expert_seed=args.expert_seed, image_size=size
     )  # fmt: skip
+    arms = tuple(getattr(args, "arms", ("cot",)))
+    bad = [a for a in arms if a not in ("cot", "no_cot")]
+    if bad or not arms:
+        raise ValueError(f"--arms {arms}: choose from cot (C+F: the preset's CoT), no_cot (F: without CoT)")
     rows: dict[str, dict] = {}
-    for family in families:
+    for family, arm in itertools.product(families, arms):
+        name = family if arm == "cot" else f"{family} w/o CoT"
         model_id = resolve_model_id(_backbone(family, out))
         try:
             config = load_config(model_id)
         except UnsupportedBackbone as e:
-            rows[family] = {"refused": str(e), "model_type": family}
+            rows[name] = {"refused": str(e), "model_type": family}
             log.warning("%s refused: %s", family, e)
             continue
         runs, records = [], []
+        folder = family if arm == "cot" else f"{family}-no-cot"  # the C+F runs keep their cached folders
+        modes = args.modes if arm == "cot" else ("no_cot",)  # a model trained without CoT writes none
         for seed in seeds:
-            run = _train(args, family, model_id, seed, corpus, steps, out / "runs" / family / f"seed-{seed}")
+            run = _train(args, family, model_id, seed, corpus, steps, out / "runs" / folder / f"seed-{seed}",
+                         arm)  # fmt: skip
             runs.append(run)
-            for mode in args.modes:
+            for mode in modes:
                 records += evaluate_checkpoint(args, Path(run["checkpoint"]), mode, episodes, max_steps)
         s = summarize(records)
-        rows[family] = {
+        rows[name] = {
+            "arm": arm,
             "model_id": model_id,
             "model_type": config.model_type,
             "params": runs[0]["params"],
@@ -179,11 +205,11 @@ def run_backbone_study(args: Any) -> dict:
             "step_s": float(np.median([r["step_s"] for r in runs])),
             "first_loss": float(np.mean([r["first"]["loss"] for r in runs])),
             "last_loss": float(np.mean([r["last"]["loss"] for r in runs])),
-            "last_flow": float(np.mean([r["last"]["flow"] for r in runs])),
-            "last_vlm": float(np.mean([r["last"]["vlm"] for r in runs])),
+            "last_flow": _mean([r["last"]["flow"] for r in runs]),
+            "last_vlm": _mean([r["last"]["vlm"] for r in runs]),
             **s,
         }
-        log.info("%s: SR %.2f, %.3f s/step", family, s["success_rate"], rows[family]["step_s"])
+        log.info("%s: SR %.2f, %.3f s/step", name, s["success_rate"], rows[name]["step_s"])
     result = {
         "preset": args.preset, "corpus": corpus, "steps": steps, "seeds": list(seeds), "tasks": args.tasks,
         "episodes_per_seed": episodes, "modes": list(args.modes), "families": list(families), "rows": rows,
@@ -194,5 +220,6 @@ def run_backbone_study(args: Any) -> dict:
     (out / "study.json").write_text(json.dumps(result, indent=2))
     table = format_table(result)
     (out / "table.md").write_text(table + "\n")
-    log.info("backbone table written to %s:\n%s", out / "table.md", table)
+    log.info("backbone table written to %s", out / "table.md")
+    print(table)  # the result, as a table on stdout
     return result
