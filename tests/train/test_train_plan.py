@@ -141,6 +141,7 @@ def test_cli_plans_lora_on_a_24gb_card(capsys):
     args = ["plan", "--preset", "libero-post", "--gpus", "1", "--gpu-mem", "24"]
     assert main([*args, "--set", "model.backbone.lora.enabled=true"]) == 0
     out = capsys.readouterr().out
+    assert "strategy ddp (LoRA trains in one process or under DDP), 1 GPU(s)" in out  # asked: zero2
     assert "LoRA              trained 724.2 M (adapters + token rows 33.1 M)" in out
     assert "fits 24 GB: False" in out and "to fit 24 GB (20.12 GiB usable)" in out and "8-bit Adam" in out
     torch.manual_seed(0)

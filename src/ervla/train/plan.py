@@ -158,7 +158,9 @@ class Plan:
         n = self.params_backbone + self.params_heads
         card = f"{self.gpu_bytes / 1e9:g} GB"
         lines = [
-            f"preset {self.preset}, strategy {self.strategy}, {self.gpus} GPU(s)",
+            f"preset {self.preset}, strategy {self.strategy}"
+            + (" (LoRA trains in one process or under DDP)" if self.lora else "")
+            + f", {self.gpus} GPU(s)",
             f"parameters        {n / 1e9:.3f} B (VLM {self.params_backbone / 1e9:.3f} B, "
             f"DiT + choice {self.params_heads / 1e9:.3f} B)",
         ]
