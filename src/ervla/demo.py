@@ -62,25 +62,30 @@ class DemoArgs:
 
 def overlay_sheet(ep: Episode, steps: int = 4, scale: int = 3) -> np.ndarray:
     """Static-camera frames at evenly spaced steps with GT boxes, gripper point and its future path."""
-    from ervla.pictures import sheet
+    from ervla.pictures import colours_for, sheet
 
-    tiles, captions, objects = [], [], set()
+    tiles, captions = [], []
     ts = np.linspace(0, ep.length - 1, steps).round().astype(int)
     arm = next(iter(ep.arms.values()))
     tool = tool_points(arm.ee_pos, arm.ee_rot, np.asarray(arm.tcp_offset, dtype=np.float64))
-    for cam in ep.cameras.values():
-        if cam.is_wrist or not cam.calibrated:
-            continue
+    cams = [c for c in ep.cameras.values() if not c.is_wrist and c.calibrated]
+    shown = {
+        c.name: [{o: b[t] for o, b in (ep.boxes or {}).get(c.name, {}).items()} for t in ts] for c in cams
+    }
+    objects = sorted(
+        {o for per_t in shown.values() for bs in per_t for o, b in bs.items() if np.isfinite(b).all()}
+    )
+    colours = colours_for(objects)  # one colour per object in every tile and the legend
+    for cam in cams:
         uv, _ = project_points(tool, cam.K, cam.T_world_cam)
-        for t in ts:
-            boxes = {o: b[t] for o, b in (ep.boxes or {}).get(cam.name, {}).items()}
-            objects |= {o for o, b in boxes.items() if np.isfinite(b).all()}
+        for t, boxes in zip(ts, shown[cam.name], strict=True):
+            frame = ep.frames[cam.name][t]
             tiles.append(
-                draw_overlay(ep.frames[cam.name][t], boxes, points=uv[t:], gripper=uv[t], scale=scale)
+                draw_overlay(frame, boxes, points=uv[t:], gripper=uv[t], scale=scale, colours=colours)
             )
             captions.append(f"{cam.name}  t={t}/{ep.length - 1}  ({t / ep.fps:.1f} s)")
     title = f"episode {ep.episode_id}: {ep.instruction} -- ground-truth boxes and the projected gripper path"
-    return sheet(tiles, columns=steps, captions=captions, title=title, objects=sorted(objects))
+    return sheet(tiles, columns=steps, captions=captions, title=title, objects=objects, colours=colours)
 
 
 def _write_source(args: DemoArgs, root: Path) -> Path:

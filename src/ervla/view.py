@@ -25,6 +25,7 @@ import numpy as np
 import tyro
 
 from ervla.geometry import ROTATION_WIDTH, continuous_rotation
+from ervla.pictures import colours_for
 from ervla.untrusted import json_for_html
 
 logger = logging.getLogger(__name__)
@@ -222,7 +223,7 @@ table { border-collapse: collapse; max-width: 1100px; } th, td { text-align: lef
 """
 
 
-def _drawn(ep: Any, view: str, t: int, by_frame: dict[int, Any], args: ViewArgs) -> np.ndarray:
+def _drawn(ep: Any, view: str, t: int, by_frame: dict[int, Any], args: ViewArgs, colours=None) -> np.ndarray:
     """The frame with its annotation drawn on it (boxes, gripper point, waypoints), when it has one."""
     frame = ep.frames[view][t]
     ecot = by_frame.get(t)
@@ -231,7 +232,7 @@ def _drawn(ep: Any, view: str, t: int, by_frame: dict[int, Any], args: ViewArgs)
     from ervla.annotate.viz import render_view
 
     scale = max(1, args.image_width // frame.shape[1])
-    return render_view(frame, ecot, view, scale=scale)
+    return render_view(frame, ecot, view, scale=scale, colours=colours)
 
 
 def episode_section(ep: Any, doc: dict | None, views: list[str], args: ViewArgs) -> str:
@@ -239,8 +240,15 @@ def episode_section(ep: Any, doc: dict | None, views: list[str], args: ViewArgs)
     T = ep.length
     ts = np.unique(np.linspace(0, T - 1, min(T, args.max_frames)).round().astype(int))
     by_frame = {r["frame_index"]: r["ecot"] for r in (doc or {}).get("frames", [])}
-    frames = [[_jpeg(_drawn(ep, v, int(t), by_frame, args), args.image_width, args.jpeg_quality) for t in ts]
-              for v in views]  # fmt: skip
+    grounded = (e.get("Grounding", {}).get("visible_objects", {}) for e in by_frame.values())
+    colours = colours_for(n for per_view in grounded for b in per_view.values() for n in b)  # whole episode
+    frames = [
+        [
+            _jpeg(_drawn(ep, v, int(t), by_frame, args, colours), args.image_width, args.jpeg_quality)
+            for t in ts
+        ]
+        for v in views
+    ]
     data = {
         "t": ts.tolist(),
         "length": T,

@@ -17,12 +17,16 @@ from PIL import Image, ImageDraw
 from ervla.pictures import (
     GRIPPER_COLOUR,
     WAYPOINT_COLOUR,
-    colour_of,
+    colours_for,
     contact_sheet,
     corner_label,
     font,
     legend,
+    place_labels,
+    title_strip,
 )
+
+Colours = Mapping[str, tuple[int, int, int]]
 
 
 def draw_overlay(
@@ -32,29 +36,31 @@ def draw_overlay(
     gripper: Sequence[float] | None = None,
     scale: int = 1,
     labels: bool = True,
+    colours: Colours | None = None,
 ) -> np.ndarray:
     """frame (H, W, 3) uint8 -> overlay (H*scale, W*scale, 3) uint8.
 
     boxes: object -> xyxy in pixels of `frame`; points: (M, 2) pixel trajectory (NaN rows skipped);
-    gripper: (u, v) pixel of the gripper point. Upscaling first keeps thin lines legible on 128 px frames.
+    gripper: (u, v) pixel of the gripper point; colours: object -> colour (default `colours_for` the
+    boxes; pass one map for every picture of an episode). Upscaling first keeps thin lines legible on
+    128 px frames. Labels sit on dark plates that overlap no other label and stay inside the image.
     """
     img = Image.fromarray(np.asarray(frame, dtype=np.uint8))
     if scale != 1:
         img = img.resize((img.width * scale, img.height * scale), Image.NEAREST)
     d = ImageDraw.Draw(img)
     f = font(max(11, 4 * scale))  # legible at the upscaled size
-    for name, b in (boxes or {}).items():
-        b = np.asarray(b, dtype=np.float64)
-        if not np.isfinite(b).all():
-            continue
-        color = colour_of(name)
-        d.rectangle([float(v) * scale for v in b], outline=color, width=max(1, scale // 2))
-        if labels:  # on a dark plate above the box (inside it when the box touches the top edge)
-            x0, y0 = float(b[0]) * scale, float(b[1]) * scale
-            tw, th = d.textlength(name, font=f), f.size + 2
-            y = y0 - th - 1 if y0 - th - 1 >= 0 else y0 + 1
-            d.rectangle([x0, y, x0 + tw + 4, y + th], fill=(0, 0, 0))
-            d.text((x0 + 2, y), name, fill=color, font=f)
+    shown = {n: np.asarray(b, dtype=np.float64) * scale for n, b in (boxes or {}).items()}
+    shown = {n: b for n, b in shown.items() if np.isfinite(b).all()}
+    colours = colours or colours_for(shown)
+    for name, b in shown.items():
+        d.rectangle([float(v) for v in b], outline=colours[name], width=max(1, scale // 2))
+    if labels and shown:  # after every box, so that no box line crosses a label
+        sizes = [(d.textlength(n, font=f) + 4, f.size + 2) for n in shown]
+        plates = place_labels([tuple(map(float, b)) for b in shown.values()], sizes, img.width, img.height)
+        for name, (x0, y0, x1, y1) in zip(shown, plates, strict=True):
+            d.rectangle([x0, y0, x1, y1], fill=(0, 0, 0))
+            d.text((x0 + 2, y0), name, fill=colours[name], font=f)
     if points is not None:
         pts = np.asarray(points, dtype=np.float64)
         pts = pts[np.isfinite(pts).all(-1)] * scale
@@ -106,6 +112,7 @@ def render_view(
     boxes: Mapping | None = None,
     scale: int = 3,
     arm: str | None = None,
+    colours: Colours | None = None,
 ) -> np.ndarray:
     """One view of one annotated frame: boxes (the frame's own, or `boxes` carried from the last grounded
     frame), the gripper point and the waypoints, all mapped back from [0, 1000] to pixels."""
@@ -121,7 +128,7 @@ def render_view(
         w[(w < 0).any(-1)] = np.nan  # padding
         pts = denormalize(w, W, H)
     g = None if grip is None else denormalize(np.asarray(grip), W, H)
-    return draw_overlay(frame, px_boxes, points=pts, gripper=g, scale=scale)
+    return draw_overlay(frame, px_boxes, points=pts, gripper=g, scale=scale, colours=colours)
 
 
 def render_frame(
@@ -131,10 +138,14 @@ def render_frame(
     held_boxes: Mapping[str, Mapping] | None = None,
     scale: int = 3,
     chars: int | None = None,
+    colours: Colours | None = None,
 ) -> np.ndarray:
-    """All views side by side with a caption: subtask, movement, reasoning (wrapped), grounding marker."""
+    """All views side by side with a caption: subtask, movement, reasoning (wrapped), where the boxes come
+    from. `colours`: object -> colour for the whole episode (default: this frame's objects')."""
+    objects = sorted({n for v in images for n in (_boxes_of(ecot, v, held_boxes) or {})})
+    colours = colours or colours_for(objects)
     tiles = [
-        corner_label(render_view(img, ecot, v, (held_boxes or {}).get(v), scale), v)
+        corner_label(render_view(img, ecot, v, (held_boxes or {}).get(v), scale, colours=colours), v)
         for v, img in images.items()
     ]
     h = max(t.shape[0] for t in tiles)
@@ -149,15 +160,22 @@ def render_frame(
         move = "; ".join(f"{a}: {m}" for a, m in move.items())
     line_height = max(14, min(28, row.shape[1] // 40))  # legible when the sheet is fitted to a screen
     chars = chars or max(20, int(row.shape[1] / (0.55 * line_height)))
-    lines = [
-        f"t={frame_index}  [{ids.get(plan.get('subtask_name'), '?')}/{n}] {plan.get('subtask_name', '')}"
-        f"  (ends {acting.get('subtask_end', '?')}){'  +boxes' if 'Grounding' in ecot else ''}"
-    ]
+    if "Grounding" in ecot:
+        where = "; boxes detected in this frame"
+    elif objects:
+        where = "; boxes from an earlier frame"
+    else:
+        where = ""
+    lines = _wrap(
+        f"t={frame_index}  subtask {ids.get(plan.get('subtask_name'), '?')} of {n}: "
+        f"{plan.get('subtask_name', '')} (until t={acting.get('subtask_end', '?')}){where}",
+        chars,
+    )
     lines += _wrap(f"move: {move}", chars)
     lines += _wrap(f"why: {plan.get('subtask_reasoning', '-')}", chars)[:4]
-    objects = sorted({n for v in images for n in (_boxes_of(ecot, v, held_boxes) or {})})
     panel = text_panel(lines, row.shape[1], line_height)
-    return np.concatenate([row, panel, legend(row.shape[1], objects, size=line_height - 3)], axis=0)
+    strip = legend(row.shape[1], objects, size=line_height - 3, colours=colours)
+    return np.concatenate([row, panel, strip], axis=0)
 
 
 def _boxes_of(ecot: Mapping, view: str, held: Mapping[str, Mapping] | None) -> Mapping | None:
@@ -171,13 +189,15 @@ def _boxes_of(ecot: Mapping, view: str, held: Mapping[str, Mapping] | None) -> M
 def render_episode(ep: Any, doc: dict[str, Any], views: list[str], scale: int) -> np.ndarray:
     """(T, H, W, 3) uint8 annotated frames of one episode, one size (even, for yuv420p video)."""
     images = {v: np.asarray(ep.frames[v][:]) for v in views}
+    grounded = (r["ecot"].get("Grounding", {}).get("visible_objects", {}) for r in doc["frames"])
+    colours = colours_for(n for per_view in grounded for b in per_view.values() for n in b)  # whole episode
     held: dict[str, Any] = {}
     out = []
     for rec in doc["frames"]:
         t, ecot = rec["frame_index"], rec["ecot"]
         for v, b in ecot.get("Grounding", {}).get("visible_objects", {}).items():
             held[v] = b  # sparse boxes: show the latest ones until the next grounded frame
-        out.append(render_frame({v: images[v][t] for v in views}, ecot, t, held, scale))
+        out.append(render_frame({v: images[v][t] for v in views}, ecot, t, held, scale, colours=colours))
     H = max(f.shape[0] for f in out)
     W = max(f.shape[1] for f in out)
     H, W = H + H % 2, W + W % 2
@@ -225,6 +245,11 @@ def write_episode_pictures(
             ts = np.linspace(0, len(video) - 1, min(sheet_frames, len(video))).round().astype(int)
             columns = max(1, min(4, len(ts), 2400 // video.shape[2]))  # keep sheets ~2400 px wide
             sheet = contact_sheet([video[t] for t in ts], columns=columns)
+            title = (
+                f"episode {indices[pos]}: {ep.instruction} -- Embodied-CoT annotation, {len(ts)} of "
+                f"{len(video)} frames (views {', '.join(shown)}; t = step, {ep.fps:g} steps per second)"
+            )
+            sheet = np.concatenate([title_strip(sheet.shape[1], title), sheet], axis=0)
             with atomic_path(stem.with_suffix(".png"), suffix=".png") as tmp:
                 Image.fromarray(sheet).save(tmp, format="PNG")
             written.append(stem.with_suffix(".png"))
