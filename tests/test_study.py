@@ -250,3 +250,19 @@ def test_sr_difference_widens_with_seed_to_seed_variation():
     assert hi2 - lo2 > 1.3 * (hi1 - lo1)  # the same mean, a wider interval when seeds disagree
     with pytest.raises(ValueError, match="needs >= 1 seed"):
         sr_difference([], base)
+
+
+def test_rows_are_ranked_in_one_mode_not_each_in_its_best():
+    """A row evaluated in more modes gets no extra chances: ranks read every row in no_cot."""
+
+    def s(sr):
+        return {"success_rate": sr, "ci95": list(wilson(round(sr * 20), 20)), "progress": sr, "by_tier": {}}
+
+    result = {
+        "rows": {"ERVLA": {"no_cot": s(0.3), "cot": s(0.9)}, "No CoT": {"no_cot": s(0.6)}},
+        "note": "",
+    }
+    table = format_table(result)
+    ervla = next(line for line in table.splitlines() if line.startswith("| ERVLA | cot |"))
+    no_cot = next(line for line in table.splitlines() if line.startswith("| No CoT | no_cot |"))
+    assert ervla.endswith("| 2 / 1 |") and no_cot.endswith("| 1 / 2 |")

@@ -196,7 +196,10 @@ def format_table(result: dict) -> str:
         "|---|---|---|---|---|---|---|---|" + ("---|" if ret else ""),
     ]
     entries = [(row, mode, s) for row, modes in result["rows"].items() for mode, s in modes.items()]
-    sr = {row: max(m["success_rate"] for m in modes.values()) for row, modes in result["rows"].items()}
+    # every row is ranked in one mode, the same for all (no_cot, which every row has), not in its own best
+    # one: a row evaluated in more modes would otherwise get more chances at a high rank
+    rank_in = {row: _rank_mode(modes) for row, modes in result["rows"].items()}
+    sr = {row: modes[rank_in[row]]["success_rate"] for row, modes in result["rows"].items()}
     rank_ours = {row: 1 + sum(v > sr[row] for v in sr.values()) for row in sr}  # ties share a rank
     paper = sorted((r for r in result["rows"] if r in PAPER_LIBERO_PLUS), key=lambda r: -PAPER_LIBERO_PLUS[r])
     rank_paper = {row: i + 1 for i, row in enumerate(paper)}
@@ -209,35 +212,39 @@ def format_table(result: dict) -> str:
             f"{rank_ours[row]} / {rank_paper.get(row, '-')} |"
             + (f" {_retention_cell(ret[row]['scenes'])} |" if ret else "")
         )
-    best = {
-        row: max(modes.values(), key=lambda m: m["success_rate"]) for row, modes in result["rows"].items()
-    }
+    best = {row: modes[rank_in[row]] for row, modes in result["rows"].items()}
     resolved = [
         f"{a} > {b}" for a in best for b in best if a != b and best[a]["ci95"][0] > best[b]["ci95"][1]
     ]
     runs = result.get("successes") or {}
     pairs = [(a, b) for a, b in HEADLINE_PAIRS if a in runs and b in runs]
     if pairs:
-        # each row in its best mode (as the ranking reads it); the interval resamples seeds, then episodes
-        mode = {row: max(ms, key=lambda m: ms[m]["success_rate"]) for row, ms in result["rows"].items()}
+        # each row in the ranking's mode; the interval resamples seeds, then episodes
         lines += [
             "",
             "Differences the paper headlines (two-stage bootstrap over training seeds, then episodes):",
         ]
         for a, b in pairs:
-            d, lo, hi = sr_difference(runs[a][mode[a]], runs[b][mode[b]])
+            d, lo, hi = sr_difference(runs[a][rank_in[a]], runs[b][rank_in[b]])
             paper = PAPER_LIBERO_PLUS[a] - PAPER_LIBERO_PLUS[b]
             lines.append(
-                f"- {a} ({mode[a]}) - {b} ({mode[b]}): {d:+.2f} [{lo:+.2f}, {hi:+.2f}]; paper (LIBERO-Plus "
-                f"total): {paper:+.1f} points"
+                f"- {a} ({rank_in[a]}) - {b} ({rank_in[b]}): {d:+.2f} [{lo:+.2f}, {hi:+.2f}]; paper "
+                f"(LIBERO-Plus total): {paper:+.1f} points"
             )
     lines.append("")
     lines.append(
+        "Ranks and the resolved list read each row in no_cot (the mode every row has). "
         "Resolved at 95% (non-overlapping intervals): "
         + (", ".join(resolved) if resolved else "none")
         + f". {result['note']}"
     )
     return "\n".join(lines)
+
+
+def _rank_mode(modes: dict) -> str:
+    """The mode a row is ranked and compared in: no_cot where evaluated (every row can run it), else its
+    first mode."""
+    return "no_cot" if "no_cot" in modes else next(iter(modes))
 
 
 def _retention_cell(r: dict) -> str:
