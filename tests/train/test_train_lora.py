@@ -23,7 +23,7 @@ from ervla.train.trainer import Trainer, check_lora_strategy, check_strategy_fit
 
 def lora_config(train_config, out, **kw):
     cfg = train_config(val=ValConfig(every=0), output_dir=str(out), **kw)
-    lora = LoRAConfig(enabled=True, rank=4)
+    lora = LoRAConfig(enabled=True, rank=4, dropout=0.1)  # dropout: resume must replay its masks too
     return replace(cfg, model=replace(cfg.model, backbone=replace(cfg.model.backbone, lora=lora)))
 
 
