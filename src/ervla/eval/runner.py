@@ -32,6 +32,8 @@ episode shows the same objects and layout as its unperturbed twin (perturbation 
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import threading
 import time
@@ -43,6 +45,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from ervla.io_utils import atomic_write_json
 from ervla_client.executor import EXEC_MODES  # the chunk execution modes, defined once with them
 
 INSTRUCTION_MODES = ("own", "shuffled")  # `EvalConfig.instructions`: the task's own, or the shuffled control
@@ -521,12 +524,17 @@ class _Queries:
             e.give(o)
 
 
-def evaluate(policy: Policy | PolicyFactory, cfg: EvalConfig = EvalConfig()) -> EvalResult:
+def evaluate(
+    policy: Policy | PolicyFactory, cfg: EvalConfig = EvalConfig(), record_dir: Path | None = None
+) -> EvalResult:
     """Roll `policy` out on every task x perturbation setting x episode of `cfg`.
 
     policy: a policy (reused for every episode, `reset()` between them; with `num_envs > 1` it needs
     `infer_batch` + `episode_state`) or a factory `env -> policy`, called once per episode (for policies
     that need the env, like `ExpertPolicy`).
+    record_dir: where each finished episode's record is written at once (atomically, one file per job);
+    episodes already recorded there are not run again, so a killed evaluation rerun with the same config
+    continues where it stopped (records of another config there are a named error).
     """
     from ervla.sim.scene import CAMERAS
 
@@ -539,7 +547,9 @@ def evaluate(policy: Policy | PolicyFactory, cfg: EvalConfig = EvalConfig()) -> 
     told = shuffled_instructions(jobs) if cfg.instructions == "shuffled" else {}
     queries = _Queries(policy, cfg.num_envs)
     records: list[EpisodeRecord | None] = [None] * len(jobs)
-    pending = deque(enumerate(jobs))
+    if record_dir is not None:
+        records = _recorded(Path(record_dir), jobs, cfg)
+    pending = deque((i, job) for i, job in enumerate(jobs) if records[i] is None)
     active: list[_Episode] = []
     result = EvalResult(cfg)
     t0 = time.perf_counter()
@@ -562,6 +572,10 @@ def evaluate(policy: Policy | PolicyFactory, cfg: EvalConfig = EvalConfig()) -> 
                 active.remove(e)
                 queries.end(e)
                 rec = records[e.index] = e.finish()
+                if record_dir is not None:
+                    atomic_write_json(
+                        _record_file(Path(record_dir), e.index), _record_entry(jobs, e.index, cfg, rec)
+                    )
                 log.debug("%s seed %d [%s]: %s", rec.task_id, rec.seed, rec.perturbations, rec)
                 n_done, n_ok = n_done + 1, n_ok + rec.success
                 if bar is not None:
@@ -577,6 +591,44 @@ def evaluate(policy: Policy | PolicyFactory, cfg: EvalConfig = EvalConfig()) -> 
     result.records = [r for r in records if r is not None]
     result.wall_s = time.perf_counter() - t0
     return result
+
+
+def _record_file(folder: Path, index: int) -> Path:
+    return folder / f"episode-{index:06d}.json"
+
+
+def _job_key(jobs: list[tuple[str, Any, int]], index: int, cfg: EvalConfig) -> dict[str, Any]:
+    """What makes a recorded episode this job's: its place, task, seed, setting and the whole config."""
+    setting, spec, seed = jobs[index]
+    conf = json.dumps(cfg.to_dict() | {"progress": None}, sort_keys=True, default=str)
+    return {"index": index, "task_id": spec.task_id, "seed": seed, "setting": setting,
+            "config": hashlib.sha256(conf.encode()).hexdigest()[:16]}  # fmt: skip
+
+
+def _record_entry(jobs: list[tuple[str, Any, int]], index: int, cfg: EvalConfig, rec: EpisodeRecord) -> dict:
+    return {"job": _job_key(jobs, index, cfg), "record": rec.to_dict()}
+
+
+def _recorded(folder: Path, jobs: list[tuple[str, Any, int]], cfg: EvalConfig) -> list[EpisodeRecord | None]:
+    """The records a killed evaluation left in `folder` (None where an episode has to run)."""
+    out: list[EpisodeRecord | None] = [None] * len(jobs)
+    if not folder.is_dir():
+        return out
+    for i in range(len(jobs)):
+        f = _record_file(folder, i)
+        if not f.is_file():
+            continue
+        entry = json.loads(f.read_text())
+        if entry.get("job") != _job_key(jobs, i, cfg):
+            raise ValueError(
+                f"{f} records another evaluation (another config, task or seed: {entry.get('job')}); use "
+                "another --out, or --overwrite to start this one afresh"
+            )
+        out[i] = EpisodeRecord(**entry["record"])
+    done = sum(r is not None for r in out)
+    if done:
+        log.info("resuming: %d of %d episodes already recorded in %s", done, len(jobs), folder)
+    return out
 
 
 def shuffled_instructions(jobs: list[tuple[str, Any, int]]) -> dict[int, tuple[str, str]]:
