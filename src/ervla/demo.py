@@ -117,8 +117,7 @@ def run_demo(args: DemoArgs) -> None:
 
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    root = _write_source(args, out / "dataset")
-    log.info("wrote LeRobot v3 dataset to %s", root)
+    root = _write_source(args, out / "dataset")  # the writer logs where it wrote
 
     src = open_source(root)
     if inspect_dataset(InspectArgs(dataset=root, episodes=args.episodes, require_calibration=True)) != 0:
