@@ -242,3 +242,31 @@ def test_an_untied_lm_head_gets_its_own_rows_and_merges_exactly(tmp_path):
         merge_backbone(bb)
         torch.testing.assert_close(bb.logits(hidden), logits, atol=1e-5, rtol=1e-5)
         torch.testing.assert_close(bb.vlm.get_input_embeddings()(ids), rows, atol=0, rtol=0)
+
+
+def test_a_replaced_base_is_refused_and_a_dtype_change_is_not(tiny_backbone_dir, tmp_path):
+    """The adapter folder's manifest cannot see its base: the recorded base fingerprint does."""
+    import shutil
+
+    from transformers import AutoModelForImageTextToText
+
+    from ervla.integrity import CheckpointError
+    from ervla.model.tiny import tiny_backbone_cfg
+
+    base = tmp_path / "base"
+    shutil.copytree(tiny_backbone_dir, base)
+    cfg = replace(
+        tiny_backbone_cfg(base, action_horizon=T),
+        torch_dtype="bfloat16",
+        lora=LoRAConfig(enabled=True, rank=4),
+    )
+    VLMBackbone.from_pretrained(cfg).save_pretrained(tmp_path / "adapters")
+    back = VLMBackbone.load(tmp_path / "adapters", torch_dtype="float32")  # the same base in another dtype
+    assert back.vlm.dtype == torch.float32
+    vlm = AutoModelForImageTextToText.from_pretrained(base)
+    with torch.no_grad():  # "retrained" under the same folder name: every weight moved a little
+        for p in vlm.parameters():
+            p.add_(1e-2 * torch.randn_like(p))
+    vlm.save_pretrained(base)
+    with pytest.raises(CheckpointError, match=r"is not the one these adapters were trained on"):
+        VLMBackbone.load(tmp_path / "adapters")

@@ -430,6 +430,7 @@ class VLMBackbone(nn.Module):
                 f"loaded ({str(e).splitlines()[0]}); put it back there, or merge the checkpoint where it "
                 "loads (ervla merge-lora)"
             ) from None
+        lora.check_base(model, path, saved)
         lora.load_adapter(model, path)
         model._load_extras(path)
         model.cfg = replace(model.cfg, model_id=cfg.model_id)

@@ -21,6 +21,7 @@ the base weights and removes both: the result saves and loads as a plain backbon
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from dataclasses import asdict, dataclass, replace
@@ -31,6 +32,8 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
+
+from ervla.integrity import CheckpointError
 
 logger = logging.getLogger(__name__)
 
@@ -210,8 +213,55 @@ def save_adapter(backbone: nn.Module, path: Path, base_model_id: str) -> None:
     backbone.vlm.config.save_pretrained(path)  # the family and shapes, read before any weights
     tensors = {k: v.detach().cpu().contiguous() for k, v in adapter_state_dict(backbone).items()}
     save_file(tensors, path / LORA_WEIGHTS)
-    meta = {"format": 1, "base_model_id": base_model_id, "lora": asdict(backbone.cfg.lora)}
+    meta = {
+        "format": 1,
+        "base_model_id": base_model_id,
+        "base_fingerprint": base_fingerprint(backbone),
+        "lora": asdict(backbone.cfg.lora),
+    }
     (path / LORA_CONFIG).write_text(json.dumps(meta, indent=2))
+
+
+@torch.no_grad()
+def base_fingerprint(backbone: nn.Module, per_tensor: int = 4096) -> str:
+    """sha256 over the frozen base weights: each one's name, shape and a strided sample of <= `per_tensor`
+    values rounded to bf16 (the same bits whether the base was loaded in bf16 or fp32). An adapter folder
+    records it so that a base replaced or retrained under the same name, which the folder's manifest cannot
+    see, is refused instead of silently running the adapters on other weights."""
+    vlm = backbone.vlm
+    # the rows of ERVLA's added tokens are set at load (a mean of the rows, which differs by dtype): not
+    # part of the base, so the tables' samples skip them
+    tables = {id(vlm.get_input_embeddings().weight)}
+    head = vlm.get_output_embeddings()
+    if head is not None:
+        tables.add(id(head.weight))
+    added = backbone.token_delta.ids.cpu()
+    h = hashlib.sha256()
+    for name, p in vlm.named_parameters():
+        if is_adapter_param(name):
+            continue
+        flat = p.detach().reshape(-1)
+        idx = torch.arange(0, flat.numel(), max(1, flat.numel() // per_tensor))
+        if id(p) in tables:
+            idx = idx[~torch.isin(idx // p.shape[-1], added)]
+        sample = flat[idx.to(flat.device)].to(torch.bfloat16).float().cpu()
+        h.update(f"{name}{tuple(p.shape)}".encode())
+        h.update(sample.numpy().tobytes())
+    return h.hexdigest()
+
+
+def check_base(backbone: nn.Module, path: Path, saved: dict[str, Any]) -> None:
+    """Refuse a base whose weights are not those the adapter folder `path` was trained on."""
+    want = saved.get("base_fingerprint")
+    if want is None:  # written before fingerprints
+        return
+    got = base_fingerprint(backbone)
+    if got != want:
+        raise CheckpointError(
+            f"{path / LORA_CONFIG}: the base VLM {saved['base_model_id']!r} is not the one these adapters "
+            f"were trained on (weights fingerprint {got[:12]}, recorded {want[:12]}); restore that base, "
+            "or train new adapters on this one"
+        )
 
 
 def adapter_folder(model_id: str) -> dict[str, Any] | None:
