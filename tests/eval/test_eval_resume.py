@@ -51,3 +51,20 @@ def test_records_of_another_evaluation_are_refused_by_name(tmp_path):
     evaluate(ExpertPolicy, replace(CFG, episodes=1), record_dir=folder)
     with pytest.raises(ValueError, match="records another evaluation"):
         evaluate(ExpertPolicy, replace(CFG, episodes=1, seed=41), record_dir=folder)
+
+
+def test_episodes_spread_over_a_local_ray_merge_into_the_one_process_report(tmp_path):
+    """Two Ray workers, each with its own policy, share the episodes; the merged report equals the
+    one-process run's, and a rerun over the same record folder runs nothing."""
+    from ervla.eval.distributed import evaluate_distributed
+
+    cfg = replace(CFG, episodes=4)
+    whole = evaluate(ExpertPolicy, cfg)
+    folder = tmp_path / "episodes"
+    merged = evaluate_distributed(ExpertPolicy, cfg, folder, workers=2, executor="ray")
+    assert [r.to_dict() for r in merged.records] == [r.to_dict() for r in whole.records]
+    assert len(list(folder.glob("episode-*.json"))) == 4
+    stamp = {f.name: f.stat().st_mtime_ns for f in folder.iterdir()}
+    again = evaluate_distributed(ExpertPolicy, cfg, folder, workers=2, executor="ray")
+    assert {f.name: f.stat().st_mtime_ns for f in folder.iterdir()} == stamp  # nothing ran again
+    assert again.summary() == whole.summary()

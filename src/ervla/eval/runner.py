@@ -525,7 +525,10 @@ class _Queries:
 
 
 def evaluate(
-    policy: Policy | PolicyFactory, cfg: EvalConfig = EvalConfig(), record_dir: Path | None = None
+    policy: Policy | PolicyFactory,
+    cfg: EvalConfig = EvalConfig(),
+    record_dir: Path | None = None,
+    only: Sequence[int] | None = None,
 ) -> EvalResult:
     """Roll `policy` out on every task x perturbation setting x episode of `cfg`.
 
@@ -535,6 +538,7 @@ def evaluate(
     record_dir: where each finished episode's record is written at once (atomically, one file per job);
     episodes already recorded there are not run again, so a killed evaluation rerun with the same config
     continues where it stopped (records of another config there are a named error).
+    only: run just these job indices (a shard of `ervla.eval.distributed`); the result holds those.
     """
     from ervla.sim.scene import CAMERAS
 
@@ -548,12 +552,13 @@ def evaluate(
     queries = _Queries(policy, cfg.num_envs)
     records: list[EpisodeRecord | None] = [None] * len(jobs)
     if record_dir is not None:
-        records = _recorded(Path(record_dir), jobs, cfg)
-    pending = deque((i, job) for i, job in enumerate(jobs) if records[i] is None)
+        records = recorded_episodes(Path(record_dir), jobs, cfg)
+    keep = set(range(len(jobs))) if only is None else set(only)
+    pending = deque((i, job) for i, job in enumerate(jobs) if records[i] is None and i in keep)
     active: list[_Episode] = []
     result = EvalResult(cfg)
     t0 = time.perf_counter()
-    bar = _bar(len(jobs), cfg.progress)
+    bar = _bar(len(pending), cfg.progress)
     n_ok = n_done = 0
     try:
         while pending or active:
@@ -588,7 +593,7 @@ def evaluate(
                 e.ex.close()
         if bar is not None:
             bar.close()
-    result.records = [r for r in records if r is not None]
+    result.records = [r for i, r in enumerate(records) if r is not None and i in keep]
     result.wall_s = time.perf_counter() - t0
     return result
 
@@ -609,7 +614,9 @@ def _record_entry(jobs: list[tuple[str, Any, int]], index: int, cfg: EvalConfig,
     return {"job": _job_key(jobs, index, cfg), "record": rec.to_dict()}
 
 
-def _recorded(folder: Path, jobs: list[tuple[str, Any, int]], cfg: EvalConfig) -> list[EpisodeRecord | None]:
+def recorded_episodes(
+    folder: Path, jobs: list[tuple[str, Any, int]], cfg: EvalConfig
+) -> list[EpisodeRecord | None]:
     """The records a killed evaluation left in `folder` (None where an episode has to run)."""
     out: list[EpisodeRecord | None] = [None] * len(jobs)
     if not folder.is_dir():

@@ -1,0 +1,80 @@
+"""Evaluation spread over workers: the episodes of one `EvalConfig` run in Ray tasks (a local Ray, or a
+cluster at an address) or local processes, each worker loading its own policy, and merge into one result.
+
+The full LIBERO protocol is ~13 h on 2 cores and LIBERO-Plus has 10,030 tasks, so episodes are the unit of
+work: each worker runs a shard of the job list and writes every finished episode's record at once into
+the shared record folder (`evaluate(record_dir=...)`, atomic, one file per job); the driver reads them
+back in job order. A killed evaluation rerun continues from the episodes recorded, and the merged result
+equals a one-process run of the same config wherever the policy's episodes are independent of their order
+(`ErvlaPolicy` seeds its noise per episode; one episode per worker step, `num_envs=1`, keeps the batch
+rounding of one-at-a-time evaluation). On a cluster the record folder must be on storage every node sees.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from ervla.eval.runner import EvalConfig, EvalResult, evaluate, recorded_episodes
+
+log = logging.getLogger(__name__)
+
+
+def _run_shard(job: tuple[Any, EvalConfig, str, list[int]]) -> int:
+    """One worker: build the policy, run its episodes (records written as they finish) -> episodes run."""
+    import torch
+
+    source, cfg, folder, indices = job
+    torch.set_num_threads(1)  # one core per worker (the executor gives each one CPU)
+    policy = source if isinstance(source, type) else source()
+    evaluate(policy, cfg, record_dir=Path(folder), only=indices)
+    return len(indices)
+
+
+def evaluate_distributed(
+    policy_source: Callable[[], Any] | type,
+    cfg: EvalConfig,
+    record_dir: Path,
+    workers: int = 2,
+    executor: str = "ray",
+    address: str | None = None,
+) -> EvalResult:
+    """`evaluate` over `workers` Ray tasks ("ray": a local Ray, or the cluster at `address`) or local
+    processes ("local").
+
+    policy_source: a picklable callable that returns the policy (e.g. functools.partial(ErvlaPolicy.load,
+    path)), or a policy class used as a per-episode factory (`ExpertPolicy`). Episodes already recorded in
+    `record_dir` are not run again."""
+    from ervla.annotate.executors import make_executor
+
+    if workers < 1:
+        raise ValueError(f"workers={workers}; use >= 1")
+    record_dir = Path(record_dir)
+    record_dir.mkdir(parents=True, exist_ok=True)
+    jobs = cfg.jobs()
+    todo = [i for i, r in enumerate(recorded_episodes(record_dir, jobs, cfg)) if r is None]
+    shards = [todo[k::workers] for k in range(workers) if todo[k::workers]]
+    shard_cfg = replace(cfg, progress=False)  # workers write no bars
+    t0 = time.perf_counter()
+    if shards:
+        ex = make_executor(executor, workers, address)
+        try:
+            done = 0
+            for n in ex.map_unordered(
+                _run_shard, [(policy_source, shard_cfg, str(record_dir), s) for s in shards]
+            ):
+                done += n
+                log.info("evaluation: %d of %d episodes done (%d workers)", done, len(todo), len(shards))
+        finally:
+            ex.close()
+    records = recorded_episodes(record_dir, jobs, cfg)
+    missing = [i for i, r in enumerate(records) if r is None]
+    if missing:
+        raise RuntimeError(
+            f"{len(missing)} episode(s) have no record in {record_dir} after the workers ended"
+        )
+    return EvalResult(cfg, records=list(records), wall_s=time.perf_counter() - t0)
