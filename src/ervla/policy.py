@@ -41,8 +41,9 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -122,15 +123,26 @@ class PolicyConfig:
     @property
     def refresh_every(self) -> int | None:
         """None for no_cot, k for refresh=k, 1 for cot."""
-        if self.mode == "no_cot":
-            return None
-        if self.mode == "cot":
-            return 1
-        if self.mode.startswith("refresh="):
-            k = self.mode.removeprefix("refresh=")
-            if k.isdigit() and int(k) >= 1:
-                return int(k)
-        raise ValueError(f"policy.mode={self.mode!r}; use 'no_cot', 'cot' or 'refresh=k' with k >= 1")
+        return refresh_every(self.mode)
+
+
+MODES = ("no_cot", "cot", "refresh=k")  # the mode families; a model trained without CoT has "no_cot" only
+# ASCII digits only: str.isdigit() also accepts "²" (int() then fails) and "٣" (int() reads 3)
+_REFRESH = re.compile(r"refresh=([0-9]{1,6})")
+
+
+def refresh_every(mode: Any, field: str = "policy.mode") -> int | None:
+    """A mode's CoT refresh period: None for no_cot, 1 for cot, k for refresh=k (1 <= k < 10**6);
+    ValueError naming `field` otherwise."""
+    if mode == "no_cot":
+        return None
+    if mode == "cot":
+        return 1
+    m = _REFRESH.fullmatch(mode) if isinstance(mode, str) else None
+    if m is not None and int(m.group(1)) >= 1:
+        return int(m.group(1))
+    shown = repr(mode) if len(repr(mode)) <= 40 else repr(mode)[:37] + "..."
+    raise ValueError(f"{field}={shown}; use 'no_cot', 'cot' or 'refresh=k' with 1 <= k < 1000000")
 
 
 DEFAULT_LIMIT_MARGIN = 0.25  # action limits: [q01, q99] widened by this fraction of (q99 - q01) each side
@@ -402,8 +414,17 @@ class PolicySession:
         self.policy = policy
         self.episode = EpisodeState(policy.cfg.seed)
 
-    def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
-        return self.policy.infer(obs, episode=self.episode)
+    @property
+    def supported_modes(self) -> tuple[str, ...]:
+        return self.policy.supported_modes
+
+    def check_mode(self, mode: str) -> str:
+        return self.policy.check_mode(mode)
+
+    def infer(
+        self, obs: Mapping[str, Any], mode: str | None = None, on_cot: Callable[[str], None] | None = None
+    ) -> dict[str, Any]:
+        return self.policy.infer(obs, episode=self.episode, mode=mode, on_cot=on_cot)
 
     def reset(self) -> None:
         self.episode.reset()
@@ -558,26 +579,55 @@ class ErvlaPolicy:
         """A client session sharing this model with its own episode state (what `ervla serve` uses)."""
         return PolicySession(self)
 
+    @property
+    def supported_modes(self) -> tuple[str, ...]:
+        """The mode families `infer(mode=...)` takes: all of `MODES`, or only "no_cot" for a model trained
+        without CoT (it never learned to write one)."""
+        return MODES if self.model.cfg.cot else ("no_cot",)
+
+    def check_mode(self, mode: str) -> str:
+        """`mode` if this checkpoint can act in it, else a ValueError naming the field 'mode' and the fix."""
+        k = refresh_every(mode, "mode")
+        if k is not None and not self.model.cfg.cot:
+            raise ValueError(
+                f"mode={mode!r} needs a model trained with CoT, but this checkpoint has model.cot=false; "
+                f"it supports {list(self.supported_modes)}"
+            )
+        return mode
+
     # ------------------------------------------------------------------------------------------------
 
-    def infer(self, obs: Mapping[str, Any], episode: EpisodeState | None = None) -> dict[str, Any]:
+    def infer(
+        self,
+        obs: Mapping[str, Any],
+        episode: EpisodeState | None = None,
+        mode: str | None = None,
+        on_cot: Callable[[str], None] | None = None,
+    ) -> dict[str, Any]:
         """obs {"images", "instruction", "state"} -> {"actions": (T, D_action) float32 raw units,
-        "cot": CoT text used (None for /no_cot), "timing": seconds per stage, "clipped": (D_action,)
-        int64 values clipped per dim (all 0 when clipping is off)}.
+        "cot": CoT text used (None for /no_cot), "mode": the mode acted in, "timing": seconds per stage,
+        "clipped": (D_action,) int64 values clipped per dim (all 0 when clipping is off)}.
 
         episode: whose CoT cache / counter / generator to use (default: this policy's own).
+        mode: this call's mode (default cfg.mode); it reads and updates only `episode`, never the policy,
+        so clients of one server can each ask their own. The refresh counter counts every call of the
+        episode whatever its mode: refresh=k regenerates when the episode's call count is a multiple of k.
+        on_cot: called with the CoT text as soon as it is generated (not when reused), before the actions.
         Raises ValueError naming 'state' for a state that is not finite in the model's dtypes, and
         NonFiniteActionError when the model's chunk is not finite.
         """
         ep = self._episode if episode is None else episode
+        mode = self.cfg.mode if mode is None else self.check_mode(mode)
         timing: dict[str, float] = {}
         t0 = time.perf_counter()
         state_t = self._state_tensor(obs["state"])
         sample = {"images": obs["images"], "instruction": obs["instruction"]}
-        k = self.cfg.refresh_every
+        k = refresh_every(mode)
         if k is not None and (ep.cot is None or ep.calls % k == 0):
             ep.cot = self.generate_cot(sample)
             timing["cot"] = time.perf_counter() - t0
+            if on_cot is not None:
+                on_cot(ep.cot)
         ep.calls += 1
         if k is not None and ep.cot:
             sample["cot_text"] = ep.cot
@@ -589,7 +639,13 @@ class ErvlaPolicy:
         chunk = self._head_chunk(out)
         actions, clipped = self._guard_chunk(chunk[0].float().cpu().numpy(), obs["state"])
         timing["act"] = time.perf_counter() - t1
-        return {"actions": actions, "cot": sample.get("cot_text"), "timing": timing, "clipped": clipped}
+        return {
+            "actions": actions,
+            "cot": sample.get("cot_text"),
+            "mode": mode,
+            "timing": timing,
+            "clipped": clipped,
+        }
 
     def _noise(self, ep: EpisodeState) -> torch.Tensor:
         """The flow's initial noise (1, T, action_dim) from the episode's generator, times noise_scale

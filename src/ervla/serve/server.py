@@ -8,8 +8,11 @@ Protocol, one connection:
      {"name", "sha256"}, "action_limits", "max_message_bytes";
   2. each binary frame from the client is a packed observation {"images": {view: (H, W, 3) uint8},
      "instruction": str, "state": (S,) number}; the reply is the packed policy output {"actions": (T, D)
-     float32, "cot", "timing", "clipped": (D,) values clipped per dim} plus "server_timing" {"infer_ms",
-     "prev_total_ms"} (as openpi's server);
+     float32, "cot", "mode", "timing", "clipped": (D,) values clipped per dim} plus "server_timing"
+     {"infer_ms", "prev_total_ms"} (as openpi's server). Optional request fields (`request_options`):
+     "mode" ("/no_cot", "/cot", "refresh=k"; absent = the start-up mode; advertised under "modes") and
+     "stream_cot" (true: a CoT generated for the request is first sent alone as {"cot": text}, as soon as
+     it is written; without it every request gets exactly one reply, as an openpi client expects);
   3. a bad request gets one *text* frame holding JSON {"error": {"type", "field", "message"}} and the
      connection stays open for the next request (an openpi client raises it as RuntimeError, ours as
      `ServeError` with the field). Types: "RequestError" (the request is wrong; `field` names it),
@@ -45,13 +48,15 @@ recorded views the request must carry exactly those views; without, a session's 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
+import functools
 import hmac
 import http
 import json
 import logging
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -61,7 +66,7 @@ from websockets.exceptions import ConnectionClosed
 
 from ervla.serve.slots import AddressSlots, HandshakeLog, address_of
 from ervla_client import msgpack_numpy
-from ervla_client.protocol import CONTROL_KEY
+from ervla_client.protocol import CONTROL_KEY, MAX_MODE_CHARS, MODE_KEY, STREAM_COT_KEY
 
 logger = logging.getLogger(__name__)
 
@@ -236,6 +241,38 @@ def validate_observation(
     return {**obs, "state": state}
 
 
+def request_options(obs: Mapping[str, Any], policy: Any) -> tuple[str | None, bool]:
+    """The request's reasoning mode (None = the server's start-up mode) and whether to stream the CoT.
+
+    "mode": "/no_cot", "/cot", "refresh=k" (the slash is optional), checked by `policy.check_mode`, which
+    refuses a CoT mode on a model trained without CoT by name; "stream_cot": a bool. RequestError naming
+    the field otherwise; a policy without `check_mode` serves one mode and refuses both fields."""
+    stream = obs.get(STREAM_COT_KEY, False)
+    if not isinstance(stream, bool | np.bool_):
+        raise RequestError(STREAM_COT_KEY, f"'{STREAM_COT_KEY}' must be true or false, got {_tname(stream)}")
+    mode = obs.get(MODE_KEY)
+    check = getattr(policy, "check_mode", None)
+    if (mode is not None or stream) and not callable(check):
+        field = MODE_KEY if mode is not None else STREAM_COT_KEY
+        raise RequestError(field, f"this policy serves one mode and writes no CoT; drop '{field}'")
+    if mode is None:
+        return None, bool(stream)
+    if not isinstance(mode, str):
+        raise RequestError(
+            MODE_KEY, f"'{MODE_KEY}' must be a string ('/no_cot', '/cot' or 'refresh=k'), got {_tname(mode)}"
+        )
+    if len(mode) > MAX_MODE_CHARS:
+        raise RequestError(
+            MODE_KEY,
+            f"'{MODE_KEY}' has {len(mode)} characters; at most {MAX_MODE_CHARS} ('/no_cot', '/cot', "
+            "'refresh=k')",
+        )
+    try:
+        return check(mode.removeprefix("/")), bool(stream)
+    except ValueError as e:
+        raise RequestError(MODE_KEY, str(e)) from None
+
+
 def check_actions(out: Any) -> dict[str, Any]:
     """The policy's reply: a map whose "actions" is a finite numeric array as it will be sent."""
     from ervla.policy import NonFiniteActionError
@@ -314,6 +351,7 @@ class PolicyServer:
             "max_message_bytes": self.max_message_bytes,
             "auth": "api-key" if self._token else None,
             **self._spec_metadata(),
+            **self._mode_metadata(),
             **(metadata or {}),
         }
         msgpack_numpy.packb(self.metadata)  # fail now, not at the first connection
@@ -354,6 +392,22 @@ class PolicyServer:
         if limits is not None:
             meta["action_limits"] = {**limits.to_dict(), "enabled": bool(clip)}
         return meta
+
+    def _mode_metadata(self) -> dict[str, Any]:
+        """The reasoning modes a request may ask for ("mode" field) and the default (the start-up mode)."""
+        supported = getattr(self.policy, "supported_modes", None)
+        if supported is None:  # one mode, no per-request field
+            return {}
+        cfg = getattr(self.policy, "cfg", None)
+        return {
+            "modes": {
+                "field": MODE_KEY,
+                "supported": list(supported),
+                "default": getattr(cfg, "mode", "no_cot"),
+                "max_cot_tokens": getattr(cfg, "max_cot_tokens", None),
+                "stream_field": STREAM_COT_KEY,
+            }
+        }
 
     # ---- running -----------------------------------------------------------------------------------
 
@@ -527,19 +581,27 @@ class PolicyServer:
                     break
                 t0 = time.perf_counter()
                 cancelled = threading.Event()
+                early: list[concurrent.futures.Future] = []  # frames sent before the reply (a CoT)
+                gate = threading.Lock()
+                push = functools.partial(self._push, ws, cancelled, gate, early)
                 try:
                     frame = await asyncio.wait_for(
-                        asyncio.to_thread(self._answer, session, message, t0, cancelled),
+                        asyncio.to_thread(self._answer, session, message, t0, cancelled, push),
                         self.limits.request_timeout_s,
                     )
                 except TimeoutError:
-                    cancelled.set()  # the worker skips inference if it has not started yet
+                    with (
+                        gate
+                    ):  # a CoT generated after this point is not sent: it would precede the next reply
+                        cancelled.set()  # the worker skips inference if it has not started yet
                     frame = error_reply(
                         TimeoutError(
                             f"no answer within {self.limits.request_timeout_s:g} s; the server is busy"
                         )
                     )
                 try:
+                    for sent in early:  # this request's early frames go out before its reply
+                        await asyncio.wrap_future(sent)
                     await ws.send(frame)
                 except ConnectionClosed:
                     break
@@ -550,12 +612,32 @@ class PolicyServer:
             if opened:
                 logger.info("connection from %s closed", peer)
 
+    def _push(
+        self,
+        ws: ws_server.ServerConnection,
+        cancelled: threading.Event,
+        gate: threading.Lock,
+        early: list[concurrent.futures.Future],
+        reply: Mapping[str, Any],
+    ) -> None:
+        """Worker thread: send `reply` now, ahead of the request's reply (which waits for it)."""
+        frame = msgpack_numpy.packb(dict(reply))
+        with gate:
+            if not cancelled.is_set() and self._loop is not None:
+                early.append(asyncio.run_coroutine_threadsafe(ws.send(frame), self._loop))
+
     def _answer(
-        self, session: _Session, message: bytes | str, t0: float, cancelled: threading.Event
+        self,
+        session: _Session,
+        message: bytes | str,
+        t0: float,
+        cancelled: threading.Event,
+        push: Callable[[Mapping[str, Any]], None] | None = None,
     ) -> bytes | str:
-        """Worker thread: decode, validate, infer, encode; any failure becomes a bounded error frame."""
+        """Worker thread: decode, validate, infer, encode; any failure becomes a bounded error frame.
+        push: sends a frame ahead of the reply (a streamed CoT)."""
         try:
-            reply = self._reply(session, message, cancelled)
+            reply = self._reply(session, message, cancelled, push)
             reply["server_timing"] = {
                 "infer_ms": (time.perf_counter() - t0) * 1e3,
                 **({"prev_total_ms": session.prev_total_ms} if session.prev_total_ms is not None else {}),
@@ -569,7 +651,13 @@ class PolicyServer:
                 logger.error("request from %s failed: %s", session.peer, frame, exc_info=True)
             return frame
 
-    def _reply(self, session: _Session, message: bytes | str, cancelled: threading.Event) -> dict[str, Any]:
+    def _reply(
+        self,
+        session: _Session,
+        message: bytes | str,
+        cancelled: threading.Event,
+        push: Callable[[Mapping[str, Any]], None] | None = None,
+    ) -> dict[str, Any]:
         if isinstance(message, str):
             raise RequestError(None, "text frames are not requests; send a msgpack-numpy packed binary frame")
         try:
@@ -585,7 +673,13 @@ class PolicyServer:
             self._locked(cancelled, session.policy.reset)
             return {"reset": True}
         obs = validate_observation(request, self.spec, self.limits, session.views)
-        out = check_actions(self._locked(cancelled, session.policy.infer, obs))
+        mode, stream = request_options(obs, session.policy)
+        if mode is None and not stream:  # the start-up mode, called as any policy is (openpi's contract)
+            infer = functools.partial(session.policy.infer, obs)
+        else:  # mode and CoT live in this session's episode state, never in the shared policy
+            on_cot = (lambda text: push({"cot": text})) if stream and push is not None else None
+            infer = functools.partial(session.policy.infer, obs, mode=mode, on_cot=on_cot)
+        out = check_actions(self._locked(cancelled, infer))
         if session.views is None and (self.spec is None or not self.spec.views):
             session.views = tuple(obs["images"])  # the first served request fixes this session's cameras
         return out

@@ -4,3 +4,8 @@ metadata on connect, then one reply per request; errors travel as a text frame).
 from __future__ import annotations
 
 CONTROL_KEY = "__control__"  # key of a control request ({"__control__": "reset"})
+MODE_KEY = "mode"  # observation field: this request's reasoning mode ("/no_cot", "/cot", "refresh=k")
+# observation field: true = send the CoT in a frame of its own ({"cot": text}) as soon as it is generated,
+# before the actions reply (an openpi client, which expects one reply per request, never sets it)
+STREAM_COT_KEY = "stream_cot"
+MAX_MODE_CHARS = 32  # a longer "mode" is refused before it is parsed

@@ -3,6 +3,7 @@
     policy = WebsocketClientPolicy("localhost", 8000)
     out = policy.infer({"images": {...}, "instruction": "...", "state": state})   # out["actions"] (T, D)
     policy.reset()          # on an ervla server; a no-op on a server that does not advertise "reset"
+    out = policy.infer({**obs, "mode": "/cot"}, on_cot=print)  # an ervla server: the CoT first, then this
 Works against an ervla `PolicyServer` or an openpi `WebsocketPolicyServer`. Each connection is its own
 session on an ervla server: `reset()` restarts only this client's episode. With a server token, pass
 `api_key=` (or set $ERVLA_SERVE_TOKEN). A connection the server closed after its idle timeout is opened
@@ -15,12 +16,13 @@ import json
 import logging
 import os
 import time
+from collections.abc import Callable
 
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from ervla_client import msgpack_numpy
-from ervla_client.protocol import CONTROL_KEY
+from ervla_client.protocol import CONTROL_KEY, STREAM_COT_KEY
 
 logger = logging.getLogger(__name__)
 
@@ -86,9 +88,16 @@ class WebsocketClientPolicy:
     def get_server_metadata(self) -> dict:
         return self._metadata
 
-    def infer(self, obs: dict) -> dict:
-        """Send one observation; returns the server's reply ("actions", "cot", "timing", "server_timing")."""
-        return self._request(obs)
+    def infer(self, obs: dict, on_cot: Callable[[str], None] | None = None) -> dict:
+        """Send one observation; returns the server's reply ("actions", "cot", "timing", "server_timing").
+
+        On an ervla server obs may carry "mode" ("/no_cot", "/cot", "refresh=k"; see the metadata's
+        "modes"). on_cot: ask the server to stream the CoT (obs gets "stream_cot": True) and call
+        on_cot(text) as soon as it arrives, before the actions (only when a CoT is generated: every /cot
+        request, every k-th refresh=k one)."""
+        if on_cot is None:
+            return self._request(obs)
+        return self._request({**obs, STREAM_COT_KEY: True}, on_cot)
 
     def reset(self) -> None:
         """Reset this session's episode (CoT cache, refresh counter, noise seed) on the server; a no-op if
@@ -96,7 +105,7 @@ class WebsocketClientPolicy:
         if "reset" in self._metadata.get("controls", ()):
             self._request({CONTROL_KEY: "reset"})
 
-    def _request(self, payload: dict) -> dict:
+    def _request(self, payload: dict, on_cot: Callable[[str], None] | None = None) -> dict:
         frame = msgpack_numpy.packb(payload)
         try:
             self._ws.send(frame)
@@ -113,13 +122,11 @@ class WebsocketClientPolicy:
             self._ws, self._metadata = self._connect(self._connect_timeout_s)
             self._ws.send(frame)
             response = self._ws.recv()
-        if isinstance(response, str):
-            try:
-                err = json.loads(response)["error"]
-            except (ValueError, KeyError, TypeError):
-                raise ServeError(f"error in policy server:\n{response}") from None  # openpi's traceback text
-            raise ServeError(err.get("message", response), field=err.get("field"), kind=err.get("type"))
-        return msgpack_numpy.unpackb(response)
+        reply = _decode(response)
+        if on_cot is not None and isinstance(reply, dict) and "actions" not in reply and "cot" in reply:
+            on_cot(reply["cot"])  # a streamed CoT: the reply (or its error) is the next frame
+            reply = _decode(self._ws.recv())
+        return reply
 
     def close(self) -> None:
         self._ws.close()
@@ -129,3 +136,14 @@ class WebsocketClientPolicy:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _decode(response: bytes | str) -> dict:
+    """A reply frame: the unpacked map, or the server's error text frame raised as `ServeError`."""
+    if isinstance(response, str):
+        try:
+            err = json.loads(response)["error"]
+        except (ValueError, KeyError, TypeError):
+            raise ServeError(f"error in policy server:\n{response}") from None  # openpi's traceback text
+        raise ServeError(err.get("message", response), field=err.get("field"), kind=err.get("type"))
+    return msgpack_numpy.unpackb(response)
