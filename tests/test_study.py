@@ -266,3 +266,14 @@ def test_rows_are_ranked_in_one_mode_not_each_in_its_best():
     ervla = next(line for line in table.splitlines() if line.startswith("| ERVLA | cot |"))
     no_cot = next(line for line in table.splitlines() if line.startswith("| No CoT | no_cot |"))
     assert ervla.endswith("| 2 / 1 |") and no_cot.endswith("| 1 / 2 |")
+
+
+def test_study_set_takes_repeated_flags_as_train_does():
+    """`--set a --set b` and `--set a b` both give every override (the study took only the last flag)."""
+    import tyro
+
+    from ervla.study import StudyArgs
+
+    two = tyro.cli(StudyArgs, args=["ablations", "--set", "optim.lr=0.01", "--set", "seed=3", "steps=5"])
+    assert two.set == ("optim.lr=0.01", "seed=3", "steps=5")
+    assert StudyArgs("ablations", set=("a=1",)).set == ("a=1",)  # a Python caller's flat tuple

@@ -28,7 +28,7 @@ import os
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import tyro
 
@@ -94,7 +94,8 @@ class StudyArgs:
     perturbations: str = ""
     jobs: int = 1  # (row, seed) runs trained + evaluated at once, one process each, the cores split evenly
     num_envs: int = 8  # evaluation episodes run in lockstep, one batched policy forward per step
-    set: tuple[str, ...] = ()  # extra overrides for every row (dotted=value)
+    # extra overrides for every row (dotted=value), as `ervla train` takes them: --set a=1 b=2 --set c=3
+    set: Annotated[tuple[tuple[str, ...], ...], tyro.conf.UseAppendAction] = ()
     out: Path = Path("runs/study/ablations")  # runs, table.md and study.json
     quick: bool = False  # seconds: 1 demo at 64 px, 2 steps, 1 short episode, 1 seed (a smoke run)
     # backbones study: tiny family names or model ids (hub id / folder / preset); () = every tiny family
@@ -106,6 +107,11 @@ class StudyArgs:
     # backbones study: "cot" trains each backbone with the preset's CoT (C+F for the AR preset), "no_cot"
     # without (F); both give the paper's VLM-to-VLA comparison of the two
     arms: tuple[str, ...] = ("cot",)
+
+    def __post_init__(self) -> None:
+        # every --set flag's values, flat and in command-line order (Python callers may pass strings)
+        flat = tuple(o for g in self.set for o in ((g,) if isinstance(g, str) else g))
+        object.__setattr__(self, "set", flat)
 
 
 def _train(args: StudyArgs, row: str, seed: int, corpus: str, steps: int, run: Path) -> Path:
