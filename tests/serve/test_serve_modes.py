@@ -142,6 +142,8 @@ def test_a_model_trained_without_cot_refuses_cot_by_name_and_bad_modes_are_bound
         with pytest.raises(ServeError, match="true or false") as e:
             c.infer({**obs, "stream_cot": "yes"})
         assert e.value.field == "stream_cot"
+        out = c.infer({**obs, "mode": None, "stream_cot": None})  # null = absent: the default, one reply
+        assert out["mode"] == "no_cot"
         out = c.infer({**obs, "mode": "no_cot"})  # the connection still answers
         assert out["actions"].shape == (4, 7) and out["cot"] is None
 

@@ -247,7 +247,8 @@ def request_options(obs: Mapping[str, Any], policy: Any) -> tuple[str | None, bo
     "mode": "/no_cot", "/cot", "refresh=k" (the slash is optional), checked by `policy.check_mode`, which
     refuses a CoT mode on a model trained without CoT by name; "stream_cot": a bool. RequestError naming
     the field otherwise; a policy without `check_mode` serves one mode and refuses both fields."""
-    stream = obs.get(STREAM_COT_KEY, False)
+    stream = obs.get(STREAM_COT_KEY)
+    stream = False if stream is None else stream  # null = absent, as for "mode"
     if not isinstance(stream, bool | np.bool_):
         raise RequestError(STREAM_COT_KEY, f"'{STREAM_COT_KEY}' must be true or false, got {_tname(stream)}")
     mode = obs.get(MODE_KEY)
