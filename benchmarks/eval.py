@@ -17,6 +17,16 @@ in a temp folder. It fails every episode, like the untrained checkpoints the iss
 --action-std 0.01 it wanders about (the stall rule never fires), with 1e-4 it barely moves (it does). Then
 the chunk executor modes (broker / ensemble / async, `ervla.serve.executor`) on the same tasks: episodes/min,
 queries per episode, SR and PS.
+
+    .venv/bin/python benchmarks/eval.py --threads-check [--job-threads 2]     # issue 29 item 1
+
+instead prints episodes/min of the default evaluation (`ervla eval`'s EvalConfig: one env, early stop,
+the policy's views) alone and with a busy torch job beside it (a subprocess running matmuls on
+--job-threads threads), with the policy on torch's default threads (one per core of the machine: the
+behaviour before `ervla.threads`) and on the threads `ervla.threads.auto_threads` picks; the ratios are the
+figure. This run is not pinned: give it the cores to measure on with taskset (`taskset -c 0` on the shared
+development machine: torch's default there would be 1, so the "before" rows set the machine's core count,
+which is torch's default for an unpinned process).
 """
 
 from __future__ import annotations
@@ -80,6 +90,69 @@ def run(policy, cfg):
     return res, time.perf_counter() - t0
 
 
+BUSY_JOB = """
+import sys, torch
+torch.set_num_threads(int(sys.argv[1]))
+a = torch.randn(384, 384)
+print("ready", flush=True)
+while True:
+    a = torch.tanh(a @ a)
+"""
+
+
+def threads_check(args) -> None:
+    """Episodes/min of the default evaluation, torch's default threads vs ervla.threads, alone / beside a
+    busy torch job (see the module docstring)."""
+    import subprocess
+    import sys
+
+    import torch
+
+    from ervla.eval import EvalConfig
+    from ervla.eval.runner import policy_views
+    from ervla.threads import auto_threads, cores_available
+
+    before_n = os.cpu_count() or 1  # torch's default for a process that may run on every core
+    print(f"cores available to this process {cores_available()} (taskset), machine {before_n}; "
+          f"load average now {os.getloadavg()[0]:.2f}")  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        policy = tiny_policy(Path(tmp), "cpu", args.action_std)
+        views = policy_views(policy)
+        cfg = EvalConfig(tasks=args.tasks, episodes=args.episodes, seed=1000, image_size=(args.size,) * 2,
+                         progress=False, cameras=views)  # fmt: skip
+        n_eps = len(cfg.jobs())
+        print(f"{n_eps} episodes of {args.tasks} with the default settings (stall rule on, views {views})")
+        torch.set_num_threads(1)
+        run(policy, replace(cfg, episodes=1))  # warm-up: first-call costs out of the rows
+        print(f"  {'policy threads':38s} {'beside':>18s} {'ep/min':>8s} {'vs alone':>9s}")
+        rates = {}
+        for beside in (False, True):
+            job = None
+            if beside:
+                job = subprocess.Popen([sys.executable, "-c", BUSY_JOB, str(args.job_threads)],
+                                       stdout=subprocess.PIPE, text=True)  # fmt: skip
+                job.stdout.readline()  # it is computing
+            try:
+                for label in ("before: torch default", "after: ervla.threads auto"):
+                    if label.startswith("before"):
+                        n, why = before_n, "one per core of the machine"
+                    else:
+                        n, why = auto_threads()
+                    torch.set_num_threads(n)
+                    _, dt = run(policy, cfg)
+                    rate = 60 * n_eps / dt
+                    rates[label, beside] = rate
+                    ref = rates.get((label, False), rate)
+                    where = f"{args.job_threads}-thread job" if beside else "alone"
+                    print(f"  {label + f' ({n}: {why})':38s} {where:>18s} {rate:8.2f} {rate / ref:8.2f}x")
+            finally:
+                if job is not None:
+                    job.kill()
+                    job.wait()
+        b, a = rates["before: torch default", True], rates["after: ervla.threads auto", True]
+        print(f"beside the job: after / before = {a / b:.2f}x episodes per minute")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tasks", default="clearing/basic", help="tasks to evaluate (ervla eval --tasks)")
@@ -96,7 +169,15 @@ def main() -> None:
         "--action-std", type=float, default=0.01,
         help="tiny policy: action std of its stats (0.01 wanders about; 1e-4 barely moves, so it stalls)",
     )  # fmt: skip
+    ap.add_argument(
+        "--threads-check",
+        action="store_true",
+        help="only the thread comparison: default vs ervla.threads, alone / beside a torch job",
+    )
+    ap.add_argument("--job-threads", type=int, default=2, help="--threads-check: threads of the busy job")
     args = ap.parse_args()
+    if args.threads_check:
+        return threads_check(args)
     print(pin_one_core())
     import torch
 

@@ -35,6 +35,7 @@ LAYERS: dict[str, int] = {
     "ervla.locks": 0,
     "ervla.untrusted": 0,  # hostile text made inert: bounded quotes, bounded YAML, JSON inside HTML
     "ervla.progress": 0,  # progress bars only on a terminal
+    "ervla.threads": 0,  # torch intra-op threads of an inference process (eval, serve)
     "ervla.stats": 0,
     # 1 the one in-memory episode format, its readers/writers, corpora and normalization
     "ervla.data": 1,

@@ -287,6 +287,8 @@ def test_serve_cli_passes_its_policy_overrides_to_the_loader(monkeypatch, tmp_pa
         raise ValueError("stopped after the overrides were read")
 
     monkeypatch.setattr(ErvlaPolicy, "load", classmethod(load))
+    # a policy folder to the checkpoint resolver (the fake loader reads none of it)
+    (tmp_path / "policy.json").write_text("{}")
     argv = ["serve", "--checkpoint", str(tmp_path), "--port", "0", "--mode", "refresh=3",
             "--num-steps", "3", "--noise-scale", "0.25"]  # fmt: skip
     assert main(argv) == 2  # the loader's error is an exit code, not a traceback
@@ -329,6 +331,7 @@ def test_serve_cli_idle_timeout_and_address_cap_reach_the_server(monkeypatch, tm
 
     monkeypatch.setattr(ErvlaPolicy, "load", classmethod(lambda cls, path, **kw: policy))
     monkeypatch.setattr(server_mod, "PolicyServer", Recorder)
+    (tmp_path / "policy.json").write_text("{}")  # a policy folder to the checkpoint resolver
     base = ["serve", "--checkpoint", str(tmp_path), "--port", "0"]
     assert main([*base, "--idle-timeout-s", "5", "--max-connections-per-address", "3"]) == 0
     assert main(base) == 0

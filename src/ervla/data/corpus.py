@@ -31,7 +31,7 @@ import json
 import logging
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -182,6 +182,8 @@ def write_corpus(
         "format": CORPUS_FORMAT,
         "name": name,
         "views": list(views or ()),
+        "fps": float(all_eps[0].fps),  # the control rate a policy trained on it acts at
+        "image_size": {v: list(all_eps[0].frames[v].shape[1:3]) for v in views or ()},  # (H, W) per view
         "num_episodes": len(ep_rows["episode"]),
         "num_frames": n_frames,
         "action_dim": action_dim,
@@ -193,6 +195,8 @@ def write_corpus(
     }
     if source is not None:
         meta["source"] = dict(source() if callable(source) else source)
+    if (sim := sim_setting(all_eps)) is not None:
+        meta["sim"] = sim
     # corpus.json last: a folder without it is an unfinished write and is refused by `Corpus`
     with fs.open(f"{root}/{META_FILE}", "w") as f:
         f.write(json.dumps(meta, indent=2))
@@ -200,6 +204,22 @@ def write_corpus(
         "corpus %s: %d episodes, %d frames, %d shards -> %s",
         name, len(all_eps), n_frames, len(shards), final or out,
     )  # fmt: skip
+    return out
+
+
+def sim_setting(episodes: Sequence[Episode]) -> dict[str, Any] | None:
+    """What the simulator's episodes were generated with (their metadata, `ervla.sim.record`): the task ids,
+    layout spreads and perturbation settings, each value once in first-seen order; None when any episode is
+    not simulator data. A checkpoint trained on the corpus records it (`ervla.train.trained_for`)."""
+    if not episodes or any(ep.metadata.get("source") != "ervla.sim" for ep in episodes):
+        return None
+    out: dict[str, list] = {"tasks": [], "layout_spread": [], "perturbations": []}
+    for ep in episodes:
+        m = ep.metadata
+        for key, value in (("tasks", m.get("task_id")), ("layout_spread", m.get("layout_spread")),
+                           ("perturbations", m.get("perturbations"))):  # fmt: skip
+            if value is not None and value not in out[key]:
+                out[key].append(value)
     return out
 
 
@@ -597,7 +617,7 @@ class MixtureDataset:
             identities = [getattr(c, "identity", None) for c in members]
             folder = local_folder(members[0].url) if all(identities) else None
             stats = cached_sample_stats(folder, identities, self.cfg, compute)
-            by_name[g] = stats.with_scale_floor(self.cfg.scale_floor)
+            by_name[g] = _with_names(stats, members[0]).with_scale_floor(self.cfg.scale_floor)
         return EmbodimentStats(by_name, groups[0])
 
     @property
@@ -650,6 +670,21 @@ def _check_group_layouts(corpora: Sequence[Corpus], names: Sequence[str | None])
                 f"corpora {ref.name!r} and {c.name!r} are both embodiment {n!r} but have action/state "
                 f"widths {a[0]}/{a[1]} and {b[0]}/{b[1]}; give them different CorpusEntry.embodiment names"
             )
+
+
+def _with_names(stats: DatasetStats, corpus: Corpus) -> DatasetStats:
+    """The sample stats with the per-dim names of the corpus's own stats.json ("main.pos.x", ...), which the
+    sample stats do not carry: a checkpoint's policy.json and the server's metadata name the action dims."""
+    try:
+        raw = corpus.stats()
+    except (OSError, ValueError):
+        return stats
+    feats = dict(stats.features)
+    for key, fs in feats.items():
+        names = raw[key].names if key in raw else None
+        if fs.names is None and names is not None and len(names) == fs.width:
+            feats[key] = replace(fs, names=names)
+    return replace(stats, features=feats)
 
 
 def _match_stats(stats: EmbodimentStats, groups: list[str]) -> EmbodimentStats:

@@ -33,7 +33,9 @@ class EvalArgs:
     # ervla_manifest.json before it loads (one saved before manifests loads with an "unverified" warning)
     checkpoint: Path | None = None
     expert: bool = False  # evaluate the scripted expert instead (a sanity check of the benchmark)
-    tasks: str = "all"  # "all", a family, "<family>/<tier>", task ids; several joined by ","
+    # "all", a family, "<family>/<tier>", task ids; several joined by ","; None = the tasks the checkpoint
+    # was trained on (its trained_for.json), "all" where it records none
+    tasks: str | None = None
     episodes: int = 10  # episodes per task and perturbation setting
     seed: int = 0  # episode j uses seed + j
     perturbations: str = ""  # e.g. "camera=0.5,lighting=1"; sweep settings joined by ";" ("none;camera=1")
@@ -41,13 +43,17 @@ class EvalArgs:
     execute_steps: int | None = None  # broker/async: actions per chunk; ensemble: query period; None: default
     executor: Literal["broker", "ensemble", "async"] = "broker"  # chunk execution (ervla.serve.executor)
     ensemble_decay: float = 0.01  # --executor ensemble: ACT's m in w_i = exp(-m i)
-    head: Literal["flow", "choice"] = "flow"  # action head: the DiT flow chunk or the best-scored choice
+    # action head: the DiT flow chunk or the best-scored choice; None = the checkpoint's (its recipe's
+    # deploy.head: learn-cpu's is choice), flow for a checkpoint that records none
+    head: Literal["flow", "choice"] | None = None
     cameras: str = "auto"  # views the policy gets: "auto" = those it was trained with (all if unknown)
     num_envs: int = 1  # episodes run in lockstep, their queries batched into one forward pass
     stall_steps: int = 50  # end an episode after this many steps without progress or motion (0 = never)
     references: str = "expert,random"  # reference policies on the same seeds and budget ("" = none)
     image_size: tuple[int, int] = (128, 128)  # (H, W) of the rendered cameras
-    layout_spread: float = 1.0  # object placement: 0 = one fixed layout per task (the demo's), 1 = random
+    # object placement: 0 = one fixed layout per task (the demo's), 1 = random; None = the spread of the
+    # checkpoint's training data (trained_for.json), 1 where it records none
+    layout_spread: float | None = None
     # "shuffled": the instruction-shuffled control (each episode told another evaluated task's instruction,
     # success judged on its own task): an instruction-following policy should fall to chance
     instructions: Literal["own", "shuffled"] = "own"
@@ -65,6 +71,9 @@ class EvalArgs:
     # default, the mixture's first corpus); `ervla serve --embodiment` picks the same way
     embodiment: str | None = None
     progress: bool = True  # show a progress bar
+    # torch intra-op threads of the policy: "auto" = the cores this process may use minus those other
+    # processes keep busy (1-min load average), at least 1 (ervla.threads); or a count
+    threads: str = "auto"
 
 
 def task_error(text: str) -> str | None:
@@ -100,7 +109,7 @@ def check_args(args: EvalArgs) -> None:
         )
     if args.expert and args.embodiment is not None:
         raise ValueError(f"--embodiment {args.embodiment} applies to a checkpoint; drop it with --expert")
-    if args.expert and args.head != "flow":
+    if args.expert and args.head not in (None, "flow"):
         raise ValueError(f"--head {args.head} applies to a checkpoint; drop it with --expert")
     if args.expert and args.noise_scale is not None:
         raise ValueError(f"--noise-scale {args.noise_scale} applies to a checkpoint; drop it with --expert")
@@ -156,7 +165,7 @@ def load_policy(args: EvalArgs):
     """The --checkpoint policy with the --head / --mode / --noise-scale / --embodiment overrides."""
     from ervla.policy import ErvlaPolicy
 
-    overrides: dict = {"use_choice": args.head == "choice"}
+    overrides: dict = {} if args.head is None else {"use_choice": args.head == "choice"}
     if args.mode:
         overrides["mode"] = args.mode
     if args.noise_scale is not None:
@@ -166,6 +175,78 @@ def load_policy(args: EvalArgs):
             overrides[name] = getattr(args, name)
     # a checkpoint without a choice head refuses --head choice itself (ErvlaPolicy names the folder)
     return ErvlaPolicy.load(args.checkpoint, device=args.device, embodiment=args.embodiment, **overrides)
+
+
+DEFAULT_TASKS, DEFAULT_LAYOUT_SPREAD = "all", 1.0  # where neither a flag nor the checkpoint says
+
+
+def with_checkpoint_setting(args: EvalArgs) -> EvalArgs:
+    """`args` with --checkpoint resolved (a training run folder or its checkpoints/latest pointer -> the
+    checkpoint it names) and --tasks / --layout-spread / --head left out filled with the setting the
+    checkpoint was trained for (its trained_for.json; logged in one line); a given flag that departs from
+    that setting is a warning. The scripted expert, and a checkpoint that records nothing, get the old
+    defaults (all tasks, spread 1, the flow head)."""
+    import logging
+    from dataclasses import replace
+
+    log = logging.getLogger("ervla.eval")
+    if args.expert or args.checkpoint is None:
+        spread = DEFAULT_LAYOUT_SPREAD if args.layout_spread is None else args.layout_spread
+        return replace(args, tasks=DEFAULT_TASKS if args.tasks is None else args.tasks, layout_spread=spread)
+    from ervla.train.checkpoint import resolve_policy_folder
+    from ervla.train.trained_for import read_trained_for
+
+    folder = resolve_policy_folder(args.checkpoint)
+    setting = read_trained_for(folder) or {}
+    tasks, spread, head = setting.get("tasks"), setting.get("layout_spread"), setting.get("head")
+    used, departs = [], []
+    if args.tasks is None and tasks:
+        used.append(f"--tasks {','.join(tasks)}")
+    elif tasks and (err := _untrained_tasks(args.tasks or DEFAULT_TASKS, tasks)):
+        departs.append(err)
+    if args.layout_spread is None and spread is not None:
+        used.append(f"--layout-spread {spread:g}")
+    elif spread is not None and args.layout_spread is not None and args.layout_spread != spread:
+        departs.append(f"--layout-spread {args.layout_spread:g} (trained at {spread:g})")
+    if args.head is None and head is not None:
+        used.append(f"--head {head}")
+    elif head is not None and args.head is not None and args.head != head:
+        departs.append(f"--head {args.head} (its recipe deploys {head})")
+    if used:
+        perturbed = [
+            ",".join(f"{k}={v:g}" for k, v in p.items() if v) for p in setting.get("perturbations") or []
+        ]
+        perturbed = [p for p in perturbed if p]
+        note = f"; its data was generated under perturbations {';'.join(perturbed)}" if perturbed else ""
+        log.info("using the checkpoint's training setting: %s (flags override)%s", " ".join(used), note)
+    if departs:
+        log.warning(
+            "evaluating outside the setting %s was trained for: %s; expect lower success (leave the flags "
+            "out to evaluate its own setting)", folder, "; ".join(departs),
+        )  # fmt: skip
+    return replace(
+        args,
+        checkpoint=folder,
+        tasks=args.tasks if args.tasks is not None else ",".join(tasks) if tasks else DEFAULT_TASKS,
+        layout_spread=args.layout_spread if args.layout_spread is not None
+        else spread if spread is not None else DEFAULT_LAYOUT_SPREAD,
+        head=args.head if args.head is not None else head,
+    )  # fmt: skip
+
+
+def _untrained_tasks(selector: str, trained: list[str]) -> str | None:
+    """'--tasks X (N of its M tasks were not trained on, e.g. ...)' or None when all were trained on."""
+    from ervla.sim.tasks import resolve_tasks
+
+    try:
+        ids = [t.task_id for n in split_list(selector) for t in resolve_tasks(n)]
+    except KeyError:  # a typo: check_args names it
+        return None
+    new = [t for t in dict.fromkeys(ids) if t not in trained]
+    if not new:
+        return None
+    n = len(set(ids))
+    return f"--tasks {selector} ({len(new)} of its {n} tasks were not in its training data, e.g. {new[0]})"
 
 
 def policy_settings(policy) -> dict:

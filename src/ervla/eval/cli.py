@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import logging
 
-from ervla.eval.args import EvalArgs, check_args, load_policy, output_dir, policy_settings, split_list
+from ervla.eval.args import (
+    EvalArgs,
+    check_args,
+    load_policy,
+    output_dir,
+    policy_settings,
+    split_list,
+    with_checkpoint_setting,
+)
 from ervla.locks import output_lock
 from ervla.paths import files_of, remove_leftovers
 
@@ -23,7 +31,10 @@ def run_eval(args: EvalArgs) -> int:
 
 def _run_eval(args: EvalArgs) -> int:
     from ervla.eval.libero.suites import is_libero_selector
+    from ervla.threads import set_inference_threads
 
+    args = with_checkpoint_setting(args)  # a run folder / latest pointer; the trained-for defaults
+    set_inference_threads(args.threads, "ervla eval")
     if args.benchmark == "libero-plus":  # LIBERO-Plus through the policy server: ervla.eval.libero.plus
         from ervla.eval.libero.plus import run_libero_plus_eval
 
@@ -86,10 +97,9 @@ def _run_eval(args: EvalArgs) -> int:
     )  # fmt: skip
     result = evaluate(policy, cfg)
     references = evaluate_references(cfg, refs) if refs else {}
-    name = "scripted expert" if args.expert else f"{args.checkpoint} ({args.head} head)"
-    paths = write_report(
-        result, out, references=references, title=f"SR / PS: {name}", policy=policy_settings(policy)
-    )
+    settings = policy_settings(policy)
+    name = "scripted expert" if args.expert else f"{args.checkpoint} ({settings['head']} head)"
+    paths = write_report(result, out, references=references, title=f"SR / PS: {name}", policy=settings)
     remove_leftovers(out, before)  # --overwrite replaces the whole folder: no old video stays beside it
     print(format_summary(result.summary(), {n: r.summary() for n, r in references.items()}))
     if cfg.instructions == "shuffled":

@@ -25,8 +25,9 @@ log = logging.getLogger(__name__)
 class ServeArgs:
     """Serve a policy folder (written by ErvlaPolicy.save or a training checkpoint) to robots."""
 
-    # a policy folder (holds policy.json); its files are checked against its ervla_manifest.json first (one
-    # saved before manifests existed serves with an "unverified" warning)
+    # a policy folder (holds policy.json), or a training run folder / its checkpoints/latest pointer (the
+    # checkpoint it names); its files are checked against its ervla_manifest.json first (one saved before
+    # manifests existed serves with an "unverified" warning)
     checkpoint: Path
     host: str = "127.0.0.1"  # interface to bind; "0.0.0.0" exposes it to the network (use a token)
     port: int = 8000  # TCP port (openpi's default); 0 picks a free one
@@ -58,6 +59,9 @@ class ServeArgs:
     idle_timeout_s: float = 60.0
     max_message_mb: float | None = None  # frame cap in MiB; None = sized from the views and image size
     request_timeout_s: float = 60.0  # per-request deadline (an error reply after it)
+    # torch intra-op threads of the policy: "auto" = the cores this process may use minus those other
+    # processes keep busy (1-min load average), at least 1 (ervla.threads); or a count
+    threads: str = "auto"
 
 
 def run_serve(args: ServeArgs) -> int:
@@ -82,8 +86,14 @@ def run_serve(args: ServeArgs) -> int:
         overrides["noise_scale"] = args.noise_scale
     if args.snap_binary is not None:
         overrides["snap_binary"] = args.snap_binary
+    from ervla.threads import set_inference_threads
+    from ervla.train.checkpoint import resolve_policy_folder
+    from ervla.train.trained_for import read_trained_for
+
+    folder = resolve_policy_folder(args.checkpoint)  # a run folder or latest pointer: the checkpoint named
+    set_inference_threads(args.threads, "ervla serve")
     policy = ErvlaPolicy.load(
-        args.checkpoint,
+        folder,
         device=args.device,
         action_limits=args.action_limits,
         embodiment=args.embodiment,
@@ -116,11 +126,12 @@ def run_serve(args: ServeArgs) -> int:
     metadata = {
         "policy": "ervla",
         "checkpoint": {
-            "name": args.checkpoint.resolve().name,
+            "name": folder.resolve().name,
             "sha256": policy.fingerprint,  # over every file it loaded, checked against its manifest
         },
         "mode": policy.cfg.mode,
         "action_horizon": int(policy.model.cfg.backbone.action_horizon),
+        "state": state_layout(policy, read_trained_for(folder)),  # what `state` holds, dim by dim
     }
     limits = ServerLimits(
         max_message_bytes=None if args.max_message_mb is None else int(args.max_message_mb * 2**20),
@@ -137,3 +148,33 @@ def run_serve(args: ServeArgs) -> int:
     except KeyboardInterrupt:
         log.info("policy server stopped")
     return 0
+
+
+# the state layout of our own corpora (`ervla.data.episode.Episode.state_vector`), per rotation format
+ROTATION_CONVENTIONS = {
+    "rot6d": "the first two columns of the end-effector rotation matrix in the robot base frame, column 0 "
+    "(x axis) then column 1 (y axis), as ervla.geometry.matrix_to_rotation(R, 'rot6d')",
+    "axis_angle": "rotation vector (axis x angle, angle <= pi) in the base frame, as scipy's as_rotvec",
+    "euler_xyz": "extrinsic x-y-z Euler angles (rad) in the base frame, as scipy's as_euler('xyz')",
+    "quat_xyzw": "unit quaternion (x, y, z, w) in the base frame",
+}
+
+
+def state_layout(policy, setting: dict | None) -> dict:
+    """The metadata's "state": {dim, names (per dim, in order), rotation, rotation_convention, units}; the
+    names come from the training stats, the rotation format from the corpus (trained_for.json)."""
+    stats, key = getattr(policy, "stats", None), getattr(policy, "state_key", None)
+    names = stats[key].names if stats is not None and key in stats else None
+    facts = ((setting or {}).get("observation") or {}).get(getattr(policy, "embodiment", None)) or {}
+    rotation = facts.get("state_rotation")
+    spec = getattr(policy, "observation", None)
+    return {
+        "dim": None if spec is None else int(spec.state_dim),
+        "names": None if names is None else list(names),
+        "rotation": rotation,
+        "rotation_convention": ROTATION_CONVENTIONS.get(rotation) if rotation else None,
+        "units": "end-effector position in m (base frame), rotation as above, gripper as a closure "
+        "fraction (0 = open, 1 = closed)"
+        if rotation
+        else None,
+    }

@@ -120,6 +120,7 @@ class Recorder:
             "progress": float(info["progress"]),
             "subtasks": {k: bool(v) for k, v in info["subtasks"].items()},
             "perturbations": asdict(env.perturbations),
+            "layout_spread": float(env.config.layout_spread),  # object placement: 0 fixed .. 1 random
             "objects": [o.name for o in setup.layout.objects],
             "targets": [[t.obj, t.receptacle] for t in setup.task.targets],
             "object_centres_t0": self.centres,

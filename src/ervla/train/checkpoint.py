@@ -4,6 +4,8 @@
         ervla_config.json, ervla_heads.safetensors, backbone/ (+ processor), stats.json, policy.json
                                    the `ErvlaPolicy.load` layout: a checkpoint is directly a policy
         train_config.json          the resolved TrainConfig
+        trained_for.json           the tasks, layout spread, perturbations and head it was trained for
+                                   (`ervla.train.trained_for`; `ervla eval` defaults to them)
         ervla_manifest.json        bytes + sha256 of every file above, written last (`ervla.integrity`):
                                    `ErvlaPolicy.load` and `--resume` refuse a folder that differs from it
         train_state/
@@ -45,8 +47,9 @@ from ervla.data.stats import DatasetStats
 from ervla.integrity import check_safetensors, write_manifest
 from ervla.io_utils import atomic_directory, atomic_write_json, atomic_write_text, remove_stale_directories
 from ervla.model.ervla import BACKBONE_DIR, ERVLA
-from ervla.policy import PolicyConfig, write_policy_files
+from ervla.policy import ObservationSpec, PolicyConfig, write_policy_files
 from ervla.train.checkpoint_sharded import DCP_DIR, DEEPSPEED_DIR
+from ervla.train.trained_for import TRAINED_FOR_FILE, trained_for
 
 logger = logging.getLogger(__name__)
 
@@ -127,9 +130,12 @@ def write_policy_folder(
     stats: DatasetStats | EmbodimentStats,
     delta: DeltaConfig | None = None,
     policy: PolicyConfig | None = None,
+    facts: dict[str, dict[str, Any]] | None = None,
 ) -> None:
     """The `ErvlaPolicy.save` layout, written without wrapping the training model in a policy (which would
-    switch it to eval mode and move it); `policy`: the defaults policy.json records (None: PolicyConfig)."""
+    switch it to eval mode and move it); `policy`: the defaults policy.json records (None: PolicyConfig);
+    facts: per embodiment, what its corpus recorded of its frames (`trained_for.observation_facts`: views,
+    image size, control rate), advertised by `ervla serve` through policy.json's observation spec."""
     model.save_pretrained(path)
     processor.save_pretrained(path / BACKBONE_DIR)
     # the trainer's normalization (paper: Gaussian for actions and states), per embodiment; action limits
@@ -137,16 +143,39 @@ def write_policy_folder(
     # ErvlaPolicy.save: stats.json (the default embodiment's), embodiments.json, policy.json
     views = getattr(getattr(processor, "cfg", None), "views", None)
     views = None if views is None else tuple(views)
-    write_policy_files(path, stats, "gaussian", policy or PolicyConfig(), views=views, delta=delta)
+    es = EmbodimentStats.coerce(stats)
+    per = {}
+    for name, f in (facts or {}).items():
+        if name in es:
+            st = es[name]
+            spec = ObservationSpec(
+                state_dim=st["observation.state"].width,
+                action_dim=st["action"].width,
+                action_names=st["action"].names,
+                views=views or f.get("views"),
+                image_size=f.get("image_size"),
+                control_hz=f.get("control_hz"),
+                embodiment=name,
+            )
+            per[name] = (None, spec)
+    write_policy_files(
+        path, stats, "gaussian", policy or PolicyConfig(), views=views, delta=delta, per_embodiment=per
+    )
 
 
 def policy_of_train_config(train_config_json: str) -> PolicyConfig:
-    """The policy.json defaults of a resolved TrainConfig JSON: its `deploy` section (snapping, clipping).
+    """The policy.json defaults of a resolved TrainConfig JSON: its `deploy` section (snapping, clipping,
+    the head).
     A config written before that section existed keeps what every checkpoint then had (both on)."""
-    deploy = json.loads(train_config_json).get("deploy")
+    cfg = json.loads(train_config_json)
+    deploy = cfg.get("deploy")
     if deploy is None:
         return PolicyConfig()
-    return PolicyConfig(snap_binary=bool(deploy["snap_binary"]), clip_actions=bool(deploy["clip_actions"]))
+    # the recipe's head, where the model has one (a choice head the run switched off cannot be deployed)
+    choice = deploy.get("head") == "choice" and bool(cfg.get("model", {}).get("choice", False))
+    return PolicyConfig(
+        snap_binary=bool(deploy["snap_binary"]), clip_actions=bool(deploy["clip_actions"]), use_choice=choice
+    )
 
 
 def delta_of_train_config(train_config_json: str) -> DeltaConfig:
@@ -179,11 +208,13 @@ def save_checkpoint(
     target = root / step_dir_name(step)
     remove_stale_directories(root, ".step-")  # .step-*.tmp of killed runs (a live run's stay: flock-ed)
     with atomic_directory(target, overwrite=True) as tmp:
+        setting = trained_for(train_config_json)  # the corpora's recorded generation setting
         write_policy_folder(
             tmp, model, processor, stats, delta_of_train_config(train_config_json),
-            policy_of_train_config(train_config_json),
+            policy_of_train_config(train_config_json), setting["observation"],
         )  # fmt: skip
         (tmp / TRAIN_CONFIG_FILE).write_text(train_config_json)
+        (tmp / TRAINED_FOR_FILE).write_text(json.dumps(setting, indent=2))  # before the manifest
         sd = tmp / STATE_DIR
         sd.mkdir()
         if optimizer is not None:
@@ -249,6 +280,46 @@ def resolve_checkpoint(resume: str | Path, run_dir: str | Path) -> Path:
     )
 
 
+def resolve_policy_folder(path: str | Path, flag: str = "--checkpoint") -> Path:
+    """What `ervla eval` / `ervla serve` load for `path`: a policy folder (holds policy.json) as it is; a
+    training run folder or its checkpoints/latest pointer file -> the checkpoint `latest` names (the
+    resolution is logged). Anything else is a FileNotFoundError that says what the folder holds."""
+    from ervla.policy import POLICY_FILE
+
+    path = Path(path)
+    if (path / POLICY_FILE).is_file():
+        return path
+    target = None
+    if path.is_file() and path.name == LATEST_FILE:  # <run>/checkpoints/latest: a text pointer
+        target = resolve_checkpoint(LATEST_FILE, path.parent.parent)
+    elif (path / CHECKPOINTS_DIR / LATEST_FILE).is_file() or (path / LATEST_FILE).is_file():
+        run = path if (path / CHECKPOINTS_DIR / LATEST_FILE).is_file() else path.parent
+        target = resolve_checkpoint(LATEST_FILE, run)
+    if target is not None:
+        if not (target / POLICY_FILE).is_file():
+            raise FileNotFoundError(
+                f"{flag} {path} points to {target}, which has no {POLICY_FILE} (removed or unfinished); "
+                f"pick a checkpoint of {target.parent} (`ls {target.parent}`)"
+            )
+        logger.info("%s %s -> checkpoint %s (the newest, named by %s)", flag, path, target, LATEST_FILE)
+        return target
+    if not path.exists():
+        raise FileNotFoundError(
+            f"{flag} {path} does not exist; give a policy folder or a training run folder"
+        )
+    if not path.is_dir():
+        raise FileNotFoundError(f"{flag} {path} is a file; give a policy folder (with {POLICY_FILE})")
+    entries = sorted(p.name + ("/" if p.is_dir() else "") for p in path.iterdir())
+    found = ", ".join(entries[:12]) + (f", ... ({len(entries)} entries)" if len(entries) > 12 else "")
+    steps = [p.name for p in list_checkpoints(path.parent)] if path.name == CHECKPOINTS_DIR else []
+    hint = f"; its checkpoints: {', '.join(steps)}" if steps else ""
+    raise FileNotFoundError(
+        f"{flag} {path} has no {POLICY_FILE} and no {CHECKPOINTS_DIR}/{LATEST_FILE} (it holds: "
+        f"{found or 'nothing'}){hint}; give a policy folder (ErvlaPolicy.save, a training checkpoint "
+        f"step-*) or a training run folder"
+    )
+
+
 def load_train_state(
     ckpt: Path, optimizer: torch.optim.Optimizer | None, scheduler: Any, rank: int
 ) -> dict[str, Any]:
@@ -306,6 +377,7 @@ __all__ = [
     "list_checkpoints",
     "load_train_state",
     "resolve_checkpoint",
+    "resolve_policy_folder",
     "save_checkpoint",
     "write_policy_folder",
 ]

@@ -128,9 +128,14 @@ class DeployConfig:
     # snap dims the training data only ever held at two values (a gripper's open / close) to the nearer one
     snap_binary: bool = False
     clip_actions: bool = False  # clip chunks to the action limits derived from the training stats
+    # the action head the checkpoint acts with by default (policy.json's use_choice; `ervla eval --head`
+    # overrides it): "choice" only takes effect where the model has a choice head (model.choice)
+    head: Literal["flow", "choice"] = "flow"
 
 
 CPU_DEPLOY = DeployConfig(snap_binary=True, clip_actions=True)  # the CPU recipes' own (measured with it)
+# learn-cpu measured its closed-loop successes with the choice head (docs/results/learning.md)
+LEARN_DEPLOY = DeployConfig(snap_binary=True, clip_actions=True, head="choice")
 
 
 @dataclass(frozen=True)
@@ -317,7 +322,7 @@ def learn_cpu() -> TrainConfig:
         checkpoint=CheckpointConfig(every=1000, keep_last=2),
         val=ValConfig(every=500, batches=2),
         log=LogConfig(every=50),
-        deploy=CPU_DEPLOY,
+        deploy=LEARN_DEPLOY,
     )
 
 

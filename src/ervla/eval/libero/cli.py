@@ -32,7 +32,7 @@ def run_libero_eval(args) -> int:
     for flag, value, default in (
         ("--perturbations", args.perturbations, ""),
         ("--executor", args.executor, "broker"),
-        ("--head", args.head, "flow"),
+        ("--head", args.head or "flow", "flow"),
     ):
         if value != default:
             raise ValueError(
