@@ -30,6 +30,9 @@ minutes on an H100 by construction):
               figure
   fsdp        the checkpointed step under torch FSDP2 `fully_shard` on one rank (world size 1: nccl on the
               GPU, gloo on CPU), as the trainer shards a model
+  lora        one post-training step with `model.backbone.lora` (bf16 base frozen, adapters and heads in
+              fp32 with AdamW, checkpointing): peak memory against `ervla plan`'s LoRA figure (the 24 GB
+              one-card claim of docs/lora.md, at this micro-batch)
 
 AdamW's 8 bytes a parameter of a 5.1B model do not fit beside fp32 weights and gradients on an 80 GB card
 (`ervla plan`: 16 bytes a parameter under ddp): the train checks take the optimizer step only when the
@@ -224,6 +227,15 @@ def vlm_folder(ctx: Context) -> Path:
     return folder
 
 
+def lora_config(ctx: Context) -> TrainConfig:
+    """`train_config` with `model.backbone.lora` on and gradient checkpointing: one-card post-training."""
+    tcfg = train_config(ctx)
+    bb = tcfg.model.backbone
+    lora = replace(bb.lora, enabled=True)
+    model = replace(tcfg.model, backbone=replace(bb, lora=lora, gradient_checkpointing=True))
+    return replace(tcfg, model=model)
+
+
 def train_config(ctx: Context) -> TrainConfig:
     """The preset with its backbone at `vlm_folder` (sdpa), micro-batch = --batch on one rank."""
     if ctx.tcfg is None:
@@ -238,15 +250,16 @@ def train_config(ctx: Context) -> TrainConfig:
     return ctx.tcfg
 
 
-def build_ervla(ctx: Context, dtype: str) -> ERVLA:
+def build_ervla(ctx: Context, dtype: str, tcfg: TrainConfig | None = None) -> ERVLA:
     """ERVLA on the device: the VLM random-initialized from its config directly there (in `dtype`), then
     what `VLMBackbone.from_pretrained` does after loading weights (ERVLA's tokens, their embedding rows,
-    patch convs as matmuls), the heads built as `ERVLA.from_pretrained` builds them (default dtype)."""
+    patch convs as matmuls), the heads built as `ERVLA.from_pretrained` builds them (default dtype).
+    tcfg: the train config whose model is built (default `train_config`)."""
     from transformers import AutoModelForImageTextToText, AutoTokenizer
 
     from ervla.model.adapters import load_config
 
-    mcfg = train_config(ctx).model
+    mcfg = (tcfg or train_config(ctx)).model
     bb_cfg = replace(mcfg.backbone, torch_dtype=dtype)
     folder = vlm_folder(ctx)
     tok = AutoTokenizer.from_pretrained(folder)
@@ -467,9 +480,9 @@ def train_batch(ctx: Context, model: ERVLA) -> TrainBatch:
     )
 
 
-def plan_of(ctx: Context, batch: TrainBatch) -> Plan:
+def plan_of(ctx: Context, batch: TrainBatch, tcfg: TrainConfig | None = None) -> Plan:
     """`ervla plan` for this batch: ddp on 1 GPU, its token count split as the planner splits it."""
-    tcfg = train_config(ctx)
+    tcfg = tcfg or train_config(ctx)
     cfg = tcfg.model
     img_tok = (image_side(cfg) // 32) ** 2  # per view (patch 16, merge 2)
     sample_tokens = batch.tokens // ctx.scale.batch
@@ -516,9 +529,12 @@ def step(ctx: Context, model: torch.nn.Module, batch: TrainBatch) -> float:
     return float(loss.detach())
 
 
-def _train_row(ctx: Context, name: str, model: torch.nn.Module, ckpt: bool, soft_s: float, note: str) -> Row:
+def _train_row(
+    ctx: Context, name: str, model: torch.nn.Module, ckpt: bool, soft_s: float, note: str,
+    tcfg: TrainConfig | None = None,
+) -> Row:  # fmt: skip
     batch = train_batch(ctx, ctx.train_model)
-    plan = plan_of(ctx, batch)
+    plan = plan_of(ctx, batch, tcfg)
     times, losses = timed(ctx, lambda: step(ctx, model, batch), ctx.scale.train_steps, soft_s)
     planned = plan.total_ckpt if ckpt else plan.total
     if ctx.optimizer is None:
@@ -588,6 +604,28 @@ def check_fsdp(ctx: Context, limit_s: float) -> Row:
     return row
 
 
+def check_lora(ctx: Context, limit_s: float) -> Row:
+    """One post-training step with `model.backbone.lora` (issue 31: the 4B model on one 24 GB card): the
+    bf16 base frozen, adapters + token rows + control params + DiT + choice head in fp32 with AdamW, per-layer
+    checkpointing; peak memory against `ervla plan`'s LoRA figure for the same batch."""
+    from ervla.train.trainer import trained_in_fp32
+
+    release(ctx, "train")
+    tcfg = lora_config(ctx)
+    model = build_ervla(ctx, "bfloat16", tcfg)
+    model.backbone.apply_freeze()  # injects the adapters and freezes the base
+    trained_in_fp32(model)
+    model.backbone.set_gradient_checkpointing(True)
+    ctx.train_model = model.train()
+    ctx.optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
+    n = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    what = f"LoRA: bf16 base frozen, {n / 1e6:.1f}M trained in fp32, checkpointing"
+    try:
+        return _train_row(ctx, "lora", model, True, limit_s / 2, what, tcfg)
+    finally:
+        release(ctx, "train")
+
+
 # the rows in order; limits on an H100 (their sum + STARTUP_S <= TOTAL_LIMIT_S, asserted below):
 CHECKS = (
     # 5.1B random init on the device in bf16 + the stand-in tokenizer: ~20 s expected
@@ -599,11 +637,13 @@ CHECKS = (
     # as no_cot with flash_attention_2: ~5 s (skipped without flash-attn)
     CheckSpec("flash_attn", 25.0, 5.0, check_flash),
     # fp32 build (~20 s) + warm-up + 3 steps of ~1 s: ~30 s
-    CheckSpec("train", 90.0, 30.0, check_train),
+    CheckSpec("train", 75.0, 30.0, check_train),
     # warm-up + 3 checkpointed steps of ~1.3 s: ~10 s
     CheckSpec("train_ckpt", 50.0, 10.0, check_train_ckpt),
     # fully_shard + warm-up + 3 steps: ~20 s
-    CheckSpec("fsdp", 65.0, 20.0, check_fsdp),
+    CheckSpec("fsdp", 55.0, 20.0, check_fsdp),
+    # bf16 build (~20 s) + adapters + warm-up + 3 checkpointed steps: ~30 s
+    CheckSpec("lora", 55.0, 30.0, check_lora),
 )
 assert sum(c.limit_s for c in CHECKS) + STARTUP_S <= TOTAL_LIMIT_S, "the checks' limits exceed 8 minutes"
 CHECK_NAMES = tuple(c.name for c in CHECKS)

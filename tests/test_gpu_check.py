@@ -14,7 +14,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks" / "gpu_check.py"
 CONFIG = ROOT / "src" / "ervla" / "model" / "configs" / "qwen3_vl_4b.json"
-ROWS = ("build", "no_cot", "cot", "flash_attn", "train", "train_ckpt", "fsdp")  # every check, in order
+# every check, in order
+ROWS = ("build", "no_cot", "cot", "flash_attn", "train", "train_ckpt", "fsdp", "lora")
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
@@ -40,13 +41,14 @@ def test_tiny_run_passes_with_every_row():
     assert proc.returncode == 0, proc.stdout + proc.stderr[-4000:]
     rows = table_rows(proc.stdout)
     assert list(rows) == list(ROWS), proc.stdout
-    for name in ("build", "no_cot", "cot", "train", "train_ckpt", "fsdp"):
+    for name in ("build", "no_cot", "cot", "train", "train_ckpt", "fsdp", "lora"):
         assert rows[name].split()[1] == "ok", rows[name]
     # the GPU-only parts say why they did not run on CPU
     assert "skipped (no CUDA)" in rows["flash_attn"]
     for name in ("train", "train_ckpt", "fsdp"):
         assert "skipped (no CUDA)" in rows[name] and "bf16 autocast" in rows["train"], rows[name]
     assert "AdamW step" in rows["train"] and "gloo" in rows["fsdp"]
+    assert "LoRA: bf16 base frozen" in rows["lora"] and "AdamW step" in rows["lora"]
 
 
 def test_a_failing_check_exits_nonzero_and_the_others_still_run():
