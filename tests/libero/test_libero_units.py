@@ -311,3 +311,21 @@ def test_one_canonical_axis_angle_for_every_7d_state_path_including_w_below_zero
          "robot0_eef_pos": np.ones(3), "agentview_image": img, "robot0_eye_in_hand_image": img}  # fmt: skip
     state = pc.observation(o, "go", {"agentview": "front"}, "ervla")["state"]
     np.testing.assert_allclose(state[3:6], Rotation.from_quat(qs[0]).as_rotvec(), atol=1e-6)
+
+
+def test_the_libero_protocol_record_says_standard_or_lists_the_deviations():
+    """LiberoEvalConfig's defaults are the standard protocol (50 episodes per task, 256 px, 5 actions per
+    query, the suite's caps); anything else is listed by name in the record every report carries."""
+    from ervla.eval.libero.protocol import STANDARD, LiberoEvalConfig, protocol_line
+
+    std = LiberoEvalConfig(tasks="libero_object")
+    assert std.deviations() == [] and std.protocol()["standard"] is True
+    assert protocol_line(std.protocol()).startswith("protocol: standard")
+    assert (std.episodes, std.image_size, std.execute_steps) == tuple(STANDARD.values())
+    cpu = LiberoEvalConfig(
+        tasks="libero_object", episodes=10, image_size=128, execute_steps=None, first_init=3
+    )
+    dev = cpu.to_dict()["protocol"]["deviations"]
+    assert len(dev) == 4 and any("10 episodes" in d for d in dev) and any("128 px" in d for d in dev)
+    assert any("the whole chunk" in d for d in dev) and any("init states from 3" in d for d in dev)
+    assert "NOT the standard" in protocol_line(cpu.protocol())

@@ -40,6 +40,12 @@ from ervla.eval.runner import (  # the tabletop loop's checks
 log = logging.getLogger(__name__)
 
 
+# the standard LIBERO protocol, as openpi's LIBERO example and the papers that report LIBERO run it: 50
+# episodes per task from the suite's fixed init states, 256 x 256 cameras (the resolution of the training
+# frames), 5 actions executed per query (openpi's replan_steps), the per-suite step caps
+STANDARD = {"episodes": 50, "image_size": 256, "execute_steps": 5}
+
+
 @dataclass(frozen=True)
 class LiberoEvalConfig:
     """What to evaluate on LIBERO and how episodes run."""
@@ -47,7 +53,7 @@ class LiberoEvalConfig:
     tasks: str = "libero_object"  # suites / tasks: "libero_object", "libero_object/3", "libero_10_lan", ...
     episodes: int = 50  # episodes per task (the official protocol: 50; the CPU benchmark: a few)
     first_init: int = 0  # episode j starts from init state (first_init + j) mod 50
-    image_size: int = 128  # H = W of the cameras the policy sees (128 as in LIBERO's data, or 256)
+    image_size: int = 256  # H = W of the cameras the policy sees (the standard: 256, the training frames')
     cameras: tuple[str, ...] = ("agentview", "wrist")  # views rendered for the policy
     render: bool = True  # False for privileged policies (the scripted expert): ~10x faster steps
     reflections: bool = True  # floor reflections; False is faster (~1/255 pixel change), not for reports
@@ -55,7 +61,7 @@ class LiberoEvalConfig:
     state: str = "ervla"  # obs["state"] layout (`LiberoEnvConfig.state`)
     instruction: str = "auto"  # instruction source (`LiberoEnvConfig.instruction`): bddl for PRO suites
     max_steps: int | None = None  # None = the suite's cap; an int overrides every suite's
-    execute_steps: int | None = None  # actions executed per chunk before re-querying; None = whole chunk
+    execute_steps: int | None = 5  # actions executed per chunk before re-querying (standard 5); None = all
     num_workers: int = 1  # env worker processes run in parallel (~2 GB each)
     python: str | None = None  # interpreter of the workers (None: $ERVLA_LIBERO_PYTHON, .libero/venv, this)
     save_videos: bool = False  # one mp4 per episode (cameras side by side)
@@ -91,12 +97,51 @@ class LiberoEvalConfig:
 
         return resolve_tasks_anywhere(self.tasks, self.python)
 
+    def deviations(self) -> list[str]:
+        """How this run departs from the standard LIBERO protocol (`STANDARD`), in words; [] = standard."""
+        out = []
+        if self.episodes != STANDARD["episodes"]:
+            out.append(f"{self.episodes} episodes per task (standard {STANDARD['episodes']})")
+        if self.first_init != 0:
+            out.append(f"init states from {self.first_init} (standard: the suite's fixed states from 0)")
+        if self.image_size != STANDARD["image_size"]:
+            out.append(
+                f"{self.image_size} px cameras (standard {STANDARD['image_size']}, the training frames')"
+            )
+        if self.execute_steps != STANDARD["execute_steps"]:
+            shown = "the whole chunk" if self.execute_steps is None else f"{self.execute_steps} actions"
+            out.append(f"{shown} executed per query (standard {STANDARD['execute_steps']}, openpi's replan)")
+        if self.max_steps is not None:
+            out.append(f"a step cap of {self.max_steps} for every suite (standard: the suite's own cap)")
+        if not self.reflections:
+            out.append("floor reflections off")
+        return out
+
+    def protocol(self) -> dict:
+        """The protocol record every LIBERO report carries: the settings that change a number, and whether
+        they are the standard ones (else the list of deviations)."""
+        dev = self.deviations()
+        return {
+            "benchmark": "libero", "tasks": self.tasks, "episodes_per_task": self.episodes,
+            "init_states": f"the suite's fixed states from {self.first_init}", "image_size": self.image_size,
+            "execute_steps": self.execute_steps, "max_steps": self.max_steps or "the suite's cap",
+            "standard": not dev, "deviations": dev,
+        }  # fmt: skip
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["cameras"] = list(self.cameras)
         d["video_dir"] = str(self.video_dir) if self.video_dir is not None else None
         d["benchmark"] = "libero"
+        d["protocol"] = self.protocol()
         return d
+
+
+def protocol_line(protocol: dict) -> str:
+    """'standard protocol' or 'deviations from the standard protocol: ...' (for the printed report)."""
+    if protocol.get("standard"):
+        return "protocol: standard (" + ", ".join(f"{k} {v}" for k, v in STANDARD.items()) + ")"
+    return "protocol: NOT the standard one: " + "; ".join(protocol.get("deviations", []))
 
 
 PolicyFactory = Callable[[Any], Any]  # env -> policy, called once per task and worker
