@@ -124,7 +124,7 @@ def threads_check(args) -> None:
         print(f"{n_eps} episodes of {args.tasks} with the default settings (stall rule on, views {views})")
         torch.set_num_threads(1)
         run(policy, replace(cfg, episodes=1))  # warm-up: first-call costs out of the rows
-        print(f"  {'policy threads':38s} {'beside':>18s} {'ep/min':>8s} {'vs alone':>9s}")
+        print(f"  {'policy threads':30s} {'n':>3s} {'beside':>14s} {'ep/min':>8s} {'vs alone':>9s}  rule")
         rates = {}
         for beside in (False, True):
             job = None
@@ -144,7 +144,7 @@ def threads_check(args) -> None:
                     rates[label, beside] = rate
                     ref = rates.get((label, False), rate)
                     where = f"{args.job_threads}-thread job" if beside else "alone"
-                    print(f"  {label + f' ({n}: {why})':38s} {where:>18s} {rate:8.2f} {rate / ref:8.2f}x")
+                    print(f"  {label:30s} {n:3d} {where:>14s} {rate:8.2f} {rate / ref:8.2f}x  {why}")
             finally:
                 if job is not None:
                     job.kill()

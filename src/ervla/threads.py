@@ -9,7 +9,11 @@ take ~10.5 s. The policy's threads spin-wait for cores the other job holds. The 
 where the cores this process may run on are `os.sched_getaffinity` (taskset, cgroups' cpusets) and the
 other busy cores are the 1-minute load average rounded (`os.getloadavg`: runnable processes, ours barely
 counted yet since it has just started). Idle machine: every core; a 2-thread job beside it on 2 cores: 1.
-`--threads N` overrides it; "auto" is the default.
+`--threads N` overrides it; "auto" is the default. `benchmarks/eval.py --threads-check` (2 episodes of a
+tiny checkpoint, `taskset -c 0` on the shared 2-core development machine, whose other core ran a long job)
+beside a 2-thread torch job: 3.42 ep/min on torch's default 2 threads, 6.43 on the rule's 1 (1.88x; a
+second run 1.27 -> 2.07, 1.63x); alone 5.97 -> 11.80. On that pinned core the rule's 1 comes from the
+affinity as well as the load; the figures are of one oversubscribed core, not of the issue's free 2.
 """
 
 from __future__ import annotations
@@ -42,7 +46,7 @@ def auto_threads() -> tuple[int, str]:
     """(threads, why): the rule of this module's docstring, and the figures it used, in words."""
     mine, machine, busy = cores_available(), os.cpu_count() or 1, busy_cores()
     n = max(1, min(mine, machine - busy))
-    why = f"{mine} core(s) available to this process, load average {busy} of {machine} core(s)"
+    why = f"{mine} core(s) available to this process, {busy} of the machine's {machine} busy (1-min load)"
     return n, why
 
 

@@ -29,8 +29,9 @@ class EvalArgs:
     # LIBERO-Plus families (--perturbations camera=2,robot) of one suite (--tasks libero_object) through the
     # policy server, in LIBERO-Plus's own environment (ervla.eval.libero.plus)
     benchmark: Literal["auto", "libero-plus"] = "auto"
-    # a policy folder written by ErvlaPolicy.save (or a training checkpoint), checked against its
-    # ervla_manifest.json before it loads (one saved before manifests loads with an "unverified" warning)
+    # a policy folder written by ErvlaPolicy.save (or a training checkpoint), or a training run folder / its
+    # checkpoints/latest pointer (the checkpoint it names), checked against its ervla_manifest.json before
+    # it loads (one saved before manifests loads with an "unverified" warning)
     checkpoint: Path | None = None
     expert: bool = False  # evaluate the scripted expert instead (a sanity check of the benchmark)
     # "all", a family, "<family>/<tier>", task ids; several joined by ","; None = the tasks the checkpoint

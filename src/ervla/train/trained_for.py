@@ -46,7 +46,10 @@ def trained_for(train_config_json: str) -> dict[str, Any]:
     perturbations: list[dict] = []
     sim = True
     for entry in entries:
-        block = (_corpus_meta(entry.get("path", "")) or {}).get("sim")
+        meta = _corpus_meta(entry.get("path", ""))
+        if meta is not None and "action_dim" not in meta:  # an action-free VQA corpus: no rollouts
+            continue
+        block = (meta or {}).get("sim")
         if block is None:
             sim = False
             continue
