@@ -68,3 +68,36 @@ def test_episodes_spread_over_a_local_ray_merge_into_the_one_process_report(tmp_
     again = evaluate_distributed(ExpertPolicy, cfg, folder, workers=2, executor="ray")
     assert {f.name: f.stat().st_mtime_ns for f in folder.iterdir()} == stamp  # nothing ran again
     assert again.summary() == whole.summary()
+
+
+def test_the_eval_command_rerun_after_a_kill_continues_from_its_recorded_episodes(tmp_path):
+    """`ervla eval --out X` records every episode in X/episodes/ as it finishes; the same command rerun
+    after a kill (no report yet) runs only the missing episodes and writes the uninterrupted report."""
+    import json
+
+    from ervla.cli import main
+
+    out = tmp_path / "e"
+    argv = ["eval", "--expert", "--tasks", "clearing/basic/red_can", "--episodes", "3", "--seed", "40",
+            "--max-steps", "30", "--references", "", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    whole = json.loads((out / "report.json").read_text())
+    (out / "report.json").unlink()  # killed before the report: two episodes done, one not
+    (out / "episodes" / "episode-000002.json").unlink()
+    kept = {f.name: f.stat().st_mtime_ns for f in (out / "episodes").iterdir()}
+    assert main(argv) == 0
+    again = json.loads((out / "report.json").read_text())
+    assert again["records"] == whole["records"] and again["summary"] == whole["summary"]
+    assert {n: (out / "episodes" / n).stat().st_mtime_ns for n in kept} == kept  # not run again
+    assert (out / "episodes" / "episode-000002.json").is_file()
+
+
+def test_left_out_episodes_image_size_and_execute_steps_follow_the_benchmark():
+    from ervla.eval.args import EvalArgs, with_benchmark_defaults
+
+    lib = with_benchmark_defaults(EvalArgs(tasks="libero_object"), libero=True)
+    assert (lib.episodes, lib.image_size, lib.execute_steps) == (50, (256, 256), 5)  # LIBERO's standard
+    tab = with_benchmark_defaults(EvalArgs(tasks="clearing"), libero=False)
+    assert (tab.episodes, tab.image_size, tab.execute_steps) == (10, (128, 128), None)
+    mine = with_benchmark_defaults(EvalArgs(tasks="libero_object", episodes=3, image_size=(128, 128)), True)
+    assert (mine.episodes, mine.image_size, mine.execute_steps) == (3, (128, 128), 5)  # given ones stay

@@ -60,7 +60,7 @@ def _eval_config(monkeypatch, args):
     class Stop(Exception):
         pass
 
-    def evaluate(policy, cfg):
+    def evaluate(policy, cfg, **kw):
         seen.update(policy=policy, cfg=cfg)
         raise Stop
 

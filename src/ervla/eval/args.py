@@ -37,11 +37,14 @@ class EvalArgs:
     # "all", a family, "<family>/<tier>", task ids; several joined by ","; None = the tasks the checkpoint
     # was trained on (its trained_for.json), "all" where it records none
     tasks: str | None = None
-    episodes: int = 10  # episodes per task and perturbation setting
+    # episodes per task and perturbation setting; None = 10 on the tabletop, 50 on LIBERO (its standard)
+    episodes: int | None = None
     seed: int = 0  # episode j uses seed + j
     perturbations: str = ""  # e.g. "camera=0.5,lighting=1"; sweep settings joined by ";" ("none;camera=1")
     max_steps: str = ""  # "" = the env's budget; "400"; or per tier "basic=300,long_horizon=900"
-    execute_steps: int | None = None  # broker/async: actions per chunk; ensemble: query period; None: default
+    # broker/async: actions per chunk; ensemble: query period; None: the default (the whole chunk on the
+    # tabletop, 5 on LIBERO and LIBERO-Plus: openpi's replan, their standard protocol)
+    execute_steps: int | None = None
     executor: Literal["broker", "ensemble", "async"] = "broker"  # chunk execution (ervla.serve.executor)
     ensemble_decay: float = 0.01  # --executor ensemble: ACT's m in w_i = exp(-m i)
     # action head: the DiT flow chunk or the best-scored choice; None = the checkpoint's (its recipe's
@@ -51,7 +54,9 @@ class EvalArgs:
     num_envs: int = 1  # episodes run in lockstep, their queries batched into one forward pass
     stall_steps: int = 50  # end an episode after this many steps without progress or motion (0 = never)
     references: str = "expert,random"  # reference policies on the same seeds and budget ("" = none)
-    image_size: tuple[int, int] = (128, 128)  # (H, W) of the rendered cameras
+    # (H, W) of the rendered cameras; None = 128 x 128 on the tabletop, 256 x 256 on LIBERO (its standard,
+    # the resolution of its training frames)
+    image_size: tuple[int, int] | None = None
     # object placement: 0 = one fixed layout per task (the demo's), 1 = random; None = the spread of the
     # checkpoint's training data (trained_for.json), 1 where it records none
     layout_spread: float | None = None
@@ -75,6 +80,29 @@ class EvalArgs:
     # torch intra-op threads of the policy: "auto" = the cores this process may use minus those other
     # processes keep busy (1-min load average), at least 1 (ervla.threads); or a count
     threads: str = "auto"
+    # tabletop episodes spread over this many worker processes, each with its own policy (Ray: a local one,
+    # or the cluster at --ray-address); every finished episode is recorded in <out>/episodes/ at once, and
+    # the same command rerun after a kill continues from them (also with 1 worker)
+    workers: int = 1
+    ray_address: str | None = None  # "auto" or "ray://host:10001": run the workers on that Ray cluster
+
+
+TABLETOP_DEFAULTS = {"episodes": 10, "image_size": (128, 128), "execute_steps": None}
+
+
+def with_benchmark_defaults(args: EvalArgs, libero: bool) -> EvalArgs:
+    """--episodes / --image-size / --execute-steps left out -> the benchmark's own: the tabletop's, or
+    LIBERO's standard protocol (`ervla.eval.libero.protocol.STANDARD`)."""
+    from dataclasses import replace
+
+    if libero:
+        from ervla.eval.libero.protocol import STANDARD
+
+        want = {"episodes": STANDARD["episodes"], "image_size": (STANDARD["image_size"],) * 2,
+                "execute_steps": STANDARD["execute_steps"]}  # fmt: skip
+    else:
+        want = TABLETOP_DEFAULTS
+    return replace(args, **{k: v for k, v in want.items() if getattr(args, k) is None})
 
 
 def task_error(text: str) -> str | None:
@@ -117,7 +145,7 @@ def check_args(args: EvalArgs) -> None:
     if (err := task_error(args.tasks)) is not None:
         raise ValueError(err)
     for flag, v, lo in (("--episodes", args.episodes, 1), ("--num-envs", args.num_envs, 1),
-                        ("--stall-steps", args.stall_steps, 0)):  # fmt: skip
+                        ("--stall-steps", args.stall_steps, 0), ("--workers", args.workers, 1)):  # fmt: skip
         if v < lo:
             raise ValueError(f"{flag} {v}: use an integer >= {lo}")
     if args.execute_steps is not None and args.execute_steps < 1:

@@ -11,6 +11,7 @@ from ervla.eval.args import (
     output_dir,
     policy_settings,
     split_list,
+    with_benchmark_defaults,
     with_checkpoint_setting,
 )
 from ervla.locks import output_lock
@@ -35,6 +36,10 @@ def _run_eval(args: EvalArgs) -> int:
 
     args = with_checkpoint_setting(args)  # a run folder / latest pointer; the trained-for defaults
     set_inference_threads(args.threads, "ervla eval")
+    libero = args.benchmark == "libero-plus" or is_libero_selector(args.tasks)
+    args = with_benchmark_defaults(args, libero)
+    if libero and args.workers != 1:
+        raise ValueError(f"--workers {args.workers} applies to the tabletop; LIBERO uses --num-envs workers")
     if args.benchmark == "libero-plus":  # LIBERO-Plus through the policy server: ervla.eval.libero.plus
         from ervla.eval.libero.plus import run_libero_plus_eval
 
@@ -95,7 +100,21 @@ def _run_eval(args: EvalArgs) -> int:
         est["episodes"], est["max_steps"], est["max_queries"], est["step_s"], est["query_s"],
         est["max_s"] / 60,
     )  # fmt: skip
-    result = evaluate(policy, cfg)
+    records = out / "episodes"  # each finished episode at once: a killed run rerun continues from them
+    if args.overwrite and records.is_dir():
+        import shutil
+
+        shutil.rmtree(records)  # --overwrite starts afresh: the earlier run's episodes are not resumed
+    if args.workers > 1:
+        import functools
+
+        from ervla.eval.distributed import evaluate_distributed
+
+        source = ExpertPolicy if args.expert else functools.partial(load_policy, args)
+        backend = "ray"
+        result = evaluate_distributed(source, cfg, records, args.workers, backend, args.ray_address)
+    else:
+        result = evaluate(policy, cfg, record_dir=records)
     references = evaluate_references(cfg, refs) if refs else {}
     settings = policy_settings(policy)
     name = "scripted expert" if args.expert else f"{args.checkpoint} ({settings['head']} head)"

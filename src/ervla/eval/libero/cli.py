@@ -21,7 +21,7 @@ def run_libero_eval(args) -> int:
     from ervla.eval.args import load_policy, output_dir, split_list
     from ervla.eval.libero.env import CAMERAS
     from ervla.eval.libero.expert import LiberoExpertPolicy
-    from ervla.eval.libero.protocol import LiberoEvalConfig, evaluate_libero
+    from ervla.eval.libero.protocol import LiberoEvalConfig, evaluate_libero, protocol_line
     from ervla.eval.report import format_summary, write_report
     from ervla.paths import files_of, remove_leftovers
 
@@ -72,5 +72,6 @@ def run_libero_eval(args) -> int:
     paths = write_report(result, out, title=f"SR / PS: {name}")
     remove_leftovers(out, before)  # --overwrite replaces the whole folder: no old video stays beside it
     print(format_summary(result.summary()))
+    print(protocol_line(cfg.protocol()))  # "standard" or every deviation, as report.json records it
     log.info("wrote %s (%.1f s)", paths["report"], result.wall_s)
     return 0
