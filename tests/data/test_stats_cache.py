@@ -45,11 +45,21 @@ def _parquet_arrays(url: str, A: int, S: int):
     ]
 
 
+def _named(stats, corpus: Corpus):
+    """`stats` with the per-dim names the mixture takes from the corpus's stats.json ("main.pos.x", ...)."""
+    from dataclasses import replace
+
+    raw = corpus.stats()
+    return replace(stats, features={k: replace(f, names=raw[k].names) for k, f in stats.features.items()})
+
+
 def _fresh_stats(url: str, cfg: SampleConfig):
-    meta = Corpus(url).meta
-    return sample_stats(_parquet_arrays(url, meta["action_dim"], meta["state_dim"]), cfg).with_scale_floor(
+    corpus = Corpus(url)
+    meta = corpus.meta
+    fresh = sample_stats(_parquet_arrays(url, meta["action_dim"], meta["state_dim"]), cfg).with_scale_floor(
         cfg.scale_floor
     )
+    return _named(fresh, corpus)
 
 
 def _assert_bitwise(a, b) -> None:
@@ -160,7 +170,7 @@ def test_remote_corpus_computes_without_caches(episodes):
     cfg = SampleConfig(horizon=4)
     s = MixtureDataset([c], [1.0], cfg).stats
     local = [c.episode_arrays(e) for e in range(c.num_episodes)]
-    _assert_bitwise(s, sample_stats(local, cfg))
+    _assert_bitwise(s, _named(sample_stats(local, cfg), c))
 
 
 def test_mmap_episode_arrays_equal_the_parquet_ones(corpus_dir, episodes):
