@@ -574,8 +574,11 @@ def test_a_flood_of_bad_handshakes_writes_a_few_lines_and_no_traceback(caplog):
         assert healthz_ms(srv.port) < 1000
     finally:
         srv.stop()
-    records = [r for r in caplog.records if r.levelno >= logging.INFO and "listening" not in r.getMessage()]
-    assert not any(r.exc_info for r in records) and "Traceback" not in caplog.text
+    # an authenticated client whose reset lands after its metadata went out is a session (opened, closed:
+    # two lines, as every session), not a failed handshake; which way that race goes depends on timing
+    records = [r for r in caplog.records if r.levelno >= logging.INFO and "listening" not in r.getMessage()
+               and not r.getMessage().startswith("connection from")]  # fmt: skip
+    assert not any(r.exc_info for r in caplog.records) and "Traceback" not in caplog.text
     assert len(records) <= 3, [r.getMessage() for r in records[:10]]
     first, *summary = [r.getMessage() for r in records]
     assert first.startswith("refused a handshake from 127.0.0.1: HTTP 401")
