@@ -74,7 +74,13 @@ class Server:
                 msg = {"choices": [{"message": {"role": "assistant", "content": answer(prompt)}}]}
                 return self.reply(200, json.dumps(msg).encode())
 
-        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        class Quiet(ThreadingHTTPServer):
+            def handle_error(self, request, client_address):
+                # the "hang" answer is written after its client timed out and left: a broken pipe printed
+                # from this daemon thread would land in a later test's captured stderr
+                pass
+
+        self.httpd = Quiet(("127.0.0.1", 0), Handler)
         self.httpd.daemon_threads = True
         self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
         threading.Thread(target=self.httpd.serve_forever, args=(0.05,), daemon=True).start()
