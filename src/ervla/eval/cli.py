@@ -111,8 +111,7 @@ def _run_eval(args: EvalArgs) -> int:
         from ervla.eval.distributed import evaluate_distributed
 
         source = ExpertPolicy if args.expert else functools.partial(load_policy, args)
-        backend = "ray"
-        result = evaluate_distributed(source, cfg, records, args.workers, backend, args.ray_address)
+        result = evaluate_distributed(source, cfg, records, args.workers, "ray", args.ray_address)
     else:
         result = evaluate(policy, cfg, record_dir=records)
     references = evaluate_references(cfg, refs) if refs else {}

@@ -551,6 +551,7 @@ def evaluate(
     told = shuffled_instructions(jobs) if cfg.instructions == "shuffled" else {}
     queries = _Queries(policy, cfg.num_envs)
     records: list[EpisodeRecord | None] = [None] * len(jobs)
+    digest = config_digest(cfg)  # the recorded episodes' key, hashed once per evaluation
     if record_dir is not None:
         records = recorded_episodes(Path(record_dir), jobs, cfg)
     keep = set(range(len(jobs))) if only is None else set(only)
@@ -579,7 +580,8 @@ def evaluate(
                 rec = records[e.index] = e.finish()
                 if record_dir is not None:
                     atomic_write_json(
-                        _record_file(Path(record_dir), e.index), _record_entry(jobs, e.index, cfg, rec)
+                        _record_file(Path(record_dir), e.index),
+                        {"job": _job_key(jobs, e.index, digest), "record": rec.to_dict()},
                     )
                 log.debug("%s seed %d [%s]: %s", rec.task_id, rec.seed, rec.perturbations, rec)
                 n_done, n_ok = n_done + 1, n_ok + rec.success
@@ -602,16 +604,16 @@ def _record_file(folder: Path, index: int) -> Path:
     return folder / f"episode-{index:06d}.json"
 
 
-def _job_key(jobs: list[tuple[str, Any, int]], index: int, cfg: EvalConfig) -> dict[str, Any]:
-    """What makes a recorded episode this job's: its place, task, seed, setting and the whole config."""
-    setting, spec, seed = jobs[index]
+def config_digest(cfg: EvalConfig) -> str:
+    """A short hash of every setting of `cfg` that changes an episode (the progress bar does not)."""
     conf = json.dumps(cfg.to_dict() | {"progress": None}, sort_keys=True, default=str)
-    return {"index": index, "task_id": spec.task_id, "seed": seed, "setting": setting,
-            "config": hashlib.sha256(conf.encode()).hexdigest()[:16]}  # fmt: skip
+    return hashlib.sha256(conf.encode()).hexdigest()[:16]
 
 
-def _record_entry(jobs: list[tuple[str, Any, int]], index: int, cfg: EvalConfig, rec: EpisodeRecord) -> dict:
-    return {"job": _job_key(jobs, index, cfg), "record": rec.to_dict()}
+def _job_key(jobs: list[tuple[str, Any, int]], index: int, digest: str) -> dict[str, Any]:
+    """What makes a recorded episode this job's: its place, task, seed, setting and the config's digest."""
+    setting, spec, seed = jobs[index]
+    return {"index": index, "task_id": spec.task_id, "seed": seed, "setting": setting, "config": digest}
 
 
 def recorded_episodes(
@@ -621,12 +623,13 @@ def recorded_episodes(
     out: list[EpisodeRecord | None] = [None] * len(jobs)
     if not folder.is_dir():
         return out
+    digest = config_digest(cfg)  # once, not per episode
     for i in range(len(jobs)):
         f = _record_file(folder, i)
         if not f.is_file():
             continue
         entry = json.loads(f.read_text())
-        if entry.get("job") != _job_key(jobs, i, cfg):
+        if entry.get("job") != _job_key(jobs, i, digest):
             raise ValueError(
                 f"{f} records another evaluation (another config, task or seed: {entry.get('job')}); use "
                 "another --out, or --overwrite to start this one afresh"
