@@ -177,7 +177,7 @@ def heads(noise_scales: tuple[float, ...]) -> dict[str, dict]:
 
 def closed_loop(
     ckpt: Path, target: Target, episodes: int, execute: int, perturbations: str, envs: int,
-    noise_scales: tuple[float, ...],
+    noise_scales: tuple[float, ...], seed: int, references: bool = True, only: tuple[str, ...] = (),
 ) -> dict:  # fmt: skip
     """Every head of `heads`, the scripted expert and a random policy, on the same unseen seeds, step
     budget and stop rule."""
@@ -186,7 +186,7 @@ def closed_loop(
     from ervla.io_utils import atomic_write_json
     from ervla.policy import ErvlaPolicy, PolicyConfig
 
-    cfg = EvalConfig(tasks=target.tasks, episodes=episodes, seed=100_000, layout_spread=target.layout_spread,
+    cfg = EvalConfig(tasks=target.tasks, episodes=episodes, seed=seed, layout_spread=target.layout_spread,
                      perturbations=perturbations, cameras=VIEWS, execute_steps=execute,
                      num_envs=envs, progress=True)  # fmt: skip
 
@@ -201,6 +201,8 @@ def closed_loop(
     setting = {k: v for k, v in asdict(cfg).items() if k != "progress"}
     out = {}
     for name, h in heads(noise_scales).items():
+        if only and name not in only:
+            continue
         key = hashlib.sha256(json.dumps([str(ckpt), h, setting], sort_keys=True, default=str).encode())
         cache = (
             ckpt.parent.parent
@@ -212,8 +214,31 @@ def closed_loop(
             cache.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_json(cache, {"head": h, "setting": setting, "result": result}, indent=None)
         out[name] = json.loads(cache.read_text())["result"]
-    out |= {name: summary(r) for name, r in evaluate_references(cfg).items()}
+    if references:
+        out |= {name: summary(r) for name, r in evaluate_references(cfg).items()}
     return out
+
+
+# evaluation seeds are drawn per work folder from this range (training demonstrations use seeds from 0,
+# held-out ones from 50,000): a recipe tuned on one fixed range would overstate its rate, as the measured
+# 0.85 on seeds from 100,000 against 28/60 = 0.47 on two other ranges of the same checkpoint showed
+EVAL_SEEDS = (1_000_000, 1_000_000_000)
+MIN_EVAL_EPISODES = 60  # per head and setting: a 95% Wilson interval is then +-0.12 or tighter
+
+
+def eval_seed(out: Path, given: int | None) -> int:
+    """The first episode seed of this work folder's closed loop: --eval-seed, else the one drawn (from the
+    OS's entropy) at its first evaluation and recorded in <out>/eval_seed.json, so the folder's cached
+    evaluations, its curve and a rerun share one range."""
+    rec = out / "eval_seed.json"
+    if given is not None:
+        return given
+    if rec.exists():
+        return int(json.loads(rec.read_text())["seed"])
+    seed = int.from_bytes(os.urandom(8), "little") % (EVAL_SEEDS[1] - EVAL_SEEDS[0]) + EVAL_SEEDS[0]
+    out.mkdir(parents=True, exist_ok=True)
+    rec.write_text(json.dumps({"seed": seed, "drawn_from": list(EVAL_SEEDS)}))
+    return seed
 
 
 def open_loop(ckpt: Path, held_out: str, train_corpus: str, head: dict) -> dict:
@@ -262,7 +287,22 @@ def main() -> None:
     budget.add_argument("--steps", type=int, help="training steps (default per target)")
     budget.add_argument("--minutes", type=float,
                         help="train the steps that fit this budget here, a timed probe included")  # fmt: skip
-    p.add_argument("--eval-episodes", type=int, default=20, help="closed-loop episodes per task")
+    p.add_argument("--eval-episodes", type=int,
+                   help="closed-loop episodes per task (default: the fewest that give >= "
+                        f"{MIN_EVAL_EPISODES} per head over the target's tasks)")  # fmt: skip
+    p.add_argument(
+        "--eval-seed",
+        type=int,
+        help=f"first episode seed of the closed loop (default: drawn once per work folder from "
+        f"[{EVAL_SEEDS[0]:,}, {EVAL_SEEDS[1]:,}) and recorded in <out>/eval_seed.json)",
+    )
+    p.add_argument(
+        "--curve",
+        type=int,
+        default=0,
+        help="also checkpoint the run this many times and judge the choice head and the flow "
+        "head at noise 0 at each (a learning curve on the same seeds; 0 = final only)",
+    )
     p.add_argument("--execute", type=int, default=4, help="actions executed per chunk before re-querying")
     p.add_argument("--num-envs", type=int, default=8,
                    help="closed-loop episodes in lockstep, one batched policy forward per step")  # fmt: skip
@@ -315,6 +355,13 @@ def main() -> None:
                                          overwrite=True))  # fmt: skip
         vqa = (str(v_dir), target.vqa_weight)
     overrides = [*target.overrides, *args.set]
+    from ervla.sim.tasks import resolve_tasks
+
+    n_tasks = len(resolve_tasks(tasks))
+    per_task = args.eval_episodes or -(-MIN_EVAL_EPISODES // n_tasks)
+    seed0 = eval_seed(out, args.eval_seed)
+    if args.curve == 1 or args.curve < 0:
+        p.error(f"--curve {args.curve}: give 0 (final checkpoint only) or a count >= 2")
     probe_s = 0.0
     if args.minutes is not None:
         done = out / "train" / "train_wall_s.json"
@@ -324,14 +371,26 @@ def main() -> None:
         else:
             n_steps, probe_s = steps_for_minutes(c_train, out / "train", out / "tiny-backbone", args.minutes,
                                                  overrides, vqa)  # fmt: skip
+    if args.curve:  # checkpoints at every n_steps // curve steps and at the end, all kept
+        every = max(1, n_steps // args.curve)
+        overrides += [f"checkpoint.every={every}", f"checkpoint.keep_last={args.curve + 1}"]
     ckpt, wall = train(c_train, out / "train", out / "tiny-backbone", n_steps, overrides, vqa, probe_s)
     ol = {name: open_loop(ckpt, c_held, c_train, h) for name, h in heads(scales).items()}
-    cl = {p: closed_loop(ckpt, target, args.eval_episodes, args.execute, p, args.num_envs, scales)
+    cl = {p: closed_loop(ckpt, target, per_task, args.execute, p, args.num_envs, scales, seed0)
           for p in target.evals}  # fmt: skip
+    curve = {}
+    if args.curve:
+        from ervla.train.checkpoint import list_checkpoints
+
+        for c in list_checkpoints(out / "train")[:-1]:  # the last one is the final checkpoint above
+            curve[c.name] = closed_loop(c, target, per_task, args.execute, target.evals[0], args.num_envs,
+                                        (0.0,), seed0, references=False,
+                                        only=("choice head", "flow, noise 0"))  # fmt: skip
     report = {"target": args.target, **asdict(target), "demonstrations": n_demo,
               "steps": n_steps, "train_wall_min": wall / 60, "probe_min": probe_s / 60, "cores": cores,
               "checkpoint": str(ckpt),
-              "overrides": overrides, "closed_loop": cl, "open_loop": ol}  # fmt: skip
+              "overrides": overrides, "eval_seed": seed0, "eval_episodes_per_task": per_task,
+              "closed_loop": cl, "curve": curve, "open_loop": ol}  # fmt: skip
     (out / "learning.json").write_text(json.dumps(report, indent=2))
     print(
         f"\nlearning benchmark: {tasks} (layout spread {spread:g}), {n_demo} demos, {n_steps} steps of "
@@ -342,7 +401,8 @@ def main() -> None:
             else ""
         )
         + f"; DART {target.action_noise * 1000:g} mm, "
-        f"start jitter {target.init_jitter:g}; eval seeds >= 100000, execute {args.execute}, "
+        f"start jitter {target.init_jitter:g}; eval seeds from {seed0} ({per_task} per task x {n_tasks} "
+        f"task(s)), execute {args.execute}, "
         f"{args.num_envs} envs in lockstep"
         + (f"; scene VQA {target.vqa_scenes}, weight {target.vqa_weight:g}" if target.vqa_scenes else "")
         + (f"; overrides {' '.join(overrides)}" if overrides else "")
@@ -353,6 +413,10 @@ def main() -> None:
             lo, hi = r["ci95"]
             print(f"    {name:16s} SR {r['success_rate']:.2f}  95% CI [{lo:.2f}, {hi:.2f}]  "
                   f"max progress {r['progress']:.2f}  ({r['episodes']} episodes)")  # fmt: skip
+    for name, table in curve.items():
+        cells = [f"{h} {r['success_rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"
+                 for h, r in table.items()]  # fmt: skip
+        print(f"  learning curve, {name}: " + ", ".join(cells))
     for head, o in ol.items():
         print(f"  {head}, open loop on {o['samples']} held-out chunks (MAE per step: mm / mrad / gripper):")
         for name in ("policy", "mean_action", "image_swap_change", "ground_truth_change"):
