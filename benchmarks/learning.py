@@ -61,6 +61,10 @@ class Target:
     # learn-cpu overrides of this target (before --set ones): the randomized targets add the position-keeping
     # image readout (ervla.model.readout; without it random-half stayed at 0/20 after 12000 steps)
     overrides: tuple[str, ...] = ()
+    # multi-task targets also judge the choice head told another evaluated task's instruction (the
+    # instruction-shuffled control, `EvalConfig.instructions="shuffled"`): a policy that follows its
+    # instruction drops there to the rate of one that ignores it
+    shuffled_control: bool = False
 
 
 READOUT = ("model.readout.kind=grid",)
@@ -78,7 +82,36 @@ TARGETS = {
     # 0.60 [0.39, 0.78] on 20, flow 0.20 (noise 0: 0.50); 6000 steps (seed 0) in 63.2 min, choice 0.27
     # [0.17, 0.39] on 60; 10000 steps (121.7 min on one busy core) choice 0.80 on 20
     "random": Target("clearing/basic", 1.0, 120, 7000, 7, 0.004, 0.1, ("",), overrides=READOUT),
+    # one policy for the basic tier of both families (issue 27 item 3; not yet measured): every task of
+    # clearing/basic and drawer/basic, randomized as "random", twice the demonstrations
+    "multi-basic": Target(
+        "clearing/basic,drawer/basic",
+        1.0,
+        240,
+        12000,
+        7,
+        0.004,
+        0.1,
+        ("",),
+        overrides=READOUT,
+        shuffled_control=True,
+    ),
+    # then the distractors tier on top of it (targets named among look-alike objects)
+    "multi-distractors": Target(
+        "clearing/basic,drawer/basic,clearing/distractors,drawer/distractors",
+        1.0,
+        360,
+        16000,
+        7,
+        0.004,
+        0.1,
+        ("",),
+        overrides=READOUT,
+        shuffled_control=True,
+    ),
 }
+# `--axes`: the suite's seven perturbation axes, each alone at this strength, judged with the choice head
+AXIS_STRENGTH = 0.5
 VIEWS = ("front", "wrist")
 
 
@@ -190,17 +223,26 @@ def closed_loop(
                      perturbations=perturbations, cameras=VIEWS, execute_steps=execute,
                      num_envs=envs, progress=True)  # fmt: skip
 
+    def rate(records) -> dict:
+        n, k = len(records), sum(x.success for x in records)
+        progress = float(np.mean([x.max_progress for x in records]))
+        return {"success_rate": k / n, "ci95": wilson(k, n), "episodes": n, "progress": progress}
+
     def summary(r) -> dict:
-        n, k = len(r.records), sum(x.success for x in r.records)
-        progress = float(np.mean([x.max_progress for x in r.records]))
-        return {"success_rate": k / n, "ci95": wilson(k, n), "episodes": n, "progress": progress,
-                "wall_s": r.wall_s}  # fmt: skip
+        groups: dict[str, list] = {}
+        for x in r.records:
+            groups.setdefault(f"{x.family}/{x.tier}", []).append(x)
+        by = {g: rate(v) for g, v in sorted(groups.items())} if len(groups) > 1 else {}
+        return {**rate(r.records), "wall_s": r.wall_s, "by_family_tier": by}
 
     # each head's result is cached beside the checkpoint, keyed by the head and every evaluation setting:
     # a rerun with another --flow-noise-scales evaluates only the new heads
     setting = {k: v for k, v in asdict(cfg).items() if k != "progress"}
     out = {}
-    for name, h in heads(noise_scales).items():
+    table = heads(noise_scales)
+    if target.shuffled_control:
+        table["choice head, shuffled instructions"] = {"use_choice": True, "instructions": "shuffled"}
+    for name, h in table.items():
         if only and name not in only:
             continue
         key = hashlib.sha256(json.dumps([str(ckpt), h, setting], sort_keys=True, default=str).encode())
@@ -210,7 +252,9 @@ def closed_loop(
             / f"{re.sub(r'[^a-z0-9]+', '-', name.lower())}-{key.hexdigest()[:16]}.json"
         )
         if not cache.exists():
-            result = summary(evaluate(ErvlaPolicy.load(ckpt, cfg=PolicyConfig(**h)), cfg))
+            h = dict(h)
+            e_cfg = replace(cfg, instructions=h.pop("instructions", "own"))
+            result = summary(evaluate(ErvlaPolicy.load(ckpt, cfg=PolicyConfig(**h)), e_cfg))
             cache.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_json(cache, {"head": h, "setting": setting, "result": result}, indent=None)
         out[name] = json.loads(cache.read_text())["result"]
@@ -303,6 +347,9 @@ def main() -> None:
         help="also checkpoint the run this many times and judge the choice head and the flow "
         "head at noise 0 at each (a learning curve on the same seeds; 0 = final only)",
     )
+    p.add_argument("--axes", action="store_true",
+                   help=f"also judge the choice head under each of the suite's seven perturbation axes alone "
+                        f"(strength {AXIS_STRENGTH:g})")  # fmt: skip
     p.add_argument("--execute", type=int, default=4, help="actions executed per chunk before re-querying")
     p.add_argument("--num-envs", type=int, default=8,
                    help="closed-loop episodes in lockstep, one batched policy forward per step")  # fmt: skip
@@ -355,9 +402,9 @@ def main() -> None:
                                          overwrite=True))  # fmt: skip
         vqa = (str(v_dir), target.vqa_weight)
     overrides = [*target.overrides, *args.set]
-    from ervla.sim.tasks import resolve_tasks
+    from ervla.eval.runner import EvalConfig
 
-    n_tasks = len(resolve_tasks(tasks))
+    n_tasks = len(EvalConfig(tasks=tasks).task_specs())
     per_task = args.eval_episodes or -(-MIN_EVAL_EPISODES // n_tasks)
     seed0 = eval_seed(out, args.eval_seed)
     if args.curve == 1 or args.curve < 0:
@@ -378,6 +425,13 @@ def main() -> None:
     ol = {name: open_loop(ckpt, c_held, c_train, h) for name, h in heads(scales).items()}
     cl = {p: closed_loop(ckpt, target, per_task, args.execute, p, args.num_envs, scales, seed0)
           for p in target.evals}  # fmt: skip
+    if args.axes:
+        from ervla.sim.perturb import AXES
+
+        for axis in AXES:
+            cl[f"{axis}={AXIS_STRENGTH:g}"] = closed_loop(
+                ckpt, target, per_task, args.execute, f"{axis}={AXIS_STRENGTH:g}", args.num_envs, (),
+                seed0, references=True, only=("choice head",))  # fmt: skip
     curve = {}
     if args.curve:
         from ervla.train.checkpoint import list_checkpoints
@@ -413,6 +467,9 @@ def main() -> None:
             lo, hi = r["ci95"]
             print(f"    {name:16s} SR {r['success_rate']:.2f}  95% CI [{lo:.2f}, {hi:.2f}]  "
                   f"max progress {r['progress']:.2f}  ({r['episodes']} episodes)")  # fmt: skip
+            for g, b in r.get("by_family_tier", {}).items():
+                print(f"      {g:24s} SR {b['success_rate']:.2f}  95% CI [{b['ci95'][0]:.2f}, "
+                      f"{b['ci95'][1]:.2f}]  ({b['episodes']} episodes)")  # fmt: skip
     for name, table in curve.items():
         cells = [f"{h} {r['success_rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"
                  for h, r in table.items()]  # fmt: skip
