@@ -1,6 +1,7 @@
 """The package's layers hold (docs/design.md): no new import circle, no new upward import, no new private
-name imported across modules. What remains is listed below with its reason; the lists only shrink: a
-finding that is gone must leave its list too (the test says which), so a fix cannot be undone silently."""
+name imported across modules. No circle is allowed at all; what remains of the others is listed below with
+its reason; the lists only shrink: a finding that is gone must leave its list too (the test says which), so
+a fix cannot be undone silently."""
 
 from __future__ import annotations
 
@@ -12,15 +13,6 @@ import pytest
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "import_graph.py"
 
-# circle (its modules) -> why it is still here
-ALLOWED_CIRCLES: dict[frozenset[str], str] = {
-    # corpus opens VQA shards and its convert_dataset calls convert.convert, while convert and vqa write and
-    # open shards through corpus: the shard format wants a module of its own below all three
-    frozenset({"ervla.data.convert", "ervla.data.corpus", "ervla.data.vqa"}): "shard format inside corpus",
-    # accumulate_stats (stats) streams through ColumnarStats, which extends stats' RunningStats: the driver
-    # belongs beside ColumnarStats, but every caller imports compute_stats from ervla.data.stats
-    frozenset({"ervla.data.stats", "ervla.data.stats_columnar"}): "driver below its engine",
-}
 # (importer, imported) -> why
 ALLOWED_UPWARD: dict[tuple[str, str], str] = {}
 # (importer, imported module, name) -> why
@@ -36,13 +28,10 @@ def graph():
     return mod, mod.imports()
 
 
-def test_no_new_circle(graph):
+def test_no_import_circle(graph):
     mod, imps = graph
-    found = {frozenset(c) for c in mod.circles(imps)}
-    new = [sorted(c) for c in found - set(ALLOWED_CIRCLES)]
-    assert new == [], f"new import circle(s): {new}; break them (docs/design.md says which layer owns what)"
-    gone = [sorted(c) for c in set(ALLOWED_CIRCLES) - found]
-    assert gone == [], f"circle(s) gone (or changed): {gone}; remove them from ALLOWED_CIRCLES"
+    found = sorted(sorted(c) for c in mod.circles(imps))
+    assert found == [], f"import circle(s): {found}; break them (docs/design.md says which layer owns what)"
 
 
 def test_no_new_upward_import(graph):

@@ -32,6 +32,7 @@ import numpy as np
 from ervla.data.episode import Episode
 from ervla.data.fingerprint import combined_fingerprint, episode_fingerprint
 from ervla.data.outliers import DEFAULT_THRESHOLD, OutlierError, dataset_outliers
+from ervla.data.shards import write_corpus
 from ervla.io_utils import hold_directory_lock
 
 logger = logging.getLogger(__name__)
@@ -186,7 +187,6 @@ def convert(
     **kwargs: Any,
 ) -> ConversionReport:
     """Convert `path` into shards at `out` (see the module docstring); returns the report."""
-    from ervla.data.corpus import write_corpus
     from ervla.data.source import open_source
 
     src = open_source(path, spec)

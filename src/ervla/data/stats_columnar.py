@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from datasketches import kll_doubles_sketch
 
-from ervla.data.stats import DEFAULT_K, FeatureStats, RunningStats, combine_moments
+from ervla.data.running_stats import DEFAULT_K, FeatureStats, RunningStats, combine_moments
 
 KLL_M = 8  # datasketches' minimum level width (kll_sketch default m)
 DEFAULT_CHUNK_ROWS = 65_536  # rows buffered before one vectorized compaction (~16 MiB at D=60, float32)

@@ -45,6 +45,7 @@ import fsspec
 import numpy as np
 from PIL import Image
 
+from ervla.data.shards import Corpus
 from ervla.io_utils import atomic_directory
 
 logger = logging.getLogger(__name__)
@@ -282,8 +283,6 @@ def build_ecot_vqa(
     """Annotated shard folders -> a VQA corpus folder at `out` (written whole, atomically): every `every`-th
     annotated frame becomes one record with its views' images and the `ecot_questions` turns.
     views: the cameras to include (None = each corpus's). Returns counts {"records", "samples", ...}."""
-    from ervla.data.corpus import Corpus
-
     if every < 1:
         raise ValueError(f"every={every}; use >= 1 (1 = every annotated frame)")
     out = Path(out)
