@@ -34,6 +34,10 @@ a[delta.action_dims] = delta + state[delta.state_dims], the wrap_dims (Euler ang
 computed in. Data stored as per-step deltas (LIBERO) has no DeltaConfig and is returned as stored.
 Episode state (CoT cache, refresh counter, noise generator) lives in an `EpisodeState`; `infer` uses the
 policy's own one unless given another, and `new_session()` gives each client of a server its own.
+Real-time chunking: `infer(obs, rtc={"prefix": (P, D_action), "delay": d})` takes the previous chunk's
+actions from this request's step on (raw units, as `infer` returned them) and the d of them that execute
+while the model thinks; the flow head inpaints them (`ervla.model.rtc`, config `policy.rtc_config`), the
+choice head picks the candidate most consistent with them. The prefix is clipped to the action limits.
 """
 
 from __future__ import annotations
@@ -62,6 +66,7 @@ from ervla.model.ar import model_class
 from ervla.model.config import ERVLAConfig
 from ervla.model.ervla import BACKBONE_DIR, CONFIG_FILE, ERVLA
 from ervla.model.processor import ErvlaProcessor
+from ervla.model.rtc import RtcConfig, RtcGuide, prefix_weights
 
 logger = logging.getLogger(__name__)
 
@@ -422,9 +427,16 @@ class PolicySession:
         return self.policy.check_mode(mode)
 
     def infer(
-        self, obs: Mapping[str, Any], mode: str | None = None, on_cot: Callable[[str], None] | None = None
+        self,
+        obs: Mapping[str, Any],
+        mode: str | None = None,
+        on_cot: Callable[[str], None] | None = None,
+        rtc: Mapping[str, Any] | None = None,
     ) -> dict[str, Any]:
-        return self.policy.infer(obs, episode=self.episode, mode=mode, on_cot=on_cot)
+        return self.policy.infer(obs, episode=self.episode, mode=mode, on_cot=on_cot, rtc=rtc)
+
+    def check_rtc(self, rtc: Any) -> tuple[np.ndarray, int]:
+        return self.policy.check_rtc(rtc)
 
     def reset(self) -> None:
         self.episode.reset()
@@ -527,6 +539,7 @@ class ErvlaPolicy:
                     "config the checkpoint was trained with (data.sample.delta)"
                 )
         self._episode = EpisodeState(cfg.seed)
+        self.rtc_config = RtcConfig()  # real-time chunking's guidance (`infer(rtc=...)`)
 
     def reset(self, episode_seed: int | None = None) -> None:
         """Start a new episode: forget the cached CoT and restart the refresh counter and the noise seed.
@@ -573,6 +586,7 @@ class ErvlaPolicy:
             source=self.source,
         )
         other.fingerprint = self.fingerprint  # the same folder's files
+        other.rtc_config = self.rtc_config
         return other
 
     def new_session(self) -> PolicySession:
@@ -595,6 +609,68 @@ class ErvlaPolicy:
             )
         return mode
 
+    def check_rtc(self, rtc: Any) -> tuple[np.ndarray, int]:
+        """A real-time-chunking request {"prefix": (P, D_action) numbers, "delay": d} -> (prefix float32,
+        d), with 1 <= P <= the horizon and 0 <= d <= P; else a ValueError naming 'rtc.prefix' / 'rtc.delay'
+        and the fix (never quoting the values)."""
+        if not isinstance(self.model, ERVLA):
+            raise ValueError("rtc: this checkpoint's model has no flow or choice head to guide; drop 'rtc'")
+        if not isinstance(rtc, Mapping) or set(rtc) != {"prefix", "delay"}:
+            keys = sorted(str(k)[:16] for k in rtc)[:4] if isinstance(rtc, Mapping) else type(rtc).__name__
+            raise ValueError(f"rtc must be a map with exactly 'prefix' and 'delay', got {keys}")
+        T, D = self.model.cfg.horizon, self.observation.action_dim
+        try:
+            prefix = np.asarray(rtc["prefix"])
+        except (TypeError, ValueError):
+            raise ValueError("rtc.prefix must be a (P, D_action) array of numbers") from None
+        if prefix.dtype.kind not in "fiu" or prefix.ndim != 2 or prefix.shape[1] != D:
+            raise ValueError(
+                f"rtc.prefix has dtype {prefix.dtype.str} shape {prefix.shape[:4]}; expected (P, {D}) "
+                "numbers (the previous chunk's actions from this request's step on)"
+            )
+        if not 1 <= prefix.shape[0] <= T:
+            raise ValueError(f"rtc.prefix has {prefix.shape[0]} actions; give 1..{T} (the chunk horizon)")
+        with np.errstate(over="ignore", invalid="ignore"):
+            prefix = prefix.astype(np.float32)
+        if not np.isfinite(prefix).all():
+            raise ValueError("rtc.prefix has NaN/Inf values (in float32); send the previous chunk's actions")
+        delay = rtc["delay"]
+        if isinstance(delay, bool) or not isinstance(delay, int | np.integer):
+            raise ValueError(
+                f"rtc.delay must be an integer number of control steps, got {type(delay).__name__}"
+            )
+        if not 0 <= int(delay) <= prefix.shape[0]:
+            raise ValueError(
+                f"rtc.delay={int(delay)}; use 0..{prefix.shape[0]} (at most the prefix's actions)"
+            )
+        return prefix, int(delay)
+
+    def _rtc_guide(self, rtc: Mapping[str, Any], state: Any) -> RtcGuide:
+        """The request in model units: the prefix clipped to the action limits, put in the trained
+        convention (deltas against this observation's state), normalized, padded to (1, T, width)."""
+        prefix, delay = self.check_rtc(rtc)
+        T, width = self.model.cfg.horizon, self.model.cfg.action_dim
+        trained = self.action_limits.clip(self._to_trained(prefix, state))[0]
+        enc = self._action_norm.encode({self.action_key: trained})[self.action_key]
+        target = torch.zeros(1, T, width)
+        target[0, : len(prefix)] = torch.as_tensor(np.asarray(enc, np.float32))
+        w = prefix_weights(T, delay, len(prefix), self.rtc_config.schedule)
+        weights = w.view(1, T, 1) * self._dim_mask.cpu().float().view(1, 1, width)
+        return RtcGuide(target.to(self.device), weights.to(self.device), self.rtc_config)
+
+    def _to_trained(self, actions: np.ndarray, state: Any) -> np.ndarray:
+        """Inverse of `to_dataset_convention`: the dataset's actions (P, D) -> the trained targets, the delta
+        dims relative to `state` (this request's), wrap_dims wrapped to [-pi, pi)."""
+        d = self.delta
+        if not d.enabled:
+            return actions
+        out = actions.astype(np.float64)
+        out[:, list(d.action_dims)] -= np.asarray(state, dtype=np.float64)[list(d.state_dims)]
+        if d.wrap_dims:
+            w = list(d.wrap_dims)
+            out[:, w] = wrap_angle(out[:, w])
+        return out.astype(np.float32)
+
     # ------------------------------------------------------------------------------------------------
 
     def infer(
@@ -603,6 +679,7 @@ class ErvlaPolicy:
         episode: EpisodeState | None = None,
         mode: str | None = None,
         on_cot: Callable[[str], None] | None = None,
+        rtc: Mapping[str, Any] | None = None,
     ) -> dict[str, Any]:
         """obs {"images", "instruction", "state"} -> {"actions": (T, D_action) float32 raw units,
         "cot": CoT text used (None for /no_cot), "mode": the mode acted in, "timing": seconds per stage,
@@ -613,6 +690,7 @@ class ErvlaPolicy:
         so clients of one server can each ask their own. The refresh counter counts every call of the
         episode whatever its mode: refresh=k regenerates when the episode's call count is a multiple of k.
         on_cot: called with the CoT text as soon as it is generated (not when reused), before the actions.
+        rtc: {"prefix": (P, D_action), "delay": d}, real-time chunking (module docstring; `check_rtc`).
         Raises ValueError naming 'state' for a state that is not finite in the model's dtypes, and
         NonFiniteActionError when the model's chunk is not finite.
         """
@@ -621,6 +699,7 @@ class ErvlaPolicy:
         timing: dict[str, float] = {}
         t0 = time.perf_counter()
         state_t = self._state_tensor(obs["state"])
+        guide = None if rtc is None else self._rtc_guide(rtc, obs["state"])  # checked before any work
         sample = {"images": obs["images"], "instruction": obs["instruction"]}
         k = refresh_every(mode)
         if k is not None and (ep.cot is None or ep.calls % k == 0):
@@ -634,7 +713,12 @@ class ErvlaPolicy:
         batch = self._to_device(self.processor([sample], train=False))
         t1 = time.perf_counter()
         out = self.model.predict(
-            batch, state_t, dim_mask=self._dim_mask, noise=self._noise(ep), num_steps=self.cfg.num_steps
+            batch,
+            state_t,
+            dim_mask=self._dim_mask,
+            noise=self._noise(ep),
+            num_steps=self.cfg.num_steps,
+            **({} if guide is None else {"rtc": guide}),
         )
         chunk = self._head_chunk(out)
         actions, clipped = self._guard_chunk(chunk[0].float().cpu().numpy(), obs["state"])

@@ -31,6 +31,7 @@ from ervla.model.dit import ActionDiT, DiTContext, vlm_key_mask
 from ervla.model.flow import euler_sample, flow_loss, interpolate, sample_time, velocity_target
 from ervla.model.packing import gather_sample_kv, image_runs
 from ervla.model.readout import GridReadout, config_image_token_id, image_grids
+from ervla.model.rtc import RtcGuide, prefix_distance, rtc_euler_sample
 
 logger = logging.getLogger(__name__)
 
@@ -247,17 +248,19 @@ class ERVLA(nn.Module):
         noise: Tensor | None = None,
         num_steps: int | None = None,
         generator: torch.Generator | None = None,
+        rtc: RtcGuide | None = None,
     ) -> Tensor:
         """batch + state (B, state_dim) -> action chunk (B, T, action_dim), normalized and padded.
 
         The prefix is encoded once; the cache is prepared for the DiT once; every Euler step reuses it.
         dim_mask (action_dim,) or (B, action_dim) bool marks the embodiment's real dims (None = all): the
         padded dims come back as exact zeros. noise (B, T, action_dim) defaults to a draw from `generator`
-        (on CPU, then moved, so a seed gives the same chunk on any device).
+        (on CPU, then moved, so a seed gives the same chunk on any device). rtc: real-time chunking's
+        guided sampling towards a committed prefix (`ervla.model.rtc`; None = the plain sampler).
         """
         out = self.backbone(batch, state, compute_lm_loss=False)
         seen = self.image_readout(out, batch)
-        return self._sample(out, batch, state, dim_mask, noise, num_steps, generator, seen)
+        return self._sample(out, batch, state, dim_mask, noise, num_steps, generator, seen, rtc)
 
     @torch.no_grad()
     def predict(
@@ -269,18 +272,22 @@ class ERVLA(nn.Module):
         noise: Tensor | None = None,
         num_steps: int | None = None,
         generator: torch.Generator | None = None,
+        rtc: RtcGuide | None = None,
     ) -> dict[str, Tensor]:
         """Like `sample_actions`, plus the choice branch from the same backbone pass (when it exists):
         {"actions" (B, T, D), "choice_actions" (B, T, D) best-scored candidate, "candidates" (B, N, T, D),
-        "scores" (B, N)}."""
+        "scores" (B, N)}. With rtc the flow chunk is RTC-guided and the choice is prefix-consistent: the
+        lowest score + rtc.cfg.choice_penalty * the candidate's `prefix_distance` ("scores" stay raw)."""
         out = self.backbone(batch, state, compute_lm_loss=False)
         seen = self.image_readout(out, batch)  # one readout for both heads
-        result = {"actions": self._sample(out, batch, state, dim_mask, noise, num_steps, generator, seen)}
+        chunk = self._sample(out, batch, state, dim_mask, noise, num_steps, generator, seen, rtc)
+        result = {"actions": chunk}
         if self.choice_head is not None:
             cands, scores = self.choice_head(*self._choice_inputs(out, seen))
             if dim_mask is not None:
                 cands = cands * dim_mask.to(cands).view(-1, 1, 1, cands.shape[-1])
-            result |= {"choice_actions": select(cands, scores), "candidates": cands, "scores": scores}
+            ranked = scores if rtc is None else scores + rtc.cfg.choice_penalty * prefix_distance(cands, rtc)
+            result |= {"choice_actions": select(cands, ranked), "candidates": cands, "scores": scores}
         return result
 
     def _sample(
@@ -293,8 +300,10 @@ class ERVLA(nn.Module):
         num_steps: int | None,
         generator: torch.Generator | None,
         seen: Tensor | None,
+        rtc: RtcGuide | None = None,
     ) -> Tensor:
-        """Euler-sample the DiT on the backbone pass `out`; `seen` = `image_readout` of it (None = none)."""
+        """Euler-sample the DiT on the backbone pass `out`; `seen` = `image_readout` of it (None = none);
+        rtc: guide the samples towards a committed prefix (`ervla.model.rtc`)."""
         B = state.shape[0]
         if noise is None:
             noise = torch.randn(B, self.cfg.horizon, self.cfg.action_dim, generator=generator)
@@ -306,6 +315,8 @@ class ERVLA(nn.Module):
         cond = self._dit_cond(seen)  # no_grad: nothing to insulate
         steps = self.cfg.flow.num_steps if num_steps is None else num_steps
         velocity = lambda x, t: self.dit(x, t, state, ctx, dim_mask, cond=cond).float()  # noqa: E731
+        if rtc is not None:  # needs the DiT's gradient in x: the context stays detached (no_grad above)
+            return rtc_euler_sample(velocity, noise, steps, rtc)
         return euler_sample(velocity, noise, steps)
 
     def _dit_cond(self, seen: Tensor | None) -> Tensor | None:
