@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from ervla.cli import main
+from ervla.cli import COMMANDS, main
 from ervla.data.lerobot import write_lerobot_dataset
 from ervla.data.stats import DatasetStats
 from ervla.data.synthetic import make_episode
@@ -355,3 +355,94 @@ def test_quiet_logs_by_default_and_detail_with_v(capsys, monkeypatch):
         )
         assert "progress" in err
     setup_logging(0)
+
+
+@pytest.mark.parametrize("where", ["before", "after"])
+def test_verbose_flag_works_before_or_after_the_command(where, capsys, monkeypatch):
+    """`ervla eval ... -v` was an unrecognized-argument box; only `ervla -v eval ...` worked."""
+    import ervla.cli
+
+    seen = []
+    monkeypatch.setattr(ervla.cli, "setup_logging", seen.append)
+    argv = ["sim", "tasks", "--tasks", "drawer/basic"]
+    assert main(["-vv", *argv] if where == "before" else [*argv, "-vv"]) == 0
+    assert seen == [2] and "drawer/basic/blue_car" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("name", [c.name for c in COMMANDS])
+def test_verbose_is_stripped_anywhere_for_every_command(name):
+    from ervla.cli import _global_flags
+
+    assert _global_flags([name, "x", "-v", "--out", "o", "--verbose"]) == (
+        [name, "x", "--out", "o"],
+        2,
+        False,
+    )
+    assert _global_flags(["-v", name, "--", "-v"]) == ([name, "--", "-v"], 1, False)  # after --: text
+    assert _global_flags(["--version"]) == ([], 0, True)
+
+
+def _choices(args_type: type, field: str) -> str:
+    """The values of a Literal flag (Optional or not), sorted, as the error line lists them."""
+    import typing
+
+    hint = typing.get_type_hints(args_type)[field]
+    lits = [hint] if typing.get_origin(hint) is typing.Literal else typing.get_args(hint)  # X | None
+    values = [v for a in lits if typing.get_origin(a) is typing.Literal for v in typing.get_args(a)]
+    return ", ".join(sorted(values))
+
+
+@pytest.mark.parametrize(
+    ("argv", "args", "field", "hint", "default"),
+    [
+        (["eval", "--expert", "--head", "choise"], "EvalArgs", "head", "did you mean 'choice'? ", True),
+        (["eval", "--expert", "--executor", "ensamble"], "EvalArgs", "executor", "did you mean 'ensemble'? ",
+         False),
+        (["corpus", "build", "ds", "--out", "c", "--image-format", "gif"], "CorpusBuildArgs", "image_format",
+         "", False),
+    ],
+)  # fmt: skip
+def test_mistake_choice_typo_is_one_error_line(argv, args, field, hint, default, capsys):
+    """A Literal flag's typo was tyro's boxed 'Invalid choice' panel, not the project's `error:` line."""
+    from ervla.data.cli import CorpusBuildArgs
+    from ervla.eval.args import EvalArgs
+
+    args_type = {"EvalArgs": EvalArgs, "CorpusBuildArgs": CorpusBuildArgs}[args]
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    tail = " (or leave it out for its default)" if default else ""
+    assert error_line(capsys) == (
+        f"error: {argv[-2]} {argv[-1]!r} is not one of its choices: {hint}use one of "
+        f"{_choices(args_type, field)}{tail}"
+    )
+
+
+def test_mistake_corpus_build_refuses_an_existing_corpus_without_overwrite(
+    dataset, tmp_path, capsys, monkeypatch
+):
+    """A rebuild replaced a corpus silently (the demo's, under another name); eval refused without
+    --overwrite. Now: refused by name; --overwrite replaces it, and only once the new one is complete."""
+    out = tmp_path / "corpus"
+    assert main(["corpus", "build", str(dataset), "--out", str(out), "--name", "first"]) == 0
+    capsys.readouterr()
+    assert main(["corpus", "build", str(dataset), "--out", str(out), "--name", "second"]) == 2
+    assert error_line(capsys) == (
+        f"error: --out {out} already holds a corpus (corpus.json); pass --overwrite to replace it (the new "
+        "shards replace it only once complete), or choose another --out"
+    )
+    assert json.loads((out / "corpus.json").read_text())["name"] == "first"
+
+    import ervla.data.convert
+
+    def broken(*a, **k):
+        raise ValueError("disk full halfway")
+
+    with monkeypatch.context() as m:  # an --overwrite build that fails leaves the old corpus whole
+        m.setattr(ervla.data.convert, "checked_episodes", broken)
+        assert main(["corpus", "build", str(dataset), "--out", str(out), "--name", "x", "--overwrite"]) == 2
+    assert json.loads((out / "corpus.json").read_text())["name"] == "first"
+    assert main(["corpus", "build", str(dataset), "--out", str(out), "--name", "second", "--overwrite"]) == 0
+    assert json.loads((out / "corpus.json").read_text())["name"] == "second"
+    (tmp_path / "empty").mkdir()  # an empty folder (made by hand, or by mkdir -p) is not a corpus to keep
+    assert main(["corpus", "build", str(dataset), "--out", str(tmp_path / "empty")]) == 0

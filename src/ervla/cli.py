@@ -3,18 +3,21 @@
 The commands only parse and dispatch; the work lives in library modules so that it can be called from
 Python and tested without a shell. A user's mistake (a missing folder, a typo'd task, a badly typed
 --set) is one line on stderr that names the fix, and a non-zero exit code; never a traceback.
-Global flags, before the command: `-v` / `--verbose` (more log detail, third-party libraries included),
-`--version`.
+Global flags: `-v` / `-vv` / `--verbose` (more log detail, third-party libraries included) anywhere on
+the line, before or after the command (`ervla -v eval ...` = `ervla eval ... -v`); `--version` before it.
+A choice flag given a value outside its choices (`--head choise`) is one `error:` line that names the flag,
+the valid values and the nearest one, like the other mistakes (tyro would draw a box).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
 import logging
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Union
@@ -195,21 +198,73 @@ def _version() -> str:
         return ervla.__version__
 
 
+def _verbosity(token: str) -> int:
+    """How much `token` raises the verbosity: -v / --verbose 1, -vv 2, ...; any other token 0."""
+    if token == "--verbose":
+        return 1
+    return len(token) - 1 if len(token) > 1 and token[0] == "-" and set(token[1:]) == {"v"} else 0
+
+
 def _global_flags(argv: list[str]) -> tuple[list[str], int, bool]:
-    """Strip -v/-vv/--verbose and --version that come before the command."""
-    verbose, show_version, rest = 0, False, list(argv)
-    while rest and rest[0].startswith("-") and rest[0] not in ("-h", "--help"):
-        flag = rest[0]
-        if flag in ("-v", "--verbose"):
-            verbose += 1
-        elif flag.startswith("-v") and set(flag[1:]) == {"v"}:
-            verbose += len(flag) - 1
-        elif flag == "--version":
+    """Strip -v/-vv/--verbose wherever they stand (up to a `--`), and --version before the command.
+
+    No command has a -v of its own, and the parser reads a token that starts with "-" as a flag, never as
+    a value, so a -v after the command can only mean verbosity: users put it at the end of a command line
+    they already typed, as with most tools."""
+    verbose, show_version, rest = 0, False, []
+    for i, token in enumerate(argv):
+        if token == "--":  # what follows is positional text, kept as given
+            rest += argv[i:]
+            break
+        if n := _verbosity(token):
+            verbose += n
+        elif token == "--version" and not rest:
             show_version = True
         else:
-            break
-        rest.pop(0)
+            rest.append(token)
     return rest, verbose, show_version
+
+
+def _choice_message(flag: str, value: str, choices: tuple[str, ...]) -> str:
+    """'--head 'choise' is not one of its choices: did you mean 'choice'? use one of choice, flow'."""
+    import difflib
+
+    # sorted: tyro's order varies from run to run; its "None" of an Optional flag is the flag's default
+    shown = sorted(c for c in choices if c != "None")
+    close = difflib.get_close_matches(value, shown, n=1, cutoff=0.6)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    rest = " (or leave it out for its default)" if "None" in choices else ""
+    return f"{flag} {value!r} is not one of its choices: {hint}use one of {', '.join(shown)}{rest}"
+
+
+class _ChoiceError(Exception):
+    """Raised from tyro's parse-error hook to take an invalid choice over (its message is the line)."""
+
+
+@contextlib.contextmanager
+def _one_line_choice_errors() -> Iterator[None]:
+    """tyro's boxed 'Invalid choice' panel of every Literal / Enum flag -> one `error:` line, exit 2.
+
+    tyro >= 1.0 offers a hook that fires before it renders a parse error (`tyro._errors.on_parse_error`, an
+    experimental module of tyro's, not of ours); where it is missing (older tyro) its box stays."""
+    try:
+        errors = importlib.import_module("tyro._errors")
+        on_parse_error, invalid_choice = errors.on_parse_error, errors.InvalidChoice
+    except (ImportError, AttributeError):
+        yield
+        return
+
+    def take_over(event: object) -> None:
+        if isinstance(event, invalid_choice):
+            flag = event.argument.display_name()  # type: ignore[attr-defined]
+            raise _ChoiceError(_choice_message(flag, event.value, event.choices))  # type: ignore[attr-defined]
+
+    try:
+        with on_parse_error(take_over):
+            yield
+    except _ChoiceError as e:
+        log.error("%s", e)
+        raise SystemExit(EXIT_USAGE) from None
 
 
 def _from_hub(args: object) -> object:
@@ -235,9 +290,11 @@ def parse(argv: list[str]) -> object:
     if argv[:2] == ["annotate", "viz"]:
         # `ervla annotate DATASET` takes a positional dataset, so `viz` cannot be a sibling subcommand in
         # tyro's grammar; it is dispatched here instead.
-        return tyro.cli(AnnotateVizArgs, args=argv[2:], prog="ervla annotate viz")
+        with _one_line_choice_errors():
+            return tyro.cli(AnnotateVizArgs, args=argv[2:], prog="ervla annotate viz")
     description = f"ERVLA {_version()}: data, annotation, training, evaluation, serving. -v: more logs."
-    return tyro.cli(Command, args=argv, prog="ervla", description=description)
+    with _one_line_choice_errors():
+        return tyro.cli(Command, args=argv, prog="ervla", description=description)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -28,7 +28,7 @@ class CorpusBuildArgs:
     """Write training shards from a dataset and its Embodied-CoT annotations (for `ervla train --corpus`)."""
 
     dataset: tyro.conf.Positional[Path]  # LeRobot folder (v3.0/v2.1), HDF5 demo file, or a Hub dataset id
-    out: Path  # shard folder to write (replaced atomically when it exists)
+    out: Path  # shard folder to write; one that exists and is not empty is refused without --overwrite
     name: str | None = None  # corpus label in logs and metrics; default: the dataset folder's name
     spec: str | None = None  # embodiment spec: built-in name or YAML/JSON path (ervla datasets need none)
     annotations: Path | None = None  # annotation folder; default <dataset>/annotations/ecot when present
@@ -37,6 +37,9 @@ class CorpusBuildArgs:
     image_format: Literal["jpeg", "png"] = "jpeg"  # frame encoding in the shards (png: lossless, larger)
     skip_invalid: bool = True  # skip (and count) invalid episodes instead of stopping at the first one
     push_to_hub: str | None = None  # then upload the shard folder to this Hub dataset repo (org/name)
+    # replace an existing --out: the new shards are built beside it and swapped in only once complete, so
+    # a failed or interrupted build leaves the old corpus as it was
+    overwrite: bool = False
 
 
 @dataclass(frozen=True)
@@ -125,6 +128,21 @@ def annotations_dir(args: CorpusBuildArgs) -> Path | None:
     return default if default.is_dir() else None
 
 
+def check_out(args: CorpusBuildArgs) -> None:
+    """Refuse an --out that exists and is not empty unless --overwrite (as `ervla eval --out` does): a
+    rebuild used to replace a corpus silently, the demo's included (under another name)."""
+    out = args.out
+    if args.overwrite or not out.exists() or (out.is_dir() and not any(out.iterdir())):
+        return
+    what = (
+        "a corpus (corpus.json)" if (out / "corpus.json").is_file() else "files" if out.is_dir() else "a file"
+    )
+    raise FileExistsError(
+        f"--out {out} already holds {what}; pass --overwrite to replace it (the new shards replace it only "
+        "once complete), or choose another --out"
+    )
+
+
 def run_corpus_build(args: CorpusBuildArgs) -> int:
     """Build the shards; returns the exit code."""
     from ervla.annotate.schema import load_annotations
@@ -132,6 +150,7 @@ def run_corpus_build(args: CorpusBuildArgs) -> int:
 
     if not args.dataset.exists():
         raise FileNotFoundError(f"DATASET {args.dataset} does not exist; give a LeRobot folder or HDF5 file")
+    check_out(args)  # before any work; again under the folder's lock below
     ann_dir = annotations_dir(args)
     annotations = load_annotations(ann_dir, by="id") if ann_dir is not None else None
     source = {}
@@ -155,6 +174,7 @@ def run_corpus_build(args: CorpusBuildArgs) -> int:
         kwargs["views"] = args.views
     # one writer per shard folder: two builds there would race on its temporary and its final rename
     with output_lock(args.out, "ervla corpus build", flag="--out"):
+        check_out(args)  # another build may have finished there since the first check
         out = convert_dataset(
             args.dataset, str(args.out), name, spec=args.spec, skip_invalid=args.skip_invalid, **kwargs
         )
