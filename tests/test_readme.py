@@ -109,13 +109,17 @@ def test_every_ervla_command_parses(argv):
 
 @pytest.fixture
 def demo_layout(tmp_path, monkeypatch, tiny_backbone_dir):
-    """cwd with runs/demo/dataset (2 synthetic annotated-free episodes) and runs/demo/tiny-backbone."""
+    """cwd with what `make demo` leaves that the pages use: runs/demo/dataset (2 synthetic annotation-free
+    episodes), its corpus runs/demo/corpus (so a page that rebuilt it in place would be refused, as it is
+    after a real `make demo`) and runs/demo/tiny-backbone."""
+    from ervla.data.corpus import convert_dataset
     from ervla.data.lerobot import write_lerobot_dataset
     from ervla.data.synthetic import make_episode
 
     monkeypatch.chdir(tmp_path)
     eps = [make_episode(seed=i, length=8, image_size=(32, 32), episode_id=str(i)) for i in range(2)]
     write_lerobot_dataset(eps, tmp_path / "runs/demo/dataset")
+    convert_dataset(tmp_path / "runs/demo/dataset", str(tmp_path / "runs/demo/corpus"), "demo")
     (tmp_path / "runs/demo/tiny-backbone").symlink_to(tiny_backbone_dir)
     return tmp_path
 

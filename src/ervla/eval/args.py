@@ -37,7 +37,9 @@ class EvalArgs:
     # "all", a family, "<family>/<tier>", task ids; several joined by ","; None = the tasks the checkpoint
     # was trained on (its trained_for.json), "all" where it records none
     tasks: str | None = None
-    # episodes per task and perturbation setting; None = 10 on the tabletop, 50 on LIBERO (its standard)
+    # episodes PER TASK and perturbation setting, as LIBERO's protocol and openpi count them (not a total
+    # as in `ervla sim generate`): --tasks drawer/basic (5 tasks) --episodes 5 runs 25, twice that with
+    # --perturbations "none;camera=1"; the total is logged first; None = 10 on the tabletop, 50 on LIBERO
     episodes: int | None = None
     seed: int = 0  # episode j uses seed + j
     perturbations: str = ""  # e.g. "camera=0.5,lighting=1"; sweep settings joined by ";" ("none;camera=1")
@@ -103,6 +105,17 @@ def with_benchmark_defaults(args: EvalArgs, libero: bool) -> EvalArgs:
     else:
         want = TABLETOP_DEFAULTS
     return replace(args, **{k: v for k, v in want.items() if getattr(args, k) is None})
+
+
+def total_episodes_line(per_task: int, tasks: int, settings: int | None = None) -> str:
+    """'50 episodes in all: --episodes 5 per task and perturbation setting x 5 tasks x 2 settings' (logged
+    before a run: --episodes counts per task here, a total in `ervla sim generate`); settings None: LIBERO,
+    whose variants are tasks."""
+    per = "per task" if settings is None else "per task and perturbation setting"
+    total = per_task * tasks * (settings or 1)
+    line = f"{total} episode{'s' * (total != 1)} in all: --episodes {per_task} {per} x {tasks} task"
+    line += "s" * (tasks != 1)
+    return line + (f" x {settings} settings" if settings and settings > 1 else "")
 
 
 def task_error(text: str) -> str | None:

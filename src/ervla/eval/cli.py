@@ -11,6 +11,7 @@ from ervla.eval.args import (
     output_dir,
     policy_settings,
     split_list,
+    total_episodes_line,
     with_benchmark_defaults,
     with_checkpoint_setting,
 )
@@ -93,6 +94,9 @@ def _run_eval(args: EvalArgs) -> int:
         instructions=args.instructions,
     )
     refs = [r for r in split_list(args.references) if not (args.expert and r == "expert")]
+    jobs = cfg.jobs()  # --episodes counts per task and setting: say the total before the estimate
+    n_tasks, n_settings = len({spec.task_id for _, spec, _ in jobs}), len({s for s, _, _ in jobs})
+    log.info("%s", total_episodes_line(cfg.episodes, n_tasks, n_settings))
     est = estimate_cost(policy, cfg)
     log.info(
         "cost estimate: %d episodes, at most %d steps and %d queries; measured %.3f s/step, %.3f s/query "

@@ -35,7 +35,9 @@ class GenerateArgs:
 
     family: str = "drawer"  # task family: "drawer", "clearing", or "all"
     tier: str = "basic"  # tier: "basic", "distractors", "semantic", "long_horizon", or "all"
-    episodes: int = 10  # number of demonstrations to write
+    # demonstrations in total: the dataset's size, as LeRobot's record counts it (the selected tasks take
+    # turns, so each gets about episodes / tasks); `ervla eval --episodes` counts per task and setting instead
+    episodes: int = 10
     seed: int = 0  # seed of episode 0; episode i uses seed + i
     out: Path = Path("runs/sim/dataset")  # output folder (a LeRobot v3 dataset)
     workers: int = 1  # parallel worker processes (1 = run in this process)
@@ -170,6 +172,17 @@ def _check(args: GenerateArgs) -> None:
         )
 
 
+def episodes_line(episodes: int, tasks: int) -> str:
+    """'5 demonstrations in total (--episodes is the dataset's size, not a count per task: its 3 tasks take
+    turns, 2 or 1 each)': what --episodes means here, where `ervla eval --episodes` counts per task."""
+    lo, extra = divmod(episodes, tasks)
+    each = f"{lo} each" if not extra else f"{lo + 1} or {lo} each" if lo else f"1 for {extra} of them"
+    turns = "its one task" if tasks == 1 else f"its {tasks} tasks take turns, {each}"
+    plural = "s" if episodes != 1 else ""
+    why = "--episodes is the dataset's size, not a count per task"
+    return f"{episodes} demonstration{plural} in total ({why}: {turns})"
+
+
 def _episodes(args: GenerateArgs, bar) -> Iterator[Episode]:
     """Episodes 0..N-1 in order; with workers > 1 at most 2 per worker are in flight (bounded memory)."""
     if args.workers == 1:
@@ -197,10 +210,11 @@ def generate(args: GenerateArgs) -> Path:
 
     _check(args)
     args = replace(args, out=Path(args.out), image_size=tuple(args.image_size))
+    noise = f", action noise {args.action_noise * 1000:g} mm" if args.action_noise else ""
     log.info(
-        "generating %d %s demonstrations (seed %d, %d worker(s)%s) -> %s",
-        args.episodes, args.tasks or f"{args.family}/{args.tier}", args.seed, args.workers,
-        f", action noise {args.action_noise * 1000:g} mm" if args.action_noise else "", args.out,
+        "generating %s of %s (seed %d, %d worker(s)%s) -> %s",
+        episodes_line(args.episodes, len(args_tasks(args))), args.tasks or f"{args.family}/{args.tier}",
+        args.seed, args.workers, noise, args.out,
     )  # fmt: skip
     with progress_bar(
         total=args.episodes, desc=f"sim {args.tasks or args.family + '/' + args.tier}", unit="ep"
