@@ -9,7 +9,9 @@ settle steps and step caps; the official protocol is 50 init states per task (ho
 speed part steps one task with two 128x128 cameras for `--speed-steps` random-free no-op-ish actions, with
 the floor reflections on (as reported numbers must be) and off (development), and prints the ratio.
 Envs run in worker processes (`ervla.eval.libero.worker`) in .libero/venv (scripts/setup_libero.sh).
-Other suites: `--suites libero_goal,libero_10`; a task whose goal no expert handles is listed as such.
+Other suites: `--suites libero_goal,libero_10`; a task whose goal no expert handles (libero_goal/0: open the
+drawer) is listed as "unsupported: <reason>", counted apart from the success rate, and the run goes on; the
+exit code is 1 only when no task ran at all.
 
 Measured 2026-12-15 (one shared core): libero_object 60/60 and libero_spatial 60/60 (inits 0-5, earlier
 sessions); libero_goal inits 0-1: 12/20 with pick-and-place alone (open drawer, drawer + bowl, push plate:
@@ -39,11 +41,8 @@ def _expert_success(suite: str, tasks: str, inits: int) -> list[dict]:
         row = rows.setdefault(task.task_id, {"task": task.task_id, "ok": 0, "n": 0, "steps": [], "why": ""})
         row["name"] = task.name
         cfg = LiberoEvalConfig(tasks=task.task_id, episodes=inits, render=False, progress=False)
-        try:
-            res = evaluate_libero(LiberoExpertPolicy, cfg)
-        except ValueError as e:  # a goal the expert has no behaviour for: counted as failures, named
-            row["n"], row["why"] = inits, str(e)
-            continue
+        res = evaluate_libero(LiberoExpertPolicy, cfg)  # a task it cannot do: res.unsupported, no records
+        row["why"] = res.unsupported.get(task.task_id, "")
         for r in res.records:
             row["ok"] += int(r.success)
             row["n"] += 1
@@ -53,11 +52,14 @@ def _expert_success(suite: str, tasks: str, inits: int) -> list[dict]:
     print(f"{'task':<22} {'success':>8} {'mean steps':>11}  name")
     for row in rows.values():
         steps = f"{np.mean(row['steps']):.0f}" if row["steps"] else "-"
-        print(f"{row['task']:<22} {row['ok']:>3}/{row['n']:<4} {steps:>11}  {row['name'][:60]}")
+        success = f"{row['ok']:>3}/{row['n']:<4}" if not row["why"] else f"{'unsupported':>8}"
+        print(f"{row['task']:<22} {success} {steps:>11}  {row['name'][:60]}")
         if row["why"]:
-            print(f"{'':<22} no expert behaviour: {row['why'][:120]}")
+            print(f"{'':<22} unsupported: {row['why'][:120]}")
     ok, n = sum(r["ok"] for r in rows.values()), sum(r["n"] for r in rows.values())
-    print(f"{suite} total: {ok}/{n} = {ok / max(n, 1):.0%}")
+    skipped = sum(bool(r["why"]) for r in rows.values())
+    note = f" ({skipped} of {len(rows)} tasks unsupported, not counted)" if skipped else ""
+    print(f"{suite} total: {ok}/{n} = {ok / max(n, 1):.0%}{note}")
     return list(rows.values())
 
 
@@ -99,12 +101,16 @@ def main(argv: list[str] | None = None) -> int:
     from ervla.eval.libero.worker import default_python
 
     print(f"LIBERO benchmark (workers: {default_python()})")
+    ran = 0  # episodes that ran, over every suite
     if not args.skip_experts:
         for suite in filter(None, args.suites.split(",")):
-            _expert_success(suite.strip(), args.tasks, args.inits)
+            ran += sum(r["n"] for r in _expert_success(suite.strip(), args.tasks, args.inits))
     if args.speed_steps > 0:
         _speed(args.speed_task, args.speed_steps)
-    return 0
+        ran += 1
+    if not ran:
+        print("nothing ran: every selected task is unsupported (see above)", file=sys.stderr)
+    return 0 if ran else 1
 
 
 if __name__ == "__main__":

@@ -69,6 +69,8 @@ def build_report(result, references: Mapping[str, Any] | None = None) -> dict:
         "wall_s": float(result.wall_s),
         "stops": _stops(result.records),
     }
+    if getattr(result, "unsupported", None):  # LIBERO tasks the policy cannot attempt: {task id: reason}
+        rep["unsupported"] = dict(result.unsupported)
     rep["references"] = {
         name: {"summary": aggregate(ref.records), "records": [_as_dict(r) for r in ref.records]}
         for name, ref in (references or {}).items()

@@ -18,7 +18,7 @@ log = logging.getLogger(__name__)
 
 def run_libero_eval(args) -> int:
     """Evaluate `args` (an `ervla.eval.args.EvalArgs`) on LIBERO; returns the exit code."""
-    from ervla.eval.args import load_policy, output_dir, split_list
+    from ervla.eval.args import load_policy, output_dir, split_list, total_episodes_line
     from ervla.eval.libero.env import CAMERAS
     from ervla.eval.libero.expert import LiberoExpertPolicy
     from ervla.eval.libero.protocol import LiberoEvalConfig, evaluate_libero, protocol_line
@@ -66,12 +66,17 @@ def run_libero_eval(args) -> int:
     policy = LiberoExpertPolicy if args.expert else load_policy(args)
     if not args.expert and args.num_envs > 1:
         raise ValueError("--num-envs > 1 with a checkpoint: LIBERO workers share one policy; use 1")
-    log.info("LIBERO: %d tasks x %d episodes (step caps by suite)", len(tasks), cfg.episodes)
+    log.info("LIBERO: %s (step caps by suite)", total_episodes_line(cfg.episodes, len(tasks)))
     result = evaluate_libero(policy, cfg)
+    skipped = [f"{t}: unsupported: {why}" for t, why in result.unsupported.items()]
+    if not result.records:  # every task unsupported: nothing ran, so there is no report to write
+        raise ValueError(f"none of the {len(tasks)} task(s) ran; " + "; ".join(skipped))
     name = "LIBERO scripted expert" if args.expert else f"LIBERO {args.checkpoint}"
     paths = write_report(result, out, title=f"SR / PS: {name}")
     remove_leftovers(out, before)  # --overwrite replaces the whole folder: no old video stays beside it
     print(format_summary(result.summary()))
+    if skipped:  # reported and counted, outside SR / PS (report.json: "unsupported")
+        print(f"{len(skipped)} of {len(tasks)} tasks unsupported, not in SR / PS:", *skipped, sep="\n  ")
     print(protocol_line(cfg.protocol()))  # "standard" or every deviation, as report.json records it
     log.info("wrote %s (%.1f s)", paths["report"], result.wall_s)
     return 0

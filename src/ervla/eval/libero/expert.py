@@ -32,6 +32,7 @@ from ervla.eval.libero.panda import (
     POS_SCALE,
     ROT_SCALE,
 )
+from ervla.eval.libero.protocol import UnsupportedTask
 
 log = logging.getLogger(__name__)
 
@@ -202,8 +203,8 @@ class LiberoExpert:
     def __init__(self, priv: dict, config: LiberoExpertConfig = LiberoExpertConfig()):
         self.cfg = config
         goal = [g for g in priv["goal"] if len(g) == 3 and g[0].lower() in ("in", "on")]
-        if not goal:
-            raise ValueError(
+        if not goal:  # a task the expert cannot do: reported as unsupported, the run goes on
+            raise UnsupportedTask(
                 f"the LIBERO expert handles (In|On obj target) goals; this task's goal is {priv['goal']}"
             )
         _, self.obj, self.target = goal[0]
@@ -392,7 +393,8 @@ class LiberoExpertPolicy:
 
     A goal of several predicates (libero_10: "turn on the stove and put the moka pot on it") runs one expert
     per predicate in the bddl's order, skipping those that already hold and those no expert handles (Open /
-    Close); a task none of whose predicates has an expert raises ValueError naming its goal."""
+    Close); a task none of whose predicates has an expert raises `UnsupportedTask` naming its goal (the
+    evaluation reports it unsupported and goes on)."""
 
     views: tuple[str, ...] = ()  # cameras it consumes: none
 

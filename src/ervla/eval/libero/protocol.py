@@ -147,6 +147,12 @@ def protocol_line(protocol: dict) -> str:
 PolicyFactory = Callable[[Any], Any]  # env -> policy, called once per task and worker
 
 
+class UnsupportedTask(ValueError):
+    """A policy cannot attempt this task at all (the scripted expert has no behaviour for its goal, e.g.
+    libero_goal/0's "open the drawer"): `evaluate_libero` reports the task as unsupported, with this
+    message as the reason, and goes on with the others."""
+
+
 def run_libero_episode(
     env, policy, episode: int, cfg: LiberoEvalConfig, video_path: Path | None = None
 ) -> dict:
@@ -195,6 +201,8 @@ def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_fact
 
     A shared policy object needs num_workers=1 (it is reset between episodes); with several workers give a
     factory. env_factory(task, env_config) overrides how envs are made (default: worker subprocesses).
+    A task whose policy raises `UnsupportedTask` has no records; its reason is in `result.unsupported`
+    {task id: reason} (report.json's "unsupported") and the other tasks run as usual.
     -> `ervla.eval.runner.EvalResult` (write it with `ervla.eval.report.write_report`).
     """
     from ervla.eval.libero.worker import LiberoWorkerEnv
@@ -208,6 +216,7 @@ def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_fact
     for ti in range(len(tasks)):
         jobs.put(ti)
     results: dict[tuple[int, int], Any] = {}
+    unsupported: dict[str, str] = {}  # task id -> why its policy cannot attempt it
     errors: list[BaseException] = []
     lock = threading.Lock()
     bar = _bar(len(tasks) * cfg.episodes, cfg.progress)
@@ -235,6 +244,15 @@ def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_fact
                             bar.set_postfix_str(f"SR {n_ok}/{len(results)}")
                             bar.update(1)
                     log.debug("%s episode %d: %s", task.task_id, j, rec)
+            except UnsupportedTask as e:  # a property of the task, not of an episode: skip all of them
+                log.warning("%s unsupported: %s", task.task_id, e)
+                with lock:
+                    unsupported[task.task_id] = str(e)
+                    done = [k for k in results if k[0] == ti]
+                    for k in done:
+                        del results[k]
+                    if bar is not None:
+                        bar.update(cfg.episodes - len(done))
             except BaseException as e:
                 errors.append(e)
             finally:
@@ -255,6 +273,7 @@ def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_fact
         raise errors[0]
     result = EvalResult(cfg, [results[k] for k in sorted(results)])
     result.wall_s = time.perf_counter() - t0
+    result.unsupported = {t.task_id: unsupported[t.task_id] for t in tasks if t.task_id in unsupported}
     return result
 
 
