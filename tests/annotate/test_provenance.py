@@ -83,7 +83,8 @@ def test_resume_over_a_changed_dataset_reannotates_exactly_the_changed_episodes(
     # and the corpus then builds: the rewritten frames.parquet holds the new fingerprint
     assert main(["corpus", "build", str(root), "--out", str(tmp_path / "c")]) == 0
     source = json.loads((tmp_path / "c" / "corpus.json").read_text())["source"]
-    assert sorted(source) == ["annotations_fingerprint", "dataset_fingerprint"]  # what train --resume checks
+    # what train --resume checks, and who wrote the plans (flagged at train start)
+    assert sorted(source) == ["annotations_fingerprint", "dataset_fingerprint", "plan_sources"]
 
 
 def test_corpus_build_refuses_annotations_of_a_changed_dataset(annotated, tmp_path, capsys):

@@ -24,7 +24,9 @@ def test_pretrain_preset_is_the_paper_table():
     )  # fmt: skip
     assert c.model.processor.p_cot == 0.5 and c.sample_config().augment.max_pixels == 90_000
     weights = {e.name: e.weight for e in c.data.corpora}
-    assert weights == {"agibot": 0.518, "droid": 0.180, "fractal": 0.120, "bridge": 0.100, "molmoact": 0.082}
+    robots = {"agibot": 0.518, "droid": 0.180, "fractal": 0.120, "bridge": 0.100, "molmoact": 0.082}
+    assert weights == {**robots, "ecot-vqa": 0.05}  # + the auxiliary VQA (issue 26 item 6)
+    assert {e.name for e in c.data.val_corpora} == set(robots)  # validation measures actions
 
 
 def test_post_training_presets():

@@ -35,6 +35,9 @@ class CorpusBuildArgs:
     no_annotations: bool = False  # write shards without CoT even if annotations exist
     views: tuple[str, ...] = ()  # cameras to keep; () = all
     image_format: Literal["jpeg", "png"] = "jpeg"  # frame encoding in the shards (png: lossless, larger)
+    # rotation format of the state's rotation blocks; rot6d is what the embedded simulator sends, euler_xyz
+    # what vlabench-post's delta actions read (its data.state_rotation refuses a corpus written otherwise)
+    state_rotation: Literal["rot6d", "euler_xyz", "axis_angle", "quat_xyzw"] = "rot6d"
     skip_invalid: bool = True  # skip (and count) invalid episodes instead of stopping at the first one
     push_to_hub: str | None = None  # then upload the shard folder to this Hub dataset repo (org/name)
     # replace an existing --out: the new shards are built beside it and swapped in only once complete, so
@@ -128,6 +131,17 @@ def annotations_dir(args: CorpusBuildArgs) -> Path | None:
     return default if default.is_dir() else None
 
 
+def plan_sources(ann_dir: Path) -> dict[str, int]:
+    """Episodes per plan provenance of an annotation folder: {"vlm": n, "rule": n, "fallback": n} (a rule
+    planner wrote "rule" and "fallback" plans, the latter after a VLM failed); "unknown" for episode files
+    written before provenance was recorded."""
+    from collections import Counter
+
+    from ervla.annotate.schema import iter_documents
+
+    return dict(Counter((d.get("plan") or {}).get("source") or "unknown" for d in iter_documents(ann_dir)))
+
+
 def check_out(args: CorpusBuildArgs) -> None:
     """Refuse an --out that exists and is not empty unless --overwrite (as `ervla eval --out` does): a
     rebuild used to replace a corpus silently, the demo's included (under another name)."""
@@ -162,6 +176,7 @@ def run_corpus_build(args: CorpusBuildArgs) -> int:
         recorded = annotation_fingerprints(ann_dir)
         check_annotations_match(open_source(args.dataset, args.spec), recorded, ann_dir, args.dataset)
         source["annotations_fingerprint"] = annotations_digest(ann_dir)
+        source["plan_sources"] = plan_sources(ann_dir)  # who wrote the plans: flagged at train start
     if annotations is None:
         logger.warning(
             "no annotations for %s (run `ervla annotate %s` first for CoT); shards carry actions only",
@@ -170,6 +185,7 @@ def run_corpus_build(args: CorpusBuildArgs) -> int:
         )
     name = args.name or args.dataset.stem
     kwargs: dict = {"annotations": annotations, "image_format": args.image_format, "source": source}
+    kwargs["state_rotation"] = args.state_rotation
     if args.views:
         kwargs["views"] = args.views
     # one writer per shard folder: two builds there would race on its temporary and its final rename

@@ -134,8 +134,15 @@ def check_inputs(cfg: TrainConfig, resuming: bool = False) -> None:
                 demo = "run `make demo` first (it writes this corpus), or " if p == Path(DEMO_CORPUS) else ""
                 raise FileNotFoundError(
                     f"{field}[{i}] ({e.name!r}): {p} {why}; {demo}build shards with `ervla corpus build "
-                    f"DATASET --out {p}` or pass --corpus DIR"
+                    f"DATASET --out {p}` (auxiliary VQA: `ervla corpus vqa SHARDS... --out {p}`) or pass "
+                    "--corpus DIR"
                 )
+    from ervla.train.corpus_checks import check_state_rotation, local_corpus_meta
+
+    entries = (*d.corpora, *d.val_corpora)
+    check_state_rotation(
+        d.state_rotation, ((e.name, e.path, local_corpus_meta(e.path, META_FILE)) for e in entries)
+    )
     if resuming:  # weights come from the checkpoint
         return
     model_id = cfg.model.backbone.model_id

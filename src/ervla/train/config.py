@@ -74,6 +74,10 @@ class DataConfig:
     # decoded parquet row groups kept per loader process (LRU), split evenly over the corpora: a random-
     # access sampler re-reads a group it evicted (learn-cpu's 150 MB corpus: 1.6x faster batches at 512)
     row_group_cache_mib: float = 512.0
+    # the rotation format of the corpus state that this recipe's deltas read (vlabench-post: "euler_xyz",
+    # Euler targets minus the state's Euler dims); a corpus that records another is refused at train start
+    # (`ervla.train.corpus_checks`); None = any
+    state_rotation: Literal["axis_angle", "euler_xyz", "quat_xyzw", "rot6d"] | None = None
 
     def __post_init__(self) -> None:
         if not self.row_group_cache_mib >= 0:
@@ -355,12 +359,14 @@ def libero_post() -> TrainConfig:
 def vlabench_post() -> TrainConfig:
     """Post-training on VLABench CoT data: horizon 10, delta EE actions from absolute EE targets (pos + Euler
     dims minus the current state, Euler wrapped), `use_ideal_length` (appendix C). The shards must be
-    written with state_rotation="euler_xyz" so state dims 3..5 are Euler angles like the actions'."""
+    written with state_rotation="euler_xyz" (`ervla corpus build --state-rotation euler_xyz`) so state dims
+    3..5 are Euler angles like the actions'; data.state_rotation refuses any other at train start."""
     delta = DeltaConfig(action_dims=(0, 1, 2, 3, 4, 5), state_dims=(0, 1, 2, 3, 4, 5), wrap_dims=(3, 4, 5))
     return TrainConfig(
         model=_paper_model(10),
         data=DataConfig(
             corpora=(CorpusEntry("vlabench", "data/corpus/vlabench", 1.0),),
+            state_rotation="euler_xyz",  # the deltas' state dims 3..5 (`ervla corpus build --state-rotation`)
             sample=SampleConfig(horizon=10, use_ideal_length=True, delta=delta),
         ),
         optim=OptimConfig(warmup_steps=1000),
@@ -370,14 +376,24 @@ def vlabench_post() -> TrainConfig:
     )
 
 
+# The auxiliary vision-language data of pre-training: the paper mixes "a small amount of general VLM
+# instruction data" "at a small ratio" (appendix, pre-training data table) and states no number; 0.05 beside
+# the robot weights' total of 1.0 is ours. The entry is the embodied VQA `ervla corpus vqa` builds from the
+# robot corpora (`ervla.data.vqa`); change or drop it with --set data.corpora='[...]' (docs/training.md)
+PRETRAIN_VQA = CorpusEntry("ecot-vqa", "data/corpus/ecot-vqa", 0.05)
+
+
 def pretrain_mixture() -> TrainConfig:
     """Appendix C table: Qwen3-VL-4B, T = 30, 60-d, N = 5, 36 DiT layers, p_cot 0.5, 90k pixels, 120k steps,
     batch 64, LR 5e-5, warmup 2000, clip 1.0, bf16, DeepSpeed, checkpoint 20k / validation 10k, the
-    five-corpus mixture, packed rows of 17,600 tokens."""
+    five-corpus mixture co-trained with auxiliary VQA (`PRETRAIN_VQA`), packed rows of 17,600 tokens.
+    Validation measures the robot corpora (a VQA sample has no action to measure)."""
+    robots = tuple(CorpusEntry(n, f"data/corpus/{n}", w) for n, w in PRETRAIN_MIXTURE_WEIGHTS.items())
     return TrainConfig(
         model=get_preset("pretrain-mixture"),
         data=DataConfig(
-            corpora=tuple(CorpusEntry(n, f"data/corpus/{n}", w) for n, w in PRETRAIN_MIXTURE_WEIGHTS.items()),
+            corpora=(*robots, PRETRAIN_VQA),
+            val_corpora=robots,
             sample=SampleConfig(horizon=30),
             num_workers=4,
             packing=PackConfig(enabled=True, max_tokens=17_600),

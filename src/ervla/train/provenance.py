@@ -5,7 +5,8 @@ A checkpoint's train_state/trainer.json lists every training corpus with its con
 of episodes.parquet). Resuming onto a corpus whose fingerprint differs is refused: the checkpoint's
 normalization stats were computed on the old content and the sampler's size and permutation follow the old
 frame count, so the run would continue on other data than it reports. Checkpoints written before
-fingerprints were recorded carry none and resume unchecked.
+fingerprints were recorded carry none and resume unchecked. Each entry also records who wrote the corpus's
+plans (`ervla.train.corpus_checks.plan_sources`).
 """
 
 from __future__ import annotations
@@ -15,13 +16,21 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ervla.train.corpus_checks import plan_sources
+
 logger = logging.getLogger(__name__)
 
 
 def corpus_records(corpora: Sequence[Any], entries: Sequence[Any]) -> list[dict[str, Any]]:
-    """[{name, path, fingerprint}] of the training corpora (fingerprint None for corpora without one)."""
+    """[{name, path, fingerprint, plan_sources}] of the training corpora (fingerprint None for corpora
+    without one; plan_sources: episodes per plan provenance, None where the corpus records none)."""
     return [
-        {"name": e.name, "path": str(e.path), "fingerprint": getattr(c, "fingerprint", None)}
+        {
+            "name": e.name,
+            "path": str(e.path),
+            "fingerprint": getattr(c, "fingerprint", None),
+            "plan_sources": plan_sources(getattr(c, "meta", None)),
+        }
         for c, e in zip(corpora, entries, strict=True)
     ]
 

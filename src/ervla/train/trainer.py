@@ -69,6 +69,7 @@ from ervla.train.checkpoint_sharded import (
     save_fsdp_state,
 )
 from ervla.train.config import TrainConfig
+from ervla.train.corpus_checks import check_state_rotation, flag_rule_plans
 from ervla.train.ema import EMA, LIVE_FILE, restore_live
 from ervla.train.fast_fit import fit_fast_for_run
 from ervla.train.plan import FIT_MARGIN, GIB
@@ -449,6 +450,13 @@ class Trainer:
         corpora = [open_corpus(e.path, cache) for e in d.corpora]  # shard folders and action-free VQA corpora
         if not corpora:
             raise ValueError("data.corpora is empty; give at least one CorpusEntry(name, path, weight)")
+        metas = [
+            (e.name, e.path, getattr(c, "meta", None) if c.kind != VQA_KIND else None)
+            for e, c in zip(d.corpora, corpora, strict=True)
+        ]
+        check_state_rotation(d.state_rotation, metas)  # the convention the recipe's deltas read
+        if self.acc.is_main_process:
+            flag_rule_plans((name, meta) for name, _, meta in metas)  # plans a rule, not a VLM, wrote
         if isinstance(self.model, ERVLA):  # before the optimizer is built: a frozen VLM is not decayed
             self.model.freeze_untrained_vlm(any(c.kind == VQA_KIND for c in corpora))
         sample_cfg = cfg.sample_config()  # the image cap resolved to the processor's
