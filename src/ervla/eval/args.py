@@ -44,11 +44,16 @@ class EvalArgs:
     seed: int = 0  # episode j uses seed + j
     perturbations: str = ""  # e.g. "camera=0.5,lighting=1"; sweep settings joined by ";" ("none;camera=1")
     max_steps: str = ""  # "" = the env's budget; "400"; or per tier "basic=300,long_horizon=900"
-    # broker/async: actions per chunk; ensemble: query period; None: the default (the whole chunk on the
+    # broker/async/rtc: actions per chunk; ensemble: query period; None: the default (the whole chunk on the
     # tabletop, 5 on LIBERO and LIBERO-Plus: openpi's replan, their standard protocol)
     execute_steps: int | None = None
-    executor: Literal["broker", "ensemble", "async"] = "broker"  # chunk execution (ervla.serve.executor)
+    # chunk execution (ervla.serve.executor); rtc = real-time chunking (the flow head inpaints the committed
+    # prefix, the choice head picks the candidate most consistent with it)
+    executor: Literal["broker", "ensemble", "async", "rtc"] = "broker"
     ensemble_decay: float = 0.01  # --executor ensemble: ACT's m in w_i = exp(-m i)
+    # simulated inference delay (ms): the env keeps executing the previous chunk for ceil(D / control
+    # period) steps while the policy thinks, then the new chunk acts, its first actions stale (0 = none)
+    latency_ms: float = 0.0
     # action head: the DiT flow chunk or the best-scored choice; None = the checkpoint's (its recipe's
     # deploy.head: learn-cpu's is choice), flow for a checkpoint that records none
     head: Literal["flow", "choice"] | None = None
@@ -163,6 +168,12 @@ def check_args(args: EvalArgs) -> None:
             raise ValueError(f"{flag} {v}: use an integer >= {lo}")
     if args.execute_steps is not None and args.execute_steps < 1:
         raise ValueError(f"--execute-steps {args.execute_steps}: use an integer >= 1 (or leave it out)")
+    if not 0 <= args.latency_ms <= 60_000:  # NaN fails both comparisons
+        raise ValueError(f"--latency-ms {args.latency_ms}: use a delay in ms from 0 to 60000 (0 = none)")
+    if args.expert and args.executor == "rtc":
+        raise ValueError(
+            "--executor rtc guides a checkpoint's chunks; the scripted expert answers one action"
+        )
     if min(args.image_size) < 1:
         raise ValueError(f"--image-size {args.image_size[0]} {args.image_size[1]}: use H W >= 1")
     if args.cameras != "auto":

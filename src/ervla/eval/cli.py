@@ -90,6 +90,7 @@ def _run_eval(args: EvalArgs) -> int:
         num_envs=args.num_envs,
         executor=args.executor,
         ensemble_decay=args.ensemble_decay,
+        latency_ms=args.latency_ms,
         layout_spread=args.layout_spread,
         instructions=args.instructions,
     )

@@ -22,6 +22,12 @@ states)` (`ErvlaPolicy` has it; per-episode states come from `episode_state()`).
 queried one observation at a time; a factory gets one policy per episode. Records come back in job order
 and equal the serial ones for a deterministic policy (each episode draws noise from its own generator).
 
+Inference delay (`latency_ms` = D): the policy "thinks" for d = ceil(D / control period) steps; the env
+keeps executing the previous chunk meanwhile and the new chunk takes effect d steps after the observation
+it was asked with, its first d actions then stale (`ChunkExecutor(latency_steps=d)`: how each executor
+spends those steps). The episode's first chunk is computed before its first step. D = 0 is the undelayed
+loop; the references (expert, random) always act undelayed with the broker.
+
 Cameras: `cameras` names the views the policy receives; only those are rendered, unless videos are asked
 for (then every camera is rendered for the video and the policy still sees only its own).
 
@@ -35,6 +41,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -118,8 +125,11 @@ class EvalConfig:
     stall_motion_m: float = 0.005  # TCP displacement (m) within a stall window that counts as no motion
     stall_gripper: float = 0.05  # jaw closure change (0..1) within a stall window that counts as none
     num_envs: int = 1  # episodes run in lockstep; their policy queries share one batched forward
-    executor: str = "broker"  # chunk execution (`ervla.serve.executor`): "broker", "ensemble" or "async"
+    executor: str = "broker"  # chunk execution (`ervla.serve.executor`): broker, ensemble, async or rtc
     ensemble_decay: float = 0.01  # "ensemble": ACT's m in w_i = exp(-m i) over overlapping chunks
+    # simulated inference delay in ms: each chunk takes effect ceil(D / control period) steps after the
+    # observation it was asked with, the env executing the previous chunk meanwhile (0 = none)
+    latency_ms: float = 0.0
     # "own": each episode's policy is told its task's instruction. "shuffled": the instruction-shuffled
     # control: told the canonical instruction of another evaluated task (one whose instruction differs),
     # drawn from the episode seed, while success is still judged on the real task. A policy that follows
@@ -142,6 +152,8 @@ class EvalConfig:
             )
         if self.executor not in EXEC_MODES:
             raise ValueError(f"--executor {self.executor!r} unknown; choose from {', '.join(EXEC_MODES)}")
+        if not (math.isfinite(self.latency_ms) and 0 <= self.latency_ms <= 60_000):
+            raise ValueError(f"--latency-ms {self.latency_ms}: use a delay in ms from 0 to 60000 (0 = none)")
         if self.num_envs < 1:
             raise ValueError(f"num_envs={self.num_envs}; run at least 1 environment")
         if self.instructions not in INSTRUCTION_MODES:
@@ -169,6 +181,10 @@ class EvalConfig:
             from ervla.sim.perturb import Perturbations
 
             Perturbations.parse(s)  # validates early
+
+    def latency_steps(self, control_hz: float) -> int:
+        """The simulated delay in control steps: ceil(latency_ms / control period), 0 without a delay."""
+        return math.ceil(self.latency_ms * control_hz / 1000.0 - 1e-9) if self.latency_ms > 0 else 0
 
     def steps_for(self, tier: str) -> int | None:
         """The step budget for a tier (None = the env's own)."""
@@ -226,6 +242,10 @@ class EpisodeRecord:
     video: str | None = None  # path of the episode's mp4, if saved
     stop: str = "budget"  # why it ended: "success", "budget" (step limit) or "stalled" (early termination)
     budget: int = 0  # the episode's step budget
+    # mean ||a_s - 2 a_(s-1) + a_(s-2)|| over the arm dims (all but the last, the gripper command) at the
+    # chunk seams s (the steps a new chunk took effect): how hard the motion jerks where chunks meet;
+    # None without a seam (`seam_jerk`)
+    seam_jerk: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -311,11 +331,12 @@ def evaluate_references(
     cfg: EvalConfig, names: Sequence[str] = ("expert", "random")
 ) -> dict[str, EvalResult]:
     """The reference policies on the same tasks, seeds, settings, step budget and stop rule as `cfg`
-    (without rendering: neither reads images)."""
+    (without rendering: neither reads images; undelayed, with the broker: they answer one action)."""
     bad = [n for n in names if n not in REFERENCE_POLICIES]
     if bad:
         raise ValueError(f"--references {','.join(bad)} unknown; choose from {','.join(REFERENCE_POLICIES)}")
-    ref_cfg = replace(cfg, render=False, save_videos=False, video_dir=None, cameras=None, progress=False)
+    ref_cfg = replace(cfg, render=False, save_videos=False, video_dir=None, cameras=None, progress=False,
+                      executor="broker", latency_ms=0.0)  # fmt: skip
     out = {}
     for n in names:
         out[n] = evaluate(REFERENCE_POLICIES[n], ref_cfg)
@@ -413,6 +434,8 @@ class _Episode:
         self.steps = self.queries = 0
         self.best = float(self.info["progress"])
         self.queue: deque[np.ndarray] = deque()
+        self.actions: list[np.ndarray] = []  # every executed action (for the seam jerk)
+        self.seams: list[int] = []  # broker queue: steps at which a new chunk took effect
         self.stall = _StallWatch(cfg)
         self.stop: str | None = None
         self.video_path = None
@@ -435,9 +458,12 @@ class _Episode:
         n = len(chunk) if self.cfg.execute_steps is None else min(self.cfg.execute_steps, len(chunk))
         self.queue.extend(chunk[:n])
         self.queries += 1
+        if self.steps > 0:
+            self.seams.append(self.steps)
 
     def step(self) -> None:
         action = self.queue.popleft() if self.ex is None else self.ex.step(self.policy_obs())
+        self.actions.append(np.asarray(action, dtype=np.float64))
         obs, _, terminated, truncated, info = self.env.step(action)
         self.obs, self.info = obs, info
         self.steps += 1
@@ -461,16 +487,26 @@ class _Episode:
             video = str(self.video_path)
         budget = int(self.env.max_steps)
         self.env.close()
+        seams = self.seams
         if self.ex is not None:
             self.ex.close()
-            self.queries = self.ex.queries
+            self.queries, seams = self.ex.queries, self.ex.seams
         told = ("", self.info["instruction"]) if self.told is None else self.told
         return EpisodeRecord(
             task_id=self.spec.task_id, family=self.spec.family, tier=self.spec.tier, seed=self.seed,
             success=bool(self.info["success"]), progress=float(self.info["progress"]), steps=self.steps,
             perturbations=self.label, instruction=told[1], told_task=told[0], max_progress=self.best,
             queries=self.queries, video=video, stop=self.stop or "budget", budget=budget,
+            seam_jerk=seam_jerk(self.actions, seams),
         )  # fmt: skip
+
+
+def seam_jerk(actions: Sequence[np.ndarray], seams: Sequence[int]) -> float | None:
+    """Mean ||a_s - 2 a_(s-1) + a_(s-2)|| over the arm dims (all but the last, the gripper command, whose
+    open/close flips would swamp it) at the seams s >= 2 that were executed; None without one."""
+    a = np.asarray(actions, dtype=np.float64)
+    jumps = [np.linalg.norm((a[s] - 2 * a[s - 1] + a[s - 2])[:-1]) for s in seams if 2 <= s < len(a)]
+    return float(np.mean(jumps)) if jumps else None
 
 
 class _Queries:
@@ -493,22 +529,27 @@ class _Queries:
         if self.batched:
             st = self._state[ep.index] = self.policy.episode_state(ep.seed)  # own noise per episode
             fn = lambda obs: self.policy.infer_batch([obs], [st])[0]  # noqa: E731
+            rtc_fn = lambda obs, rtc: self.policy.infer(obs, episode=st, rtc=rtc)  # noqa: E731
         else:
             pol = self.policy if self.shared else self.policy(ep.env)
             _reset(pol, ep.seed)
             self._state[ep.index] = pol
             fn = pol.infer
+            rtc_fn = lambda obs, rtc: pol.infer(obs, rtc=rtc)  # noqa: E731
         cfg = ep.cfg
-        if cfg.executor != "broker":  # broker == the runner's own chunk queue (batched across envs)
+        delay = cfg.latency_steps(ep.env.config.control.control_hz)
+        # broker without a delay == the runner's own chunk queue (batched across envs)
+        if cfg.executor != "broker" or delay > 0:
             from ervla_client.executor import ChunkExecutor
 
-            def chunk_fn(obs, fn=fn):
-                with self._lock:  # "async" requests run in worker threads; the policy runs one at a time
-                    return checked_actions(fn(obs))
+            def chunk_fn(obs, rtc=None, fn=fn, rtc_fn=rtc_fn):
+                with self._lock:  # async/rtc requests run in worker threads; the policy runs one at a time
+                    return checked_actions(fn(obs) if rtc is None else rtc_fn(obs, rtc))
 
             ep.ex = ChunkExecutor(
-                chunk_fn, cfg.executor, execute_steps=cfg.execute_steps, ensemble_decay=cfg.ensemble_decay
-            )
+                chunk_fn, cfg.executor, execute_steps=cfg.execute_steps, ensemble_decay=cfg.ensemble_decay,
+                latency_steps=delay,
+            )  # fmt: skip
 
     def end(self, ep: _Episode) -> None:
         self._state.pop(ep.index, None)
@@ -606,7 +647,10 @@ def _record_file(folder: Path, index: int) -> Path:
 
 def config_digest(cfg: EvalConfig) -> str:
     """A short hash of every setting of `cfg` that changes an episode (the progress bar does not)."""
-    conf = json.dumps(cfg.to_dict() | {"progress": None}, sort_keys=True, default=str)
+    d = cfg.to_dict()
+    if not d["latency_ms"]:  # as before the field existed: earlier undelayed records stay resumable
+        del d["latency_ms"]
+    conf = json.dumps(d | {"progress": None}, sort_keys=True, default=str)
     return hashlib.sha256(conf.encode()).hexdigest()[:16]
 
 

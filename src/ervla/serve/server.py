@@ -12,7 +12,9 @@ Protocol, one connection:
      {"infer_ms", "prev_total_ms"} (as openpi's server). Optional request fields (`request_options`):
      "mode" ("/no_cot", "/cot", "refresh=k"; absent = the start-up mode; advertised under "modes") and
      "stream_cot" (true: a CoT generated for the request is first sent alone as {"cot": text}, as soon as
-     it is written; without it every request gets exactly one reply, as an openpi client expects);
+     it is written; without it every request gets exactly one reply, as an openpi client expects) and
+     "rtc" (real-time chunking: {"prefix": (P, D) the previous chunk's actions from this step on, "delay":
+     d}, checked by `policy.check_rtc`: P within the horizon, finite, d <= P; advertised under "rtc");
   3. a bad request gets one *text* frame holding JSON {"error": {"type", "field", "message"}} and the
      connection stays open for the next request (an openpi client raises it as RuntimeError, ours as
      `ServeError` with the field). Types: "RequestError" (the request is wrong; `field` names it),
@@ -66,7 +68,7 @@ from websockets.exceptions import ConnectionClosed
 
 from ervla.serve.slots import AddressSlots, HandshakeLog, address_of
 from ervla_client import msgpack_numpy
-from ervla_client.protocol import CONTROL_KEY, MAX_MODE_CHARS, MODE_KEY, STREAM_COT_KEY
+from ervla_client.protocol import CONTROL_KEY, MAX_MODE_CHARS, MODE_KEY, RTC_KEY, STREAM_COT_KEY
 
 logger = logging.getLogger(__name__)
 
@@ -274,6 +276,22 @@ def request_options(obs: Mapping[str, Any], policy: Any) -> tuple[str | None, bo
         raise RequestError(MODE_KEY, str(e)) from None
 
 
+def rtc_request(obs: Mapping[str, Any], policy: Any) -> Mapping[str, Any] | None:
+    """The request's real-time-chunking field (None = absent or null), checked by `policy.check_rtc`;
+    RequestError naming 'rtc' otherwise (a policy without `check_rtc` takes none)."""
+    rtc = obs.get(RTC_KEY)
+    if rtc is None:
+        return None
+    check = getattr(policy, "check_rtc", None)
+    if not callable(check):
+        raise RequestError(RTC_KEY, f"this policy takes no real-time chunking prefix; drop '{RTC_KEY}'")
+    try:
+        check(rtc)
+    except ValueError as e:
+        raise RequestError(RTC_KEY, str(e)) from None
+    return rtc
+
+
 def check_actions(out: Any) -> dict[str, Any]:
     """The policy's reply: a map whose "actions" is a finite numeric array as it will be sent."""
     from ervla.policy import NonFiniteActionError
@@ -353,6 +371,7 @@ class PolicyServer:
             "auth": "api-key" if self._token else None,
             **self._spec_metadata(),
             **self._mode_metadata(),
+            **self._rtc_metadata(),
             **(metadata or {}),
         }
         msgpack_numpy.packb(self.metadata)  # fail now, not at the first connection
@@ -409,6 +428,13 @@ class PolicyServer:
                 "stream_field": STREAM_COT_KEY,
             }
         }
+
+    def _rtc_metadata(self) -> dict[str, Any]:
+        """The real-time-chunking field a request may carry ("rtc"), for a policy that checks it."""
+        if not callable(getattr(self.policy, "check_rtc", None)):
+            return {}
+        horizon = getattr(getattr(getattr(self.policy, "model", None), "cfg", None), "horizon", None)
+        return {"rtc": {"field": RTC_KEY, "keys": ["prefix", "delay"], "max_prefix": horizon}}
 
     # ---- running -----------------------------------------------------------------------------------
 
@@ -680,6 +706,9 @@ class PolicyServer:
         else:  # mode and CoT live in this session's episode state, never in the shared policy
             on_cot = (lambda text: push({"cot": text})) if stream and push is not None else None
             infer = functools.partial(session.policy.infer, obs, mode=mode, on_cot=on_cot)
+        rtc = rtc_request(obs, session.policy)
+        if rtc is not None:  # the committed prefix of this connection's previous chunk
+            infer = functools.partial(infer, rtc=rtc)
         out = check_actions(self._locked(cancelled, infer))
         if session.views is None and (self.spec is None or not self.spec.views):
             session.views = tuple(obs["images"])  # the first served request fixes this session's cameras

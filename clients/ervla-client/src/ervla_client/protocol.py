@@ -9,3 +9,7 @@ MODE_KEY = "mode"  # observation field: this request's reasoning mode ("/no_cot"
 # before the actions reply (an openpi client, which expects one reply per request, never sets it)
 STREAM_COT_KEY = "stream_cot"
 MAX_MODE_CHARS = 32  # a longer "mode" is refused before it is parsed
+# observation field: real-time chunking, {"prefix": (P, D) the previous chunk's actions from this request's
+# step on, "delay": d of them execute before the new chunk takes over}; the reply's first d actions are then
+# those the robot executes meanwhile (`ChunkExecutor(mode="rtc")` fills it)
+RTC_KEY = "rtc"

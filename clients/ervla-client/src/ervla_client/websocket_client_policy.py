@@ -22,7 +22,7 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from ervla_client import msgpack_numpy
-from ervla_client.protocol import CONTROL_KEY, STREAM_COT_KEY
+from ervla_client.protocol import CONTROL_KEY, RTC_KEY, STREAM_COT_KEY
 
 logger = logging.getLogger(__name__)
 
@@ -88,13 +88,16 @@ class WebsocketClientPolicy:
     def get_server_metadata(self) -> dict:
         return self._metadata
 
-    def infer(self, obs: dict, on_cot: Callable[[str], None] | None = None) -> dict:
+    def infer(self, obs: dict, on_cot: Callable[[str], None] | None = None, rtc: dict | None = None) -> dict:
         """Send one observation; returns the server's reply ("actions", "cot", "timing", "server_timing").
 
         On an ervla server obs may carry "mode" ("/no_cot", "/cot", "refresh=k"; see the metadata's
         "modes"). on_cot: ask the server to stream the CoT (obs gets "stream_cot": True) and call
         on_cot(text) as soon as it arrives, before the actions (only when a CoT is generated: every /cot
-        request, every k-th refresh=k one)."""
+        request, every k-th refresh=k one). rtc: {"prefix": (P, D), "delay": d}, real-time chunking
+        (sent as the observation's "rtc" field; `ChunkExecutor(mode="rtc")` passes it)."""
+        if rtc is not None:
+            obs = {**obs, RTC_KEY: rtc}
         if on_cot is None:
             return self._request(obs)
         return self._request({**obs, STREAM_COT_KEY: True}, on_cot)

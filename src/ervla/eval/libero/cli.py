@@ -32,6 +32,7 @@ def run_libero_eval(args) -> int:
     for flag, value, default in (
         ("--perturbations", args.perturbations, ""),
         ("--executor", args.executor, "broker"),
+        ("--latency-ms", args.latency_ms, 0.0),  # the tabletop loop simulates it
         ("--head", args.head or "flow", "flow"),
     ):
         if value != default:

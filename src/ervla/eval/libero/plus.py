@@ -313,7 +313,8 @@ def run_libero_plus_eval(args) -> int:
     if args.expert:
         raise ValueError("--benchmark libero-plus: drop --expert (give --checkpoint PATH)")
     for flag, value, default in (("--executor", args.executor, "broker"), ("--num-envs", args.num_envs, 1),
-                                 ("--save-videos", args.save_videos, False)):  # fmt: skip
+                                 ("--save-videos", args.save_videos, False),
+                                 ("--latency-ms", args.latency_ms, 0.0)):  # fmt: skip
         if value != default:
             raise ValueError(f"{flag} {value!r} does not apply to --benchmark libero-plus: drop the flag")
     if args.image_size[0] != args.image_size[1]:
