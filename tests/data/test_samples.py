@@ -88,3 +88,13 @@ def test_augmentation_is_seeded_and_shape_preserving():
     np.testing.assert_array_equal(eval_img, img)
     with pytest.raises(ValueError, match="crop_scale"):
         AugmentConfig(crop_scale=0.0)
+
+
+def test_a_sample_config_without_a_horizon_is_refused_where_it_builds_chunks():
+    """The horizon is the model's (TrainConfig.sample_config fills it); a SampleConfig built without a model
+    and without horizon= is a named error, not a default chunk length (it was 10, silently)."""
+    from ervla.data.samples import SampleConfig, valid_frames
+
+    with pytest.raises(ValueError, match=r"sample\.horizon is unset.*model\.backbone\.action_horizon"):
+        valid_frames(20, SampleConfig())
+    assert len(valid_frames(20, SampleConfig(horizon=5, use_ideal_length=True))) == 16

@@ -222,6 +222,40 @@ def test_a_saved_horizon_that_contradicts_the_models_is_refused(tiny_processor, 
     assert str(tmp_path / "ervla_processor.json") in str(e.value)
 
 
+def test_a_checkpoint_holds_the_horizon_once_and_a_legacy_copy_is_checked(tiny_processor, tmp_path):
+    """In a checkpoint's backbone/ the backbone file holds T (its one copy on disk): the processor saved
+    beside it writes none and reads that one. A processor file written before (with its own copy) still
+    loads when the copies agree; when they disagree the error names both files instead of believing one."""
+    import json
+
+    from ervla.model.backbone import EXTRAS_CONFIG
+
+    folder = tmp_path / "backbone"
+    folder.mkdir()
+    (folder / EXTRAS_CONFIG).write_text(json.dumps({"format": 1, "action_horizon": T, "state_dim": 60}))
+    tiny_processor.save_pretrained(folder)
+    meta = json.loads((folder / "ervla_processor.json").read_text())
+    assert "action_horizon" not in meta
+    assert ErvlaProcessor.from_pretrained(folder).action_horizon == T
+    (folder / "ervla_processor.json").write_text(json.dumps({**meta, "action_horizon": T}))  # an old file
+    assert ErvlaProcessor.from_pretrained(folder, action_horizon=T).action_horizon == T
+    (folder / "ervla_processor.json").write_text(json.dumps({**meta, "action_horizon": 30}))
+    with pytest.raises(ValueError, match=rf"action_horizon=30, but .* says action_horizon={T}") as e:
+        ErvlaProcessor.from_pretrained(folder)
+    assert str(folder / "ervla_processor.json") in str(e.value) and str(folder / EXTRAS_CONFIG) in str(
+        e.value
+    )
+
+
+def test_a_folder_without_a_horizon_is_refused_not_given_30(tiny_backbone_dir):
+    """A bare VLM folder records no T: loading its processor without the model's is an error naming the
+    folder and the fix (before, it silently built 30 action queries)."""
+    with pytest.raises(ValueError, match=r"records no action horizon.*pass action_horizon=T") as e:
+        ErvlaProcessor.from_pretrained(tiny_backbone_dir)
+    assert str(tiny_backbone_dir) in str(e.value)
+    assert ErvlaProcessor.from_pretrained(tiny_backbone_dir, action_horizon=T).action_horizon == T
+
+
 def test_prompt_pieces_are_tokenized_once_and_batches_do_not_change(tiny_processor, make_sample, monkeypatch):
     import ervla.model.adapters.base as adapters
 

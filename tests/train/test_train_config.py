@@ -31,9 +31,46 @@ def test_pretrain_preset_is_the_paper_table():
 
 def test_post_training_presets():
     lib, vla = get_train_preset("libero-post"), get_train_preset("vlabench-post")
-    assert lib.model.horizon == lib.data.sample.horizon == 10 and len(lib.data.corpora) == 4
+    assert lib.model.horizon == lib.sample_config().horizon == 10 and len(lib.data.corpora) == 4
     assert not lib.data.sample.delta.enabled and lib.checkpoint.every == 10_000
     assert vla.data.sample.use_ideal_length and vla.data.sample.delta.wrap_dims == (3, 4, 5)
+
+
+@pytest.mark.parametrize("name", sorted(TRAIN_PRESETS))
+def test_the_data_config_is_created_from_the_model_config(name):
+    """Horizon, width, image cap and views are the model's, read once: no preset restates them, and changing
+    the model's alone changes what the loader builds (before, a new model.backbone.action_horizon or
+    model.action_dim without the matching data.sample copy was a ValueError)."""
+    cfg = get_train_preset(name)
+    s = cfg.data.sample
+    assert (s.horizon, s.width, s.augment.max_pixels) == (None, None, None)
+    got = cfg.sample_config()
+    assert (got.horizon, got.width) == (cfg.model.horizon, cfg.model.action_dim)
+    assert got.augment.max_pixels == cfg.model.processor.max_image_pixels
+    assert got.views == (s.views if s.views is not None else cfg.model.processor.views)
+    other = apply_overrides(
+        cfg, [f"model.backbone.action_horizon={cfg.model.horizon + 3}", "model.action_dim=32"]
+    )
+    assert (other.sample_config().horizon, other.sample_config().width) == (cfg.model.horizon + 3, 32)
+
+
+def test_a_config_written_with_the_sample_copies_still_loads_and_a_contradiction_names_both_fields():
+    """train_config.json files written before the derivation hold data.sample.horizon / width: equal to the
+    model's they load (and train alike); different, the error names both fields and the fix."""
+    import json
+
+    cfg = get_train_preset("debug-cpu")
+    d = json.loads(cfg.to_json())
+    d["data"]["sample"] |= {"horizon": cfg.model.horizon, "width": cfg.model.action_dim}
+    old = TrainConfig.from_dict(d)
+    assert old.sample_config() == cfg.sample_config()
+    d["data"]["sample"]["horizon"] = cfg.model.horizon + 1
+    with pytest.raises(ValueError, match=r"data\.sample\.horizon=\d+ != model\.backbone\.action_horizon=\d+"):
+        TrainConfig.from_dict(d)
+    with pytest.raises(
+        ValueError, match=r"data\.sample\.width=7 != model\.action_dim=60; set only model\.action_dim"
+    ):
+        apply_overrides(get_train_preset("libero-post"), ["data.sample.width=7"])
 
 
 @pytest.mark.parametrize("name", sorted(TRAIN_PRESETS))

@@ -90,8 +90,12 @@ class AugmentConfig:
 class SampleConfig:
     """How a (episode, frame) becomes a training sample."""
 
-    horizon: int = 10  # T, action chunk length (must equal the model's action_horizon)
-    width: int = PAD_WIDTH  # padded width of actions and states (paper: 60)
+    # T, the action chunk length; None = the model's: `TrainConfig.sample_config` fills it from
+    # model.backbone.action_horizon, its one place. A number only where samples are built without a model
+    horizon: int | None = None
+    # padded width of actions and states; None = the model's action_dim (`TrainConfig.sample_config`),
+    # or PAD_WIDTH (the paper's shared 60) where samples are built without a model
+    width: int | None = None
     truncation: Truncation = "pad"  # short chunks at the episode end: "pad" (masked) or "repeat" last action
     use_ideal_length: bool = False  # drop frames whose chunk would be short (paper: VLABench)
     delta: DeltaConfig = field(default_factory=DeltaConfig)  # delta actions (absolute-EE datasets)
@@ -104,14 +108,31 @@ class SampleConfig:
     scale_floor: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.horizon < 1:
-            raise ValueError(f"sample.horizon={self.horizon}; it must be >= 1")
+        if self.horizon is not None and self.horizon < 1:
+            raise ValueError(f"sample.horizon={self.horizon}; it must be >= 1 (or None: the model's)")
+        if self.width is not None and self.width < 1:
+            raise ValueError(f"sample.width={self.width}; it must be >= 1 (or None: the model's action_dim)")
         if self.truncation not in ("pad", "repeat"):
             raise ValueError(f"sample.truncation={self.truncation!r}; use 'pad' or 'repeat'")
         if not 0.0 <= self.scale_floor <= 1.0:
             raise ValueError(
                 f"sample.scale_floor={self.scale_floor!r}; give a fraction in [0, 1], e.g. 0.25 (0 = off)"
             )
+
+    @property
+    def chunk_length(self) -> int:
+        """The chunk length, which must be set by now (`TrainConfig.sample_config` sets the model's)."""
+        if self.horizon is None:
+            raise ValueError(
+                "sample.horizon is unset: it is the model's (model.backbone.action_horizon); build the "
+                "SampleConfig with TrainConfig.sample_config() or give SampleConfig(horizon=T)"
+            )
+        return self.horizon
+
+    @property
+    def padded_width(self) -> int:
+        """The width samples are padded to: `width`, or PAD_WIDTH where no model set it."""
+        return PAD_WIDTH if self.width is None else self.width
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -120,7 +141,8 @@ class SampleConfig:
 
 def valid_frames(length: int, cfg: SampleConfig) -> np.ndarray:
     """Frame indices t of an episode of `length` steps that may start a sample."""
-    last = length - cfg.horizon + 1 if cfg.use_ideal_length else length
+    T = cfg.chunk_length  # unset (no model gave it) is an error here, before any sample is built
+    last = length - T + 1 if cfg.use_ideal_length else length
     return np.arange(max(last, 0), dtype=np.int64)
 
 
@@ -128,7 +150,7 @@ def action_chunk(
     actions: np.ndarray, states: np.ndarray, t: int, cfg: SampleConfig
 ) -> tuple[np.ndarray, np.ndarray]:
     """actions (L, A), states (L, S), frame t -> chunk (T, A) float32 (deltas applied), mask (T,) bool."""
-    L, T = len(actions), cfg.horizon
+    L, T = len(actions), cfg.chunk_length
     if not 0 <= t < L:
         raise IndexError(f"frame {t} is outside the episode of {L} steps")
     if cfg.use_ideal_length and t + T > L:
@@ -159,7 +181,7 @@ def action_chunk(
 def chunk_rows(actions: np.ndarray, states: np.ndarray, frames: np.ndarray, cfg: SampleConfig) -> np.ndarray:
     """The real steps of the chunks of `frames`, vectorized: equal to concatenating `action_chunk(...)[0]`
     masked by its step mask over `frames` (same float32 values, same order). -> (R, A) float32."""
-    L, T = len(actions), cfg.horizon
+    L, T = len(actions), cfg.chunk_length
     idx = np.asarray(frames, dtype=np.int64)[:, None] + np.arange(T)  # (F, T) step of each chunk slot
     mask = idx < L
     if cfg.truncation == "repeat":
@@ -268,5 +290,5 @@ def build_sample(
         "images": images,
         "instruction": frame["instruction"],
         "cot": frame.get("cot"),
-        **normalize_targets(norm, np.asarray(states[t]), chunk, step_mask, cfg.width),
+        **normalize_targets(norm, np.asarray(states[t]), chunk, step_mask, cfg.padded_width),
     }

@@ -210,9 +210,9 @@ def build_vqa_sample(rec: Mapping[str, Any], cfg: Any, rng: np.random.Generator 
         "cot": None,
         "cot_text": rec["answer"],
         "force_cot": True,  # the answer is the target: always in the labelled span
-        "state": np.zeros(cfg.width, np.float32),
-        "actions": np.zeros((cfg.horizon, cfg.width), np.float32),
-        "action_mask": np.zeros((cfg.horizon, cfg.width), bool),
+        "state": np.zeros(cfg.padded_width, np.float32),
+        "actions": np.zeros((cfg.chunk_length, cfg.padded_width), np.float32),
+        "action_mask": np.zeros((cfg.chunk_length, cfg.padded_width), bool),
         "kind": KIND,
     }
 

@@ -49,6 +49,7 @@ from ervla.model.backbone import (
     COT_CLOSE,
     COT_OPEN,
     COT_TOGGLE,
+    EXTRAS_CONFIG,
     NO_COT_TOGGLE,
     SCORE_TOKEN,
     STATE_TOKEN,
@@ -59,7 +60,9 @@ from ervla.model.backbone import (
 
 logger = logging.getLogger(__name__)
 
-PROCESSOR_CONFIG = "ervla_processor.json"  # ProcessorConfig + action_horizon beside the tokenizer files
+# ProcessorConfig beside the tokenizer files; T (action_horizon) only where no backbone file
+# (`ervla.model.backbone.EXTRAS_CONFIG`, which holds the model's T) shares the folder: one copy on disk
+PROCESSOR_CONFIG = "ervla_processor.json"
 
 # ---------------------------------------------------------------------------------------------------------
 # CoT serialization
@@ -157,6 +160,39 @@ def serialize_cot(cot: Mapping[str, Any] | str | None, fields: Sequence[str]) ->
 # the processor
 
 
+def saved_horizon(folder: Path, given: int | None = None) -> int:
+    """The action horizon T of a processor folder, from its one place: the model's. That is `given` (the
+    caller's BackboneConfig.action_horizon) or the backbone file saved in the same folder
+    (`ervla.model.backbone.EXTRAS_CONFIG`, a checkpoint's backbone/); a processor file written before T
+    lived there only (or a processor folder of its own) holds a copy. Every value found must agree: a
+    mismatch names both places, and a folder with none is an error, never a default."""
+    files: list[tuple[Path, int]] = []  # (file, T) of the copies on disk, the backbone's first
+    for name in (EXTRAS_CONFIG, PROCESSOR_CONFIG):
+        path = folder / name
+        value = json.loads(path.read_text()).get("action_horizon") if path.is_file() else None
+        if value is not None:
+            files.append((path, int(value)))
+    if not files:
+        if given is None:
+            raise ValueError(
+                f"{folder} records no action horizon (no {EXTRAS_CONFIG}, no action_horizon in "
+                f"{PROCESSOR_CONFIG}); pass action_horizon=T, the model's BackboneConfig.action_horizon"
+            )
+        return int(given)
+    (where, value), fix = files[0], "the processor and the model must come from one checkpoint"
+    for other, v in files[1:]:
+        if v != value:
+            raise ValueError(
+                f"{other} says action_horizon={v}, but {where} says action_horizon={value}; {fix}"
+            )
+    if given is not None and int(given) != value:
+        raise ValueError(
+            f"{where} says action_horizon={value}, but the model's is {given} "
+            f"(BackboneConfig.action_horizon); {fix}"
+        )
+    return value
+
+
 @dataclass(frozen=True)
 class ProcessorConfig:
     cot_fields: tuple[str, ...] = COT_FIELDS  # serialized CoT fields, in this order (the field ablation)
@@ -235,7 +271,8 @@ class ErvlaProcessor:
     def from_pretrained(
         cls, model_id: str | Path, cfg: ProcessorConfig | None = None, action_horizon: int | None = None
     ) -> ErvlaProcessor:
-        """Tokenizer + image processor of a hub id / folder; cfg and T default to the folder's saved ones.
+        """Tokenizer + image processor of a hub id / folder; cfg defaults to the folder's saved one, T to
+        the model's (`saved_horizon`: the caller's, or the backbone file in the folder; never a guess).
         The family adapter comes from the folder's HF config (a Qwen-VL adapter when it has none)."""
         from transformers import AutoImageProcessor, AutoTokenizer
 
@@ -245,16 +282,10 @@ class ErvlaProcessor:
         if cfg is None:
             fields = meta.get("config", {})
             cfg = ProcessorConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
-        if action_horizon is None:  # a bare hub folder has no saved T: the paper's 30
-            action_horizon = meta.get("action_horizon", 30)
-        elif meta.get("action_horizon", action_horizon) != action_horizon:
-            raise ValueError(
-                f"{saved} says action_horizon={meta['action_horizon']}, but the model's is {action_horizon} "
-                "(BackboneConfig.action_horizon); the processor and the model must come from one checkpoint"
-            )
         folder = Path(model_id)
         config = load_config(model_id) if (folder / "config.json").is_file() or not folder.exists() else None
         adapter = adapter_for(config) if config is not None else None  # refuses a family by name first
+        action_horizon = saved_horizon(folder, action_horizon)
         tokenizer = AutoTokenizer.from_pretrained(model_id)
         add_special_tokens(tokenizer, action_horizon)
         return cls(tokenizer, AutoImageProcessor.from_pretrained(model_id), cfg, action_horizon, adapter)
@@ -294,7 +325,11 @@ class ErvlaProcessor:
         config = self.adapter.config
         if config is not None and not (path / "config.json").is_file():
             config.save_pretrained(path)  # the family (model_type) and the ids its adapter reads
-        meta = {"format": 1, "action_horizon": self.action_horizon, "config": asdict(self.cfg)}
+        meta: dict[str, Any] = {"format": 1, "config": asdict(self.cfg)}
+        if not (
+            path / EXTRAS_CONFIG
+        ).is_file():  # a processor folder of its own records the T it was built for
+            meta["action_horizon"] = self.action_horizon
         (path / PROCESSOR_CONFIG).write_text(json.dumps(meta, indent=2))
 
     # ------------------------------------------------------------------------------------------------
