@@ -6,16 +6,21 @@ times, for one fixed observation (two views, instruction, 8-d state):
   in-process        `policy.infer(obs)` in this process (the baseline)
   loopback, 1       `WebsocketClientPolicy.infer(obs)` round trip: msgpack-numpy encode, websocket, server
                     decode + validation against the observation spec, inference, reply
-  loopback, 4       4 clients in threads, each its own session, requests back to back; the server runs one
-                    inference at a time, so each request also waits for the others (latency ~ 4x, the
-                    aggregate throughput is what matters)
   transport only    the same round trip to a server whose policy returns a constant chunk: the pure
                     overhead of the wire format, websocket and validation
-In-process and single-client rounds are interleaved so drift on a shared machine hits both; medians and
-p95 are reported with the ratios computed from this run. Everything runs on one core (client threads,
-server thread and torch share it), as on a robot PC that also runs its control loop.
+  throughput        1 / 4 / 8 clients in threads, each its own session, requests back to back, against
+                    two servers of the same policy: one at a time (--max-batch 1, what the server did
+                    before batching) and batched (`ervla serve`'s default --max-batch 8 --batch-wait-ms 5,
+                    or --max-batch / --wait-ms): aggregate requests/s, the ratio against 1 client one at a
+                    time, the median request latency and the mean size of the forward passes
+In-process and single-client rounds are interleaved so drift on a shared machine hits both, as are the
+throughput runs (--repeats passes over every client count and server, the median reported); the ratios
+are computed from this run. Everything runs on one core (client threads, server threads and torch share
+it), as on a robot PC that also runs its control loop: the clients' encoding and the server's decoding and
+validation take the same core as the model, and batching gains only what one pass of B requests saves
+over B passes.
 
-    .venv/bin/python benchmarks/serve.py [--rounds 40] [--image 128] [--steps 10]
+    .venv/bin/python benchmarks/serve.py [--rounds 40] [--image 128] [--steps 10] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ from ervla.model.processor import ErvlaProcessor  # noqa: E402
 from ervla.model.tiny import build_tiny_checkpoint, tiny_backbone_cfg  # noqa: E402
 from ervla.policy import ErvlaPolicy, ObservationSpec, PolicyConfig  # noqa: E402
 from ervla.serve import PolicyServer, WebsocketClientPolicy  # noqa: E402
+from ervla.serve.batcher import BatchConfig  # noqa: E402
 from ervla.serve.server import ServerLimits  # noqa: E402
 
 ACTION_DIM, STATE_DIM, VIEWS = 7, 8, ("cam0", "cam1")
@@ -76,8 +82,11 @@ def line(name: str, xs: list[float], base: float | None = None) -> str:
     return f"  {name:<26} median {med:8.2f} ms   p95 {pct(xs, 95):8.2f} ms   n={len(xs)}{ratio}"
 
 
-def concurrent(port: int, obs: dict, clients: int, rounds: int) -> tuple[list[float], float]:
+def concurrent(port: int, obs: dict, clients: int, rounds: int) -> tuple[list[float], float, list[int]]:
+    """`clients` threads, `rounds` requests each back to back -> latencies (ms), aggregate requests/s,
+    the forward-pass size of every reply (server_timing["batch"])."""
     lat: list[float] = []
+    sizes: list[int] = []
     lock = threading.Lock()
     barrier = threading.Barrier(clients)
     errors: list[BaseException] = []
@@ -89,9 +98,10 @@ def concurrent(port: int, obs: dict, clients: int, rounds: int) -> tuple[list[fl
                 barrier.wait()
                 for _ in range(rounds):
                     t0 = time.perf_counter()
-                    c.infer(obs)
+                    out = c.infer(obs)
                     with lock:
                         lat.append((time.perf_counter() - t0) * 1e3)
+                        sizes.append(int(out["server_timing"].get("batch", 1)))
         except BaseException as e:  # reported below
             errors.append(e)
 
@@ -104,7 +114,42 @@ def concurrent(port: int, obs: dict, clients: int, rounds: int) -> tuple[list[fl
     wall = time.perf_counter() - t0
     if errors:
         raise errors[0]
-    return lat, len(lat) / wall
+    return lat, len(lat) / wall, sizes
+
+
+def throughput_table(policy, obs: dict, rounds: int, repeats: int, batched: BatchConfig) -> None:
+    """Aggregate requests/s at 1 / 4 / 8 clients, one at a time vs batched, interleaved over `repeats`."""
+    counts = (1, 4, 8)
+    configs = {"one at a time": BatchConfig(max_batch=1), "batched": batched}
+    # every client shares 127.0.0.1: no per-address cap; 8 clients + headroom
+    limits = ServerLimits(max_connections_per_address=None, max_connections=max(counts) + 2)
+    runs: dict[tuple[str, int], list[tuple[list[float], float, list[int]]]] = {}
+    servers = {name: PolicyServer(policy, port=0, limits=limits, batch=cfg) for name, cfg in configs.items()}
+    for srv in servers.values():
+        srv.start()
+    try:
+        for _ in range(repeats):
+            for n in counts:
+                for name, srv in servers.items():
+                    runs.setdefault((name, n), []).append(concurrent(srv.port, obs, n, rounds))
+    finally:
+        for srv in servers.values():
+            srv.stop()
+    base = statistics.median(r[1] for r in runs[("one at a time", 1)])
+    print(
+        f"  throughput, {rounds} requests per client back to back, median of {repeats} interleaved runs "
+        f"(batched: max {batched.max_batch}, wait {batched.wait_ms:g} ms):"
+    )
+    print(
+        f"    {'clients':>7}  {'server':<14} {'req/s':>7}  {'vs 1 client':>11}  {'latency':>10}  {'batch':>5}"
+    )
+    for n in counts:
+        for name in configs:
+            rs = runs[(name, n)]
+            rate = statistics.median(r[1] for r in rs)
+            lat = statistics.median(x for r in rs for x in r[0])
+            size = float(np.mean([s for r in rs for s in r[2]]))
+            print(f"    {n:>7}  {name:<14} {rate:7.1f}  {rate / base:10.2f}x  {lat:7.1f} ms  {size:5.2f}")
 
 
 def main() -> None:
@@ -113,6 +158,11 @@ def main() -> None:
     ap.add_argument("--image", type=int, default=128, help="image side (two views)")
     ap.add_argument("--steps", type=int, default=10, help="Euler steps")
     ap.add_argument("--horizon", type=int, default=8, help="action horizon T")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved passes of the throughput table")
+    ap.add_argument("--max-batch", type=int, default=BatchConfig().max_batch, help="batched server's cap")
+    ap.add_argument(
+        "--wait-ms", type=float, default=BatchConfig().wait_ms, help="batched server's wait for a batch"
+    )
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     pinned = pin_one_core()
@@ -151,8 +201,7 @@ def main() -> None:
     inproc: list[float] = []
     loop1: list[float] = []
     with (
-        # the 4-client round shares 127.0.0.1: no per-address cap
-        PolicyServer(policy, port=0, limits=ServerLimits(max_connections_per_address=None)) as server,
+        PolicyServer(policy, port=0) as server,
         WebsocketClientPolicy("127.0.0.1", server.port, connect_timeout_s=10) as client,
     ):
         for _ in range(3):  # warm-up both paths
@@ -165,8 +214,6 @@ def main() -> None:
             t0 = time.perf_counter()
             client.infer(obs)
             loop1.append((time.perf_counter() - t0) * 1e3)
-        loop4, thr4 = concurrent(server.port, obs, 4, args.rounds)
-    thr1 = 1e3 / statistics.median(loop1)
     with (
         PolicyServer(ConstantPolicy(spec, args.horizon), port=0) as stub,
         WebsocketClientPolicy("127.0.0.1", stub.port, connect_timeout_s=10) as c,
@@ -182,14 +229,11 @@ def main() -> None:
     base = statistics.median(inproc)
     print(line("in-process infer", inproc))
     print(line("loopback, 1 client", loop1, base))
-    print(line("loopback, 4 clients", loop4, base))
     print(line("transport only (no model)", transport))
     over = statistics.median(loop1) - base
     print(f"  server overhead per request (loopback 1 - in-process, medians): {over:.2f} ms")
-    print(
-        f"  throughput: 1 client {thr1:.1f} req/s, 4 clients {thr4:.1f} req/s in total "
-        f"(x{thr4 / thr1:.2f}; inference is serialized on the shared model)"
-    )
+    batched = BatchConfig(max_batch=args.max_batch, wait_ms=args.wait_ms)
+    throughput_table(policy, obs, args.rounds, args.repeats, batched)
 
 
 if __name__ == "__main__":

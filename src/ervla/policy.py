@@ -411,6 +411,14 @@ class EpisodeState:
         seed = self.seed if self.seed is not None else int(torch.randint(0, 2**62, (1,)))
         self.generator = torch.Generator().manual_seed(seed)
 
+    def snapshot(self) -> tuple[int, str | None, torch.Tensor]:
+        """What `restore` needs to undo calls made since: counter, cached CoT, generator state."""
+        return self.calls, self.cot, self.generator.get_state()
+
+    def restore(self, snap: tuple[int, str | None, torch.Tensor]) -> None:
+        self.calls, self.cot = snap[0], snap[1]
+        self.generator.set_state(snap[2])
+
 
 class PolicySession:
     """A per-client view of a shared `ErvlaPolicy`: same model, own `EpisodeState` (`infer`, `reset`)."""
@@ -805,43 +813,85 @@ class ErvlaPolicy:
         return EpisodeState(self._noise_seed(episode_seed))
 
     def infer_batch(
-        self, observations: list[Mapping[str, Any]], episodes: list[EpisodeState]
+        self,
+        observations: list[Mapping[str, Any]],
+        episodes: list[EpisodeState],
+        modes: list[str | None] | None = None,
+        on_cot: list[Callable[[str], None] | None] | None = None,
     ) -> list[dict[str, Any]]:
         """`infer` for B observations of B independent episodes in one backbone + DiT pass.
 
-        episodes[i] (from `episode_state()`) is observation i's episode, updated in place. Each draws its
-        noise from its own generator, so result i is what `infer(obs_i, episode=episodes[i])` gives (up to
-        float rounding of the padded batch). CoT text, when the mode asks for it, is generated per obs.
+        episodes[i] (from `episode_state()`, or a `PolicySession`'s episode) is observation i's episode,
+        updated in place. modes[i]: observation i's mode (None, or modes=None: cfg.mode), checked as `infer`
+        checks it; a batch may mix them. on_cot[i]: called with observation i's CoT as soon as it is
+        generated. Each draws its noise from its own generator, so result i is what `infer(obs_i,
+        episode=episodes[i], mode=modes[i])` gives (up to float rounding of the padded batch), "mode"
+        included; timing "cot" is its own generation, "act" the pass's time divided by B.
+        All or nothing: when the call raises, no episode has advanced (counter, cached CoT, noise), so the
+        caller can answer the observations one at a time as if this call never ran.
         """
-        if len(observations) != len(episodes) or not observations:
-            raise ValueError(f"infer_batch got {len(observations)} observations and {len(episodes)} episodes")
-        t0 = time.perf_counter()
-        state_t = torch.cat([self._state_tensor(o["state"]) for o in observations])
-        k = self.cfg.refresh_every
-        samples = []
-        for obs, ep in zip(observations, episodes, strict=True):
+        n = len(observations)
+        modes = [None] * n if modes is None else list(modes)
+        on_cot = [None] * n if on_cot is None else list(on_cot)
+        if not observations or not n == len(episodes) == len(modes) == len(on_cot):
+            raise ValueError(
+                f"infer_batch got {n} observations and {len(episodes)} episodes, {len(modes)} modes, "
+                f"{len(on_cot)} on_cot callbacks; give one each"
+            )
+        acting = [self.cfg.mode if m is None else self.check_mode(m) for m in modes]
+        state_t = torch.cat([self._state_tensor(o["state"]) for o in observations])  # refused before any work
+        saved = {id(ep): (ep, ep.snapshot()) for ep in episodes}  # an episode may appear twice
+        try:
+            return self._infer_batch(observations, episodes, acting, on_cot, state_t)
+        except BaseException:
+            for ep, snap in saved.values():
+                ep.restore(snap)
+            raise
+
+    def _infer_batch(
+        self,
+        observations: list[Mapping[str, Any]],
+        episodes: list[EpisodeState],
+        modes: list[str],
+        on_cot: list[Callable[[str], None] | None],
+        state_t: torch.Tensor,
+    ) -> list[dict[str, Any]]:
+        samples, timings = [], []
+        for obs, ep, mode, cb in zip(observations, episodes, modes, on_cot, strict=True):
             sample = {"images": obs["images"], "instruction": obs["instruction"]}
+            k, timing = refresh_every(mode), {}
             if k is not None and (ep.cot is None or ep.calls % k == 0):
-                ep.cot = self.generate_cot(sample)
+                t0 = time.perf_counter()
+                ep.cot = self.generate_cot(sample)  # one observation at a time: greedy decoding's own loop
+                timing["cot"] = time.perf_counter() - t0
+                if cb is not None:
+                    cb(ep.cot)
             ep.calls += 1
             if k is not None and ep.cot:
                 sample["cot_text"] = ep.cot
             samples.append(sample)
+            timings.append(timing)
         t1 = time.perf_counter()
         noise = torch.cat([self._noise(ep) for ep in episodes])
+        # one pass mixes the modes: the processor builds each sample's own /cot (holding its CoT) or /no_cot
+        # prompt and right-pads them, and the attention mask keeps every row to its own tokens
         batch = self._to_device(self.processor(samples, train=False))
         out = self.model.predict(
             batch, state_t, dim_mask=self._dim_mask, noise=noise, num_steps=self.cfg.num_steps
         )
         chunk = self._head_chunk(out).float().cpu().numpy()
-        n = len(samples)
-        timing = {"act": (time.perf_counter() - t1) / n} | ({"cot": (t1 - t0) / n} if k is not None else {})
-        results = []
-        for i, s in enumerate(samples):
-            actions, clipped = self._guard_chunk(chunk[i], observations[i]["state"])
-            results.append({"actions": actions, "cot": s.get("cot_text"), "timing": dict(timing),
-                            "clipped": clipped})  # fmt: skip
-        return results
+        guarded = [self._guard_chunk(chunk[i], o["state"]) for i, o in enumerate(observations)]
+        act = (time.perf_counter() - t1) / len(samples)
+        return [
+            {
+                "actions": actions,
+                "cot": s.get("cot_text"),
+                "mode": mode,
+                "timing": {**timing, "act": act},
+                "clipped": clipped,
+            }
+            for (actions, clipped), s, mode, timing in zip(guarded, samples, modes, timings, strict=True)
+        ]
 
     def generate_cot(self, sample: Mapping[str, Any]) -> str:
         """Greedy CoT text for one observation (images + instruction)."""

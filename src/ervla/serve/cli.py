@@ -62,11 +62,18 @@ class ServeArgs:
     # torch intra-op threads of the policy: "auto" = the cores this process may use minus those other
     # processes keep busy (1-min load average), at least 1 (ervla.threads); or a count
     threads: str = "auto"
+    # requests of concurrent connections answered by one forward pass at most (1 = one at a time): the
+    # pass costs less than that many passes; each connection keeps its own episode and mode
+    max_batch: int = 8
+    # after a batch's first request, wait at most this long (ms) for other connections' requests; it
+    # starts sooner once every open connection has one in it, so a lone client never waits (0..10000)
+    batch_wait_ms: float = 5.0
 
 
 def run_serve(args: ServeArgs) -> int:
     """Load the checkpoint and serve until interrupted; returns the exit code (0 after Ctrl-C)."""
     from ervla.policy import ErvlaPolicy
+    from ervla.serve.batcher import BatchConfig
     from ervla.serve.server import TOKEN_ENV, PolicyServer, ServerLimits
 
     if not 0 <= args.port <= 65535:
@@ -77,6 +84,7 @@ def run_serve(args: ServeArgs) -> int:
         raise ValueError(f"max_connections_per_address={args.max_connections_per_address}; use >= 1")
     if args.idle_timeout_s < 0:
         raise ValueError(f"idle_timeout_s={args.idle_timeout_s}; use seconds >= 0 (0 = never)")
+    batch = BatchConfig(max_batch=args.max_batch, wait_ms=args.batch_wait_ms)  # checked before loading
     overrides: dict[str, object] = {"clip_actions": args.clip_actions}
     if args.mode is not None:
         overrides["mode"] = args.mode
@@ -141,7 +149,7 @@ def run_serve(args: ServeArgs) -> int:
         idle_timeout_s=args.idle_timeout_s or None,
     )
     server = PolicyServer(
-        policy, host=args.host, port=args.port, metadata=metadata, limits=limits, token=token
+        policy, host=args.host, port=args.port, metadata=metadata, limits=limits, token=token, batch=batch
     )
     try:
         server.serve_forever()

@@ -27,8 +27,12 @@ Protocol, one connection:
 
 Sessions: the model is shared; each connection gets its own episode state from `policy.new_session()`
 (an `ErvlaPolicy` has it). A policy without `new_session` is shared as it is (one episode for all).
-Inference runs one at a time under a lock in a worker thread; decoding, validation, error formatting and
-request logging also run off the event loop, so a hostile request cannot delay `GET /healthz`.
+Batching (`BatchConfig`, `ervla.serve.batcher`): one thread runs the model; concurrent connections'
+validated requests wait at most `wait_ms` for each other and are answered by one `infer_batch` pass (at
+most `max_batch`), each on its own connection's episode and in its own mode; the reply's
+`server_timing["batch"]` says how many shared its pass. Resets, and policies without `infer_batch`, run
+alone, in order. Decoding, validation, encoding, error formatting and request logging run in worker
+threads off the event loop, so a hostile request cannot delay `GET /healthz`.
 
 Bounds (`ServerLimits`): websocket frame size (default sized for the advertised views and image size at
 the largest accepted scale), a connection cap (HTTP 503 beyond it) and a per-address one (HTTP 429: one
@@ -66,6 +70,7 @@ import numpy as np
 import websockets.asyncio.server as ws_server
 from websockets.exceptions import ConnectionClosed
 
+from ervla.serve.batcher import BatchConfig, Batcher, Job, batch_item
 from ervla.serve.slots import AddressSlots, HandshakeLog, address_of
 from ervla_client import msgpack_numpy
 from ervla_client.protocol import CONTROL_KEY, MAX_MODE_CHARS, MODE_KEY, RTC_KEY, STREAM_COT_KEY
@@ -342,6 +347,8 @@ class PolicyServer:
 
     port=0 binds a free port; `start()` serves from a background thread (tests) and `stop()` ends it.
     spec: the policy's `ObservationSpec` (default: `policy.observation` when it has one).
+    batch: how concurrent connections' requests share one forward pass (`BatchConfig`, None = its
+    defaults: at most `max_batch`, waiting at most `wait_ms` for them; max_batch=1: one at a time).
     token: require "Authorization: Api-Key <token>" at the handshake (None = no authentication).
     """
 
@@ -354,6 +361,7 @@ class PolicyServer:
         spec: Any = None,
         limits: ServerLimits = ServerLimits(),
         token: str | None = None,
+        batch: BatchConfig | None = None,
     ):
         self.policy = policy
         self.host = host
@@ -375,7 +383,9 @@ class PolicyServer:
             **(metadata or {}),
         }
         msgpack_numpy.packb(self.metadata)  # fail now, not at the first connection
-        self._lock = threading.Lock()  # one inference / reset at a time on the shared model
+        self.batch = batch or BatchConfig()  # how concurrent requests share a forward pass
+        self._batcher: Batcher | None = None  # the model's thread, while serving
+        self._pool: concurrent.futures.ThreadPoolExecutor | None = None  # request workers, while serving
         self._active = 0  # open connections (event-loop thread only)
         self._slots = AddressSlots()  # open connections per client address (event-loop thread only)
         self._sockets = AddressSlots()  # TCP connections per client address, handshaking or open (same)
@@ -444,6 +454,19 @@ class PolicyServer:
 
     async def _run(self) -> None:
         self._loop = asyncio.get_running_loop()
+        # the request workers (decode, validate, wait for the model, encode): two per connection (one whose
+        # request timed out waits up to a second more), so a batch never waits for a thread; the model's own
+        self._pool = concurrent.futures.ThreadPoolExecutor(
+            2 * self.limits.max_connections + 2, thread_name_prefix="ervla-request"
+        )
+        self._batcher = Batcher(self.batch, lambda: self._active)
+        try:
+            await self._serve()
+        finally:
+            self._batcher.close()
+            self._pool.shutdown(wait=False, cancel_futures=True)
+
+    async def _serve(self) -> None:
         async with ws_server.serve(
             self._handler,
             self.host,
@@ -612,8 +635,9 @@ class PolicyServer:
                 gate = threading.Lock()
                 push = functools.partial(self._push, ws, cancelled, gate, early)
                 try:
+                    work = functools.partial(self._answer, session, message, t0, cancelled, push)
                     frame = await asyncio.wait_for(
-                        asyncio.to_thread(self._answer, session, message, t0, cancelled, push),
+                        asyncio.get_running_loop().run_in_executor(self._pool, work),
                         self.limits.request_timeout_s,
                     )
                 except TimeoutError:
@@ -647,10 +671,12 @@ class PolicyServer:
         early: list[concurrent.futures.Future],
         reply: Mapping[str, Any],
     ) -> None:
-        """Worker thread: send `reply` now, ahead of the request's reply (which waits for it)."""
+        """The model thread: send `reply` now, ahead of the request's reply (which waits for it)."""
         frame = msgpack_numpy.packb(dict(reply))
         with gate:
-            if not cancelled.is_set() and self._loop is not None:
+            # at most one early frame per request: a batch that failed and is answered again one request at
+            # a time generates the same (greedy) CoT twice
+            if not cancelled.is_set() and not early and self._loop is not None:
                 early.append(asyncio.run_coroutine_threadsafe(ws.send(frame), self._loop))
 
     def _answer(
@@ -664,9 +690,10 @@ class PolicyServer:
         """Worker thread: decode, validate, infer, encode; any failure becomes a bounded error frame.
         push: sends a frame ahead of the reply (a streamed CoT)."""
         try:
-            reply = self._reply(session, message, cancelled, push)
+            reply, batch = self._reply(session, message, t0, cancelled, push)
             reply["server_timing"] = {
                 "infer_ms": (time.perf_counter() - t0) * 1e3,
+                "batch": batch,  # requests answered by the forward pass that answered this one
                 **({"prev_total_ms": session.prev_total_ms} if session.prev_total_ms is not None else {}),
             }
             return msgpack_numpy.packb(reply)
@@ -682,9 +709,11 @@ class PolicyServer:
         self,
         session: _Session,
         message: bytes | str,
+        t0: float,
         cancelled: threading.Event,
         push: Callable[[Mapping[str, Any]], None] | None = None,
-    ) -> dict[str, Any]:
+    ) -> tuple[dict[str, Any], int]:
+        """The reply to `message` and the size of the forward pass that answered it."""
         if isinstance(message, str):
             raise RequestError(None, "text frames are not requests; send a msgpack-numpy packed binary frame")
         try:
@@ -697,25 +726,37 @@ class PolicyServer:
                 raise RequestError(
                     CONTROL_KEY, f"unknown control {_name(control)}; supported: {list(CONTROLS)}"
                 )
-            self._locked(cancelled, session.policy.reset)
-            return {"reset": True}
+            self._model(t0, Job(session.policy.reset, cancelled=cancelled))  # in order with its inference
+            return {"reset": True}, 1
         obs = validate_observation(request, self.spec, self.limits, session.views)
         mode, stream = request_options(obs, session.policy)
+        on_cot = (lambda text: push({"cot": text})) if stream and push is not None else None
         if mode is None and not stream:  # the start-up mode, called as any policy is (openpi's contract)
             infer = functools.partial(session.policy.infer, obs)
         else:  # mode and CoT live in this session's episode state, never in the shared policy
-            on_cot = (lambda text: push({"cot": text})) if stream and push is not None else None
             infer = functools.partial(session.policy.infer, obs, mode=mode, on_cot=on_cot)
         rtc = rtc_request(obs, session.policy)
         if rtc is not None:  # the committed prefix of this connection's previous chunk
             infer = functools.partial(infer, rtc=rtc)
-        out = check_actions(self._locked(cancelled, infer))
+        # infer_batch takes no rtc prefix: such a request runs alone
+        item = batch_item(session.policy, obs, mode, on_cot) if rtc is None else None
+        out, batch = self._model(t0, Job(infer, item, cancelled))
+        out = check_actions(out)
         if session.views is None and (self.spec is None or not self.spec.views):
             session.views = tuple(obs["images"])  # the first served request fixes this session's cameras
-        return out
+        return out, batch
 
-    def _locked(self, cancelled: threading.Event, fn: Any, *args: Any) -> Any:
-        with self._lock:
-            if cancelled.is_set():
-                raise TimeoutError("the request timed out while waiting for the model")
-            return fn(*args)
+    def _model(self, t0: float, job: Job) -> tuple[Any, int]:
+        """Worker thread: run `job` on the model's thread (batched with other connections' requests where
+        it can be) and wait for it. At the request's deadline the handler sets `job.cancelled` (under the
+        request's gate, so no streamed CoT follows its error reply) and a job still queued never runs;
+        this wait ends a second later (the handler's reply goes first), or as soon as the job is dropped."""
+        if (job.cancelled is not None and job.cancelled.is_set()) or self._batcher is None:
+            raise TimeoutError("the request timed out while waiting for the model")
+        future = self._batcher.submit(job)
+        left = t0 + self.limits.request_timeout_s - time.perf_counter()
+        try:
+            return future.result(timeout=max(0.0, left) + 1.0)
+        except (TimeoutError, concurrent.futures.CancelledError):
+            future.cancel()  # fails once it runs: its result is then dropped
+            raise TimeoutError("the request timed out while waiting for the model") from None
