@@ -301,8 +301,11 @@ class VLMBackbone(nn.Module):
     # construction, freezing, persistence
 
     @classmethod
-    def from_pretrained(cls, cfg: BackboneConfig) -> VLMBackbone:
-        """Load `cfg.model_id` (hub id or folder), add the special tokens, restore our parameters if saved."""
+    def from_pretrained(cls, cfg: BackboneConfig, extras: bool = True) -> VLMBackbone:
+        """Load `cfg.model_id` (hub id or folder), add the special tokens, restore our parameters if saved.
+        extras=False leaves the control-token parameters (state projection, action / score queries) at
+        their fresh initialization for a caller that loads them itself: `ervla.train.init_from` carries
+        them across a horizon change, which `_load_extras` refuses."""
         from transformers import AutoTokenizer
 
         saved = lora.adapter_folder(cfg.model_id)
@@ -325,15 +328,15 @@ class VLMBackbone(nn.Module):
         if n_conv:
             logger.debug("%d patch-embedding Conv3d layer(s) run as matmuls", n_conv)
         model = cls(vlm, tokenizer, cfg).eval()  # eval like HF's from_pretrained; trainers call .train()
-        extras = Path(cfg.model_id) / EXTRAS_WEIGHTS
-        if extras.is_file():
+        weights = Path(cfg.model_id) / EXTRAS_WEIGHTS
+        if extras and weights.is_file():
             model._load_extras(Path(cfg.model_id))
-        elif strict:
+        elif extras and strict:
             raise CheckpointError(
-                f"{extras} is missing but {Path(cfg.model_id) / EXTRAS_CONFIG} says ERVLA saved this folder: "
-                f"the control-token parameters are gone; {RESAVE_HINT}"
+                f"{weights} is missing but {Path(cfg.model_id) / EXTRAS_CONFIG} says ERVLA saved this "
+                f"folder: the control-token parameters are gone; {RESAVE_HINT}"
             )
-        elif not new:
+        elif extras and not new:
             logger.warning(
                 "%s already has ERVLA's special tokens but no %s; the control-token parameters start fresh",
                 cfg.model_id,

@@ -4,6 +4,7 @@ ervla train --preset debug-cpu --corpus runs/demo/corpus --steps 20      # after
 ervla train --preset debug-cpu --set data.corpora='[{"name":"d","path":"runs/c","weight":1}]'
 ervla train --preset libero-post --ablation no-choice --output-dir runs/libero-nochoice
 ervla train --preset debug-cpu --resume latest --steps 40     # continue runs/debug-train from its own config
+ervla train --preset libero-post --init-from runs/pretrain    # post-train a pre-trained ERVLA (T 30 -> 10)
 .venv/bin/torchrun --nproc_per_node 2 -m ervla train --preset debug-cpu ...   # DDP (gloo on CPU)
 accelerate launch --config_file src/ervla/train/accelerate_configs/deepspeed_zero2.yaml -m ervla train ...
 
@@ -49,6 +50,9 @@ class TrainArgs:
     output_dir: str | None = None  # replaces output_dir
     steps: int | None = None  # replaces steps (with --resume: the new total)
     resume: str | None = None  # "latest" (of output_dir), a run folder or a checkpoint folder
+    # start from a pre-trained ERVLA's weights (a checkpoint or its run folder; the horizon may differ):
+    # a new run, the optimizer and step start fresh (replaces init_from; docs/training.md)
+    init_from: str | None = None
     push_to_hub: str | None = None  # after training, upload the last checkpoint to this Hub repo (org/name)
 
     @property
@@ -65,6 +69,11 @@ def resolve_config(args: TrainArgs) -> TrainConfig:
     # other subcommand must not pay for that at import time
     from ervla.train.config import TrainConfig, apply_overrides, get_train_preset
 
+    if args.init_from is not None and args.resume is not None:
+        raise ValueError(
+            f"--init-from {args.init_from} with --resume {args.resume}: --resume continues a run (its "
+            "weights, optimizer and step), --init-from starts a new one from pre-trained weights; give one"
+        )
     saved = Path(args.config) if args.config is not None else _saved_config_of_resume(args)
     if saved is not None:
         if not saved.is_file():
@@ -91,6 +100,8 @@ def resolve_config(args: TrainArgs) -> TrainConfig:
         cfg = replace(cfg, output_dir=args.output_dir)
     if args.steps is not None:
         cfg = replace(cfg, steps=args.steps)
+    if args.init_from is not None:
+        cfg = replace(cfg, init_from=args.init_from)
     return cfg
 
 
@@ -144,6 +155,11 @@ def check_inputs(cfg: TrainConfig, resuming: bool = False) -> None:
         d.state_rotation, ((e.name, e.path, local_corpus_meta(e.path, META_FILE)) for e in entries)
     )
     if resuming:  # weights come from the checkpoint
+        return
+    if cfg.init_from is not None:  # the weights come from a pre-trained checkpoint: check it, not the base
+        from ervla.train.init_from import check_init_from, resolve_init_folder
+
+        check_init_from(resolve_init_folder(cfg.init_from), cfg.model)
         return
     model_id = cfg.model.backbone.model_id
     from ervla.hub import is_repo_id, resolve

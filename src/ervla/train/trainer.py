@@ -72,6 +72,7 @@ from ervla.train.config import TrainConfig
 from ervla.train.corpus_checks import check_state_rotation, flag_rule_plans
 from ervla.train.ema import EMA, LIVE_FILE, restore_live
 from ervla.train.fast_fit import fit_fast_for_run
+from ervla.train.init_from import init_from_checkpoint
 from ervla.train.plan import FIT_MARGIN, GIB
 from ervla.train.provenance import check_resume_corpora, corpus_records
 
@@ -409,6 +410,7 @@ class Trainer:
         self._cpu_fsdp = _check_distributed(cfg, self.acc)  # FSDP2 over gloo ranks, outside accelerate
         self.out = Path(cfg.output_dir)
         self.ckpt = resolve_checkpoint(resume, self.out) if resume is not None else None
+        self.init_record: dict[str, Any] | None = None  # what cfg.init_from loaded (None: not used)
         self.per = cfg.micro_batch(self.world)
         torch.manual_seed(cfg.seed)  # the same initial heads on every rank (DDP also broadcasts them)
         mcfg = cfg.model
@@ -422,9 +424,14 @@ class Trainer:
         model_cls = model_class(mcfg)  # ERVLA, or the AR CoT+FAST baseline for model_type="ar_fast"
         with _built_whole(self.acc):
             if self.ckpt is not None:
+                if cfg.init_from is not None:
+                    logger.info("resuming: init_from=%s is not read again (the run's weights)", cfg.init_from)
                 verify_manifest(self.ckpt)  # its files match its manifest (a CheckpointError names one)
                 self.model = model_cls.from_pretrained(self.ckpt, torch_dtype=mcfg.backbone.torch_dtype)
                 stats: EmbodimentStats | None = EmbodimentStats.load(self.ckpt)  # every embodiment's
+            elif cfg.init_from is not None:  # pre-trained weights, a fresh run (not a resume)
+                self.model, self.init_record = init_from_checkpoint(cfg.init_from, mcfg, self.out)
+                stats = None  # normalization comes from this run's corpora
             else:  # the AR baseline without a tokenizer gets FAST fitted on the corpora's real action dims
                 mcfg = fit_fast_for_run(cfg, mcfg, self.out)
                 self.model = model_cls.from_config(mcfg)
@@ -515,6 +522,7 @@ class Trainer:
             check_resume_corpora(state.get("corpora"), now, self.ckpt)
             self._load_sharded_state(self.ckpt)
             self.start_step = int(state["step"])
+            self.init_record = state.get("init_from")  # kept in every later checkpoint of the run
             if decay:  # the loaded weights are the EMA; the live ones come from train_state/
                 self.ema = restore_live(
                     self.unwrapped, self.ckpt / STATE_DIR, decay, int(state.get("ema_updates") or 0)
@@ -893,6 +901,7 @@ class Trainer:
                     "last": self.history[-1] if self.history else None,
                     "ema_updates": self.ema.updates if self.ema is not None else None,
                     "corpora": corpus_records(self.data.corpora, self.cfg.data.corpora),  # checked on resume
+                    "init_from": self.init_record,  # the pre-trained weights this run started from
                 },
                 keep_last=self.cfg.checkpoint.keep_last,
                 extra_state={LIVE_FILE: live} if live is not None else None,
