@@ -15,7 +15,6 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Literal, get_type_hints
 
 from ervla.data.corpus import PRETRAIN_MIXTURE_WEIGHTS
-from ervla.data.normalize import PAD_WIDTH
 from ervla.data.samples import DeltaConfig, SampleConfig
 from ervla.model.config import ERVLAConfig, get_preset
 from ervla.model.packing import PackingConfig
@@ -176,13 +175,18 @@ class TrainConfig:
                 f"batch_size={self.batch_size} is not divisible by grad_accum={self.grad_accum}; "
                 "the global batch is world_size x micro_batch x grad_accum"
             )
-        if self.data.sample.horizon != self.model.horizon:
-            raise ValueError(
-                f"data.sample.horizon={self.data.sample.horizon} != model horizon {self.model.horizon}; "
-                "set both (presets keep them equal)"
-            )
-        if self.data.sample.width != self.model.action_dim:
-            raise ValueError(f"data.sample.width={self.data.sample.width} != model.action_dim")
+        # the sample's horizon and width are the model's (`sample_config` fills them): a value given anyway
+        # (a train_config.json written before they were derived holds both) must be the model's
+        for name, value, where in (
+            ("horizon", self.model.horizon, "model.backbone.action_horizon"),
+            ("width", self.model.action_dim, "model.action_dim"),
+        ):
+            given = getattr(self.data.sample, name)
+            if given is not None and given != value:
+                raise ValueError(
+                    f"data.sample.{name}={given} != {where}={value}; set only {where} "
+                    f"(data.sample.{name}=None follows it)"
+                )
         cap, aug = self.model.processor.max_image_pixels, self.data.sample.augment.max_pixels
         if aug is not None and aug != cap:
             # the processor saved with every checkpoint resizes inference images to its cap: training at
@@ -193,11 +197,13 @@ class TrainConfig:
             )
 
     def sample_config(self) -> SampleConfig:
-        """data.sample with the image cap (and views) resolved to the processor's: one resolution and one
-        camera set from the loader to the deployed policy."""
-        s, proc = self.data.sample, self.model.processor
-        views = s.views if s.views is not None else proc.views
-        return replace(s, augment=replace(s.augment, max_pixels=proc.max_image_pixels), views=views)
+        """The data pipeline's SampleConfig, created from the model config (as openpi's data config is):
+        horizon, width, image cap and views are the model's, so the loader and the deployed policy read one
+        value each; data.sample holds only what is the data's own (truncation, deltas, augmentation)."""
+        s, m = self.data.sample, self.model
+        views = s.views if s.views is not None else m.processor.views
+        augment = replace(s.augment, max_pixels=m.processor.max_image_pixels)
+        return replace(s, horizon=m.horizon, width=m.action_dim, augment=augment, views=views)
 
     def micro_batch(self, world_size: int) -> int:
         """Per-rank micro-batch; the global batch must split evenly."""
@@ -266,7 +272,6 @@ def debug_cpu() -> TrainConfig:
         model=model,
         data=DataConfig(
             corpora=(CorpusEntry("demo", "runs/demo/corpus", 1.0),),  # what `make demo` writes
-            sample=SampleConfig(horizon=model.horizon),
         ),
         optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=5),
         steps=20,
@@ -315,7 +320,7 @@ def learn_cpu() -> TrainConfig:
         model=model,
         data=DataConfig(
             corpora=(CorpusEntry("learn", "runs/learn/corpus", 1.0),),
-            sample=SampleConfig(horizon=8, truncation="repeat", scale_floor=0.25),
+            sample=SampleConfig(truncation="repeat", scale_floor=0.25),
             # JPEG decode + augmentation are ~40% of a step in-process; one worker overlaps them with the
             # model on a second core (measured: 0.58 -> 0.43 s/step on this 2-core machine)
             num_workers=1,
@@ -350,7 +355,6 @@ def libero_post() -> TrainConfig:
             # suite its own stats, and evaluation would act with one suite's on all four (the scenes mount
             # the Panda at different heights, so another suite's states land standard deviations off)
             corpora=tuple(CorpusEntry(s, f"data/corpus/{s}", 1.0, embodiment="libero") for s in suites),
-            sample=SampleConfig(horizon=10, width=PAD_WIDTH),
         ),
         optim=OptimConfig(warmup_steps=1000),
         steps=30_000,
@@ -370,7 +374,7 @@ def vlabench_post() -> TrainConfig:
         data=DataConfig(
             corpora=(CorpusEntry("vlabench", "data/corpus/vlabench", 1.0),),
             state_rotation="euler_xyz",  # the deltas' state dims 3..5 (`ervla corpus build --state-rotation`)
-            sample=SampleConfig(horizon=10, use_ideal_length=True, delta=delta),
+            sample=SampleConfig(use_ideal_length=True, delta=delta),
         ),
         optim=OptimConfig(warmup_steps=1000),
         steps=30_000,
@@ -397,7 +401,6 @@ def pretrain_mixture() -> TrainConfig:
         data=DataConfig(
             corpora=(*robots, PRETRAIN_VQA),
             val_corpora=robots,
-            sample=SampleConfig(horizon=30),
             num_workers=4,
             packing=PackConfig(enabled=True, max_tokens=17_600),
         ),
