@@ -52,8 +52,9 @@ class RtcConfig:
     # (the whole overlap as frozen as the first d), "zeros" (only the first d actions are guided)
     schedule: Schedule = "exp"
     # choice head: weight of the candidate's weighted mean |candidate - prefix| added to its predicted error
-    # (both are mean absolute errors in normalized action units, so 1 weighs them alike)
-    choice_penalty: float = 1.0
+    # (both mean absolute errors in normalized units). 1 made the choice sticky: on the learn-cpu
+    # checkpoint at 300 ms it kept the committed candidate and never grasped (0/2 episodes), 0.1 2/2
+    choice_penalty: float = 0.1
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.max_guidance) and self.max_guidance >= 0):
