@@ -62,7 +62,7 @@ def corpus_chunks(
             actions, states = ds.corpora[c].episode_arrays(e)
             raw, step_mask = action_chunk(actions, states, t, cfg)
             emb = ds.embodiment_of[c]
-            norm = normalize_targets(ds.normalizers[emb], states[t], raw, step_mask, cfg.width)
+            norm = normalize_targets(ds.normalizers[emb], states[t], raw, step_mask, cfg.padded_width)
             chunks.append(norm["actions"][:, : raw.shape[1]].astype(np.float64))
             counts.setdefault(emb, {"fit": 0, "heldout": 0})[part] += 1
         out[part] = chunks
@@ -100,7 +100,7 @@ def fit_fast(
     test = held if held else fit
     report["heldout"] = round_trip_report(tok, test) | {"split": "heldout" if held else "fit (no held-out)"}
     if compare_generic:  # what the baseline used before: synthetic smooth chunks of the padded width
-        W = cfg.width
+        W = cfg.padded_width
         generic = FastTokenizer(scale, vocab_size).fit(smooth_chunks(1024, cfg.horizon, W, seed=0))
         padded = [np.pad(c, ((0, 0), (0, W - c.shape[1]))) for c in test]
         report["generic_padded"] = round_trip_report(generic, padded)
