@@ -96,3 +96,12 @@ def test_rule_written_plans_are_counted_flagged_and_recorded(tmp_path, tiny_back
     state = json.loads((tmp_path / "run" / "checkpoints" / "step-00000001" / "train_state" / "trainer.json")
                        .read_text())  # fmt: skip
     assert state["corpora"][0]["plan_sources"] == {"rule": 2}
+
+
+def test_a_corpus_whose_source_is_a_list_has_no_plan_sources():
+    """A VQA corpus records its sources as a list of corpora (it broke the mixed VQA + action trainer)."""
+    from ervla.train.corpus_checks import plan_sources
+
+    assert plan_sources({"source": [{"corpus": "a"}, {"corpus": "b"}]}) is None
+    assert plan_sources({"source": {"plan_sources": {"vlm": 3, "rule": 1}}}) == {"vlm": 3, "rule": 1}
+    assert plan_sources(None) is None

@@ -57,7 +57,9 @@ def local_corpus_meta(path: str | Path, meta_file: str) -> dict[str, Any] | None
 
 def plan_sources(meta: Mapping[str, Any] | None) -> dict[str, int] | None:
     """Episodes per plan provenance a corpus.json records ({"vlm": n, "rule": n, ...}), None if none."""
-    found = ((meta or {}).get("source") or {}).get("plan_sources")
+    source = (meta or {}).get("source")
+    # a VQA corpus records its sources as a list of corpora, not one dataset: no plans of its own
+    found = source.get("plan_sources") if isinstance(source, Mapping) else None
     return dict(found) if isinstance(found, Mapping) else None
 
 
