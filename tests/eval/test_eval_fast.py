@@ -133,7 +133,7 @@ class Ramp:
     def reset(self):
         self.j = 0
 
-    def infer(self, obs):
+    def infer(self, obs, rtc=None):  # rtc: the "rtc" executor's committed prefix (ignored here)
         a = np.zeros((4, 7), np.float32)
         a[:, 0] = (self.j * 10 + np.arange(4)) * 1e-5
         self.j += 1
@@ -165,7 +165,7 @@ def test_executor_modes_run_in_the_runner(mode, monkeypatch):
         assert r.queries == 4
         w = np.exp(-0.01 * np.arange(2))
         assert got[2] == pytest.approx(np.round((w @ [2, 10]) / w.sum(), 3), abs=1e-3)
-    else:  # async: the next chunk requested a step before the switch and entered at that index
+    else:  # async / rtc: the next chunk requested a step before the switch and entered at that index
         assert r.queries >= 3 and got[0] == 0 and got[1] == 1
 
 

@@ -108,3 +108,15 @@ def test_cli_checks_the_latency_flag():
         check(latency_ms=float("nan"))
     with pytest.raises(ValueError, match="--executor rtc"):
         check(executor="rtc")
+
+
+def test_rtc_refuses_a_policy_that_takes_no_prefix():
+    class Plain(Coded):
+        def infer(self, obs):  # no rtc argument
+            return super().infer(obs)
+
+    cfg = EvalConfig(
+        tasks="clearing/basic/red_can", max_steps=4, render=False, progress=False, executor="rtc"
+    )
+    with pytest.raises(ValueError, match=r"--executor rtc .* Plain\.infer does not take"):
+        evaluate(Plain, cfg)

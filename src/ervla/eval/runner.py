@@ -537,6 +537,12 @@ class _Queries:
             fn = pol.infer
             rtc_fn = lambda obs, rtc: pol.infer(obs, rtc=rtc)  # noqa: E731
         cfg = ep.cfg
+        asked = self.policy if self.batched else self._state[ep.index]
+        if cfg.executor == "rtc" and not _takes_rtc(asked):
+            raise ValueError(
+                f"--executor rtc sends the committed prefix as infer(obs, rtc=...), which "
+                f"{type(asked).__name__}.infer does not take; use an ErvlaPolicy or --executor async"
+            )
         delay = cfg.latency_steps(ep.env.config.control.control_hz)
         # broker without a delay == the runner's own chunk queue (batched across envs)
         if cfg.executor != "broker" or delay > 0:
@@ -768,6 +774,14 @@ def estimate_cost(policy: Policy | PolicyFactory, cfg: EvalConfig, probe_steps: 
         "max_queries": max_queries,
         "max_s": total * step_s + max_queries * query_s,
     }
+
+
+def _takes_rtc(policy) -> bool:
+    """Whether `policy.infer` takes the rtc executor's prefix (`ErvlaPolicy.infer(obs, rtc=...)`)."""
+    import inspect
+
+    params = inspect.signature(policy.infer).parameters
+    return "rtc" in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
 
 
 def _reset(policy, seed: int) -> None:
