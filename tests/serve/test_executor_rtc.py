@@ -116,3 +116,11 @@ def test_policy_adapter_passes_the_rtc_request():
     fn(0)
     fn(0, rtc={"prefix": np.zeros((2, 2)), "delay": 1})
     assert calls[0] is None and calls[1]["delay"] == 1
+
+
+def test_async_with_a_lead_longer_than_its_chunk_steps_asks_at_once_and_stays_aligned():
+    fake = Fake(horizon=6)  # the old executor asked only when exactly `lead` steps were left: never here
+    ex = ChunkExecutor(fake, mode="async", execute_steps=2, async_lead=3, blend_steps=0)
+    out = run(ex, 8)
+    assert fake.seen == [0, 0, 2, 4, 6]  # each chunk asks for the next as it starts
+    np.testing.assert_allclose(out[:, 0], np.arange(8), atol=1e-6)
