@@ -19,6 +19,12 @@ Sec. 3 (`ervla.model.ar.ARFast`: the same tiny backbone, FAST fitted on smooth c
 
     .venv/bin/python benchmarks/inference.py [--cot-tokens 200 400] [--steps 10] [--horizon 30]
         [--rounds 5] [--threads 1] [--device cpu]
+
+`--compile-rows N` instead times the opt-in fast path (`PolicyConfig.compile`: the DiT's Euler steps through
+torch.compile, inductor, dynamic=False) against eager for no_cot at the tiny config and at a mid-size one
+(an 8-layer 512-wide random Qwen3-VL + an 8 x 256 DiT): one compile call timed on its own, 3 warm-up calls
+each, then N calls per path interleaved call by call; median and p95 of the whole `infer`, and the ratio
+compiled / eager from the same run. Same weights, same noise seed: the chunks are checked equal (allclose).
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import copy  # noqa: E402
 import dataclasses  # noqa: E402
 import logging  # noqa: E402
 import statistics  # noqa: E402
@@ -43,10 +50,11 @@ from _common import synthetic_stats  # noqa: E402
 from ervla.model.ar import ARFast  # noqa: E402
 from ervla.model.backbone import VLMBackbone  # noqa: E402
 from ervla.model.config import tiny  # noqa: E402
+from ervla.model.dit import DiTConfig  # noqa: E402
 from ervla.model.ervla import ERVLA  # noqa: E402
 from ervla.model.fast import FastTokenizer, smooth_chunks  # noqa: E402
 from ervla.model.processor import ErvlaProcessor  # noqa: E402
-from ervla.model.tiny import build_tiny_checkpoint, tiny_backbone_cfg  # noqa: E402
+from ervla.model.tiny import TinyVLMConfig, build_tiny_checkpoint, tiny_backbone_cfg  # noqa: E402
 from ervla.policy import ErvlaPolicy, PolicyConfig  # noqa: E402
 
 ACTION_DIM, STATE_DIM = 7, 8  # a single-arm embodiment inside the 60-wide padding
@@ -71,6 +79,56 @@ def _time(policy: ErvlaPolicy, obs: dict) -> tuple[float, dict]:
     return time.perf_counter() - t0, out
 
 
+MID_VLM = TinyVLMConfig(hidden_size=512, intermediate_size=1024, num_layers=8, num_heads=8, num_kv_heads=4,
+                        head_dim=64)  # fmt: skip
+MID_DIT = DiTConfig(hidden_size=256, num_layers=8, num_heads=8, num_kv_heads=4, head_dim=64)
+
+
+def _compile_rows(args: argparse.Namespace, tmp: Path) -> None:
+    """no_cot latency eager vs compiled at the tiny and the mid-size config (module docstring)."""
+    print(
+        f"{'config':<8}{'params M':>9}{'path':>10}{'median ms':>11}{'p95 ms':>9}{'compile s':>11}"
+        f"{'x eager':>9}"
+    )
+    for name, vlm, dit in (("tiny", TinyVLMConfig(), None), ("mid", MID_VLM, MID_DIT)):
+        ckpt = build_tiny_checkpoint(tmp / name, vlm)
+        bb_cfg = tiny_backbone_cfg(ckpt, action_horizon=args.horizon)
+        cfg = tiny(backbone=bb_cfg) if dit is None else tiny(backbone=bb_cfg, dit=dit)
+        torch.manual_seed(0)
+        model = ERVLA(cfg, VLMBackbone.from_pretrained(bb_cfg))
+        processor = ErvlaProcessor.for_backbone(model.backbone)
+        base = PolicyConfig(mode="no_cot", num_steps=args.steps, seed=0)
+        stats = synthetic_stats(ACTION_DIM, STATE_DIM)
+        eager = ErvlaPolicy(model, processor, stats, cfg=base, device=args.device)
+        fast = ErvlaPolicy(
+            copy.deepcopy(model),
+            processor,
+            stats,
+            cfg=dataclasses.replace(base, compile=True),
+            device=args.device,
+        )
+        obs = _obs()
+        t_compile, first = _time(fast, obs)  # the first call compiles (lazily)
+        _, ref = _time(eager, obs)
+        np.testing.assert_allclose(first["actions"], ref["actions"], rtol=1e-4, atol=1e-4)
+        pols = {"eager": eager, "compiled": fast}
+        times: dict[str, list[float]] = {k: [] for k in pols}
+        for i in range(3 + args.compile_rows):
+            for path, pol in pols.items():
+                dt, _ = _time(pol, obs)
+                if i >= 3:
+                    times[path].append(dt)
+        med = {k: statistics.median(v) for k, v in times.items()}
+        n_params = sum(p.numel() for p in model.parameters()) / 1e6
+        for path, ts in times.items():
+            p95 = float(np.percentile(ts, 95))
+            comp = f"{t_compile:>11.1f}" if path == "compiled" else f"{'':>11}"
+            print(
+                f"{name:<8}{n_params:>9.1f}{path:>10}{med[path] * 1e3:>11.1f}{p95 * 1e3:>9.1f}{comp}"
+                f"{med[path] / med['eager']:>9.2f}"
+            )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cot-tokens", type=int, nargs="+", default=[200, 400], help="forced CoT lengths")
@@ -81,6 +139,13 @@ def main() -> None:
         "--threads", type=int, default=1, help="torch intra-op threads (1 = stable on shared CPUs)"
     )
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
+    ap.add_argument(
+        "--compile-rows",
+        type=int,
+        default=0,
+        metavar="N",
+        help="instead: no_cot eager vs torch.compile at the tiny and mid-size config, N timed calls each",
+    )
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(args.threads)
@@ -89,6 +154,14 @@ def main() -> None:
     hf_logging.disable_progress_bar()
     hf_logging.set_verbosity_error()
 
+    if args.compile_rows:
+        print(
+            f"no_cot eager vs compiled: T={args.horizon}, {args.steps} Euler steps, device {args.device}, "
+            f"{torch.get_num_threads()} thread(s), torch {torch.__version__}, {args.compile_rows} timed calls"
+        )
+        with tempfile.TemporaryDirectory() as tmp:
+            _compile_rows(args, Path(tmp))
+        return
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = build_tiny_checkpoint(Path(tmp) / "tiny")
         bb_cfg = tiny_backbone_cfg(ckpt, action_horizon=args.horizon)

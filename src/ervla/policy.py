@@ -109,6 +109,9 @@ class PolicyConfig:
     # snap dims the training data only ever held at two values (a gripper's open/close command) to the
     # nearer of the two: a flow sample of -0.75 for "open" half-closes a real gripper (see `binary_dims`)
     snap_binary: bool = True
+    # opt-in fast path: torch.compile the DiT's Euler-step velocity calls (`ERVLA.compile_dit`); eager on a
+    # compile failure, with one warning. Measured in benchmarks/inference.py (docs/results/benchmarks.md)
+    compile: bool = False
 
     def __post_init__(self) -> None:
         self.refresh_every  # noqa: B018 -- validates mode
@@ -511,6 +514,13 @@ class ErvlaPolicy:
             )
         if cfg.use_choice and getattr(model, "choice_head", None) is None:
             raise ValueError(no_choice_head_error(model, source or "the model"))
+        if cfg.compile:
+            if isinstance(model, ERVLA):
+                model.compile_dit()
+            else:
+                logger.warning(
+                    "policy.compile: %s has no DiT to compile; running eager", type(model).__name__
+                )
         self._state_norm = PaddedNormalizer(norm, width=mcfg.backbone.state_dim, keys=(state_key,))
         self._action_norm = PaddedNormalizer(norm, width=mcfg.action_dim, keys=(action_key,))
         # the embodiment's real action dims: the DiT was trained with the padding masked out

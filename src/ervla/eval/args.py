@@ -76,6 +76,8 @@ class EvalArgs:
     device: str = "cpu"  # torch device for the checkpoint policy
     mode: str | None = None  # checkpoint policy mode override: "no_cot", "cot", "refresh=k"
     noise_scale: float | None = None  # flow noise temperature (PolicyConfig.noise_scale; None = saved, 1)
+    # torch.compile the DiT's Euler steps (PolicyConfig.compile; eager, with one warning, if it fails)
+    compile: bool = False
     # snap two-valued action dims (a gripper's open / close) to the nearer value; None = as the checkpoint
     # saved (paper presets: off, as in the paper and openpi; the CPU recipes: on)
     snap_binary: bool | None = None
@@ -223,6 +225,8 @@ def load_policy(args: EvalArgs):
         overrides["mode"] = args.mode
     if args.noise_scale is not None:
         overrides["noise_scale"] = args.noise_scale
+    if args.compile:
+        overrides["compile"] = True
     for name in ("snap_binary", "clip_actions"):
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)

@@ -15,6 +15,7 @@ Action tensors are normalized and padded to `cfg.action_dim` (`ervla.data.normal
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -81,6 +82,9 @@ class ERVLA(nn.Module):
             for lin in heads:
                 nn.init.zeros_(lin.weight)
                 nn.init.zeros_(lin.bias)
+        # `compile_dit`'s torch.compile'd DiT forward (None = eager); a plain function, not a submodule, so
+        # the state dict and checkpoints are the same either way
+        self._dit_compiled: Callable[..., Tensor] | None = None
         on = {True: "on", False: "off"}
         logger.info(
             "ERVLA: action DiT of %d blocks reading VLM layers %s (kv projection %s); choice head %s; "
@@ -316,8 +320,48 @@ class ERVLA(nn.Module):
         steps = self.cfg.flow.num_steps if num_steps is None else num_steps
         velocity = lambda x, t: self.dit(x, t, state, ctx, dim_mask, cond=cond).float()  # noqa: E731
         if rtc is not None:  # needs the DiT's gradient in x: the context stays detached (no_grad above)
-            return rtc_euler_sample(velocity, noise, steps, rtc)
-        return euler_sample(velocity, noise, steps)
+            return rtc_euler_sample(velocity, noise, steps, rtc)  # eager: compile_dit covers no-grad only
+        fast = lambda x, t: self._dit_velocity(x, t, state, ctx, dim_mask, cond)  # noqa: E731
+        return euler_sample(fast, noise, steps)
+
+    def compile_dit(self, backend: str = "inductor") -> bool:
+        """Opt-in fast path: run the plain (no-RTC) sampler's DiT velocity calls through `torch.compile`
+        (dynamic=False: each new batch size / prefix length compiles once, then reuses its graph; a chunk's
+        Euler steps all share one shape). Compilation is lazy, so a failure (no C++ compiler, an
+        unsupported op) shows at the first call: then this model falls back to eager with one warning.
+        Returns False (and warns) when `torch.compile` itself refuses."""
+        try:
+            self._dit_compiled = torch.compile(self.dit.forward, dynamic=False, backend=backend)
+        except Exception as e:  # any refusal means: stay eager, say why once
+            self._compile_failed(e)
+            return False
+        return True
+
+    def _compile_failed(self, e: Exception) -> None:
+        self._dit_compiled = None
+        logger.warning(
+            "torch.compile of the DiT failed (%s: %s); running eager (drop --compile / policy.compile to "
+            "silence this)",
+            type(e).__name__, str(e).splitlines()[0] if str(e) else "",
+        )  # fmt: skip
+
+    def _dit_velocity(
+        self,
+        x: Tensor,
+        t: Tensor,
+        state: Tensor,
+        ctx: DiTContext,
+        dim_mask: Tensor | None,
+        cond: Tensor | None,
+    ) -> Tensor:
+        """One Euler step's velocity: compiled when `compile_dit` is on and compiles, else eager."""
+        fast = self._dit_compiled
+        if fast is not None:
+            try:
+                return fast(x, t, state, ctx, dim_mask, cond=cond).float()
+            except Exception as e:  # a failed compile: eager below recomputes (or re-raises)
+                self._compile_failed(e)
+        return self.dit(x, t, state, ctx, dim_mask, cond=cond).float()
 
     def _dit_cond(self, seen: Tensor | None) -> Tensor | None:
         """Readout features (B, F) -> the DiT's extra AdaLN conditioning (B, H_dit)."""

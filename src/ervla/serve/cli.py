@@ -37,6 +37,8 @@ class ServeArgs:
     mode: str | None = None  # policy mode override: "no_cot", "cot", "refresh=k" (None = the saved one)
     num_steps: int | None = None  # Euler steps override (None = the checkpoint's)
     noise_scale: float | None = None  # flow noise temperature (PolicyConfig.noise_scale; None = saved, 1)
+    # torch.compile the DiT's Euler steps (PolicyConfig.compile; eager, with one warning, if it fails)
+    compile: bool = False
     device: str = "cpu"  # torch device of the policy, e.g. "cuda"
     action_limits: Path | None = None  # JSON {"low": [...], "high": [...]} replacing the stored bounds
     # clip chunks to the action limits (on for a robot whatever the checkpoint saved; --no-clip-actions off)
@@ -92,6 +94,8 @@ def run_serve(args: ServeArgs) -> int:
         overrides["num_steps"] = args.num_steps
     if args.noise_scale is not None:
         overrides["noise_scale"] = args.noise_scale
+    if args.compile:
+        overrides["compile"] = True
     if args.snap_binary is not None:
         overrides["snap_binary"] = args.snap_binary
     from ervla.threads import set_inference_threads
