@@ -339,7 +339,9 @@ def default_policy_meta(
         "norm_mode": norm_mode if isinstance(norm_mode, str) else dict(norm_mode),
         "state_key": state_key,
         "action_key": action_key,
-        "policy": asdict(cfg),  # the defaults this policy was saved with
+        # the defaults this policy was saved with; not `compile`: that is the serving machine's choice (its
+        # C++ compiler, the compile time), so a folder saved by a compiled policy loads eager
+        "policy": {k: v for k, v in asdict(cfg).items() if k != "compile"},
         "action_limits": limits.to_dict(),
         "observation": obs.to_dict(),
         "delta": delta_to_dict(delta),  # the training targets' delta convention, undone by `infer`

@@ -102,3 +102,28 @@ def test_eval_compile_flag_reaches_the_policy_config(monkeypatch, tmp_path):
     seen.clear()
     load_policy(EvalArgs(checkpoint=tmp_path))
     assert "compile" not in seen  # the saved default stays
+
+
+def _light_compile(fn, **kw):
+    return REAL_COMPILE(fn, dynamic=False, backend="aot_eager")
+
+
+def test_compiled_infer_batch_gives_eager_actions(model, tiny_processor, monkeypatch):
+    """The batched path (`ervla serve`'s batching) goes through the compiled DiT too, at a new batch shape."""
+    ref = _policy(model, tiny_processor)
+    eager = ref.infer_batch([obs(0), obs(1)], [ref.episode_state(), ref.episode_state()])
+    monkeypatch.setattr(torch, "compile", _light_compile)
+    fast = _policy(copy.deepcopy(model), tiny_processor, compile=True)
+    fast.infer(obs(2))  # a (1, ...) graph first: the batch of 2 is another shape
+    got = fast.infer_batch([obs(0), obs(1)], [fast.episode_state(), fast.episode_state()])
+    for a, b in zip(eager, got, strict=True):
+        np.testing.assert_allclose(b["actions"], a["actions"], rtol=1e-5, atol=1e-5)
+
+
+def test_compile_is_not_saved_with_the_policy(model, tiny_processor, monkeypatch, tmp_path):
+    """compile is this machine's choice (a C++ compiler, the compile time), not the checkpoint's: a folder
+    saved by a compiled policy loads eager, so `--compile` left out (or --no-compile) means eager."""
+    monkeypatch.setattr(torch, "compile", _light_compile)
+    _policy(model, tiny_processor, compile=True).save(tmp_path / "p")
+    assert ErvlaPolicy.load(tmp_path / "p").cfg.compile is False
+    assert ErvlaPolicy.load(tmp_path / "p", compile=True).cfg.compile is True
