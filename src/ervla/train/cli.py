@@ -143,10 +143,15 @@ def check_inputs(cfg: TrainConfig, resuming: bool = False) -> None:
             if not (p / META_FILE).is_file() and not is_vqa_corpus(p):  # shards, or action-free VQA data
                 why = "does not exist" if not p.exists() else f"has no {META_FILE} (no finished shards)"
                 demo = "run `make demo` first (it writes this corpus), or " if p == Path(DEMO_CORPUS) else ""
+                # the VQA builder is named only for a VQA entry (pretrain-mixture's `ecot-vqa`): an action
+                # corpus cannot be replaced by one
+                build = (
+                    f"build it with `ervla corpus vqa SHARDS... --out {p}`"
+                    if "vqa" in e.name.lower()
+                    else f"build shards with `ervla corpus build DATASET --out {p}`"
+                )
                 raise FileNotFoundError(
-                    f"{field}[{i}] ({e.name!r}): {p} {why}; {demo}build shards with `ervla corpus build "
-                    f"DATASET --out {p}` (auxiliary VQA: `ervla corpus vqa SHARDS... --out {p}`) or pass "
-                    "--corpus DIR"
+                    f"{field}[{i}] ({e.name!r}): {p} {why}; {demo}{build} or pass --corpus DIR"
                 )
     from ervla.train.corpus_checks import check_state_rotation, local_corpus_meta
 
