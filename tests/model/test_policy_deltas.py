@@ -77,7 +77,7 @@ def _check_perfect_model(eps, cfg: SampleConfig, delta_in_policy: DeltaConfig) -
     for actions, states in eps:
         for t in valid_frames(len(actions), cfg):
             chunk, mask = action_chunk(actions, states, int(t), cfg)
-            model.target = normalize_targets(norm, states[t], chunk, mask, cfg.width)["actions"]
+            model.target = normalize_targets(norm, states[t], chunk, mask, cfg.padded_width)["actions"]
             out = policy.infer({"images": {}, "instruction": "", "state": states[t]})
             want = actions[t : t + T][mask[: len(actions) - t]]
             got = out["actions"][: len(want)]
