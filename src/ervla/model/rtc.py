@@ -35,7 +35,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from ervla.model.flow import VelocityFn
+from ervla.model.flow import VelocityFn, euler_sample
 
 logger = logging.getLogger(__name__)
 
@@ -137,14 +137,7 @@ def rtc_euler_sample(velocity: VelocityFn, noise: Tensor, num_steps: int, guide:
         raise ValueError(
             f"rtc target {tuple(guide.target.shape)} does not match the chunk {tuple(noise.shape)}"
         )
-    x = noise
-    dt = -1.0 / num_steps
-    batch = noise.shape[0]
-    t_dtype = torch.float64 if noise.dtype == torch.float64 else torch.float32
-    for k in range(num_steps):
-        t = torch.full((batch,), 1.0 - k / num_steps, dtype=t_dtype, device=noise.device)
-        x = x + dt * guided_velocity(velocity, x, t, guide).to(x.dtype)
-    return x
+    return euler_sample(lambda x, t: guided_velocity(velocity, x, t, guide), noise, num_steps)
 
 
 def prefix_distance(candidates: Tensor, guide: RtcGuide) -> Tensor:
