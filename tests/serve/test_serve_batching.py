@@ -8,31 +8,13 @@ import threading
 
 import numpy as np
 import pytest
+from tests.serve.test_serve_modes import (  # the same fixtures (it skips without torch too)
+    STATE_DIM,
+    make_obs,
+    make_stats,
+)
 
 torch = pytest.importorskip("torch")
-
-STATE_DIM = 8
-
-
-def make_obs(seed: int, instruction: str = "stack the blocks") -> dict:
-    rng = np.random.default_rng(seed)
-    return {
-        "images": {v: rng.integers(0, 256, (32, 32, 3), dtype=np.uint8) for v in ("cam0", "cam1")},
-        "instruction": instruction,
-        "state": rng.normal(size=STATE_DIM),
-    }
-
-
-def make_stats():
-    from ervla.data.stats import DatasetStats, RunningStats
-
-    rng = np.random.default_rng(0)
-    feats = {}
-    for key, width in (("action", 7), ("observation.state", STATE_DIM)):
-        rs = RunningStats(key, width)
-        rs.update(rng.normal(size=(500, width)))
-        feats[key] = rs.result()
-    return DatasetStats.build(feats)
 
 
 @pytest.fixture(scope="module")
