@@ -280,8 +280,10 @@ def eval_seed(out: Path, given: int | None) -> int:
     if rec.exists():
         return int(json.loads(rec.read_text())["seed"])
     seed = int.from_bytes(os.urandom(8), "little") % (EVAL_SEEDS[1] - EVAL_SEEDS[0]) + EVAL_SEEDS[0]
+    from ervla.io_utils import atomic_write_json
+
     out.mkdir(parents=True, exist_ok=True)
-    rec.write_text(json.dumps({"seed": seed, "drawn_from": list(EVAL_SEEDS)}))
+    atomic_write_json(rec, {"seed": seed, "drawn_from": list(EVAL_SEEDS)}, indent=None)  # whole or absent
     return seed
 
 
