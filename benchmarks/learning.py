@@ -80,8 +80,11 @@ TARGETS = {
     # flow 0.82 [0.68, 0.91], flow at noise 0 0.97 [0.87, 1.00]; 7000 steps (seed 1, 0.48 s/step) in 56.2
     # min, choice 0.80 [0.65, 0.90] on 40, flow at noise 0 0.42; 8000 steps (seed 0) in 69.5 min, choice
     # 0.60 [0.39, 0.78] on 20, flow 0.20 (noise 0: 0.50); 6000 steps (seed 0) in 63.2 min, choice 0.27
-    # [0.17, 0.39] on 60; 10000 steps (121.7 min on one busy core) choice 0.80 on 20
-    "random": Target("clearing/basic", 1.0, 120, 7000, 7, 0.004, 0.1, ("",), overrides=READOUT),
+    # [0.17, 0.39] on 60; 10000 steps (121.7 min on one busy core) choice 0.80 on 20. With learn-cpu's
+    # target clip (5 std, its default since 2026-12-24), 10000 steps (28-34 min on one idle core of the
+    # current machine), 60 episodes each from a drawn range: flow at noise 0 0.73 / 0.77 / 0.92 on seeds
+    # 0 / 1 / 2, choice 0.78 / 0.42 / 0.73 (docs/results/learning.md)
+    "random": Target("clearing/basic", 1.0, 120, 10000, 7, 0.004, 0.1, ("",), overrides=READOUT),
     # one policy for the basic tier of both families (issue 27 item 3; not yet measured): every task of
     # clearing/basic and drawer/basic, randomized as "random", twice the demonstrations
     "multi-basic": Target(

@@ -37,6 +37,15 @@ def test_post_training_presets():
 
 
 @pytest.mark.parametrize("name", sorted(TRAIN_PRESETS))
+def test_only_the_cpu_learning_recipe_clips_its_targets(name):
+    """The paper trains on plain z-scores: its presets must not inherit learn-cpu's target clip (5 std,
+    measured against its rare wrist-limit outliers, docs/results/learning.md)."""
+    clip = get_train_preset(name).sample_config().target_clip
+    assert clip == (5.0 if name == "learn-cpu" else 0.0)
+    assert get_train_preset("learn-cpu", ["data.sample.target_clip=0"]).sample_config().target_clip == 0.0
+
+
+@pytest.mark.parametrize("name", sorted(TRAIN_PRESETS))
 def test_the_data_config_is_created_from_the_model_config(name):
     """Horizon, width, image cap and views are the model's, read once: no preset restates them, and changing
     the model's alone changes what the loader builds (before, a new model.backbone.action_horizon or

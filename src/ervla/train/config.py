@@ -320,7 +320,11 @@ def learn_cpu() -> TrainConfig:
         model=model,
         data=DataConfig(
             corpora=(CorpusEntry("learn", "runs/learn/corpus", 1.0),),
-            sample=SampleConfig(truncation="repeat", scale_floor=0.25),
+            # target_clip 5: one demonstration of the randomized 120 turns the wrist at the action limit,
+            # 32 std out; its batches spiked the flow loss 40x at seed-dependent steps. Clipped, no run
+            # spiked and the flow ODE held > 0.7 on 3 of 3 seeds (0.73 / 0.77 / 0.92; unclipped 0.70 /
+            # 0.63 / 0.95)
+            sample=SampleConfig(truncation="repeat", scale_floor=0.25, target_clip=5.0),
             # JPEG decode + augmentation are ~40% of a step in-process; one worker overlaps them with the
             # model on a second core (measured: 0.58 -> 0.43 s/step on this 2-core machine)
             num_workers=1,
