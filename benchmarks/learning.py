@@ -23,11 +23,9 @@ every core this process may use (the figures say how many and how long).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import logging
 import os
-import re
 import shutil
 import time
 from dataclasses import asdict, dataclass, replace
@@ -217,10 +215,10 @@ def closed_loop(
 ) -> dict:  # fmt: skip
     """Every head of `heads`, the scripted expert and a random policy, on the same unseen seeds, step
     budget and stop rule."""
+    from ervla.eval.cache import cache_path, cached
     from ervla.eval.metrics import wilson
     from ervla.eval.protocol import protocol_line, tabletop_protocol
     from ervla.eval.runner import EvalConfig, evaluate, evaluate_references
-    from ervla.io_utils import atomic_write_json
     from ervla.policy import ErvlaPolicy, read_saved_config
 
     cfg = EvalConfig(tasks=target.tasks, episodes=episodes, seed=seed, layout_spread=target.layout_spread,
@@ -249,13 +247,8 @@ def closed_loop(
     for name, h in table.items():
         if only and name not in only:
             continue
-        key = hashlib.sha256(json.dumps([str(ckpt), h, setting], sort_keys=True, default=str).encode())
-        cache = (
-            ckpt.parent.parent
-            / "eval"
-            / f"{re.sub(r'[^a-z0-9]+', '-', name.lower())}-{key.hexdigest()[:16]}.json"
-        )
-        if not cache.exists():
+
+        def run(name: str = name, h: dict = h) -> dict:
             h = dict(h)
             e_cfg = replace(cfg, instructions=h.pop("instructions", "own"))
             # the head's fields over the checkpoint's saved policy config (its snapping / clipping kept)
@@ -263,9 +256,9 @@ def closed_loop(
             result = summary(evaluate(policy, e_cfg))
             result["protocol"] = tabletop_protocol(e_cfg, policy)
             log.info("%s: %s", name, protocol_line(result["protocol"]))
-            cache.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_json(cache, {"head": h, "setting": setting, "result": result}, indent=None)
-        out[name] = json.loads(cache.read_text())["result"]
+            return {"head": h, "setting": setting, "result": result}
+
+        out[name] = cached(cache_path(ckpt.parent.parent, name, [str(ckpt), h, setting]), run)["result"]
     if references:
         out |= {name: summary(r) for name, r in evaluate_references(cfg).items()}
     return out

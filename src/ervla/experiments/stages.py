@@ -3,16 +3,13 @@ checkpoint's closed-loop evaluation cached beside its run, and the summary of ep
 
 from __future__ import annotations
 
-import hashlib
-import json
-import re
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
+from ervla.eval.cache import cache_path, cached
 from ervla.eval.metrics import wilson
-from ervla.io_utils import atomic_write_json
 
 # the full ERVLA learns CoT with reasoning dropout (learn-cpu alone trains without CoT text, for speed)
 BASE_OVERRIDES = ("model.cot=true", "model.processor.p_cot=0.5")
@@ -103,24 +100,22 @@ def evaluate_checkpoint(
         setting["instructions"] = instructions
     if post != {"snap_binary": True, "clip_actions": True}:  # what every study evaluation used to act with
         setting["post_processing"] = post
-    key = hashlib.sha256(json.dumps(setting, sort_keys=True).encode()).hexdigest()[:16]
-    cache = ckpt.parent.parent / "eval" / f"{re.sub(r'[^a-z0-9]+', '-', mode)}-{key}.json"
-    if cache.exists():
-        return json.loads(cache.read_text())["records"]
-    # fields of the saved PolicyConfig changed: a whole PolicyConfig here would replace the checkpoint's
-    # snapping / clipping with PolicyConfig's defaults (both on) whatever its recipe saved
-    acting = replace(read_saved_config(ckpt), mode=mode, noise_scale=args.noise_scale, head=head)
-    policy = ErvlaPolicy.load(ckpt, cfg=acting)
-    if bench == "tabletop":
-        views = policy.processor.cfg.views
-        cfg = study_eval_config(args, episodes, max_steps, instructions, tuple(views) if views else None)
-        records = [r.to_dict() for r in evaluate(policy, cfg).records]
-    else:  # the library calls behind `ervla eval --tasks libero_*` / `--benchmark libero-plus`
-        records = _evaluate_libero(bench, policy, args, episodes, max_steps, cache.with_suffix(""))
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    # atomic: a killed study leaves no half-written cache
-    atomic_write_json(cache, {"setting": setting, "checkpoint": str(ckpt), "records": records}, indent=None)
-    return records
+    cache = cache_path(ckpt.parent.parent, mode, setting)
+
+    def run() -> dict:
+        # fields of the saved PolicyConfig changed: a whole PolicyConfig here would replace the checkpoint's
+        # snapping / clipping with PolicyConfig's defaults (both on) whatever its recipe saved
+        acting = replace(read_saved_config(ckpt), mode=mode, noise_scale=args.noise_scale, head=head)
+        policy = ErvlaPolicy.load(ckpt, cfg=acting)
+        if bench == "tabletop":
+            views = policy.processor.cfg.views
+            cfg = study_eval_config(args, episodes, max_steps, instructions, tuple(views) if views else None)
+            records = [r.to_dict() for r in evaluate(policy, cfg).records]
+        else:  # the library calls behind `ervla eval --tasks libero_*` / `--benchmark libero-plus`
+            records = _evaluate_libero(bench, policy, args, episodes, max_steps, cache.with_suffix(""))
+        return {"setting": setting, "checkpoint": str(ckpt), "records": records}
+
+    return cached(cache, run)["records"]
 
 
 EVAL_SEED = 100_000  # the first episode seed of a study's evaluations: seeds no demonstration was drawn from
