@@ -25,13 +25,15 @@ import hashlib, json, sys
 import torch
 torch.set_num_threads(1)
 from ervla.train.config import TrainConfig
+from ervla.train.strategies import DeepSpeed, inner_optimizer
 from ervla.train.trainer import Trainer
 
 def opt_state(tr):
     # this rank's optimizer tensors: AdamW under accelerate (DDP / FSDP: DTensor shards), or the torch AdamW
     # inside DeepSpeed's ZeRO optimizer (flat fp32 partitions) plus its fp32 master partition
     extra = []
-    if tr._deepspeed:
+    zero3 = isinstance(tr.strategy, DeepSpeed) and tr.strategy.partitions_weights
+    if isinstance(tr.strategy, DeepSpeed):
         zo = tr.model.optimizer
         opt = zo.optimizer
         extra = list(getattr(zo, "single_partition_of_fp32_groups", None)
@@ -40,11 +42,11 @@ def opt_state(tr):
         rec["master_is_bf16"] = all(torch.equal(t, t.bfloat16().float()) for t in extra)
         rec["engine_dtype"] = str(next(tr.model.module.parameters()).dtype)
     else:
-        opt = tr._torch_optimizer
+        opt = inner_optimizer(tr.optimizer)
     out = {}
     # ZeRO-3 empties the torch optimizer's param groups between its per-group steps: its state is keyed by
     # the fp32 master partitions themselves
-    groups = [[t] for t in extra] if tr._zero3 else [g["params"] for g in opt.param_groups]
+    groups = [[t] for t in extra] if zero3 else [g["params"] for g in opt.param_groups]
     for gi, params in enumerate(groups):
         for pi, p in enumerate(params):
             for n, v in opt.state.get(p, {}).items():
@@ -52,7 +54,7 @@ def opt_state(tr):
                     out[f"{gi}.{pi}.{n}"] = v.to_local() if hasattr(v, "to_local") else v
     for i, t in enumerate(extra):
         out[f"master.{i}"] = t
-    if tr._zero3:  # drop the alignment padding of ZeRO-3's flat partitions (never-written memory)
+    if zero3:  # drop the alignment padding of ZeRO-3's flat partitions (never-written memory)
         zo = tr.model.optimizer
         for k, v in out.items():
             if v.numel() > 1:
@@ -361,19 +363,17 @@ def test_whole_optimizer_runs_refuse_a_sharded_checkpoint(tmp_path):
 
 
 def test_sharded_runs_refuse_another_format_and_warn_on_none(tmp_path, caplog):
-    from types import SimpleNamespace
+    from ervla.train.strategies import CpuFSDP
 
-    from ervla.train.trainer import Trainer
-
-    fsdp = SimpleNamespace(_sharded="dcp", _deepspeed=False, cfg=SimpleNamespace(distributed="fsdp"))
+    fsdp = CpuFSDP(acc=None, distributed="fsdp")  # refuses or warns before it touches a rank
     ddp_ckpt = _state_dir(tmp_path / "a", "optimizer.safetensors")
     with pytest.raises(ValueError, match=r"train_state/optimizer.safetensors, not the train_state/dcp/"):
-        Trainer._load_sharded_state(fsdp, ddp_ckpt)
+        fsdp.load_sharded(None, None, ddp_ckpt)
     zero_ckpt = _state_dir(tmp_path / "b", "deepspeed")
     with pytest.raises(ValueError, match=r"train_state/deepspeed"):
-        Trainer._load_sharded_state(fsdp, zero_ckpt)
+        fsdp.load_sharded(None, None, zero_ckpt)
     old = _state_dir(tmp_path / "c")  # written before sharded runs kept their optimizer
-    Trainer._load_sharded_state(fsdp, old)
+    fsdp.load_sharded(None, None, old)
     assert "no optimizer state; the optimizer starts fresh" in caplog.text
 
 

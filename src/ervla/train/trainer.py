@@ -59,22 +59,24 @@ from ervla.train.checkpoint import (
     save_checkpoint,
     write_metrics_line,
 )
-from ervla.train.checkpoint_sharded import (
-    DCP_DIR,
-    DEEPSPEED_DIR,
-    begin_staging,
-    load_deepspeed_state,
-    load_fsdp_state,
-    save_deepspeed_state,
-    save_fsdp_state,
-)
 from ervla.train.config import TrainConfig
 from ervla.train.corpus_checks import check_state_rotation, flag_rule_plans
 from ervla.train.ema import EMA, LIVE_FILE, restore_live
 from ervla.train.fast_fit import fit_fast_for_run
 from ervla.train.init_from import init_from_checkpoint
-from ervla.train.plan import FIT_MARGIN, GIB
+from ervla.train.memory import check_lora_strategy, check_strategy_fits, model_state_bytes
 from ervla.train.provenance import check_resume_corpora, corpus_records
+from ervla.train.strategies import build_accelerator, select_strategy, strategy_of
+
+# names importers read from here before the strategies and the build steps had modules of their own
+__all__ = [
+    "Trainer",
+    "build_accelerator",
+    "check_lora_strategy",
+    "check_strategy_fits",
+    "model_state_bytes",
+    "strategy_of",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -105,118 +107,6 @@ def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict[str, 
         if p.requires_grad:
             (decay if p.ndim >= 2 else no_decay).append(p)
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-
-
-def build_accelerator(cfg: TrainConfig):
-    """An Accelerator for cfg.distributed ("auto" = whatever the launcher configured)."""
-    from accelerate import Accelerator
-    from accelerate.utils import DeepSpeedPlugin, FullyShardedDataParallelPlugin, InitProcessGroupKwargs
-
-    kwargs: dict[str, Any] = {
-        "mixed_precision": cfg.mixed_precision,
-        "gradient_accumulation_steps": cfg.grad_accum,
-    }
-    if cfg.distributed.startswith("deepspeed"):
-        stage = 3 if cfg.distributed.endswith("3") else 2
-        kwargs["deepspeed_plugin"] = DeepSpeedPlugin(
-            zero_stage=stage,
-            gradient_accumulation_steps=cfg.grad_accum,
-            gradient_clipping=cfg.optim.grad_clip,
-            zero3_init_flag=False,
-        )
-        if not torch.cuda.is_available():
-            # accelerate finds no accelerator backend on CPU, lets deepspeed.init_distributed create the
-            # gloo group and then still reports world_size 1 (backend None). Naming gloo keeps the 2 ranks.
-            kwargs["kwargs_handlers"] = [InitProcessGroupKwargs(backend="gloo")]
-    else:
-        kwargs["cpu"] = cfg.cpu
-        if cfg.distributed == "fsdp":
-            kwargs["fsdp_plugin"] = FullyShardedDataParallelPlugin()
-    return Accelerator(**kwargs)
-
-
-# Bytes per parameter of weights and of gradients + AdamW state (m, v, and the fp32 master where the
-# strategy keeps one), as (replicated on every rank, sharded over the ranks); key (strategy, bf16 autocast).
-# Under bf16 the trainer keeps fp32 weights (DDP / FSDP) and DeepSpeed bf16 weights + an fp32 master copy;
-# the bf16 rows are ervla.train.plan's table.
-_STATE_BYTES: dict[tuple[str, bool], tuple[tuple[int, int], tuple[int, int]]] = {
-    ("ddp", True): ((4, 0), (12, 0)),
-    ("ddp", False): ((4, 0), (12, 0)),
-    ("fsdp", True): ((0, 4), (0, 12)),
-    ("fsdp", False): ((0, 4), (0, 12)),
-    ("deepspeed-zero0", True): ((2, 0), (14, 0)),
-    ("deepspeed-zero0", False): ((4, 0), (12, 0)),
-    ("deepspeed-zero1", True): ((2, 0), (2, 12)),
-    ("deepspeed-zero1", False): ((4, 0), (4, 8)),
-    ("deepspeed-zero2", True): ((2, 0), (0, 14)),
-    ("deepspeed-zero2", False): ((4, 0), (0, 12)),
-    ("deepspeed-zero3", True): ((0, 2), (0, 14)),
-    ("deepspeed-zero3", False): ((0, 4), (0, 12)),
-}
-
-
-def model_state_bytes(
-    n_params: int, n_trainable: int, strategy: str, world: int, bf16: bool, weight_bytes: float | None = None
-) -> float:
-    """Per-GPU bytes of weights + gradients + AdamW state (no activations) of `strategy` on `world` ranks.
-    weight_bytes: the weights' real bytes instead of the table's (a LoRA run keeps its frozen base in bf16
-    beside fp32 trainable weights; unsharded strategies only)."""
-    (w_rep, w_sh), (t_rep, t_sh) = _STATE_BYTES[(strategy, bf16)]
-    weights = n_params * (w_rep + w_sh / world) if weight_bytes is None else weight_bytes
-    return weights + n_trainable * (t_rep + t_sh / world)
-
-
-def check_strategy_fits(
-    n_params: int,
-    n_trainable: int,
-    strategy: str,
-    world: int,
-    bf16: bool,
-    card_bytes: float,
-    card: str,
-    weight_bytes: float | None = None,
-) -> None:
-    """Refuse a strategy whose weights + gradients + AdamW state alone exceed FIT_MARGIN of the card (it
-    would run out of memory at the first step, before activations), naming the bytes, the card and which
-    strategies fit instead."""
-    need = model_state_bytes(n_params, n_trainable, strategy, world, bf16, weight_bytes)
-    usable = FIT_MARGIN * card_bytes
-    if need <= usable:
-        return
-    if weight_bytes is not None:  # LoRA: unsharded by design, so a strategy is no way out
-        raise ValueError(
-            f"model.backbone.lora on {card}: the frozen base ({weight_bytes / GIB:.1f} GiB with the fp32 "
-            f"trained weights) + gradients + AdamW state of {n_trainable / 1e9:.2f} B trained need "
-            f"{need / GIB:.1f} GiB before activations, more than {FIT_MARGIN:.0%} of its "
-            f"{card_bytes / GIB:.1f} GiB; `ervla plan --gpus 1 --gpu-mem {card_bytes / 1e9:.0f} --set "
-            "model.backbone.lora.enabled=true` names what fits (a smaller DiT: model.dit.num_layers)"
-        )
-    fixes = []
-    for alt in ("fsdp", "deepspeed-zero2", "deepspeed-zero3"):
-        b = model_state_bytes(n_params, n_trainable, alt, world, bf16)
-        if b <= usable:
-            fixes.append(f"distributed={alt!r} ({b / GIB:.1f} GiB per GPU)")
-            continue
-        rep = model_state_bytes(n_params, n_trainable, alt, 10**15, bf16)  # its replicated part
-        if usable > rep:  # the number of ranks from which its sharded part fits beside it
-            fixes.append(f"distributed={alt!r} on >= {math.ceil((b - rep) * world / (usable - rep))} GPUs")
-    raise ValueError(
-        f"distributed={strategy!r} on {world} GPU(s): weights + gradients + AdamW state of "
-        f"{n_params / 1e9:.2f} B parameters ({n_trainable / 1e9:.2f} B trainable, "
-        f"{'bf16 autocast, fp32 master' if bf16 else 'fp32'}) need {need / GIB:.1f} GiB per GPU before "
-        f"activations, more than {FIT_MARGIN:.0%} of the {card_bytes / GIB:.1f} GiB of {card}; use "
-        + " or ".join(fixes)  # FSDP shards everything: some GPU count always fits
-    )
-
-
-def check_lora_strategy(cfg: TrainConfig, strategy: str) -> None:
-    """LoRA runs in one process or under DDP: the frozen base is replicated in its own dtype beside fp32
-    trained weights, a mix the sharded strategies' flat parameter groups do not take (and no test covers)."""
-    if strategy != "ddp":
-        raise ValueError(
-            f"model.backbone.lora.enabled with distributed={cfg.distributed!r} ({strategy}): LoRA trains in "
-            "one process or under DDP; set distributed='ddp' (or 'auto' in one process), or turn LoRA off"
-        )
 
 
 def trained_in_fp32(model: torch.nn.Module) -> int:
@@ -258,60 +148,6 @@ def cpu_threads_beside_loader(device: torch.device, workers: int, world: int):
     finally:
         if lower:
             torch.set_num_threads(before)
-
-
-def strategy_of(acc: Any, cpu_fsdp: bool) -> str:
-    """The placement accelerate actually set up: "ddp" (also one process), "fsdp", "deepspeed-zero<k>"."""
-    from accelerate.utils import DistributedType
-
-    plugin = acc.state.deepspeed_plugin
-    if plugin is not None:
-        return f"deepspeed-zero{int(plugin.zero_stage)}"
-    if cpu_fsdp or acc.distributed_type == DistributedType.FSDP:
-        return "fsdp"
-    return "ddp"
-
-
-def _check_distributed(cfg: TrainConfig, acc: Any) -> bool:
-    """Fail instead of silently training with another strategy than cfg.distributed asks for. Returns True
-    for FSDP over CPU ranks: accelerate 1.16 enables FSDP only on accelerator devices (MULTI_GPU/XPU/...)
-    and would silently run DDP on MULTI_CPU (gloo), so the trainer applies torch FSDP2 `fully_shard`."""
-    from accelerate.utils import DistributedType
-
-    want = {"fsdp": DistributedType.FSDP, "deepspeed-zero2": DistributedType.DEEPSPEED}
-    want["deepspeed-zero3"] = DistributedType.DEEPSPEED
-    if cfg.distributed not in want or acc.distributed_type == want[cfg.distributed]:
-        return False
-    if cfg.distributed == "fsdp" and acc.num_processes == 1:
-        logger.warning("distributed='fsdp' in a single process: nothing to shard, training unsharded")
-        return False
-    if cfg.distributed == "fsdp" and acc.distributed_type == DistributedType.MULTI_CPU:
-        return True
-    raise RuntimeError(
-        f"distributed={cfg.distributed!r} but accelerate set up {acc.distributed_type} with "
-        f"{acc.num_processes} process(es)"
-    )
-
-
-@contextlib.contextmanager
-def _built_whole(acc: Any):
-    """Build the model whole on every rank under ZeRO-3, as under ZeRO-2 (prepare() then partitions it).
-    accelerate registers its DeepSpeed config with transformers whatever zero3_init_flag says, so
-    `from_pretrained` would build the VLM already partitioned under deepspeed.zero.Init, in the DeepSpeed
-    config's dtype, beside heads built whole in fp32: DeepSpeed's ZeRO-3 optimizer then refuses the mixed
-    dtypes under bf16, the backbone's init statistics read empty partitions, and a resume checkpoint would
-    be loaded into them. The registration is restored afterwards."""
-    plugin = acc.state.deepspeed_plugin
-    if plugin is None or int(plugin.zero_stage) != 3:
-        yield
-        return
-    from transformers.integrations.deepspeed import unset_hf_deepspeed_config
-
-    unset_hf_deepspeed_config()
-    try:
-        yield
-    finally:
-        plugin.set_deepspeed_weakref()
 
 
 class _MicroBatches(torch.utils.data.Dataset):
@@ -407,7 +243,7 @@ class Trainer:
         self.batch_hook = batch_hook  # test hook: poison / inspect a micro-batch before the forward
         self.acc = build_accelerator(cfg)
         self.rank, self.world = self.acc.process_index, self.acc.num_processes
-        self._cpu_fsdp = _check_distributed(cfg, self.acc)  # FSDP2 over gloo ranks, outside accelerate
+        self.strategy = select_strategy(cfg, self.acc)  # DDP, FSDP (CPU: FSDP2), DeepSpeed ZeRO-k
         self.out = Path(cfg.output_dir)
         self.ckpt = resolve_checkpoint(resume, self.out) if resume is not None else None
         self.init_record: dict[str, Any] | None = None  # what cfg.init_from loaded (None: not used)
@@ -416,13 +252,13 @@ class Trainer:
         mcfg = cfg.model
         lora_on = mcfg.backbone.lora.enabled
         if lora_on:
-            check_lora_strategy(cfg, strategy_of(self.acc, self._cpu_fsdp))
+            check_lora_strategy(cfg, self.strategy.name)
         # fp32 master weights under bf16 autocast; LoRA keeps its frozen base in the configured dtype and
         # only the trained parameters in fp32 (`trained_in_fp32` below)
         if cfg.mixed_precision != "no" and not lora_on:
             mcfg = replace(mcfg, backbone=replace(mcfg.backbone, torch_dtype="float32"))
         model_cls = model_class(mcfg)  # ERVLA, or the AR CoT+FAST baseline for model_type="ar_fast"
-        with _built_whole(self.acc):
+        with self.strategy.building():
             if self.ckpt is not None:
                 if cfg.init_from is not None:
                     logger.info("resuming: init_from=%s is not read again (the run's weights)", cfg.init_from)
@@ -439,18 +275,7 @@ class Trainer:
         self.model.train()
         if lora_on and cfg.mixed_precision != "no":
             trained_in_fp32(self.model)
-        if self.acc.device.type == "cuda":  # before prepare() moves (and replicates) the model
-            dev = self.acc.device
-            check_strategy_fits(
-                sum(p.numel() for p in self.model.parameters()),
-                sum(p.numel() for p in self.model.parameters() if p.requires_grad),
-                strategy_of(self.acc, self._cpu_fsdp),
-                self.world,
-                cfg.mixed_precision == "bf16",
-                torch.cuda.get_device_properties(dev).total_memory,
-                torch.cuda.get_device_name(dev),
-                sum(p.numel() * p.element_size() for p in self.model.parameters()) if lora_on else None,
-            )
+        self.strategy.check_fits(self.model, cfg.mixed_precision == "bf16", lora_on)
         self.processor = ErvlaProcessor.for_backbone(self.model.backbone, cfg.model.processor_config())
         d = cfg.data
         cache = d.row_group_cache_mib / max(1, len(d.corpora))  # one budget per process, not per corpus
@@ -478,10 +303,7 @@ class Trainer:
             self.data.embodiment_stats,
             [e.embodiment or e.name for e in val_entries],
         )
-        if self._cpu_fsdp:  # one FSDP2 group over the whole model: params, grads, Adam moments sharded
-            from torch.distributed.fsdp import fully_shard
-
-            fully_shard(self.model)
+        self.model = self.strategy.shard(self.model)
         self.optimizer = torch.optim.AdamW(
             param_groups(self.model, cfg.optim.weight_decay),
             lr=cfg.optim.lr,
@@ -489,38 +311,24 @@ class Trainer:
             eps=cfg.optim.eps,
         )
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lr_lambda(cfg))
-        plugin = self.acc.state.deepspeed_plugin
-        if plugin is not None:  # no DataLoader goes through prepare(): DeepSpeed needs the batch sizes here
-            plugin.deepspeed_config["train_micro_batch_size_per_gpu"] = self.per
-            plugin.deepspeed_config.pop("train_batch_size", None)  # derived: micro x accum x world
-        self._deepspeed = plugin is not None
-        self._zero3 = plugin is not None and int(plugin.zero_stage) == 3  # the weights are partitioned too
-        if self._cpu_fsdp:  # prepare() would wrap the sharded model in DDP on MULTI_CPU
-            self.optimizer = self.acc.prepare(self.optimizer)
-        else:
-            self.model, self.optimizer = self.acc.prepare(self.model, self.optimizer)
+        self.model, self.optimizer = self.strategy.prepare(self.model, self.optimizer, self.per)
         self.start_step = 0
         self.ema: EMA | None = None
         decay = cfg.optim.ema_decay
-        if decay and (self._deepspeed or self._cpu_fsdp or getattr(self.acc.state, "fsdp_plugin", None)):
+        if decay and not self.strategy.whole_params:
             raise ValueError(
                 f"optim.ema_decay={decay} with distributed={cfg.distributed!r}: the EMA needs whole "
                 "parameters on every rank; use DDP (or one process), or set optim.ema_decay=0"
             )
         if decay and self.ckpt is None:
             self.ema = EMA(self.unwrapped, decay)
-        # where the optimizer state lives in a checkpoint: None = whole on every rank (DDP, one process;
-        # train_state/optimizer.safetensors), else each rank's shard under train_state/<this>/
-        # (accelerate's own FSDP on GPUs goes through DCP as well; only the CPU FSDP2 path is tested here)
-        fsdp = self._cpu_fsdp or strategy_of(self.acc, False) == "fsdp"
-        self._sharded = DEEPSPEED_DIR if self._deepspeed else DCP_DIR if fsdp else None
         if self.ckpt is not None:
-            opt = None if self._sharded else self.optimizer
+            opt = self.strategy.whole_optimizer(self.optimizer)  # None: sharded, read by load_sharded
             state = load_train_state(self.ckpt, opt, self.scheduler, self.rank)
             # the saved stats and the sampler's size belong to the corpora the run started on
             now = corpus_records(self.data.corpora, d.corpora)
             check_resume_corpora(state.get("corpora"), now, self.ckpt)
-            self._load_sharded_state(self.ckpt)
+            self.strategy.load_sharded(self.model, self.optimizer, self.ckpt)
             self.start_step = int(state["step"])
             self.init_record = state.get("init_from")  # kept in every later checkpoint of the run
             if decay:  # the loaded weights are the EMA; the live ones come from train_state/
@@ -538,45 +346,10 @@ class Trainer:
     def unwrapped(self) -> ERVLA:
         return self.acc.unwrap_model(self.model)
 
-    @contextlib.contextmanager
     def full_params(self):
-        """Whole (unsharded) parameters inside the block on every rank (CPU FSDP2); a no-op otherwise.
-        Collective under FSDP: every rank must enter it. The module attributes are swapped for gathered
-        plain tensors (tied weights stay tied), so `state_dict()`, `save_pretrained`, `predict()` and direct
-        submodule calls see the whole model; root forwards inside do not reshard.
-
-        DeepSpeed ZeRO-3 (collective too): every parameter is gathered whole on every rank for the block
-        (`deepspeed.zero.GatheredParameters`, read-only: changes made inside are dropped) and partitioned
-        again after it; `state_dict()` / `save_pretrained` then see the whole model. Forwards need no
-        gather there (ZeRO-3's hooks gather each module's weights), so validation does not enter it."""
-        if getattr(self, "_zero3", False):
-            from deepspeed.runtime.zero import GatheredParameters
-
-            with GatheredParameters(list(self.unwrapped.parameters()), modifier_rank=None):
-                yield
-            return
-        if not self._cpu_fsdp:
-            yield
-            return
-        model = self.model
-        model.set_reshard_after_forward(False)
-        saved, full = [], {}
-        with torch.no_grad():
-            for mod in model.modules():
-                for name, p in list(mod._parameters.items()):
-                    if p is None or not hasattr(p, "full_tensor"):
-                        continue
-                    if id(p) not in full:
-                        full[id(p)] = torch.nn.Parameter(p.full_tensor(), requires_grad=p.requires_grad)
-                    saved.append((mod, name, p))
-                    mod._parameters[name] = full[id(p)]
-        try:
-            yield
-        finally:
-            model.reshard()
-            for mod, name, p in saved:
-                mod._parameters[name] = p
-            model.set_reshard_after_forward(True)
+        """Whole (unsharded) parameters inside the block on every rank (CPU FSDP2, ZeRO-3); a no-op
+        otherwise. Collective where sharded: every rank must enter it (`Strategy.full_params`)."""
+        return self.strategy.full_params(self.model)
 
     # ------------------------------------------------------------------------------------------------
 
@@ -673,20 +446,15 @@ class Trainer:
             for k, v in (batch.get("pack_stats") or {}).items():
                 pack[k] = pack.get(k, 0.0) + float(v) / (cfg.grad_accum if k == "pack/efficiency" else 1)
             last = m == cfg.grad_accum - 1
-            if self._deepspeed:  # acc.backward runs engine.step(): only on the last micro-batch
-                acc.gradient_state._set_sync_gradients(last)
-            sync = contextlib.nullcontext() if last else acc.no_sync(self.model)
-            with sync:
+            with self.strategy.accumulate(self.model, last):  # gradients sync on the last one only
                 losses = self._forward(batch, micro)
                 bad_loss |= not bool(torch.isfinite(losses["loss"]).item())
-                acc.backward(losses["loss"])
+                self.strategy.backward(losses["loss"])
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach()) / cfg.grad_accum
         # every rank must agree to skip, or DDP ranks would diverge
         flag = acc.reduce(torch.tensor([float(bad_loss)], device=acc.device), reduction="sum")
-        grad_norm = acc.clip_grad_norm_(self.model.parameters(), cfg.optim.grad_clip)
-        if hasattr(grad_norm, "full_tensor"):  # FSDP2: a DTensor norm
-            grad_norm = grad_norm.full_tensor()
+        grad_norm = self.strategy.clip_grad_norm(self.model, cfg.optim.grad_clip)
         gn = float(grad_norm) if grad_norm is not None else float("nan")
         nonfinite = bool(flag.item() > 0) or (grad_norm is not None and not math.isfinite(gn))
         if nonfinite:
@@ -698,7 +466,7 @@ class Trainer:
                 f"grad_norm={gn}) in the batch of global slots {slots} ({', '.join(sources)}); "
                 + (
                     "the optimizer update was skipped, weights and optimizer state are unchanged"
-                    if not self._deepspeed
+                    if not self.strategy.steps_in_backward
                     else "DeepSpeed steps inside backward(): this update was NOT prevented"
                 )
             )
@@ -737,11 +505,8 @@ class Trainer:
     @torch.no_grad()
     def validate(self) -> dict[str, float]:
         """Fixed held-out slots: action MAE of the sampled chunk, choice MAE, score error, CoT token acc."""
-        gather = contextlib.nullcontext() if self._zero3 else self.full_params()  # ZeRO-3: hooks gather
-        with (
-            gather,
-            self._deployed_weights(),
-        ):  # predict() / backbone() bypass the FSDP root forward
+        # predict() / backbone() bypass the FSDP root forward (ZeRO-3's hooks gather by themselves)
+        with self.strategy.validation_params(self.model), self._deployed_weights():
             return self._validate()
 
     def _validate(self) -> dict[str, float]:
@@ -809,59 +574,13 @@ class Trainer:
 
         states = gather_object([rng_state()]) if self.world > 1 else [rng_state()]
         path = None
-        opt = None if self._sharded else self.optimizer
-        staged = self._save_sharded_state(step)  # collective: every rank writes its optimizer shard
+        opt = self.strategy.whole_optimizer(self.optimizer)
+        # collective: every rank writes its optimizer shard (sharded strategies)
+        staged = self.strategy.save_sharded(self.model, self.optimizer, self.out / CHECKPOINTS_DIR, step)
         with self.full_params(), self._deployed_weights() as live:
             path = self._save(step, states, opt, live, staged)
         self.acc.wait_for_everyone()
         return path
-
-    def _save_sharded_state(self, step: int) -> tuple[str, Path] | None:
-        """Sharded runs: every rank writes its part of the optimizer state (DeepSpeed: its engine
-        checkpoint, with the fp32 master partitions; FSDP: torch DCP) into a staging folder that rank 0 then
-        moves into the atomic checkpoint folder. Returns (train_state/ name, staging folder) or None."""
-        if self._sharded is None:
-            return None
-        folder, lock = begin_staging(self.out / CHECKPOINTS_DIR, step, self.acc.is_main_process)
-        try:
-            self.acc.wait_for_everyone()  # the empty folder exists before any rank writes
-            if self._deepspeed:
-                save_deepspeed_state(self.model, folder)
-            else:
-                save_fsdp_state(self.model, self._torch_optimizer, folder, self.rank)
-            self.acc.wait_for_everyone()  # every shard is on disk before rank 0 moves the folder
-        finally:
-            if lock is not None:
-                os.close(lock)
-        return self._sharded, folder
-
-    def _load_sharded_state(self, ckpt: Path) -> None:
-        """Collective: restore this run's sharded optimizer state (and ZeRO's fp32 master weights) from
-        train_state/<format>/; a checkpoint without one (written before sharded states existed) warns and
-        starts the optimizer fresh, one of another strategy is refused."""
-        if self._sharded is None:
-            return
-        sd = ckpt / STATE_DIR
-        folder = sd / self._sharded
-        if not folder.is_dir():
-            other = [n for n in (DEEPSPEED_DIR, DCP_DIR, "optimizer.safetensors") if (sd / n).exists()]
-            if other:
-                raise ValueError(
-                    f"checkpoint {ckpt} holds its optimizer state as {STATE_DIR}/{other[0]}, not the "
-                    f"{STATE_DIR}/{self._sharded}/ that distributed={self.cfg.distributed!r} reads; resume "
-                    "with the strategy that wrote it"
-                )
-            logger.warning("checkpoint %s has no optimizer state; the optimizer starts fresh", ckpt)
-            return
-        if self._deepspeed:
-            load_deepspeed_state(self.model, folder)
-        else:
-            load_fsdp_state(self.model, self._torch_optimizer, folder)
-
-    @property
-    def _torch_optimizer(self) -> torch.optim.Optimizer:
-        """The AdamW under accelerate's wrapper (what torch.distributed.checkpoint reads and writes)."""
-        return getattr(self.optimizer, "optimizer", self.optimizer)
 
     @contextlib.contextmanager
     def _deployed_weights(self):
