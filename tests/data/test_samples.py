@@ -111,17 +111,20 @@ def test_build_sample_applies_the_configured_target_clip():
 
 
 def test_augmentation_is_seeded_and_shape_preserving():
+    from ervla.data.images import fit_max_pixels
+
     img = np.random.default_rng(0).integers(0, 256, (60, 80, 3), dtype=np.uint8)
-    cfg = AugmentConfig(max_pixels=100_000)
+    cfg = AugmentConfig()
     a = augment_image(img, cfg, np.random.default_rng(1))
     b = augment_image(img, cfg, np.random.default_rng(1))
     c = augment_image(img, cfg, np.random.default_rng(2))
     assert a.shape == img.shape and a.dtype == np.uint8
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c) and not np.array_equal(a, img)
-    small = augment_image(img, AugmentConfig(max_pixels=1200), np.random.default_rng(1))
-    assert small.shape[0] * small.shape[1] <= 1200 and abs(small.shape[1] / small.shape[0] - 80 / 60) < 0.1
-    eval_img = augment_image(img, AugmentConfig(max_pixels=100_000, enabled=False), np.random.default_rng(1))
+    size = fit_max_pixels(60, 80, 1200)  # the model's size, given: augmentation resizes to it in its crop
+    small = augment_image(img, cfg, np.random.default_rng(1), size=size)
+    assert small.shape[:2] == size and size[0] * size[1] <= 1200 and abs(size[1] / size[0] - 80 / 60) < 0.1
+    eval_img = augment_image(img, AugmentConfig(enabled=False), np.random.default_rng(1))
     np.testing.assert_array_equal(eval_img, img)
     with pytest.raises(ValueError, match="crop_scale"):
         AugmentConfig(crop_scale=0.0)

@@ -15,20 +15,22 @@ from ervla.train.config import debug_cpu, get_train_preset
 
 def test_one_image_cap_from_training_to_inference(tiny_backbone_dir):
     """debug-cpu trained on 32 x 32 crops while the saved processor kept 90k pixels, so evaluation fed 48
-    image tokens where training had 3. Now augment.max_pixels follows the processor's cap."""
+    image tokens where training had 3. Now the processor resizes both (model.processor.max_image_pixels,
+    the cap's one place: the data config has no copy to set)."""
+    from ervla.data.images import draw_augment
+    from ervla.overrides import OverrideError
+
     for name in ("debug-cpu", "learn-cpu"):
-        cfg = get_train_preset(name)
-        cap = cfg.model.processor.max_image_pixels
-        assert cfg.sample_config().augment.max_pixels == cap
-    with pytest.raises(ValueError, match=r"augment\.max_pixels=1024 != model\.processor\.max_image_pixels"):
+        assert not hasattr(get_train_preset(name).sample_config().augment, "max_pixels")
+    with pytest.raises(OverrideError, match=r"AugmentConfig has no field 'max_pixels'"):
         get_train_preset("debug-cpu", ["data.sample.augment.max_pixels=1024"])
     cfg = debug_cpu()
     proc = ErvlaProcessor.from_pretrained(tiny_backbone_dir, cfg.model.processor_config(), action_horizon=4)
     frame = np.random.default_rng(0).integers(0, 256, (128, 160, 3), dtype=np.uint8)
-    trained = augment_image(frame, cfg.sample_config().augment, np.random.default_rng(1))
-    sample = {"instruction": "pick", "cot": None}
-    train_grid = proc([{**sample, "images": {"front": trained}}], train=False)["image_grid_thw"]
-    eval_grid = proc([{**sample, "images": {"front": frame}}], train=False)["image_grid_thw"]  # raw frame
+    augment = {"front": draw_augment(cfg.sample_config().augment, np.random.default_rng(1))}
+    sample = {"instruction": "pick", "cot": None, "images": {"front": frame}}
+    train_grid = proc([{**sample, "augment": augment}], train=False)["image_grid_thw"]
+    eval_grid = proc([sample], train=False)["image_grid_thw"]  # the raw frame, as a policy sends it
     assert torch.equal(train_grid, eval_grid) and int(eval_grid.prod()) // 4 <= cap_tokens(cfg)
 
 
@@ -74,6 +76,6 @@ def test_validation_reports_the_deployed_no_cot_error(train_config):
     assert "val/action_mae" in off and not any(k.startswith("val/cot") for k in off)
 
 
-def test_augment_without_cap_keeps_the_size():
+def test_augment_without_a_size_keeps_the_size():
     img = np.zeros((48, 64, 3), np.uint8)
-    assert augment_image(img, AugmentConfig(max_pixels=None, enabled=False), None).shape == (48, 64, 3)
+    assert augment_image(img, AugmentConfig(enabled=False), None).shape == (48, 64, 3)

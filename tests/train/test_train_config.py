@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import re
 
@@ -22,7 +23,7 @@ def test_pretrain_preset_is_the_paper_table():
     assert (c.model.horizon, c.model.action_dim, c.model.choice_head.num_choices, c.model.dit.num_layers) == (
         30, 60, 5, 36,
     )  # fmt: skip
-    assert c.model.processor.p_cot == 0.5 and c.sample_config().augment.max_pixels == 90_000
+    assert c.model.processor.p_cot == 0.5 and c.model.processor.max_image_pixels == 90_000
     weights = {e.name: e.weight for e in c.data.corpora}
     robots = {"agibot": 0.518, "droid": 0.180, "fractal": 0.120, "bridge": 0.100, "molmoact": 0.082}
     assert weights == {**robots, "ecot-vqa": 0.05}  # + the auxiliary VQA (issue 26 item 6)
@@ -47,15 +48,16 @@ def test_only_the_cpu_learning_recipe_clips_its_targets(name):
 
 @pytest.mark.parametrize("name", sorted(TRAIN_PRESETS))
 def test_the_data_config_is_created_from_the_model_config(name):
-    """Horizon, width, image cap and views are the model's, read once: no preset restates them, and changing
-    the model's alone changes what the loader builds (before, a new model.backbone.action_horizon or
-    model.action_dim without the matching data.sample copy was a ValueError)."""
+    """Horizon, width and views are the model's, read once: no preset restates them, and changing the
+    model's alone changes what the loader builds (before, a new model.backbone.action_horizon or
+    model.action_dim without the matching data.sample copy was a ValueError). The image cap has no copy in
+    the data config at all (the processor resizes; it was mirrored as augment.max_pixels)."""
     cfg = get_train_preset(name)
     s = cfg.data.sample
-    assert (s.horizon, s.width, s.augment.max_pixels) == (None, None, None)
+    assert (s.horizon, s.width) == (None, None)
     got = cfg.sample_config()
     assert (got.horizon, got.width) == (cfg.model.horizon, cfg.model.action_dim)
-    assert got.augment.max_pixels == cfg.model.processor.max_image_pixels
+    assert "max_pixels" not in dataclasses.asdict(got.augment) and "max_pixels" not in cfg.to_json()
     assert got.views == (s.views if s.views is not None else cfg.model.processor.views)
     other = apply_overrides(
         cfg, [f"model.backbone.action_horizon={cfg.model.horizon + 3}", "model.action_dim=32"]
@@ -80,6 +82,25 @@ def test_a_config_written_with_the_sample_copies_still_loads_and_a_contradiction
         ValueError, match=r"data\.sample\.width=7 != model\.action_dim=60; set only model\.action_dim"
     ):
         apply_overrides(get_train_preset("libero-post"), ["data.sample.width=7"])
+
+
+def test_a_config_written_with_the_cap_copy_still_loads_and_a_contradiction_names_both_fields():
+    """train_config.json files written before the processor owned the resize hold
+    data.sample.augment.max_pixels (the cap's mirror, or None): such a file loads as the same config; one
+    whose copy contradicts model.processor.max_image_pixels is refused naming both."""
+    import json
+
+    cfg = get_train_preset("learn-cpu")
+    cap = cfg.model.processor.max_image_pixels
+    for copy in (None, cap):
+        d = json.loads(cfg.to_json())
+        d["data"]["sample"]["augment"]["max_pixels"] = copy
+        assert TrainConfig.from_dict(d) == cfg
+    d["data"]["sample"]["augment"]["max_pixels"] = cap // 4
+    with pytest.raises(
+        ValueError, match=rf"augment\.max_pixels={cap // 4} != model\.processor\.max_image_pixels={cap}"
+    ):
+        TrainConfig.from_dict(d)
 
 
 @pytest.mark.parametrize("name", sorted(TRAIN_PRESETS))

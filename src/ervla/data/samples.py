@@ -13,21 +13,25 @@ not know where they are stored -- `ervla.data.corpus` feeds it):
                 not +358 deg). Used where the dataset stores absolute EE targets (VLABench).
     normalize   Gaussian (x - mean) / std of the *transformed* actions (stats from `sample_stats`),
                 then zero-padded to the shared width (paper: 60) with a (T, 60) mask of real steps x dims.
-    images      resize so H * W <= max_pixels (aspect kept), random crop of `crop_scale` of each side
-                resized back (shape preserving), photometric distortion (brightness, contrast, saturation,
-                hue); every draw comes from the numpy Generator handed in, so a seed fixes the sample.
+    images      as decoded, with each view's augmentation draws (`ervla.data.images`: random crop,
+                photometric distortion; from the numpy Generator handed in, so a seed fixes the sample):
+                the processor resizes each image once, to the model's size, applying them on the way.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from PIL import Image, ImageEnhance
 
+from ervla.data.images import (  # noqa: F401  (AugmentConfig, augment_image: their old import path)
+    AugmentConfig,
+    augment_image,
+    draw_augment,
+    resize_to_max_pixels,
+)
 from ervla.data.normalize import PAD_WIDTH, Normalizer, pad_to_width
 from ervla.data.stats import DatasetStats, stats_from_running
 from ervla.data.stats_columnar import ColumnarStats
@@ -58,32 +62,6 @@ class DeltaConfig:
     @property
     def enabled(self) -> bool:
         return bool(self.action_dims)
-
-
-@dataclass(frozen=True)
-class AugmentConfig:
-    """Image augmentation of training samples (the paper: resize, random crop, photometric distortion)."""
-
-    # resize so that H * W <= max_pixels, aspect kept; None = the model processor's `max_image_pixels`
-    # (`TrainConfig` resolves it, so training and inference see one resolution: paper 90,000)
-    max_pixels: int | None = None
-    crop_scale: float = 0.95  # random crop of this fraction of each side, resized back; 1 = no crop
-    brightness: float = 0.2  # brightness factor drawn from [1 - b, 1 + b]
-    contrast: float = 0.2  # contrast factor drawn from [1 - c, 1 + c]
-    saturation: float = 0.2  # saturation factor drawn from [1 - s, 1 + s]
-    hue: float = 0.05  # hue shift drawn from [-h, h] turns of the colour wheel
-    enabled: bool = True  # False: resize only (what evaluation and validation see)
-
-    def __post_init__(self) -> None:
-        if self.max_pixels is not None and self.max_pixels <= 0:
-            raise ValueError(f"augment.max_pixels={self.max_pixels}; it must be > 0 (paper: 90000)")
-        if not 0.0 < self.crop_scale <= 1.0:
-            raise ValueError(f"augment.crop_scale={self.crop_scale}; use a fraction in (0, 1] (paper: 0.95)")
-        for name in ("brightness", "contrast", "saturation"):
-            if not 0.0 <= getattr(self, name) < 1.0:
-                raise ValueError(f"augment.{name}={getattr(self, name)}; use a value in [0, 1)")
-        if not 0.0 <= self.hue <= 0.5:
-            raise ValueError(f"augment.hue={self.hue}; use a value in [0, 0.5]")
 
 
 @dataclass(frozen=True)
@@ -251,43 +229,6 @@ def normalize_targets(
     }
 
 
-# ---------------------------------------------------------------------------------------------------------
-# images
-
-
-def resize_to_max_pixels(img: Image.Image, max_pixels: int | None) -> Image.Image:
-    """Downscale (never upscale) so that W * H <= max_pixels, aspect kept (None: unchanged)."""
-    w, h = img.size
-    if max_pixels is None or w * h <= max_pixels:
-        return img
-    s = math.sqrt(max_pixels / (w * h))
-    size = (max(1, int(w * s)), max(1, int(h * s)))
-    return img.resize(size, Image.Resampling.BICUBIC)
-
-
-def augment_image(image: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator | None) -> np.ndarray:
-    """(H, W, 3) uint8 -> (H', W', 3) uint8 with H' W' <= max_pixels; crop + photometric when enabled and an
-    rng is given. Always draws the same number of values, so the rng stream never depends on the image."""
-    img = resize_to_max_pixels(Image.fromarray(np.asarray(image, dtype=np.uint8)), cfg.max_pixels)
-    if not cfg.enabled or rng is None:
-        return np.asarray(img)
-    u = rng.random(6)
-    w, h = img.size
-    if cfg.crop_scale < 1.0:
-        cw, ch = max(1, round(w * cfg.crop_scale)), max(1, round(h * cfg.crop_scale))
-        x0, y0 = int(u[0] * (w - cw + 1)), int(u[1] * (h - ch + 1))
-        img = img.crop((x0, y0, x0 + cw, y0 + ch)).resize((w, h), Image.Resampling.BILINEAR)
-    img = ImageEnhance.Brightness(img).enhance(1.0 + cfg.brightness * (2 * u[2] - 1))
-    img = ImageEnhance.Contrast(img).enhance(1.0 + cfg.contrast * (2 * u[3] - 1))
-    img = ImageEnhance.Color(img).enhance(1.0 + cfg.saturation * (2 * u[4] - 1))
-    shift = cfg.hue * (2 * u[5] - 1)
-    if shift:
-        hsv = np.asarray(img.convert("HSV")).copy()
-        hsv[..., 0] = (hsv[..., 0].astype(np.int16) + round(shift * 255)) % 256
-        img = Image.fromarray(hsv, "HSV").convert("RGB")
-    return np.asarray(img)
-
-
 def build_sample(
     frame: Mapping[str, Any],
     actions: np.ndarray,
@@ -301,10 +242,11 @@ def build_sample(
     with normalized, padded "state" (W,), "actions" (T, W), "action_mask" (T, W)."""
     t = int(frame["frame"])
     chunk, step_mask = action_chunk(actions, states, t, cfg)
-    aug = cfg.augment if train else AugmentConfig(max_pixels=cfg.augment.max_pixels, enabled=False)
-    images = {v: augment_image(img, aug, rng) for v, img in sorted(frame["images"].items())}
+    views = sorted(frame["images"])
+    augments = {v: draw_augment(cfg.augment, rng if train else None) for v in views}
     return {
-        "images": images,
+        "images": {v: frame["images"][v] for v in views},  # as decoded: the processor resizes them once
+        "augment": {v: a for v, a in augments.items() if a is not None},  # each view's crop + photometric
         "instruction": frame["instruction"],
         "cot": frame.get("cot"),
         **normalize_targets(norm, np.asarray(states[t]), chunk, step_mask, cfg.padded_width, cfg.target_clip),

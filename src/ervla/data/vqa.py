@@ -45,6 +45,7 @@ import fsspec
 import numpy as np
 from PIL import Image
 
+from ervla.data.images import draw_augment
 from ervla.data.shards import Corpus
 from ervla.io_utils import atomic_directory
 
@@ -199,12 +200,11 @@ class VqaCorpus:
 def build_vqa_sample(rec: Mapping[str, Any], cfg: Any, rng: np.random.Generator | None, train: bool) -> dict:
     """A decoded VQA sample + SampleConfig -> a processor sample with no action (see the module docstring):
     the question as instruction, the answer as the forced /cot text, zero state/actions, all-False mask."""
-    from ervla.data.samples import AugmentConfig, augment_image
-
-    aug = cfg.augment if train else AugmentConfig(max_pixels=cfg.augment.max_pixels, enabled=False)
-    images = {v: augment_image(img, aug, rng) for v, img in rec["images"].items()}
+    images = dict(rec["images"])  # as decoded: the processor resizes each once, applying "augment"
+    augments = {v: draw_augment(cfg.augment, rng if train else None) for v in images}
     return {
         "images": images,
+        "augment": {v: a for v, a in augments.items() if a is not None},  # each view's crop + photometric
         "views": tuple(images),  # its own images, not the robot's cameras (the processor keeps them)
         "instruction": rec["question"],
         "cot": None,

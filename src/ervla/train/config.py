@@ -16,7 +16,7 @@ from typing import Any, Literal, get_type_hints
 
 from ervla.data.corpus import PRETRAIN_MIXTURE_WEIGHTS
 from ervla.data.samples import DeltaConfig, SampleConfig
-from ervla.model.config import ERVLAConfig, get_preset
+from ervla.model.config import ERVLAConfig, ProcessorConfig, get_preset
 from ervla.model.vlm.packing import PackingConfig
 from ervla.overrides import apply_overrides  # typed dotted overrides (--set); re-exported
 
@@ -187,23 +187,16 @@ class TrainConfig:
                     f"data.sample.{name}={given} != {where}={value}; set only {where} "
                     f"(data.sample.{name}=None follows it)"
                 )
-        cap, aug = self.model.processor.max_image_pixels, self.data.sample.augment.max_pixels
-        if aug is not None and aug != cap:
-            # the processor saved with every checkpoint resizes inference images to its cap: training at
-            # another resolution would evaluate on a different number of image tokens than it learned on
-            raise ValueError(
-                f"data.sample.augment.max_pixels={aug} != model.processor.max_image_pixels={cap}; "
-                "set only model.processor.max_image_pixels (augment.max_pixels=None follows it)"
-            )
 
     def sample_config(self) -> SampleConfig:
         """The data pipeline's SampleConfig, created from the model config (as openpi's data config is):
-        horizon, width, image cap and views are the model's, so the loader and the deployed policy read one
-        value each; data.sample holds only what is the data's own (truncation, deltas, augmentation)."""
+        horizon, width and views are the model's, so the loader and the deployed policy read one value each;
+        data.sample holds only what is the data's own (truncation, deltas, augmentation). The image size is
+        not the data's at all: the processor resizes each image once, to its adapter's size under
+        model.processor.max_image_pixels."""
         s, m = self.data.sample, self.model
         views = s.views if s.views is not None else m.processor.views
-        augment = replace(s.augment, max_pixels=m.processor.max_image_pixels)
-        return replace(s, horizon=m.horizon, width=m.action_dim, augment=augment, views=views)
+        return replace(s, horizon=m.horizon, width=m.action_dim, views=views)
 
     def micro_batch(self, world_size: int) -> int:
         """Per-rank micro-batch; the global batch must split evenly."""
@@ -224,10 +217,31 @@ class TrainConfig:
         fmt = d.pop("format", TRAIN_CONFIG_FORMAT)
         if fmt != TRAIN_CONFIG_FORMAT:
             raise ValueError(f"train config format {fmt!r} is not {TRAIN_CONFIG_FORMAT!r}")
+        _drop_legacy_image_cap(d)
         return _build(cls, d, "train")
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2)
+
+
+def _drop_legacy_image_cap(d: dict[str, Any]) -> None:
+    """A train_config.json written before the processor owned the image size holds a copy of the cap,
+    `data.sample.augment.max_pixels` (None or the model's): drop it, refusing one that contradicts the model
+    (such a run trained at another resolution than its processor serves)."""
+    augment = ((d.get("data") or {}).get("sample") or {}).get("augment")
+    if not isinstance(augment, Mapping) or "max_pixels" not in augment:
+        return
+    proc = (d.get("model") or {}).get("processor") or {}
+    cap = proc.get("max_image_pixels", ProcessorConfig.max_image_pixels)
+    old = augment["max_pixels"]
+    if old is not None and old != cap:
+        raise ValueError(
+            f"data.sample.augment.max_pixels={old} != model.processor.max_image_pixels={cap}; the image cap "
+            "is model.processor.max_image_pixels alone: remove data.sample.augment.max_pixels"
+        )
+    sample = dict(d["data"]["sample"])
+    sample["augment"] = {k: v for k, v in augment.items() if k != "max_pixels"}
+    d["data"] = {**d["data"], "sample": sample}
 
 
 def _build(tp: type, d: Any, where: str) -> Any:

@@ -233,15 +233,14 @@ def collate(
 ) -> dict[str, Tensor]:
     """Records {"images", "views", "qa"} -> a batch (input_ids, attention_mask, labels, image tensors and
     the family's per-token inputs). Right padded for training, left padded for generation."""
-    from PIL import Image
-
-    from ervla.data.samples import resize_to_max_pixels
+    from ervla.data.images import resize_image
 
     frames, owners = [], []
     for i, r in enumerate(recs):
         for v in r["views"]:
-            img = Image.fromarray(np.asarray(r["images"][v]))
-            frames.append(np.asarray(resize_to_max_pixels(img, max_pixels)))
+            img = np.asarray(r["images"][v])  # resized once, to the family's size under the cap
+            size = vlm.adapter.image_size(img.shape[0], img.shape[1], max_pixels)
+            frames.append(resize_image(img, size, vlm.adapter.image_resample()))
             owners.append(i)
     out = vlm.adapter.images(frames, max_pixels)
     holders: list[list[list[int]]] = [[] for _ in recs]

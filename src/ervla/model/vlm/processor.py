@@ -39,10 +39,9 @@ from typing import Any
 
 import numpy as np
 import torch
-from PIL import Image
 from torch import Tensor
 
-from ervla.data.samples import resize_to_max_pixels
+from ervla.data.images import resize_image
 from ervla.model.vlm.adapters import BackboneAdapter, adapter_for, load_config, resolve_model_id
 from ervla.model.vlm.adapters.qwen import IM_END, IM_START, IMAGE_PAD, VISION_END, VISION_START  # noqa: F401
 from ervla.model.vlm.backbone import (
@@ -396,6 +395,7 @@ class ErvlaProcessor:
         placeholder ids."""
         frames, owners = [], []
         for i, sample in enumerate(samples):
+            augments = sample.get("augment") or {}  # view -> ImageAugment (`ervla.data.images`), training
             for view in self._views(sample, i):
                 img = np.asarray(sample["images"][view])
                 if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
@@ -403,11 +403,13 @@ class ErvlaProcessor:
                         f"sample {i} view {view!r}: image of shape {img.shape} dtype {img.dtype}, "
                         "expected (H, W, 3) uint8"
                     )
-                # the same PIL downscale as training's `augment_image`, so a policy sees exactly the
-                # resolution (and image-token count) its checkpoint was trained on
-                frames.append(
-                    np.asarray(resize_to_max_pixels(Image.fromarray(img), self.cfg.max_image_pixels))
-                )
+                # the one resize of the image, to the size the family's tower takes under the cap (training
+                # and inference alike, so a policy sees the image-token count its checkpoint learned on); a
+                # training sample's crop and photometric draws are applied in the same pass
+                size = self.adapter.image_size(img.shape[0], img.shape[1], self.cfg.max_image_pixels)
+                aug, resample = augments.get(view), self.adapter.image_resample()
+                img = resize_image(img, size, resample) if aug is None else aug.apply(img, size, resample)
+                frames.append(img)
                 owners.append(i)
         out = self.adapter.images(frames, self.cfg.max_image_pixels)
         holders: list[list[list[int]]] = [[] for _ in samples]

@@ -5,9 +5,11 @@ An adapter is built from the HF model config (`adapter_for(config)` in `ervla.mo
 
 * the prompt: chat-turn tokens, how a user turn lays out its camera views and image placeholders
   (`user_turn`, `assistant_open`, `turn_close`, `stop_tokens`);
-* image processing: frames -> the model's pixel tensors + the placeholder ids of each image
-  (`images`), with the number of `pixel_values` rows each image owns, so packing can move images between
-  rows without knowing the family;
+* image processing: the one size each frame is resized to (`image_size`: the cap, then the family's
+  grid or fixed input; the processor resizes once, to it), frames at that size -> the model's pixel tensors
+  + the placeholder ids of each image (`images`, which resamples nothing more, tiling families excepted),
+  with the number of `pixel_values` rows each image owns, so packing can move images between rows without
+  knowing the family;
 * per-token inputs besides `input_ids` (`token_inputs`: Qwen's `mm_token_type_ids`, Gemma's
   `token_type_ids`, PaliGemma's prefix-LM split);
 * position ids (M-RoPE or 1-D, with each family's offset) unpacked and packed;
@@ -30,6 +32,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ervla.data.images import BICUBIC, fit_max_pixels
 from ervla.model.vlm.packing import IMAGE_KEYS, PIXEL_KEYS, TOKEN_KEYS, block_attention_mask
 
 
@@ -111,8 +114,21 @@ class BackboneAdapter:
     # ------------------------------------------------------------------------------------------------
     # images and per-token inputs
 
+    def image_size(self, height: int, width: int, max_pixels: int) -> tuple[int, int]:
+        """(H, W) of a decoded frame -> the (H', W') the processor resizes it to, once. Here the cap, aspect
+        kept (never larger): families whose image processor tiles (InternVL, Idefics3) resample the tiles
+        themselves; a family with a grid or a fixed input size returns that size, so `images` resamples
+        nothing."""
+        return fit_max_pixels(height, width, max_pixels)
+
+    def image_resample(self) -> int:
+        """The PIL filter of that one resize: bicubic here (the cap's); a family whose image processor
+        resized to its grid or input size returns the processor's own filter, so a frame that needed no cap
+        is resampled exactly as the processor did it."""
+        return int(BICUBIC)
+
     def images(self, frames: list[np.ndarray], max_pixels: int) -> ImageBatch:
-        """(H, W, 3) uint8 frames (already capped at max_pixels) -> pixel tensors + placeholders per frame."""
+        """(H, W, 3) uint8 frames, each at its `image_size` -> pixel tensors + placeholders per frame."""
         raise NotImplementedError
 
     def token_inputs(self, input_ids: Tensor, attention_mask: Tensor, user_len: Tensor) -> dict[str, Tensor]:
@@ -220,6 +236,40 @@ def run_blocks(is_member: Tensor) -> Tensor:
     starts = is_member & ~prev
     ids = starts.long().flatten().cumsum(0).view_as(is_member) - 1
     return torch.where(is_member, ids, torch.full_like(ids, -1))
+
+
+def size_entry(image_processor: Any, key: str) -> int | None:
+    """One entry of an HF image processor's `size` (a dict or a SizeDict), None where it has none."""
+    size = image_processor.size
+    value = size.get(key) if isinstance(size, Mapping) else getattr(size, key, None)
+    return None if value is None else int(value)
+
+
+def fixed_size(image_processor: Any, family: str) -> tuple[int, int]:
+    """The (H, W) a fixed-input family's image processor resizes every frame to (PaliGemma, Gemma 3)."""
+    h, w = size_entry(image_processor, "height"), size_entry(image_processor, "width")
+    if not h or not w:
+        raise ValueError(
+            f"the {family} image processor's size {image_processor.size} has no height/width; load the "
+            f"image processor of a {family} checkpoint"
+        )
+    return h, w
+
+
+def processor_resample(image_processor: Any) -> int:
+    """An HF image processor's PIL resampling filter (bicubic where it names none)."""
+    r = getattr(image_processor, "resample", None)
+    return int(BICUBIC) if r is None else int(r)
+
+
+def check_sizes(frames: list[np.ndarray], size: tuple[int, int], family: str) -> None:
+    """Every frame at the family's input size (H, W): its image processor is told not to resize."""
+    for f in frames:
+        if tuple(f.shape[:2]) != tuple(size):
+            raise ValueError(
+                f"a {f.shape[0]}x{f.shape[1]} frame for {family}, whose input is {size[0]}x{size[1]}; "
+                "resize it to adapter.image_size(H, W, max_pixels) first (the processor does)"
+            )
 
 
 def pil_frames(frames: list[np.ndarray]) -> list[Any]:

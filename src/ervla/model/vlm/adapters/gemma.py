@@ -16,7 +16,16 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ervla.model.vlm.adapters.base import BackboneAdapter, ImageBatch, pil_frames, run_blocks, single_token
+from ervla.model.vlm.adapters.base import (
+    BackboneAdapter,
+    ImageBatch,
+    check_sizes,
+    fixed_size,
+    pil_frames,
+    processor_resample,
+    run_blocks,
+    single_token,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -67,8 +76,15 @@ class PaliGemmaAdapter(BackboneAdapter):
     def turn_close(self) -> list[int]:
         return [self._eos]
 
+    def image_size(self, height: int, width: int, max_pixels: int) -> tuple[int, int]:
+        return fixed_size(self.image_processor, self.family)  # SigLIP's fixed input: the cap has no say
+
+    def image_resample(self) -> int:
+        return processor_resample(self.image_processor)
+
     def images(self, frames: list[np.ndarray], max_pixels: int) -> ImageBatch:
-        out = self.image_processor(pil_frames(frames), return_tensors="pt")
+        check_sizes(frames, fixed_size(self.image_processor, self.family), self.family)
+        out = self.image_processor(pil_frames(frames), do_resize=False, return_tensors="pt")
         pv = out["pixel_values"]  # (N_img, 3, H, W), fixed size
         return ImageBatch({"pixel_values": pv}, [[self._image] * self._n for _ in frames], [1] * len(frames))
 
@@ -155,8 +171,17 @@ class Gemma3Adapter(BackboneAdapter):
     def turn_close(self) -> list[int]:
         return [self._ids["<end_of_turn>"], *self.tok("\n")]
 
+    def image_size(self, height: int, width: int, max_pixels: int) -> tuple[int, int]:
+        return fixed_size(self.image_processor, self.family)  # SigLIP's fixed input: the cap has no say
+
+    def image_resample(self) -> int:
+        return processor_resample(self.image_processor)
+
     def images(self, frames: list[np.ndarray], max_pixels: int) -> ImageBatch:
-        out = self.image_processor(pil_frames(frames), do_pan_and_scan=False, return_tensors="pt")
+        check_sizes(frames, fixed_size(self.image_processor, self.family), self.family)
+        out = self.image_processor(
+            pil_frames(frames), do_pan_and_scan=False, do_resize=False, return_tensors="pt"
+        )
         pv = out["pixel_values"]  # (N_img, 3, H, W)
         holder = [self.image_token_id] * self._n
         return ImageBatch({"pixel_values": pv}, [list(holder) for _ in frames], [1] * len(frames))

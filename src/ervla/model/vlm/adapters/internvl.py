@@ -12,7 +12,15 @@ from typing import Any
 
 import numpy as np
 
-from ervla.model.vlm.adapters.base import BackboneAdapter, ImageBatch, pil_frames, single_token
+from ervla.model.vlm.adapters.base import (
+    BackboneAdapter,
+    ImageBatch,
+    check_sizes,
+    fixed_size,
+    pil_frames,
+    processor_resample,
+    single_token,
+)
 
 
 class InternVLAdapter(BackboneAdapter):
@@ -48,8 +56,23 @@ class InternVLAdapter(BackboneAdapter):
     def turn_close(self) -> list[int]:
         return [self._ids["<|im_end|>"], *self.tok("\n")]
 
+    def _tiles(self) -> bool:
+        return bool(getattr(self.image_processor, "crop_to_patches", False))
+
+    def image_size(self, height: int, width: int, max_pixels: int) -> tuple[int, int]:
+        # one image = one tile at the processor's fixed size, the cap having no say; with crop_to_patches the
+        # processor resamples its tiles and thumbnail itself, from the capped frame
+        if self._tiles():
+            return super().image_size(height, width, max_pixels)
+        return fixed_size(self.image_processor, self.family)
+
+    def image_resample(self) -> int:
+        return super().image_resample() if self._tiles() else processor_resample(self.image_processor)
+
     def images(self, frames: list[np.ndarray], max_pixels: int) -> ImageBatch:
-        out = self.image_processor(pil_frames(frames), return_tensors="pt")
+        if not self._tiles():
+            check_sizes(frames, fixed_size(self.image_processor, self.family), self.family)
+        out = self.image_processor(pil_frames(frames), do_resize=self._tiles(), return_tensors="pt")
         patches = [int(n) for n in out["num_patches"]]
         holders = [[self.image_token_id] * (self._n * n) for n in patches]
         return ImageBatch({"pixel_values": out["pixel_values"]}, holders, patches)

@@ -12,7 +12,16 @@ from typing import Any
 
 import numpy as np
 
-from ervla.model.vlm.adapters.base import BackboneAdapter, ImageBatch, pil_frames, single_token
+from ervla.model.vlm.adapters.base import (
+    BackboneAdapter,
+    ImageBatch,
+    check_sizes,
+    fixed_size,
+    pil_frames,
+    processor_resample,
+    single_token,
+    size_entry,
+)
 
 
 class LlavaAdapter(BackboneAdapter):
@@ -48,6 +57,20 @@ class LlavaAdapter(BackboneAdapter):
     def turn_close(self) -> list[int]:
         return [self._eos]
 
+    def image_size(self, height: int, width: int, max_pixels: int) -> tuple[int, int]:
+        # CLIP's resize, the cap having no say (a fixed tower input): the shortest edge to `shortest_edge`,
+        # aspect kept, as transformers' get_resize_output_image_size; the processor then centre-crops
+        short = size_entry(self.image_processor, "shortest_edge")
+        if short is None:
+            return fixed_size(self.image_processor, self.family)
+        longer = int(short * max(height, width) / min(height, width))
+        return (longer, short) if width <= height else (short, longer)
+
+    def image_resample(self) -> int:
+        return processor_resample(self.image_processor)
+
     def images(self, frames: list[np.ndarray], max_pixels: int) -> ImageBatch:
-        pv = self.image_processor(pil_frames(frames), return_tensors="pt")["pixel_values"]  # (N, 3, H, W)
+        for f in frames:
+            check_sizes([f], self.image_size(f.shape[0], f.shape[1], max_pixels), self.family)
+        pv = self.image_processor(pil_frames(frames), do_resize=False, return_tensors="pt")["pixel_values"]
         return ImageBatch({"pixel_values": pv}, [[self._image] * self._n for _ in frames], [1] * len(frames))

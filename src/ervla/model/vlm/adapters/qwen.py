@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -9,10 +10,34 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ervla.model.vlm.adapters.base import BackboneAdapter, ImageBatch, single_token
+from ervla.data.images import fit_max_pixels
+from ervla.model.vlm.adapters.base import (
+    BackboneAdapter,
+    ImageBatch,
+    processor_resample,
+    single_token,
+    size_entry,
+)
 
 IM_START, IM_END = "<|im_start|>", "<|im_end|>"
 VISION_START, VISION_END, IMAGE_PAD = "<|vision_start|>", "<|vision_end|>", "<|image_pad|>"
+
+
+def grid_size(height: int, width: int, factor: int, min_pixels: int, max_pixels: int) -> tuple[int, int]:
+    """(H, W) -> the nearest (H', W') on a `factor` grid with min_pixels <= H' W' <= max_pixels, aspect kept
+    as closely as the grid allows: the rule of transformers' Qwen2-VL `smart_resize` (the image processor's
+    own, written out because its module moves between transformers versions; tests pin the two equal)."""
+    if max(height, width) / min(height, width) > 200:
+        raise ValueError(f"a {height}x{width} image: Qwen-VL takes aspect ratios below 200")
+    h, w = round(height / factor) * factor, round(width / factor) * factor
+    if h * w > max_pixels:
+        beta = math.sqrt(height * width / max_pixels)
+        h = max(factor, math.floor(height / beta / factor) * factor)
+        w = max(factor, math.floor(width / beta / factor) * factor)
+    elif h * w < min_pixels:
+        beta = math.sqrt(min_pixels / (height * width))
+        h, w = math.ceil(height * beta / factor) * factor, math.ceil(width * beta / factor) * factor
+    return h, w
 
 
 class QwenVLAdapter(BackboneAdapter):
@@ -47,13 +72,27 @@ class QwenVLAdapter(BackboneAdapter):
     def turn_close(self) -> list[int]:
         return [self._ids[IM_END], *self.tok("\n")]
 
+    def image_size(self, height: int, width: int, max_pixels: int) -> tuple[int, int]:
+        # the cap (aspect kept), then the image processor's own grid rule on the capped size: the sizes, and
+        # so the image-token counts, every checkpoint was trained with; the frame is resampled once to it
+        h, w = fit_max_pixels(height, width, max_pixels)
+        factor = int(self.image_processor.patch_size) * self._merge
+        shortest = min(size_entry(self.image_processor, "shortest_edge") or 0, max_pixels)
+        return grid_size(h, w, factor, shortest, max_pixels)
+
+    def image_resample(self) -> int:
+        return processor_resample(self.image_processor)
+
     def images(self, frames: list[np.ndarray], max_pixels: int) -> ImageBatch:
-        size = self.image_processor.size
-        get = size.get if isinstance(size, Mapping) else lambda k: getattr(size, k, None)
-        shortest = min(get("shortest_edge") or 0, max_pixels) or None
+        for f in frames:
+            if tuple(f.shape[:2]) != self.image_size(f.shape[0], f.shape[1], max_pixels):
+                raise ValueError(
+                    f"a frame of {f.shape[0]}x{f.shape[1]} is off the Qwen-VL patch grid; resize it to "
+                    "adapter.image_size(H, W, max_pixels) first (the processor does)"
+                )
         out = self.image_processor(
             frames,
-            size={"shortest_edge": shortest, "longest_edge": max_pixels},
+            do_resize=False,  # each frame is at its image_size: the one resize happened before
             input_data_format="channels_last",
             return_tensors="pt",
         )
