@@ -41,7 +41,7 @@ LAYERS: dict[str, int] = {
     "ervla.data": 1,
     # 2 producers and consumers of episodes that know nothing of policies: annotation, the simulator, models
     "ervla.annotate": 2,
-    "ervla.pictures": 2,
+    "ervla.viz": 2,  # pictures (captions, legends, colours) and the HTML viewer: data and annotations shown
     "ervla.sim": 2,
     "ervla.envs": 2,
     "ervla.model": 2,
@@ -52,10 +52,9 @@ LAYERS: dict[str, int] = {
     # 4 what runs a policy: closed-loop evaluation, the policy server
     "ervla.eval": 4,
     "ervla.serve": 4,
-    # 5 workflows that compose the layers below: the demo and the studies (ervla.experiments), the viewer,
-    # package-data tools
+    # 5 workflows that compose the layers below: the demo and the studies (ervla.experiments), package-data
+    # tools
     "ervla.experiments": 5,
-    "ervla.view": 5,
     "ervla.specs": 5,
     # 6 commands: parse arguments and dispatch; nothing imports them but other commands. ervla.cli is the
     # package of the command table (ervla.cli.commands) and its parsing and dispatch (ervla.cli.app)

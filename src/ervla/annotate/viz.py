@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from PIL import Image, ImageDraw
 
-from ervla.pictures import (
+from ervla.viz.pictures import (
     GRIPPER_COLOUR,
     WAYPOINT_COLOUR,
     colours_for,

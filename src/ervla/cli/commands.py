@@ -22,7 +22,7 @@ from ervla.train.cli import TrainArgs
 from ervla.train.fast_cli import FastArgs
 from ervla.train.lora_cli import MergeLoraArgs
 from ervla.train.plan import PlanArgs
-from ervla.view import ViewArgs
+from ervla.viz.view import ViewArgs
 from ervla.vlm.pretrain import VlmEvalArgs, VlmPretrainArgs
 
 VLM_PRETRAIN_HELP = (
@@ -85,7 +85,7 @@ COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec("fast", FastArgs, "ervla.train.fast_cli:run_fast"),
     CommandSpec("eval", EvalArgs, "ervla.eval.cli:run_eval"),
     CommandSpec("serve", ServeArgs, "ervla.serve.cli:run_serve"),
-    CommandSpec("view", ViewArgs, "ervla.view:run_view"),
+    CommandSpec("view", ViewArgs, "ervla.viz.view:run_view"),
     CommandSpec("study", StudyArgs, "ervla.experiments.ablations:run_study"),
     CommandSpec("vlm", VlmArgs, _run_vlm),
 )

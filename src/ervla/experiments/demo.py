@@ -62,7 +62,7 @@ class DemoArgs:
 
 def overlay_sheet(ep: Episode, steps: int = 4, scale: int = 3) -> np.ndarray:
     """Static-camera frames at evenly spaced steps with GT boxes, gripper point and its future path."""
-    from ervla.pictures import colours_for, sheet
+    from ervla.viz.pictures import colours_for, sheet
 
     tiles, captions = [], []
     ts = np.linspace(0, ep.length - 1, steps).round().astype(int)

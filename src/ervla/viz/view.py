@@ -25,8 +25,8 @@ import numpy as np
 import tyro
 
 from ervla.geometry import ROTATION_WIDTH, continuous_rotation
-from ervla.pictures import colours_for
 from ervla.untrusted import json_for_html
+from ervla.viz.pictures import colours_for
 
 logger = logging.getLogger(__name__)
 

@@ -83,7 +83,7 @@ def test_rotation_curves_do_not_wrap_at_pi():
     from types import SimpleNamespace
 
     from ervla.geometry import matrix_to_rotation, rotation_to_matrix
-    from ervla.view import plotted_state
+    from ervla.viz.view import plotted_state
 
     angles = np.linspace(np.pi - 0.3, np.pi + 0.3, 25)
     rot = rotation_to_matrix(angles[:, None] * np.array([1.0, 0.0, 0.0]), "axis_angle")
@@ -98,7 +98,7 @@ def test_absolute_euler_action_curves_do_not_wrap_but_deltas_are_kept():
 
     from ervla.data.episode import ActionField, ActionSpec
     from ervla.geometry import wrap_angle
-    from ervla.view import plotted_actions
+    from ervla.viz.view import plotted_actions
 
     yaw = wrap_angle(np.linspace(np.pi - 0.3, np.pi + 0.3, 25))  # jumps from +pi to -pi midway
     actions = np.stack([np.zeros(25), np.zeros(25), yaw], 1)

@@ -7,7 +7,7 @@ import re
 import numpy as np
 
 from ervla.annotate.viz import draw_overlay, render_frame
-from ervla.pictures import (
+from ervla.viz.pictures import (
     GRIPPER_COLOUR,
     caption,
     colour_of,
@@ -74,7 +74,7 @@ SCENE = (
 
 def test_no_two_objects_of_a_picture_share_a_colour():
     """The blue toy car and the table were both pink (their names hashed to one colour)."""
-    from ervla.pictures import PALETTE, colours_for
+    from ervla.viz.pictures import PALETTE, colours_for
 
     colours = colours_for(SCENE)
     assert len(set(colours.values())) == len(SCENE)
@@ -87,7 +87,7 @@ def test_no_two_objects_of_a_picture_share_a_colour():
 
 
 def test_box_colours_stand_out_from_the_table_and_the_marks():
-    from ervla.pictures import PALETTE, WAYPOINT_COLOUR
+    from ervla.viz.pictures import PALETTE, WAYPOINT_COLOUR
 
     table, cabinet = np.array([182, 151, 112]), np.array([92, 69, 48])  # the simulator's tan and brown
     for c in map(np.array, PALETTE):
@@ -107,7 +107,7 @@ def _disjoint(rects) -> bool:
 
 
 def test_label_plates_overlap_no_other_and_stay_inside_the_image():
-    from ervla.pictures import place_labels
+    from ervla.viz.pictures import place_labels
 
     rng = np.random.default_rng(0)
     for _ in range(200):
@@ -128,7 +128,7 @@ def test_label_plates_overlap_no_other_and_stay_inside_the_image():
 
 def test_two_boxes_with_one_corner_both_keep_a_readable_label():
     """'upper drawer' and 'lower drawer' start at one corner: the second label covered the first."""
-    from ervla.pictures import colours_for
+    from ervla.viz.pictures import colours_for
 
     frame = np.full((60, 120, 3), 90, np.uint8)
     boxes = {"cup": [20.0, 20.0, 40.0, 40.0], "a much longer name": [20.0, 20.0, 110.0, 55.0]}
