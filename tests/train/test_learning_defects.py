@@ -63,11 +63,12 @@ def test_patch_embedding_matmul_equals_conv3d():
 def test_validation_reports_the_deployed_no_cot_error(train_config):
     """Validation forced /cot with the ground-truth CoT even with model.cot=false; now "val/..." is the
     /no_cot pass a deployed policy runs and "val/cot/..." the teacher-forced one (only when CoT is learnt)."""
-    from ervla.train.trainer import Trainer, _MicroBatches
+    from ervla.train.loader import MicroBatches
+    from ervla.train.trainer import Trainer
 
     tr = Trainer(train_config(steps=1))
-    no_cot = _MicroBatches(tr.val_data, tr.processor, 0, 1, 2, train=False, force_cot=False)[0]
-    cot = _MicroBatches(tr.val_data, tr.processor, 0, 1, 2, train=False, force_cot=True)
+    no_cot = MicroBatches(tr.val_data, tr.processor, 0, 1, 2, train=False, force_cot=False)[0]
+    cot = MicroBatches(tr.val_data, tr.processor, 0, 1, 2, train=False, force_cot=True)
     assert (no_cot["labels"] == -100).all()  # no CoT text in any /no_cot prompt
     assert any((cot[k]["labels"] != -100).any() for k in range(6))  # /cot where a CoT exists
     val = tr.validate()

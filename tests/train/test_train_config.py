@@ -206,10 +206,11 @@ def test_repeated_set_flags_all_apply():
 
 def test_the_row_group_cache_budget_is_split_over_the_corpora(tiny_backbone_dir, tmp_path, monkeypatch):
     """One budget per loader process: each of n corpora keeps data.row_group_cache_mib / n."""
+    import ervla.train.build as build
     import ervla.train.trainer as trainer
 
     opened = []
-    monkeypatch.setattr(trainer, "open_corpus", lambda url, mib: opened.append(mib) or 1 / 0)
+    monkeypatch.setattr(build, "open_corpus", lambda url, mib: opened.append(mib) or 1 / 0)
     cfg = apply_overrides(
         get_train_preset("debug-cpu"),
         ['data.corpora=[{"name":"a","path":"x"},{"name":"b","path":"y"}]', "data.row_group_cache_mib=300",

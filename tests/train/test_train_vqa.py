@@ -157,11 +157,11 @@ def _trainer(tiny_backbone_dir, annotated, ecot_vqa, tmp_path, weights=(0.5, 0.5
 
 
 def test_vqa_samples_train_the_vlm_only(tiny_backbone_dir, annotated, ecot_vqa, tmp_path):
-    from ervla.train.trainer import MODEL_KEYS, _MicroBatches
+    from ervla.train.loader import MODEL_KEYS, MicroBatches
 
     trainer = _trainer(tiny_backbone_dir, annotated, ecot_vqa, tmp_path, weights=(0.0, 1.0))
     model = trainer.unwrapped
-    batch = _MicroBatches(trainer.data, trainer.processor, 0, 1, 4, train=True)[0]
+    batch = MicroBatches(trainer.data, trainer.processor, 0, 1, 4, train=True)[0]
     assert all("[vqa " in s for s in batch["sources"])
     inputs = {k: v for k, v in batch.items() if k not in MODEL_KEYS}
     # labels cover exactly the answer (+ </cot>) of each sample
