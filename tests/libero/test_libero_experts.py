@@ -151,3 +151,69 @@ def test_libero_config_folder_is_per_interpreter(monkeypatch, tmp_path):
     monkeypatch.setenv("LIBERO_CONFIG_PATH", str(tmp_path / "mine"))  # the user's own choice is kept
     suites.ensure_config_path()
     assert suites.os.environ["LIBERO_CONFIG_PATH"] == str(tmp_path / "mine")
+
+
+def _pot(x: float, y: float, knob: bool = True) -> tuple[dict, np.ndarray]:
+    """A moka-pot-like object at (x, y): an 8.1 x 6.6 cm body 13.3 cm tall, its spout and handle to +-7.4 cm
+    along y (the narrow side of the footprint, 8.1 cm, is wider than the open gripper), a 1.1 cm lid knob."""
+    body = _corners([x - 0.0405, y - 0.033, 0.9], [x + 0.0405, y + 0.033, 1.033])
+    spout = _corners([x - 0.007, y + 0.033, 0.984], [x + 0.007, y + 0.074, 1.033])
+    handle = _corners([x - 0.007, y - 0.074, 0.956], [x + 0.007, y - 0.033, 1.034])
+    top = _corners([x - 0.0055, y - 0.006, 1.029], [x + 0.0055, y + 0.006, 1.052])
+    parts = [body, spout, handle, top] if knob else [body, spout, handle]
+    lo, hi = np.min(parts, axis=(0, 1)), np.max(parts, axis=(0, 1))
+    return _box(lo, hi), np.stack(parts)
+
+
+def test_a_lidded_pot_wider_than_the_gripper_is_pinched_by_its_knob_and_a_bowl_by_its_rim():
+    box, parts = _pot(0.0, 0.2)
+    priv = _priv([["on", "pot", "stove"]], objects={"pot": box})
+    priv["obstacles"] = {"corners": parts, "owner": ["pot"] * len(parts)}
+    g = expert.plan_grasp(priv, "pot")
+    gxy, _, gz = g.world(box)
+    assert g.knob and g.rim
+    np.testing.assert_allclose(gxy, [0.0, 0.2], atol=1e-6)  # over the knob, not over a wall
+    assert 1.029 < gz < 1.052  # the pads close on the knob, above the body's top
+    # without the knob (or with one that stands no higher than the rest, like a bowl's rim pieces) it is a rim
+    box2, parts2 = _pot(0.0, 0.2, knob=False)
+    priv2 = _priv([["on", "pot", "stove"]], objects={"pot": box2})
+    priv2["obstacles"] = {"corners": parts2, "owner": ["pot"] * len(parts2)}
+    assert not expert.plan_grasp(priv2, "pot").knob
+    rim = np.stack([_corners([a - 0.005, b - 0.005, 0.9], [a + 0.005, b + 0.005, 0.95])
+                    for a, b in ((0.05, 0.0), (-0.05, 0.0), (0.0, 0.05), (0.0, -0.05))])  # fmt: skip
+    assert expert.top_knob(rim, np.zeros(2), 0.11) is None
+
+
+def test_objects_sharing_a_region_get_separate_places_inside_it():
+    pot1, _ = _pot(0.0, 0.3)
+    pot2, _ = _pot(0.1, 0.0)
+    stove = {"pos": np.array([-0.05, -0.19, 0.905]), "size": np.array([0.075, 0.075, 0.002]), "parent": "s"}
+    goals = [["on", "pot1", "burner"], ["on", "pot2", "burner"], ["turnon", "stove"]]
+    pots = {"pot1": pot1, "pot2": pot2}
+    got = expert.region_slots(_priv(goals, objects=pots, regions={"burner": stove}), goals)
+    a, b = got["pot1"], got["pot2"]
+    assert a[1] == b[1] == 0.0  # spread along x, on which the bodies are narrower (8.1 cm) than along y
+    assert abs(a[0] - b[0]) >= 0.081 + 0.02 - 1e-9  # their footprints do not overlap
+    assert max(abs(a[0]), abs(b[0])) <= 0.075 - 0.01 + 1e-9  # each origin stays inside the region
+    # one object per region: no offsets (the placement is the region's centre, as before)
+    one = [["on", "pot1", "burner"]]
+    assert expert.region_slots(_priv(one, objects={"pot1": pot1}, regions={"burner": stove}), one) == {}
+
+
+def test_an_object_goes_onto_the_floor_of_an_open_drawer_not_onto_the_cabinet_top():
+    floor = _corners([-0.11, 0.074, 0.918], [0.10, 0.236, 0.926])
+    wall = _corners([-0.11, 0.066, 0.915], [0.10, 0.072, 0.984])
+    drawer = {"joint": "bottom_level", "type": "slide", "qpos": -0.146, "axis": np.array([0.0, 1.0, 0.0]),
+              "anchor": np.zeros(3), "corners": np.stack([floor, wall]), **CABINET}  # fmt: skip
+    cabinet = _box([-0.13, 0.035, 0.91], [0.12, 0.40, 1.128])
+    regions = {
+        "bottom": {"pos": np.array([-0.005, 0.156, 0.952]), "size": np.array([0.03, 0.076, 0.102]),
+                   "parent": "cabinet"},
+        "top_side": {"pos": np.array([0.0, 0.3, 1.13]), "size": np.array([0.1, 0.1, 0.001]),
+                     "parent": "cabinet"},
+    }  # fmt: skip
+    priv = _priv([], {"bottom": [drawer]}, objects={"cabinet": cabinet}, regions=regions)
+    assert expert.inner_floor(priv, "bottom") == pytest.approx(0.926)
+    assert expert.inner_floor(priv, "top_side") is False  # on top of it: the cabinet's top is right
+    # the same region without a joint (a basket's inside): the placement is unchanged
+    assert expert.inner_floor(_priv([], {}, objects={"cabinet": cabinet}, regions=regions), "bottom") is False

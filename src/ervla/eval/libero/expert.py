@@ -57,6 +57,7 @@ class LiberoExpertConfig:
     empty_closure: float = 0.93  # gripper closure above this after closing: nothing between the fingers
     retries: int = 2  # re-plans after an empty or slipped grasp
     min_lift: float = 0.06  # the carried object's bottom rises at least this far above where it lay (m)
+    knob_depth: float = 0.005  # a lid's knob: grip site this far below its top (pads over its upper 1.6 cm)
 
 
 def footprint(box: dict, steps: int = 60) -> tuple[np.ndarray, float, float]:
@@ -107,6 +108,7 @@ class Grasp:
     axis: np.ndarray  # finger closing axis (3,) in the object's body frame (horizontal)
     clearance: float  # least gap between hand/fingers and any neighbour at the grasp (m)
     rim: bool  # grasped across a wall (object wider than the open gripper)
+    knob: bool = False  # pinched by a knob on its top (a lidded pot wider than the open gripper)
 
     def world(self, box: dict) -> tuple[np.ndarray, np.ndarray, float]:
         """(grasp xy (2,), closing axis xy (2,), grasp z) for the object's current pose."""
@@ -147,7 +149,13 @@ def plan_grasp(priv: dict, obj: str, cfg: LiberoExpertConfig = LiberoExpertConfi
         lean = R[:2, 2]  # the object's up axis in xy: a tilted bowl's wall leans over the inner finger there
         mine = corners[~others] if len(corners) else corners
         rim_geoms = mine[mine[..., 2].max(-1) > float(box["hi"][2]) - 0.03] if len(mine) else mine
-        if len(rim_geoms) >= 4:  # the wall's own pieces: grasp one where it is, at its own height
+        knob = top_knob(mine, c[:2], wide)
+        if knob is not None:  # a lidded pot: pinch the lid's knob, above the centre of mass
+            k_xy, k_top = knob
+            for th in np.linspace(0.0, np.pi, cfg.grasp_candidates, endpoint=False):
+                r = np.array([np.cos(th), np.sin(th)])
+                cands.append((k_xy, r, float(abs(r @ to_ee)), k_top - cfg.knob_depth))
+        elif len(rim_geoms) >= 4:  # the wall's own pieces: grasp one where it is, at its own height
             for piece in rim_geoms:
                 g = piece[:, :2].mean(0)
                 r = g - c[:2]
@@ -181,7 +189,53 @@ def plan_grasp(priv: dict, obj: str, cfg: LiberoExpertConfig = LiberoExpertConfi
     R, p = np.asarray(box["rot"]), np.asarray(box["pos"])
     point = R.T @ (np.r_[g, z] - p)
     axis = R.T @ np.r_[v, 0.0]
-    return Grasp(point, axis, clear, rim)
+    return Grasp(point, axis, clear, rim, knob=rim and knob is not None)
+
+
+def top_knob(own: np.ndarray, centre_xy: np.ndarray, wide: float) -> tuple[np.ndarray, float] | None:
+    """(xy (2,), top z) of a knob on an object's top: its highest collision box (own (G, 8, 3)), narrow
+    (under 3 cm both ways), near the footprint's centre and standing 1.2 cm above every other box; else
+    None. The moka pot (8.1 cm across its corners, spout and handle where a body grasp's fingers would go,
+    a handle grasp swings round the fingers) has one; a bowl's rim pieces all end at one height."""
+    if len(own) < 2:
+        return None
+    tops = own[..., 2].max(-1)
+    i = int(np.argmax(tops))
+    lo, hi = own[i].min(0), own[i].max(0)
+    rest = float(np.delete(tops, i).max())
+    xy = (lo[:2] + hi[:2]) / 2
+    narrow = bool(np.all(hi[:2] - lo[:2] < 0.03))
+    central = float(np.linalg.norm(xy - centre_xy)) < wide / 4
+    return (xy, float(tops[i])) if narrow and central and tops[i] - rest > 0.012 else None
+
+
+def inner_floor(priv: dict, region: str) -> float | bool:
+    """The floor z under an `In` region that lies inside an articulated object (a drawer, a microwave's
+    cavity), else False. Its parent's top is the wrong height there: released above the cabinet, a bowl
+    dropped 22 cm into the drawer and landed tilted, jamming the drawer as it closed.
+
+    The floor is the highest top, among the collision boxes of the moving body and of the parent that
+    cover the region's centre in xy, that lies below the region's centre."""
+    reg = priv["regions"].get(region) or {}
+    parent = reg.get("parent")
+    arts = priv.get("articulations", {})
+    if parent not in priv["objects"] or not (arts.get(region) or arts.get(parent)):
+        return False
+    centre = np.asarray(reg["pos"], np.float64)
+    if centre[2] > float(priv["objects"][parent]["hi"][2]) - 0.03:  # on top of it, not inside
+        return False
+    boxes = [np.asarray(a["corners"], np.float64).reshape(-1, 8, 3) for a in arts.get(region) or []]
+    obs = priv.get("obstacles") or {"corners": np.zeros((0, 8, 3)), "owner": []}
+    own = [o == parent for o in obs["owner"]]
+    if any(own):
+        boxes.append(np.asarray(obs["corners"], np.float64).reshape(-1, 8, 3)[np.array(own, bool)])
+    C = np.concatenate(boxes) if boxes else np.zeros((0, 8, 3))
+    lo, hi = C.min(1), C.max(1)  # (G, 3) axis-aligned bounds of each box
+    cover = (
+        (lo[:, 0] <= centre[0]) & (centre[0] <= hi[:, 0]) & (lo[:, 1] <= centre[1]) & (centre[1] <= hi[:, 1])
+    )
+    below = cover & (hi[:, 2] < centre[2])
+    return float(hi[below, 2].max()) if below.any() else False
 
 
 def _yaw(v: np.ndarray) -> float:
@@ -199,15 +253,20 @@ class LiberoExpert:
     `priv` is `LiberoEnv.privileged()`; the first one should carry "obstacles" for the grasp plan.
     """
 
-    def __init__(self, priv: dict, config: LiberoExpertConfig = LiberoExpertConfig()):
+    def __init__(self, priv: dict, config: LiberoExpertConfig = LiberoExpertConfig(), offset=None):
         self.cfg = config
+        # where in a target region this object's origin goes, from its centre (`region_slots`: several
+        # objects sharing one region, the second lowered onto the first otherwise)
+        self.offset = np.zeros(2) if offset is None else np.asarray(offset, np.float64)[:2]
         goal = [g for g in priv["goal"] if len(g) == 3 and g[0].lower() in ("in", "on")]
         if not goal:  # a task the expert cannot do: reported as unsupported, the run goes on
             raise UnsupportedTask(
                 "the LIBERO experts handle (In|On obj target), (Turnon knob) and (Open|Close drawer) goals;"
                 f" this task's goal is {priv['goal']}"
             )
-        _, self.obj, self.target = goal[0]
+        op, self.obj, self.target = goal[0]
+        self.op = op.lower()
+        self._inside: float | bool | None = None  # the floor of an articulated container (None: not read)
         if self.obj not in priv["objects"]:
             raise ValueError(f"goal object {self.obj!r} has no body in the scene")
         self.obstacles = priv.get("obstacles")
@@ -227,7 +286,7 @@ class LiberoExpert:
         log.debug(
             "%s: grasp %s clearance %.3f m",
             self.obj,
-            "rim" if self.grasp.rim else "body",
+            "knob" if self.grasp.knob else "rim" if self.grasp.rim else "body",
             self.grasp.clearance,
         )
 
@@ -242,7 +301,11 @@ class LiberoExpert:
             raise ValueError(f"goal target {self.target!r} is neither an object nor a region of the scene")
         parent = reg.get("parent")
         top = float(priv["objects"][parent]["hi"][2]) if parent in priv["objects"] else float(reg["pos"][2])
-        return np.asarray(reg["pos"])[:2], top
+        if self._inside is None:
+            self._inside = inner_floor(priv, self.target) if self.op == "in" else False
+        if self._inside is not False:  # a drawer / cavity: lower onto its floor, not onto the cabinet's top
+            top = self._inside
+        return np.asarray(reg["pos"])[:2] + self.offset, top
 
     def _carry_bottom(self, box: dict, txy: np.ndarray, ttop: float) -> float:
         """Height for the carried object's bottom: above the target, off its support, above the path."""
@@ -365,7 +428,36 @@ class LiberoExpert:
         return np.clip(a, -1.0, 1.0).astype(np.float32)
 
 
-def make_expert(priv: dict, config: LiberoExpertConfig = LiberoExpertConfig()):
+def region_slots(priv: dict, goals: list, gap: float = 0.02, margin: float = 0.01) -> dict[str, np.ndarray]:
+    """Offsets (2,) from a region's centre for objects that several (In|On obj region) goals send to one
+    region (libero_10's two moka pots on one burner): spread along the horizontal axis on which their
+    footprints are narrowest, `gap` apart, each origin kept `margin` inside the region's box."""
+    by_region: dict[str, list[str]] = {}
+    for g in goals:
+        ok = len(g) == 3 and str(g[0]).lower() in ("in", "on") and g[2] in priv.get("regions", {})
+        if ok and g[1] in priv["objects"]:
+            by_region.setdefault(g[2], []).append(g[1])
+    out: dict[str, np.ndarray] = {}
+    for reg, objs in by_region.items():
+        if len(objs) < 2:
+            continue
+        # the site's half sizes may be in its own (rotated) frame: the second largest is a safe horizontal one
+        half = float(np.sort(np.abs(np.asarray(priv["regions"][reg]["size"], np.float64)))[-2])
+        sizes = np.array([np.asarray(priv["objects"][o]["hi"])[:2] - np.asarray(priv["objects"][o]["lo"])[:2]
+                          for o in objs])  # fmt: skip
+        ax = int(np.argmin(sizes.sum(0)))
+        step = float(sizes[:, ax].max()) + gap
+        reach = max(half - margin, 0.0)
+        n = len(objs)
+        spread = min(step * (n - 1) / 2, reach)
+        for k, o in enumerate(objs):
+            off = np.zeros(2)
+            off[ax] = -spread + 2 * spread * k / (n - 1)
+            out[o] = off
+    return out
+
+
+def make_expert(priv: dict, config: LiberoExpertConfig = LiberoExpertConfig(), offset=None):
     """The expert for the task's (first) goal: a knob to turn on (`articulated.TurnOnExpert`), a drawer to
     open or close (`articulated.DrawerExpert`), a hinged door to push shut (the knob's push, to the door's
     close threshold), a flat object too wide to grasp pushed to its region (`push.PushExpert`), else
@@ -391,7 +483,7 @@ def make_expert(priv: dict, config: LiberoExpertConfig = LiberoExpertConfig()):
 
         if g[2] not in priv["objects"] and pushable(priv["objects"][g[1]], True):
             return PushExpert(priv, g[1], priv["regions"][g[2]]["pos"])
-    return LiberoExpert(priv, config)
+    return LiberoExpert(priv, config, offset=offset)
 
 
 def has_expert(goal) -> bool:
@@ -429,6 +521,7 @@ class LiberoExpertPolicy:
         self.env, self.config = env, config or LiberoExpertConfig()
         self._expert = None
         self._queue: list | None = None  # goals still to do (None: not read yet)
+        self._slots: dict[str, np.ndarray] = {}  # objects sharing a target region: their offsets in it
 
     def reset(self) -> None:
         self._expert, self._queue = None, None
@@ -441,13 +534,14 @@ class LiberoExpertPolicy:
         priv = self.env.privileged(obstacles=True)
         if self._queue is None:
             self._queue = _order([list(g) for g in priv["goal"] if has_expert(g)], priv)
+            self._slots = region_slots(priv, self._queue)
             if not self._queue:
                 make_expert(priv, self.config)  # raises, naming the goal no expert handles
         while self._queue:
             g = self._queue.pop(0)
             if priv["subtasks"].get(" ".join(g)):  # already holds
                 continue
-            self._expert = make_expert({**priv, "goal": [g]}, self.config)
+            self._expert = make_expert({**priv, "goal": [g]}, self.config, offset=self._slots.get(g[1]))
             return
 
     def infer(self, obs) -> dict:
