@@ -31,6 +31,35 @@ def test_lever_is_the_box_farthest_from_the_axis():
     np.testing.assert_allclose(p, [0.04, 0.0, 0.92])
 
 
+def _button() -> dict:
+    """LIBERO's flat stove button at q = 0: a low base disc of 1.3 cm pieces 4.5 cm out, and the lever bar
+    on it, 5 cm tall, reaching from 2.3 cm on one side of the axis to 4.7 cm on the other."""
+    half = [0.004, 0.012, 0.0065]
+    disc = [_box([0.045 * np.cos(a), 0.045 * np.sin(a), 0.9115], half) for a in (0.0, 2.0, 4.0)]
+    disc[0] = disc[0] + np.array([0.001, 0.0, 0.0])  # the farthest box by its centre
+    bar = _box([-0.012, 0.0, 0.9305], [0.035, 0.012, 0.0245])
+    return {"joint": "button", "type": "hinge", "qpos": 0.0, "axis": np.array([0.0, 0.0, 1.0]),
+            "anchor": np.array([0.0, 0.0, 0.905]), "corners": np.stack([*disc, bar])}  # fmt: skip
+
+
+def test_after_a_stall_the_push_goes_to_the_tall_bar_not_the_low_disc():
+    from ervla.eval.libero.articulated import TurnOnConfig, TurnOnExpert, lever
+
+    art = _button()
+    assert lever(art)[1] == pytest.approx(0.046)  # by centre: a disc piece (its 1.3 cm edge stalled at 0.47)
+    _, _, top, k = lever(art, tall=0.012)
+    assert k == 3 and top == pytest.approx(0.955)
+    priv = {"ee_pos": np.array([0, 0, 1.2]), "ee_rot": np.eye(3), "articulations": {"s": [art]}}
+    ex = TurnOnExpert(priv, "s")
+    assert ex.k == 0  # the first push: the old choice
+    ex._aim(art, TurnOnConfig().lever_tall)
+    assert ex.k == 3
+    # pushed on the bar's far end (4.7 cm out, -x), 8 mm inside it
+    np.testing.assert_allclose(ex._arm[:2] / np.linalg.norm(ex._arm[:2]), [-1.0, 0.0], atol=1e-9)
+    far = np.hypot(0.047, 0.012)
+    assert np.linalg.norm(ex._arm) == pytest.approx(far - TurnOnConfig().end_inset)
+
+
 def test_knob_expert_starts_behind_the_lever_and_pushes_it_round():
     from ervla.eval.libero.articulated import TurnOnExpert
     from ervla.eval.libero.expert import make_expert

@@ -43,11 +43,14 @@ class TurnOnConfig:
     push_timeout: int = 120  # steps of pushing before giving up (and retrying from behind)
     stall_steps: int = 15  # steps without 0.01 rad of progress that count as a stalled push
     retries: int = 4  # re-approaches when the push stalls
+    lever_tall: float = 0.012  # after a stall: push the box reaching farthest of those this near the top (m)
+    end_inset: float = 0.008  # ... this far inside its far end (m)
 
 
-def lever(art: dict, k: int | None = None) -> tuple[np.ndarray, float, float, int]:
+def lever(art: dict, k: int | None = None, tall: float = 0.0) -> tuple[np.ndarray, float, float, int]:
     """(lever point (3,) world, its distance from the axis, its top z, geom index) of a hinge's moving body:
-    the collision box farthest from the axis, or box `k`."""
+    the collision box farthest from the axis (`tall` > 0: of those within `tall` of the highest top, the
+    one reaching farthest), or box `k`."""
     C = np.asarray(art["corners"], np.float64).reshape(-1, 8, 3)
     if len(C) == 0:
         raise ValueError(f"joint {art['joint']!r} moves no collision geom; nothing to push")
@@ -56,7 +59,17 @@ def lever(art: dict, k: int | None = None) -> tuple[np.ndarray, float, float, in
     rel = centres - o
     radial = rel - np.outer(rel @ a, a)
     r = np.linalg.norm(radial, axis=1)
-    i = int(np.argmax(r)) if k is None else int(k)
+    if k is None:
+        # among the boxes standing within `tall` of the highest (the lever bar, not the low base disc that
+        # LIBERO's flat stove button also has: a push on the disc's 1.3 cm edge stalled at 0.47 rad), the one
+        # whose far end lies farthest from the axis
+        tops = C[..., 2].max(-1)
+        rc = C - o
+        reach = np.linalg.norm(rc - (rc @ a)[..., None] * a, axis=-1).max(-1)  # (G,) farthest corner
+        reach = np.where(tops >= tops.max() - tall, reach, -np.inf)
+        i = int(np.argmax(reach)) if np.isfinite(reach).any() and tall > 0 else int(np.argmax(r))
+    else:
+        i = int(k)
     return centres[i], float(r[i]), float(C[i][:, 2].max()), i
 
 
@@ -101,14 +114,22 @@ class TurnOnExpert:
         if not arts or arts[0]["type"] != "hinge":
             raise ValueError(f"the knob expert needs a hinge joint on {name!r}; the scene gives {arts}")
         self.R_goal = np.asarray(priv["ee_rot"])
-        p, r, _, self.k = lever(arts[0])  # the box pushed, followed as it turns
-        o, ax = np.asarray(arts[0]["anchor"]), np.asarray(arts[0]["axis"])
-        rad = p - o - ((p - o) @ ax) * ax
-        self._q0 = float(arts[0]["qpos"])  # the pusher's circle: angles relative to the lever at q0
-        self._arm = config.radius * r * rad / max(np.linalg.norm(rad), 1e-9)
-        self._behind = config.behind / max(config.radius * r, 1e-3)  # start angle behind the lever (rad)
+        self._aim(arts[0], 0.0)
         self.retries_left = config.retries
         self.phase, self.t, self.done = "approach", 0, False
+
+    def _aim(self, art: dict, tall: float) -> None:
+        """Pick the box to push (`lever`) and the pusher's circle round the axis, from the joint's state."""
+        c = self.cfg
+        p, r, _, self.k = lever(art, tall=tall)  # the box pushed, followed as it turns
+        o, ax = np.asarray(art["anchor"]), np.asarray(art["axis"])
+        rad = p - o - ((p - o) @ ax) * ax
+        if tall > 0:  # push near the far end of the bar, not at its centre
+            rc = np.asarray(art["corners"], np.float64).reshape(-1, 8, 3)[self.k] - o
+            r = max(float(np.linalg.norm(rc - np.outer(rc @ ax, ax), axis=1).max()) - c.end_inset, r)
+        self._q0 = float(art["qpos"])  # the pusher's circle: angles relative to the lever at q0
+        self._arm = c.radius * r * rad / max(np.linalg.norm(rad), 1e-9)
+        self._behind = c.behind / max(c.radius * r, 1e-3)  # start angle behind the lever (rad)
 
     def _pusher(self, art: dict, angle: float) -> np.ndarray:
         """Where the fingertips go: on the circle round the axis, `angle` past the lever's angle at q0."""
@@ -159,6 +180,8 @@ class TurnOnExpert:
                 if self.retries_left > 0:
                     self.retries_left -= 1
                     log.debug("%s: the push stalled at %.2f rad; approaching again", self.name, art["qpos"])
+                    if c.lever_tall > 0:  # again on the tallest part (a stove button's bar, not its disc)
+                        self._aim(art, c.lever_tall)
                     self._next("rise")
                 else:
                     self._next("retreat")
