@@ -244,7 +244,7 @@ def test_the_libero_plus_report_records_the_policy_and_its_deviations(tmp_path, 
     out_rec = {"success": True, "progress": 1.0, "max_progress": 1.0, "steps": 3, "queries": 1,
                "stop": "success"}  # fmt: skip
 
-    def fake_plus(policy, cfg, work_dir, timeout_s=None):
+    def fake_plus(policy, cfg, work_dir, timeout_s=None, record_dir=None):
         rec = lp.make_record(TASKS[0], 0, out_rec)
         report = {"by_family": {"camera": {"episodes": 1, "successes": 1}}, "missing_families": [],
                   "errors": []}  # fmt: skip

@@ -21,6 +21,12 @@ lists families ("" = all seven), each optionally `=N` tasks or `=all` (default 1
 (default 256, LIBERO's frames). Tasks whose asset files are not here are not run: the report says, per
 family, how many build and which LIBERO-Plus asset folders the rest miss (`plus_client.AssetIndex`).
 LIBERO-Plus gives no subtask progress, so a record's progress is 1 on success and 0 otherwise.
+
+A killed run continues: each episode is recorded in <out>/episodes/ as the client reports it (the
+in-process LIBERO evaluation's record files, `ervla.eval.libero.protocol.EpisodeRecords`, keyed by the
+client's task plan, the config and the policy), and the same command rerun with the same --out tells the
+client which episodes to skip and writes the uninterrupted report; records of another config or checkpoint
+there are refused naming the folder, what differs and the fix (another --out, or --overwrite).
 """
 
 from __future__ import annotations
@@ -378,8 +384,11 @@ def client_env() -> dict[str, str]:
     return env
 
 
-def run_client(cfg: LiberoPlusEvalConfig, port: int, out_json: Path, timeout_s: float | None = None) -> dict:
-    """Run plus_client.py against a server on `port` (a child that dies with this process); -> its report."""
+def run_client(cfg: LiberoPlusEvalConfig, port: int, out_json: Path, jobs: PlusJobs,
+               timeout_s: float | None = None) -> dict:  # fmt: skip
+    """Run plus_client.py against a server on `port` (a child that dies with this process), `jobs` keeping
+    the record folder: it answers the client's task plan with the episodes recorded there and records each
+    episode the client reports as it ends (`plus_client.MESSAGE_TAG` lines); -> the client's report."""
     from ervla.eval.libero import plus_client
     from ervla.eval.libero.worker import preexec_die_with_parent
 
@@ -388,7 +397,8 @@ def run_client(cfg: LiberoPlusEvalConfig, port: int, out_json: Path, timeout_s: 
            "--families", cfg.families_arg(), "--episodes", str(cfg.episodes),
            "--first-init", str(cfg.first_init), "--image-size", str(cfg.image_size),
            "--execute-steps", str(cfg.execute_steps), "--out", str(out_json),
-           "--views", ",".join(f"{a}={b}" for a, b in cfg.views), "--state", cfg.state]  # fmt: skip
+           "--views", ",".join(f"{a}={b}" for a, b in cfg.views), "--state", cfg.state,
+           "--driver"]  # fmt: skip
     if cfg.max_steps is not None:
         cmd += ["--max-steps", str(cfg.max_steps)]
     if cfg.expert:
@@ -398,14 +408,31 @@ def run_client(cfg: LiberoPlusEvalConfig, port: int, out_json: Path, timeout_s: 
     env = client_env()
     log.info("LIBERO-Plus client: %s", " ".join(cmd))
     tail: deque[str] = deque(maxlen=30)
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
-                            preexec_fn=preexec_die_with_parent)  # fmt: skip
+    failed: list[BaseException] = []  # what went wrong on the driver's side of the channel
+    out_json.unlink(missing_ok=True)  # a report left by an earlier, finished run is not this run's
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env=env, preexec_fn=preexec_die_with_parent)  # fmt: skip
+
+    def answer(obj: dict) -> None:
+        proc.stdin.write((json.dumps(obj) + "\n").encode())
+        proc.stdin.flush()
 
     def drain() -> None:
         for line in iter(proc.stdout.readline, b""):
             text = line.decode("utf-8", "replace").rstrip()
-            tail.append(text)
-            log.info("libero-plus: %s", text)
+            msg = plus_client.read_message(text)
+            if msg is None:
+                tail.append(text)
+                log.info("libero-plus: %s", text)
+                continue
+            try:
+                if "plan" in msg:  # keys the folder; another run's records there: refused, nothing runs
+                    answer({"skip": jobs.start(msg["plan"])})
+                elif "episode" in msg:
+                    jobs.record(msg["episode"])
+            except BaseException as e:
+                failed.append(e)
+                proc.kill()  # the client stops; the episodes recorded so far stay
 
     reader = threading.Thread(target=drain, daemon=True)
     reader.start()
@@ -416,51 +443,114 @@ def run_client(cfg: LiberoPlusEvalConfig, port: int, out_json: Path, timeout_s: 
         proc.wait()
         raise
     reader.join(timeout=5)
+    if failed:
+        raise failed[0]
     if not out_json.exists():
         last = "\n".join(tail)
         raise RuntimeError(
-            f"the LIBERO-Plus client ({py}) exited with code {rc} and wrote no report:\n{last}"
+            f"the LIBERO-Plus client ({py}) exited with code {rc} and wrote no report (the episodes it "
+            f"finished are recorded; the same command continues from them):\n{last}"
         )
     return json.loads(out_json.read_text())
 
 
-def to_records(report: dict, cfg: LiberoPlusEvalConfig) -> list:
-    """The client's episodes as `ervla.eval.runner.EpisodeRecord`s (groups: see the module docstring)."""
+def row_record(row: dict, cfg: LiberoPlusEvalConfig):
+    """One client episode row as an `ervla.eval.runner.EpisodeRecord` (groups: the module docstring)."""
     from ervla.eval.runner import EpisodeRecord
 
-    recs = []
-    for r in report["episodes"]:
-        ok = bool(r["success"])
-        recs.append(
-            EpisodeRecord(
-                task_id=f"{cfg.suite}/{r['task']}",
-                family=f"libero_plus/{cfg.suite}",
-                tier=cfg.suite,
-                seed=int(r.get("init_state", r["episode"])),
-                success=ok,
-                progress=float(ok),
-                steps=int(r["steps"]),
-                perturbations=r["family"],
-                instruction=r.get("instruction", ""),
-                max_progress=float(ok),
-                queries=int(r.get("queries", 0)),
-                stop="success" if ok else "budget",
-                budget=int(r.get("budget", 0)),
-            )
-        )
-    return recs
+    ok = bool(row["success"])
+    return EpisodeRecord(
+        task_id=f"{cfg.suite}/{row['task']}",
+        family=f"libero_plus/{cfg.suite}",
+        tier=cfg.suite,
+        seed=int(row.get("init_state", row["episode"])),
+        success=ok,
+        progress=float(ok),
+        steps=int(row["steps"]),
+        perturbations=row["family"],
+        instruction=row.get("instruction", ""),
+        max_progress=float(ok),
+        queries=int(row.get("queries", 0)),
+        stop="success" if ok else "budget",
+        budget=int(row.get("budget", 0)),
+    )
 
 
-def evaluate_libero_plus(policy, cfg: LiberoPlusEvalConfig, work_dir: Path, timeout_s: float | None = None):
+def record_row(rec, job: dict, episode: int) -> dict:
+    """The client's row of a recorded episode (`row_record`'s inverse, its wall time aside): `job` its plan
+    entry (family, task, init file)."""
+    return {"task": job["task"], "family": job["family"], "episode": episode, "init_state": rec.seed,
+            "init_file": job["init_file"], "budget": rec.budget, "success": rec.success, "steps": rec.steps,
+            "queries": rec.queries, "instruction": rec.instruction}  # fmt: skip
+
+
+class PlusJobs:
+    """The driver's side of a LIBERO-Plus run: its record folder (`ervla.eval.libero.protocol.
+    EpisodeRecords`, the in-process LIBERO evaluation's), keyed by the client's task plan (which tasks run
+    depends on the assets the client finds): episode j of plan task ti is job ti * episodes + j.
+
+    start(plan) -> the recorded (task, episode) pairs the client skips (another config's or policy's
+    records: the ValueError naming the folder); record(row) writes a finished episode at once;
+    finish(report) -> (records in job order, the client's report over every recorded episode)."""
+
+    def __init__(self, cfg: LiberoPlusEvalConfig, policy, record_dir: Path | None):
+        from ervla.eval.libero.protocol import record_settings
+        from ervla.eval.runner import settings_digest
+
+        self.cfg, self.record_dir = cfg, record_dir
+        self.settings = record_settings(cfg, policy)
+        self.digest = settings_digest(self.settings)
+        self.plan: list[dict] = []
+        self.book = None
+
+    def start(self, plan: list[dict]) -> list[list]:
+        from ervla.eval.libero.protocol import EpisodeRecords, job_keys
+
+        self.plan = list(plan)
+        self.where = {t["task"]: i for i, t in enumerate(self.plan)}
+        tasks = [(f"{self.cfg.suite}/{t['task']}", t["family"]) for t in self.plan]
+        self.book = EpisodeRecords(self.record_dir, job_keys(tasks, self.cfg, self.digest), self.settings)
+        n = self.cfg.episodes
+        return [[self.plan[i // n]["task"], i % n] for i in sorted(self.book.done)]
+
+    def record(self, row: dict) -> None:
+        self.book.write(self.where[row["task"]] * self.cfg.episodes + int(row["episode"]),
+                        row_record(row, self.cfg))  # fmt: skip
+
+    def finish(self, report: dict) -> tuple[list, dict]:
+        from ervla.eval.libero.plus_client import family_summary
+
+        n = self.cfg.episodes
+        failed = {x["task"] for x in [*report.get("errors", []), *report.get("unsupported", [])]}
+        for i in [i for i in self.book.done if self.plan[i // n]["task"] in failed]:
+            self.book.drop(i)  # as an uninterrupted run: a task that raised keeps none of its episodes
+        rows = [record_row(r, self.plan[i // n], i % n) for i, r in sorted(self.book.done.items())]
+        fams = [f for f, _ in self.cfg.families]
+        chosen = {f: [t["task"] for t in self.plan if t["family"] == f] for f in fams}
+        assets = (report.get("assets") or {}).get("by_family") or {}
+        by_family = family_summary(rows, fams, chosen, report.get("errors", []), assets)
+        merged = {**report, "episodes": rows, "by_family": by_family,
+                  "missing_families": [f for f, v in by_family.items() if v["episodes"] == 0]}  # fmt: skip
+        return self.book.records(), merged
+
+
+def evaluate_libero_plus(policy, cfg: LiberoPlusEvalConfig, work_dir: Path, timeout_s: float | None = None,
+                         record_dir: Path | None = None):  # fmt: skip
     """Serve `policy` on a free local port and run the LIBERO-Plus client against it.
 
-    -> (`ervla.eval.runner.EvalResult`, the client's report dict). The server stops when the client ends.
+    record_dir: where each finished episode is recorded at once (`PlusJobs`; None: in memory only). The
+    episodes recorded there by a killed run of the same config and policy are not run again, so the same
+    call continues it and gives the uninterrupted result; another config's or policy's records there are
+    a ValueError naming the folder, what differs and the fix.
+    -> (`ervla.eval.runner.EvalResult`, the client's report dict over every recorded episode). The server
+    stops when the client ends.
     """
     from ervla.eval.runner import EvalResult
     from ervla.serve.server import PolicyServer, ServerLimits
 
     work_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    jobs = PlusJobs(cfg, policy, record_dir)
     server = PolicyServer(  # one local client, which builds each task's env between requests: no idle cut
         policy,
         host="127.0.0.1",
@@ -470,20 +560,49 @@ def evaluate_libero_plus(policy, cfg: LiberoPlusEvalConfig, work_dir: Path, time
     )
     server.start()
     try:
-        report = run_client(cfg, server.port, work_dir / "plus_report.json", timeout_s)
+        report = run_client(cfg, server.port, work_dir / "plus_report.json", jobs, timeout_s)
     finally:
         server.stop()
-    result = EvalResult(cfg, to_records(report, cfg))
+    records, report = jobs.finish(report)
+    from ervla.io_utils import atomic_write_json
+
+    atomic_write_json(work_dir / "plus_report.json", report)  # over every episode, resumed ones included
+    result = EvalResult(cfg, records)
     result.wall_s = time.perf_counter() - t0
     return result, report
 
 
+def write_plus_report(result, report: dict, cfg: LiberoPlusEvalConfig, policy, out: Path, title: str):
+    """report.json (+ plot) of a LIBERO-Plus run: `ervla eval`'s report with the protocol record
+    (`plus_protocol` and the policy's settings) and, under "libero_plus", per-family results, the families
+    without an episode, the tasks that failed to build or are unsupported, the asset counts and the total
+    as Table 2 computes it. -> (the written paths, the protocol record)."""
+    from ervla.eval.args import policy_settings
+    from ervla.eval.protocol import benchmark_protocol
+    from ervla.eval.report import write_report
+    from ervla.io_utils import atomic_write_json
+
+    protocol = benchmark_protocol(plus_protocol(cfg, report), policy)  # the run's settings and the policy's
+    paths = write_report(result, out, title=title, policy=policy_settings(policy), protocol=protocol)
+    rep = json.loads(paths["report"].read_text())
+    rep["libero_plus"] = {
+        "by_family": report["by_family"],
+        "missing_families": report["missing_families"],
+        "errors": [{k: e[k] for k in ("task", "family", "error")} for e in report["errors"]],
+        "unsupported": report.get("unsupported", []),
+        "assets": (report.get("assets") or {}).get("by_family", {}),
+        "total": paper_total(report["by_family"], cfg.suite),  # as Table 2: task-weighted, or not comparable
+    }
+    atomic_write_json(paths["report"], rep)
+    return paths, protocol
+
+
 def run_libero_plus_eval(args) -> int:
     """`ervla eval --benchmark libero-plus` (args: an `ervla.eval.args.EvalArgs`); returns the exit code."""
-    from ervla.eval.args import load_policy, output_dir, policy_settings
-    from ervla.eval.protocol import benchmark_protocol, protocol_line
-    from ervla.eval.report import format_summary, write_report
-    from ervla.io_utils import atomic_write_json
+    from ervla.eval.args import load_policy, output_dir
+    from ervla.eval.libero.protocol import record_folder
+    from ervla.eval.protocol import protocol_line
+    from ervla.eval.report import format_summary
     from ervla.paths import files_of, remove_leftovers
 
     if args.checkpoint is None and not args.expert:
@@ -522,21 +641,11 @@ def run_libero_plus_eval(args) -> int:
     log.info(
         "LIBERO-Plus %s: families %s, %d episode(s) per task", cfg.suite, cfg.families_arg(), cfg.episodes
     )
-    result, report = evaluate_libero_plus(policy, cfg, out)
-    protocol = benchmark_protocol(plus_protocol(cfg, report), policy)  # the run's settings and the policy's
+    records = record_folder(out, args.overwrite)  # each finished episode at once: a rerun continues
+    result, report = evaluate_libero_plus(policy, cfg, out, record_dir=records)
     who = "scripted expert" if args.expert else args.checkpoint
-    paths = write_report(result, out, title=f"SR / PS: LIBERO-Plus {cfg.suite}, {who}",
-                         policy=policy_settings(policy), protocol=protocol)  # fmt: skip
-    rep = json.loads(paths["report"].read_text())
-    rep["libero_plus"] = {
-        "by_family": report["by_family"],
-        "missing_families": report["missing_families"],
-        "errors": [{k: e[k] for k in ("task", "family", "error")} for e in report["errors"]],
-        "unsupported": report.get("unsupported", []),
-        "assets": (report.get("assets") or {}).get("by_family", {}),
-        "total": paper_total(report["by_family"], cfg.suite),  # as Table 2: task-weighted, or not comparable
-    }
-    atomic_write_json(paths["report"], rep)
+    paths, protocol = write_plus_report(result, report, cfg, policy, out,
+                                        f"SR / PS: LIBERO-Plus {cfg.suite}, {who}")  # fmt: skip
     remove_leftovers(out, before)  # --overwrite replaces the whole folder
     print(format_summary(result.summary()))
     print(paper_comparison(cfg.suite, report["by_family"]))

@@ -23,7 +23,13 @@ libero-pro's, LIBERO's own); `AssetIndex` reads which files a task loads (its pr
 and floor / wall textures, its objects' XMLs) and the client runs only tasks whose files are all here,
 reporting per family how many of its tasks build and which asset folders the others miss. A task whose env
 still cannot be built is reported under its family with the error, and the family counts as missing when
-none builds.
+none builds; a task that raises keeps none of its episodes.
+
+Under `ervla eval` (`--driver`) the run survives a kill: the client prints its task plan as a tagged
+stdout line (`MESSAGE_TAG`), reads back on stdin the episodes the driver's record folder already holds
+(skipped; a task with all of them builds no env), and prints each episode as it ends, which the driver
+records at once (`ervla.eval.libero.plus.PlusJobs`). The report then lists this run's episodes only; the
+driver's merge covers every recorded one.
 """
 
 from __future__ import annotations
@@ -368,9 +374,15 @@ def run_task(
     state: str,
     first_init: int = 0,
     scene=None,
+    skip: frozenset[int] = frozenset(),
+    on_row=None,
 ) -> list[dict]:
     """`episodes` episodes of one task against the server; scene (`scene_module()`): send each step's
-    privileged state too (the scripted expert acts on it, one action per query)."""
+    privileged state too (the scripted expert acts on it, one action per query). skip: episodes an earlier,
+    killed run recorded (not run again; all of them: no env is built); on_row(row) is called as each
+    episode finishes (the driver records it at once)."""
+    if all(j in skip for j in range(episodes)):
+        return []
     from liberoplus.liberoplus import get_libero_path
     from liberoplus.liberoplus.envs import OffScreenRenderEnv
 
@@ -387,6 +399,8 @@ def run_task(
             else str(env.language_instruction)
         )
         for j in range(episodes):
+            if j in skip:
+                continue
             o = start_episode(env, states[(first_init + j) % len(states)], name)
             for _ in range(SETTLE_STEPS):
                 o, *_ = env.step(NOOP)
@@ -425,6 +439,8 @@ def run_task(
             row = rows[-1]
             print(f"{row['family']}: {name} episode {j}: {'success' if success else 'no success'} after "
                   f"{steps} steps ({row['wall_s']:.0f} s)", flush=True)  # fmt: skip
+            if on_row is not None:
+                on_row(row)
     finally:
         env.close()
     return rows
@@ -443,6 +459,66 @@ def plus_config_path(given: str | None, default: Path) -> str:
             return given
         print(f"LIBERO_CONFIG_PATH={given} is not LIBERO-Plus's config; using {default}", file=sys.stderr)
     return str(default)
+
+
+# --- the driver's side channel (`ervla eval --benchmark libero-plus` records each episode as it ends) ---
+MESSAGE_TAG = "@@ervla-plus@@ "  # starts a stdout line the driver reads (the rest of stdout is its log)
+
+
+def message_printer(kind: str):
+    """-> f(obj): one stdout line {kind: obj} for the driver, flushed at once (the driver records a finished
+    episode from it, so a kill right after loses nothing)."""
+
+    def emit(obj) -> None:
+        print(MESSAGE_TAG + json.dumps({kind: obj}, default=str), flush=True)
+
+    return emit
+
+
+def read_message(line: str) -> dict | None:
+    """A driver message of a stdout line ({"plan": ...} / {"episode": ...}), or None for a log line (the tag
+    may follow text a library printed without a newline)."""
+    at = line.find(MESSAGE_TAG)
+    return json.loads(line[at + len(MESSAGE_TAG) :]) if at >= 0 else None
+
+
+def handshake(plan: list[dict], stdin) -> dict[str, frozenset[int]] | None:
+    """Send the driver the task plan (it keys its record folder by it) and read its answer, one JSON line
+    {"skip": [[task, episode], ...]} (episodes it holds from a killed run), or {"abort": why} / EOF (it
+    refused the folder, or died): None."""
+    message_printer("plan")(plan)
+    line = stdin.readline()
+    answer = json.loads(line) if line.strip() else {}
+    if "skip" not in answer:
+        return None
+    skip: dict[str, set[int]] = {}
+    for task, j in answer["skip"]:
+        skip.setdefault(task, set()).add(int(j))
+    return {k: frozenset(v) for k, v in skip.items()}
+
+
+def init_label(init_dir: Path, suite: str, name: str) -> str:
+    """The init file a task's episodes start from, as records name it: '<folder>/<file>'."""
+    f = init_states_path(init_dir, suite, name)
+    return f"{f.parent.name}/{f.name}"
+
+
+def family_summary(rows: list[dict], fams, chosen: dict, errors: list[dict], assets: dict) -> dict:
+    """Per family: episodes, successes, SR, tasks tried, tasks that failed to build, the suite's tasks and
+    those with their assets here (the client's report and the driver's merge of a resumed run)."""
+    out = {}
+    for fam in fams:
+        r = [x for x in rows if x["family"] == fam]
+        out[fam] = {
+            "episodes": len(r),
+            "successes": sum(bool(x["success"]) for x in r),
+            "sr": (sum(bool(x["success"]) for x in r) / len(r)) if r else None,
+            "tasks_tried": len(chosen[fam]),
+            "tasks_failed_to_build": sum(e["family"] == fam for e in errors),
+            "tasks_in_suite": assets[fam]["tasks"],
+            "tasks_with_assets": assets[fam]["buildable"],
+        }
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -481,6 +557,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--state", choices=("ervla", "rot6d"), default="ervla", help="state layout the policy wants"
     )
+    ap.add_argument(
+        "--driver",
+        action="store_true",
+        help="run under `ervla eval`: print the task plan, read the episodes to skip from stdin, print each "
+        "finished episode (tagged lines)",
+    )
     args = ap.parse_args(argv)
     counts = {}
     for item in filter(None, (x.strip() for x in args.families.split(","))):
@@ -510,54 +592,56 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{fam}: {a['buildable']} of {a['tasks']} tasks have their assets here"
               + (f"; missing: {', '.join(list(a['missing'])[:4])}" if a["missing"] else ""))  # fmt: skip
     scene = scene_module() if args.privileged else None
+    plan = [{"family": fam, "task": n, "init_file": init_label(init_dir, args.suite, n)}
+            for fam, ns in chosen.items() for n in ns]  # fmt: skip
+    skip: dict[str, frozenset[int]] = {}
+    if args.driver:  # the driver keys its records by this plan and answers with the episodes it holds
+        skip = handshake(plan, sys.stdin)
+        if skip is None:
+            print("the driver refused this run (or went away): nothing run", file=sys.stderr)
+            return 3
+    emit = message_printer("episode") if args.driver else None
     client = WebsocketClientPolicy(args.host, args.port, connect_timeout_s=60)  # token: $ERVLA_SERVE_TOKEN
     rows, errors, unsupported = [], [], []
     try:
-        for fam, names in chosen.items():
-            for name in names:
-                try:
-                    rows += run_task(
-                        client,
-                        args.suite,
-                        name,
-                        args.episodes,
-                        init_dir,
-                        args.image_size,
-                        args.execute_steps,
-                        args.max_steps,
-                        views,
-                        args.state,
-                        args.first_init,
-                        scene,
-                    )
-                except Exception as e:  # a task LIBERO-Plus cannot build: recorded, the run goes on
-                    if getattr(e, "kind", None) == "UnsupportedTask":  # the expert has no behaviour for it
-                        unsupported.append({"task": name, "family": fam, "reason": str(e)})
-                        print(f"{fam}: {name}: unsupported: {str(e)[:200]}", file=sys.stderr)
-                        continue
-                    errors.append(
-                        {
-                            "task": name,
-                            "family": fam,
-                            "error": f"{type(e).__name__}: {e}",
-                            "traceback": traceback.format_exc()[-1500:],
-                        }
-                    )
-                    print(f"{fam}: {name}: {type(e).__name__}: {str(e)[:200]}", file=sys.stderr)
+        for job in plan:
+            fam, name = job["family"], job["task"]
+            try:
+                rows += run_task(
+                    client,
+                    args.suite,
+                    name,
+                    args.episodes,
+                    init_dir,
+                    args.image_size,
+                    args.execute_steps,
+                    args.max_steps,
+                    views,
+                    args.state,
+                    args.first_init,
+                    scene,
+                    skip.get(name, frozenset()),
+                    emit,
+                )
+            except Exception as e:  # a task LIBERO-Plus cannot build: recorded, the run goes on
+                if getattr(e, "kind", None) == "UnsupportedTask":  # the expert has no behaviour for it
+                    unsupported.append({"task": name, "family": fam, "reason": str(e)})
+                    print(f"{fam}: {name}: unsupported: {str(e)[:200]}", file=sys.stderr)
+                    continue
+                errors.append(
+                    {
+                        "task": name,
+                        "family": fam,
+                        "error": f"{type(e).__name__}: {e}",
+                        "traceback": traceback.format_exc()[-1500:],
+                    }
+                )
+                print(f"{fam}: {name}: {type(e).__name__}: {str(e)[:200]}", file=sys.stderr)
     finally:
         client.close()
-    by_family = {}
-    for fam in fams:
-        r = [x for x in rows if x["family"] == fam]
-        by_family[fam] = {
-            "episodes": len(r),
-            "successes": sum(x["success"] for x in r),
-            "sr": (sum(x["success"] for x in r) / len(r)) if r else None,
-            "tasks_tried": len(chosen[fam]),
-            "tasks_failed_to_build": sum(e["family"] == fam for e in errors),
-            "tasks_in_suite": assets[fam]["tasks"],
-            "tasks_with_assets": assets[fam]["buildable"],
-        }
+    failed = {x["task"] for x in errors + unsupported}  # a task that raised keeps none of its episodes
+    rows = [r for r in rows if r["task"] not in failed]
+    by_family = family_summary(rows, fams, chosen, errors, assets)
     missing = [f for f, v in by_family.items() if v["episodes"] == 0]
     report = {
         "suite": args.suite,
@@ -566,6 +650,7 @@ def main(argv: list[str] | None = None) -> int:
         "server": client.get_server_metadata() if isinstance(client.get_server_metadata(), dict) else None,
         "by_family": by_family,
         "missing_families": missing,
+        "plan": plan,
         "episodes": rows,
         "errors": errors,
         "unsupported": unsupported,
@@ -581,7 +666,7 @@ def main(argv: list[str] | None = None) -> int:
             f"failed to build {v['tasks_failed_to_build']})"
         )
     print(f"missing families: {missing or 'none'}; report: {args.out}")
-    return 0 if rows else 1
+    return 0 if rows or any(skip.values()) else 1  # a resumed run may have nothing left to run
 
 
 if __name__ == "__main__":

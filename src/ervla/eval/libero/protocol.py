@@ -37,7 +37,6 @@ from ervla.eval.runner import (  # the tabletop loop's checks, episode reset, re
     episode_outcome,
     is_policy_instance,
     policy_identity,
-    record_file,
     reset_policy,
 )
 
@@ -197,26 +196,79 @@ def make_record(task: LiberoTask, episode: int, out: dict):
     return EpisodeRecord(**{k: v for k, v in kw.items() if k in known})
 
 
-def record_settings(cfg: LiberoEvalConfig, policy) -> dict:
-    """What a recorded LIBERO episode ran under: every `cfg` field that changes an episode (not the
-    progress bar, the worker count or the workers' interpreter path) and the acting policy."""
+def record_settings(cfg, policy) -> dict:
+    """What a recorded LIBERO or LIBERO-Plus episode ran under: every `cfg` field that changes an episode
+    (not the progress bar, the worker count or the workers' interpreter path) and the acting policy."""
     d = cfg.to_dict()
     for k in ("progress", "num_workers", "python", "protocol"):
         d.pop(k, None)
     return d | {"policy": policy_identity(policy)}
 
 
-def job_keys(tasks: tuple[LiberoTask, ...], cfg: LiberoEvalConfig, digest: str) -> list[dict]:
+def job_keys(tasks, cfg, digest: str) -> list[dict]:
     """Every episode's record key (`ervla.eval.runner.job_key`), task by task, episode j at ti * episodes
-    + j; its seed is the init state it starts from."""
+    + j; its seed is the init state it starts from. tasks: `LiberoTask`s, or (task id, setting) pairs
+    (LIBERO-Plus: the setting is the perturbation family)."""
     from ervla.eval.runner import job_key
 
     n = cfg.episodes
+    pairs = [(t.task_id, t.variant) if isinstance(t, LiberoTask) else tuple(t) for t in tasks]
     return [
-        job_key(ti * n + j, t.task_id, cfg.first_init + j, t.variant, digest)
-        for ti, t in enumerate(tasks)
+        job_key(ti * n + j, task_id, cfg.first_init + j, setting, digest)
+        for ti, (task_id, setting) in enumerate(pairs)
         for j in range(n)
     ]
+
+
+class EpisodeRecords:
+    """One evaluation's record folder (LIBERO in process and LIBERO-Plus share it): the records an earlier,
+    killed run of the same config and policy left there, and each finished episode written at once.
+
+    folder None: nothing is written (records live in memory only). Records of another config or policy in
+    the folder are a ValueError naming the folder, what differs and the fix
+    (`ervla.eval.runner.read_episode_records`), raised by the constructor, before any episode runs."""
+
+    def __init__(self, folder, keys: list[dict], settings: dict):
+        from ervla.eval.runner import read_episode_records
+
+        self.folder = Path(folder) if folder is not None else None
+        self.keys, self.settings = keys, settings
+        self.done: dict[int, Any] = {}  # job index -> EpisodeRecord
+        if self.folder is not None:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            found = read_episode_records(self.folder, keys, settings)
+            self.done = {i: r for i, r in enumerate(found) if r is not None}
+
+    def write(self, index: int, record) -> None:
+        """Record job `index` as finished (one file, atomically: a kill leaves it whole or absent)."""
+        from ervla.eval.runner import write_episode_record
+
+        if self.folder is not None:
+            write_episode_record(self.folder, self.keys[index], record, self.settings)
+        self.done[index] = record
+
+    def drop(self, index: int) -> None:
+        """Forget job `index` (its task turned out unsupported or unbuildable: a rerun asks again)."""
+        from ervla.eval.runner import record_file
+
+        self.done.pop(index, None)
+        if self.folder is not None:
+            record_file(self.folder, index).unlink(missing_ok=True)
+
+    def records(self) -> list:
+        """The finished episodes' records in job order."""
+        return [self.done[i] for i in sorted(self.done)]
+
+
+def record_folder(out: Path, overwrite: bool) -> Path:
+    """<out>/episodes, where `ervla eval` on LIBERO(-Plus) records each finished episode; --overwrite
+    deletes it first (the earlier run's episodes are not resumed)."""
+    import shutil
+
+    folder = Path(out) / "episodes"
+    if overwrite and folder.is_dir():
+        shutil.rmtree(folder)
+    return folder
 
 
 def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_factory=None, record_dir=None):
@@ -233,7 +285,7 @@ def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_fact
     -> `ervla.eval.runner.EvalResult` (write it with `ervla.eval.report.write_report`).
     """
     from ervla.eval.libero.worker import LiberoWorkerEnv
-    from ervla.eval.runner import EvalResult, read_episode_records, settings_digest, write_episode_record
+    from ervla.eval.runner import EvalResult, settings_digest
 
     if is_policy_instance(policy) and cfg.num_workers > 1:
         raise ValueError("a shared policy object needs num_workers=1; pass a factory env -> policy instead")
@@ -242,14 +294,9 @@ def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_fact
     n_ep = cfg.episodes
     settings = record_settings(cfg, policy)
     keys = job_keys(tasks, cfg, settings_digest(settings))
-    folder = Path(record_dir) if record_dir is not None else None
-    if folder is not None:
-        folder.mkdir(parents=True, exist_ok=True)
-        recorded = read_episode_records(folder, keys, settings)
-    else:
-        recorded = [None] * len(keys)
+    book = EpisodeRecords(record_dir, keys, settings)
     results: dict[tuple[int, int], Any] = {
-        divmod(i, n_ep): r for i, r in enumerate(recorded) if r is not None
+        divmod(i, n_ep): r for i, r in book.done.items()
     }  # (task index, episode) -> record
     jobs: queue.Queue = queue.Queue()
     for ti in range(len(tasks)):
@@ -278,9 +325,8 @@ def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_fact
                     if cfg.save_videos:
                         vp = Path(cfg.video_dir) / task.suite / f"task{task.index}" / f"episode{j}.mp4"
                     rec = make_record(task, j, run_libero_episode(env, pol, j, cfg, vp))
-                    if folder is not None:
-                        write_episode_record(folder, keys[ti * n_ep + j], rec, settings)
                     with lock:
+                        book.write(ti * n_ep + j, rec)
                         results[ti, j] = rec
                         if bar is not None:
                             n_ok = sum(r.success for r in results.values())
@@ -294,8 +340,7 @@ def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_fact
                     done = [k for k in results if k[0] == ti]
                     for k in done:
                         del results[k]
-                        if folder is not None:  # a rerun asks the policy again, as this run did
-                            record_file(folder, ti * n_ep + k[1]).unlink(missing_ok=True)
+                        book.drop(ti * n_ep + k[1])  # a rerun asks the policy again, as this run did
                     if bar is not None:
                         bar.update(n_ep - len(done))
             except BaseException as e:
