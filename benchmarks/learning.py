@@ -326,6 +326,17 @@ def open_loop(ckpt: Path, held_out: str, train_corpus: str, head: dict) -> dict:
             "ground_truth_change": groups(gt_diff), "samples": len(err)}  # fmt: skip
 
 
+def draw(out: Path) -> Path:
+    """<out>/learning.png from <out>/learning.json: SR with its 95% interval per family/tier and head beside
+    the expert and random, and the choice head per perturbation axis when the run judged them."""
+    from ervla.eval.learning_plot import PLOT_FILE, plot_learning
+
+    rep = out / "learning.json"
+    if not rep.exists():
+        raise SystemExit(f"--plot-only: {rep} does not exist; run the benchmark with --out {out} first")
+    return plot_learning(json.loads(rep.read_text()), out / PLOT_FILE)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--target", choices=sorted(TARGETS), default="fixed")
@@ -364,7 +375,15 @@ def main() -> None:
     p.add_argument("--vqa-weight", type=float, help="mixture weight of that VQA corpus (demonstrations: 1)")
     p.add_argument("--out", type=Path, default=None, help="work folder (default runs/learning/<target>)")
     p.add_argument("--fresh", action="store_true", help="delete the work folder first")
+    p.add_argument(
+        "--plot-only",
+        action="store_true",
+        help="only redraw <out>/learning.png from <out>/learning.json (no training, no evaluation)",
+    )
     args = p.parse_args()
+    if args.plot_only:
+        print(f"  picture: {draw(args.out or Path('runs/learning') / args.target)}")
+        return
     try:
         scales = tuple(float(x) for x in args.flow_noise_scales.split(",") if x.strip())
     except ValueError:
@@ -489,6 +508,7 @@ def main() -> None:
             g = o[name]
             print(f"    {name:20s} {g['pos_mm']:7.2f} mm  {g['rot_mrad']:7.2f} mrad  {g['gripper']:6.3f}")
     print(f"  report: {out / 'learning.json'}")
+    print(f"  picture: {draw(out)}")
 
 
 if __name__ == "__main__":

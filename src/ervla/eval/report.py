@@ -159,7 +159,7 @@ INTERVAL_COLOR = (20, 20, 20)  # SR's 95% interval whiskers
 Y_LABEL = "success rate / progress (0-1)"
 
 
-def _y_label(img, text: str, font, x: int, y_mid: float) -> None:
+def y_label(img, text: str, font, x: int, y_mid: float) -> None:
     """`text` written bottom-to-top left of a panel, centred on `y_mid`."""
     from PIL import Image, ImageDraw
 
@@ -241,7 +241,7 @@ def plot_report(rep: Mapping[str, Any], path: str | Path, title: str = "") -> Pa
     x, y = left, y + 20  # the references on a line of their own: the legend stays inside the picture
     for name in refs:
         col, dashed = REF_STYLE.get(name, ((120, 40, 160), False))
-        _hline(d, x, x + 30, y + 7, col, dashed)
+        hline(d, x, x + 30, y + 7, col, dashed)
         d.text((x + 36, y - 1), f"{name} SR (same seeds, budget)", fill="black", font=font)
         x += 60 + int(d.textlength(f"{name} SR (same seeds, budget)", font=font))
     top = head
@@ -253,7 +253,7 @@ def plot_report(rep: Mapping[str, Any], path: str | Path, title: str = "") -> Pa
             yy = y1 - ph * v
             d.line([(left, yy), (W - right, yy)], fill=(225, 225, 225))
             d.text((left - 36, yy - 8), f"{v:.2f}", fill=(90, 90, 90), font=small)
-        _y_label(img, Y_LABEL, small, x=4, y_mid=y1 - ph / 2)
+        y_label(img, Y_LABEL, small, x=4, y_mid=y1 - ph / 2)
         d.line([(left, y1), (W - right, y1)], fill="black")
         sl = (W - left - right) / max(1, len(groups))
         for i, (g, st) in enumerate(groups.items()):
@@ -279,8 +279,8 @@ def plot_report(rep: Mapping[str, Any], path: str | Path, title: str = "") -> Pa
                     continue
                 col, dashed = REF_STYLE.get(name, ((120, 40, 160), False))
                 yy = y1 - ph * r["success_rate"]
-                _hline(d, gx + 8, gx + sl - 8, yy, col, dashed, width=3)
-            label = _fit(d, str(g), font, sl - 6)
+                hline(d, gx + 8, gx + sl - 8, yy, col, dashed, width=3)
+            label = fit_text(d, str(g), font, sl - 6)
             tw = d.textlength(label, font=font)
             d.text((gx + (sl - tw) / 2, y1 + 6), label, fill="black", font=font)
             n = f"n={st['episodes']}"
@@ -291,7 +291,8 @@ def plot_report(rep: Mapping[str, Any], path: str | Path, title: str = "") -> Pa
     return path
 
 
-def _hline(d, x0: float, x1: float, y: float, col, dashed: bool, width: int = 2) -> None:
+def hline(d, x0: float, x1: float, y: float, col, dashed: bool, width: int = 2) -> None:
+    """A horizontal line from `x0` to `x1` at `y`; dashed (7 px on, 5 off): the random reference's style."""
     if not dashed:
         d.line([(x0, y), (x1, y)], fill=col, width=width)
         return
@@ -301,7 +302,7 @@ def _hline(d, x0: float, x1: float, y: float, col, dashed: bool, width: int = 2)
         x += 12
 
 
-def _fit(d, text: str, font, width: float) -> str:
+def fit_text(d, text: str, font, width: float) -> str:
     """`text`, shortened with an ellipsis to fit `width` pixels."""
     if d.textlength(text, font=font) <= width:
         return text
