@@ -608,7 +608,7 @@ def check_lora(ctx: Context, limit_s: float) -> Row:
     """One post-training step with `model.backbone.lora` (issue 31: the 4B model on one 24 GB card): the
     bf16 base frozen, adapters + token rows + control params + DiT + choice head in fp32 with AdamW, per-layer
     checkpointing; peak memory against `ervla plan`'s LoRA figure for the same batch."""
-    from ervla.train.trainer import trained_in_fp32
+    from ervla.train.build import trained_in_fp32
 
     release(ctx, "train")
     tcfg = lora_config(ctx)

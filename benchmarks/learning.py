@@ -182,7 +182,8 @@ def train(
 
     from ervla.io_utils import atomic_write_json
     from ervla.train.checkpoint import resolve_checkpoint
-    from ervla.train.trainer import Trainer, training_threads
+    from ervla.train.loader import training_threads
+    from ervla.train.trainer import Trainer
 
     done = out / "train_wall_s.json"
     if done.exists():

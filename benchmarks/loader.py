@@ -40,7 +40,8 @@ def main() -> None:
     import ervla.model.vlm.adapters.base as adapters
     from ervla.model.vlm.tiny import build_tiny_checkpoint
     from ervla.train.config import CorpusEntry, get_train_preset
-    from ervla.train.trainer import Trainer, _MicroBatches
+    from ervla.train.loader import MicroBatches
+    from ervla.train.trainer import Trainer
 
     with tempfile.TemporaryDirectory() as tmp:
         backbone = args.backbone
@@ -65,7 +66,7 @@ def main() -> None:
         tr.processor.adapter._tok_cache.clear()
         corpus._groups.clear()
         corpus._cached_bytes, corpus._cache_bytes = 0, cache_bytes
-        ds = _MicroBatches(tr.data, tr.processor, 0, 1, tr.per)
+        ds = MicroBatches(tr.data, tr.processor, 0, 1, tr.per)
         for k in range(args.warmup):
             ds[k]
         t = time.perf_counter()

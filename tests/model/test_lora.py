@@ -188,7 +188,7 @@ def test_an_adapter_folder_whose_base_moved_is_one_line_naming_it(tiny_backbone_
 
 def test_a_bf16_frozen_base_with_fp32_adapters_trains_under_cpu_autocast(tiny_backbone_cfg, batch):
     """The GPU recipe (bf16 base, fp32 trained weights, bf16 autocast) on the CPU: no dtype mismatch."""
-    from ervla.train.trainer import trained_in_fp32
+    from ervla.train.build import trained_in_fp32
 
     model = lora_model(replace(tiny_backbone_cfg, torch_dtype="bfloat16")).train()
     assert trained_in_fp32(model) > 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from ervla.train.trainer import truncate_metrics
+from ervla.train.metrics import truncate_metrics
 
 
 def test_metrics_are_truncated_to_the_resumed_step(tmp_path):

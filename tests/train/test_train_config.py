@@ -8,9 +8,9 @@ import re
 
 import pytest
 
+from ervla.train.build import lr_lambda
 from ervla.train.cli import TrainArgs, resolve_config
 from ervla.train.config import ABLATIONS, TRAIN_PRESETS, TrainConfig, apply_overrides, get_train_preset
-from ervla.train.trainer import lr_lambda
 
 
 def test_pretrain_preset_is_the_paper_table():

@@ -15,10 +15,12 @@ from ervla.cli import main
 from ervla.model.base import BACKBONE_DIR, CONFIG_FILE
 from ervla.model.vlm.lora import LORA_CONFIG, LORA_WEIGHTS, LoRAConfig, is_adapter_param
 from ervla.policy import ErvlaPolicy, PolicyConfig
+from ervla.train.build import trained_in_fp32
 from ervla.train.checkpoint import STATE_DIR
 from ervla.train.config import CheckpointConfig, ValConfig
 from ervla.train.lora_cli import merge_checkpoint
-from ervla.train.trainer import Trainer, check_lora_strategy, check_strategy_fits, trained_in_fp32
+from ervla.train.memory import check_lora_strategy, check_strategy_fits
+from ervla.train.trainer import Trainer
 
 
 def lora_config(train_config, out, **kw):

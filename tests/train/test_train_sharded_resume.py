@@ -286,7 +286,7 @@ def paper_params() -> int:
 
 
 def test_ddp_of_the_paper_model_is_refused_with_the_numbers(paper_params):
-    from ervla.train.trainer import check_strategy_fits, model_state_bytes
+    from ervla.train.memory import check_strategy_fits, model_state_bytes
 
     n = paper_params
     need = model_state_bytes(n, n, "ddp", 8, bf16=True)
@@ -303,7 +303,7 @@ def test_ddp_of_the_paper_model_is_refused_with_the_numbers(paper_params):
 
 
 def test_one_gpu_is_told_how_many_it_needs_and_small_models_pass(paper_params):
-    from ervla.train.trainer import check_strategy_fits, model_state_bytes
+    from ervla.train.memory import check_strategy_fits, model_state_bytes
 
     n = paper_params
     with pytest.raises(ValueError, match=r"'fsdp' on >= 2 GPUs .*'deepspeed-zero3' on >= 2 GPUs"):
@@ -325,7 +325,7 @@ def test_strategy_of_reads_what_accelerate_set_up():
 
     from accelerate.utils import DistributedType
 
-    from ervla.train.trainer import strategy_of
+    from ervla.train.strategies import strategy_of
 
     def acc(plugin=None, kind=DistributedType.MULTI_GPU):
         return SimpleNamespace(state=SimpleNamespace(deepspeed_plugin=plugin), distributed_type=kind)

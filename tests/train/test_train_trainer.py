@@ -125,7 +125,7 @@ def test_cpu_training_leaves_a_core_per_loader_worker_and_restores_the_threads(
     against 2 + 1 at 0.51 on 2 cores): fit() lowers them for the run, and only for the run."""
     from dataclasses import replace
 
-    from ervla.train.trainer import cpu_threads_beside_loader
+    from ervla.train.loader import cpu_threads_beside_loader
 
     before = torch.get_num_threads()
     monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)

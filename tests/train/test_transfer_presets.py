@@ -6,8 +6,8 @@ import math
 
 import pytest
 
+from ervla.train.build import lr_lambda
 from ervla.train.config import TRAIN_PRESETS, TrainConfig, get_train_preset
-from ervla.train.trainer import lr_lambda
 
 
 @pytest.mark.parametrize(

@@ -139,7 +139,7 @@ def test_rendered_owner_maps_are_the_corpus_scenes_segmentation(train_split, tmp
 def test_zero_weight_builds_nothing_and_steps_on_the_lm_loss_alone(tiny_backbone_dir, train_split, tmp_path):
     """aux_weight 0 (the default): no head, no owner maps rendered, and the step's loss is today's LM loss
     bit for bit; vision_lr None keeps the trainer's two parameter groups at lr."""
-    from ervla.train.trainer import param_groups
+    from ervla.train.build import param_groups
 
     vlm = Vlm.load(tiny_backbone_dir)
     cfg = PretrainConfig(out=str(tmp_path))

@@ -49,10 +49,6 @@ from ervla.train.build import (
     build_model,
     build_optim,
     freeze_untrained,
-    lr_lambda,
-    param_groups,
-    trained_in_fp32,
-    warmup_cosine,
 )
 from ervla.train.checkpoint import (
     CHECKPOINTS_DIR,
@@ -71,39 +67,16 @@ from ervla.train.loader import (
     make_loader,
     seed_of,
     to_device,
-    training_threads,
 )
-from ervla.train.memory import check_lora_strategy, check_strategy_fits, model_state_bytes
 from ervla.train.metrics import RunLogs, truncate_metrics
 from ervla.train.provenance import check_resume_corpora, corpus_records
-from ervla.train.strategies import build_accelerator, select_strategy, strategy_of
+from ervla.train.strategies import build_accelerator, select_strategy
 from ervla.train.validate import Validator
 
 logger = logging.getLogger(__name__)
 
 CONFIG_DIR = Path(__file__).parent / "accelerate_configs"  # shipped accelerate / DeepSpeed configs
 BatchHook = Callable[[int, int, dict[str, Any]], dict[str, Any]]  # (step, micro, batch) -> batch (tests)
-_MicroBatches = MicroBatches  # the name benchmarks/loader.py imports from here
-
-# names importers read from here before the strategies and the build steps had modules of their own
-__all__ = [
-    "MODEL_KEYS",
-    "BatchHook",
-    "MicroBatches",
-    "Trainer",
-    "build_accelerator",
-    "check_lora_strategy",
-    "check_strategy_fits",
-    "cpu_threads_beside_loader",
-    "lr_lambda",
-    "model_state_bytes",
-    "param_groups",
-    "strategy_of",
-    "trained_in_fp32",
-    "training_threads",
-    "truncate_metrics",
-    "warmup_cosine",
-]
 
 
 class Trainer:

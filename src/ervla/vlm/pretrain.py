@@ -527,7 +527,7 @@ def optimizer_groups(model: Any, cfg: PretrainConfig, head: Any = None) -> list[
     """AdamW parameter groups, each with its peak learning rate ("peak_lr", which the schedule scales):
     the trainer's decay / no-decay split at `lr`; with `vision_lr`, the vision tower and merger
     (`model.visual`) split off at that rate; the auxiliary head's parameters (when given) at `lr`."""
-    from ervla.train.trainer import param_groups
+    from ervla.train.build import param_groups
 
     if cfg.vision_lr is None:
         groups = [g | {"peak_lr": cfg.lr} for g in param_groups(model, cfg.weight_decay)]
@@ -608,7 +608,7 @@ def pretrain(cfg: PretrainConfig) -> dict[str, Any]:
     """Render (or read) the corpora, train, evaluate, save; returns the report (also written to
     <out>/pretrain_report.json). See the module docstring."""
     from ervla.data.vqa import VqaCorpus
-    from ervla.train.trainer import warmup_cosine
+    from ervla.train.build import warmup_cosine
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
