@@ -5,13 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ervla.data.images import AugmentConfig, augment_image
 from ervla.data.normalize import Normalizer
 from ervla.data.samples import (
-    AugmentConfig,
     DeltaConfig,
     SampleConfig,
     action_chunk,
-    augment_image,
     normalize_targets,
     sample_stats,
     valid_frames,

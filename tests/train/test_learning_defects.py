@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from ervla.data.samples import AugmentConfig, augment_image
+from ervla.data.images import AugmentConfig, augment_image
 from ervla.model.vlm.processor import ErvlaProcessor
 from ervla.train.config import debug_cpu, get_train_preset
 

@@ -26,12 +26,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ervla.data.images import (  # noqa: F401  (AugmentConfig, augment_image: their old import path)
-    AugmentConfig,
-    augment_image,
-    draw_augment,
-    resize_to_max_pixels,
-)
+from ervla.data.images import AugmentConfig, draw_augment
 from ervla.data.normalize import PAD_WIDTH, Normalizer, pad_to_width
 from ervla.data.stats import DatasetStats, stats_from_running
 from ervla.data.stats_columnar import ColumnarStats
