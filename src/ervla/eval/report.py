@@ -3,7 +3,7 @@
 SR = fraction of episodes the simulator judged successful; PS = mean final progress (fraction of the
 task's subtasks done at the end of the episode, 1.0 on success). Both are aggregated overall, by tier, by
 family, by perturbation setting and by task. `write_report` writes `report.json` (config, summary, every
-episode record; atomically) and `sr_ps_by_tier.png` (a bar plot; matplotlib when installed, else PIL).
+episode record; atomically) and `sr_ps_by_tier.png` (a bar plot, drawn with PIL).
 """
 
 from __future__ import annotations
