@@ -50,6 +50,8 @@ def _run_eval(args: EvalArgs) -> int:
         from ervla.eval.libero.cli import run_libero_eval
 
         return run_libero_eval(args)
+    from ervla.eval.args import policy_config
+    from ervla.eval.distributed import CheckpointView
     from ervla.eval.report import format_summary, write_report
     from ervla.eval.runner import (
         EvalConfig,
@@ -65,7 +67,12 @@ def _run_eval(args: EvalArgs) -> int:
     max_steps = parse_max_steps(args.max_steps)
     out = output_dir(args)
     before = files_of(out) if args.overwrite else {}  # the old run's files, removed after the new one
-    policy = ExpertPolicy if args.expert else load_policy(args)
+    if args.expert:
+        policy = ExpertPolicy
+    elif args.workers > 1:  # the workers load the policy; the driver reads the checkpoint's small files
+        policy = CheckpointView.read(args.checkpoint, policy_config(args), args.embodiment)
+    else:
+        policy = load_policy(args)
     if args.cameras != "auto":
         cameras: tuple[str, ...] | None = tuple(split_list(args.cameras))
     else:
@@ -99,13 +106,16 @@ def _run_eval(args: EvalArgs) -> int:
     jobs = cfg.jobs()  # --episodes counts per task and setting: say the total before the estimate
     n_tasks, n_settings = len({spec.task_id for _, spec, _ in jobs}), len({s for s, _, _ in jobs})
     log.info("%s", total_episodes_line(cfg.episodes, n_tasks, n_settings))
-    est = estimate_cost(policy, cfg)
-    log.info(
-        "cost estimate: %d episodes, at most %d steps and %d queries; measured %.3f s/step, %.3f s/query "
-        "-> at most %.1f min (successes and early stops end episodes sooner; references add little)",
-        est["episodes"], est["max_steps"], est["max_queries"], est["step_s"], est["query_s"],
-        est["max_s"] / 60,
-    )  # fmt: skip
+    if isinstance(policy, CheckpointView):  # nothing here can act: no query to time
+        log.info("%d workers, each loading the policy; no cost probe in the driver", args.workers)
+    else:
+        est = estimate_cost(policy, cfg)
+        log.info(
+            "cost estimate: %d episodes, at most %d steps and %d queries; measured %.3f s/step, %.3f s/query "
+            "-> at most %.1f min (successes and early stops end episodes sooner; references add little)",
+            est["episodes"], est["max_steps"], est["max_queries"], est["step_s"], est["query_s"],
+            est["max_s"] / 60,
+        )  # fmt: skip
     records = out / "episodes"  # each finished episode at once: a killed run rerun continues from them
     if args.overwrite and records.is_dir():
         import shutil

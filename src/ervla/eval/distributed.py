@@ -11,7 +11,9 @@ rounding of one-at-a-time evaluation). On a cluster the record folder must be on
 
 The driver does not load the policy, so the records' key names it as given: `policy_key`, a checkpoint's
 `checkpoint_identity` (its fingerprint from the manifest, its PolicyConfig, its embodiment) or a policy
-class's name; a record folder of another checkpoint or policy setting is refused, never mixed in.
+class's name; a record folder of another checkpoint or policy setting is refused, never mixed in. What the
+report needs of the checkpoint (its camera views, acting settings, folder and fingerprint) the driver
+reads from the folder's small files too (`CheckpointView`); only the workers load weights.
 """
 
 from __future__ import annotations
@@ -19,13 +21,54 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from ervla.eval.runner import EvalConfig, EvalResult, evaluate, policy_identity, recorded_episodes
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ModelFace:
+    cfg: Any  # the checkpoint's ERVLAConfig (ervla_config.json): model type, flow steps
+
+
+@dataclass(frozen=True)
+class CheckpointView:
+    """A checkpoint as the driver of a distributed evaluation sees it, read from its small files (no weights
+    loaded: the workers load the policy). It has what the report reads of a loaded `ErvlaPolicy`
+    (`policy_views`, `policy_settings`, `ervla.eval.protocol.tabletop_protocol`), with the same values; it
+    cannot act (no `infer`)."""
+
+    cfg: Any  # the PolicyConfig the workers act with (the saved one with the command's flags over it)
+    source: str  # the checkpoint folder
+    fingerprint: str  # its manifest's (`ervla.eval.runner.checkpoint_fingerprint`), what a load gives
+    embodiment: str  # the embodiment a load acts as
+    observation: Any  # that embodiment's stored ObservationSpec (its camera views); None = not recorded
+    model: ModelFace  # model.cfg, as a loaded policy's model has it
+
+    @classmethod
+    def read(cls, folder: str | Path, cfg: Any, embodiment: str | None = None) -> CheckpointView:
+        """`ErvlaPolicy.load(folder, cfg=cfg, embodiment=embodiment)`'s report-facing attributes, read
+        from policy.json, ervla_config.json and the manifest alone."""
+        from ervla.eval.runner import checkpoint_identity
+        from ervla.io_utils import read_json_object
+        from ervla.model.base import CONFIG_FILE
+        from ervla.model.config import ERVLAConfig
+        from ervla.policy.artifact import ObservationSpec
+
+        folder = Path(folder)
+        ident = checkpoint_identity(folder, cfg, embodiment)
+        meta = read_json_object(folder / "policy.json")
+        name = ident["embodiment"]
+        per = meta.get("embodiments") or {}  # a folder from before embodiments: one spec at the top
+        entry = per.get(name, {}) if per else {"observation": meta.get("observation")}
+        obs = entry.get("observation")
+        spec = ObservationSpec.from_dict(obs, str(folder / "policy.json")) if obs is not None else None
+        return cls(cfg=cfg, source=str(folder), fingerprint=ident["fingerprint"], embodiment=name,
+                   observation=spec, model=ModelFace(ERVLAConfig.load(folder / CONFIG_FILE)))  # fmt: skip
 
 
 def _run_shard(job: tuple[Any, EvalConfig, str, list[int], dict]) -> int:
