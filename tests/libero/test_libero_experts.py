@@ -108,9 +108,12 @@ def test_drawer_pull_and_push_move_along_the_slide_axis():
     closer = articulated.DrawerExpert(priv, "drawer", "close")
     closer.phase = "push"
     assert closer.act(priv)[1] < -0.3  # pushes it in (-y)
-    # top-down for the push, the closing axis across the slide axis (the hand's 21 cm side off the cabinet)
+    # down for the push, fingertips tilted by push_tilt towards it (-y: the wrist and forearm lean back from
+    # the cabinet, whose top link 5 met upright), the closing axis across the slide axis (the hand's 21 cm
+    # side off the cabinet)
     R = closer.R_goal
-    np.testing.assert_allclose(abs(R[:, 2] @ [0, 0, 1.0]), 1.0, atol=1e-2)
+    tilt = articulated.DrawerConfig().push_tilt
+    np.testing.assert_allclose(R[:, 2], [0.0, -np.sin(tilt), -np.cos(tilt)], atol=1e-6)
     fingers = R @ priv["ee_rot"].T @ priv["finger_axis"]
     assert abs(fingers @ [0.0, 1.0, 0.0]) < 1e-6
 
@@ -217,3 +220,27 @@ def test_an_object_goes_onto_the_floor_of_an_open_drawer_not_onto_the_cabinet_to
     assert expert.inner_floor(priv, "top_side") is False  # on top of it: the cabinet's top is right
     # the same region without a joint (a basket's inside): the placement is unchanged
     assert expert.inner_floor(_priv([], {}, objects={"cabinet": cabinet}, regions=regions), "bottom") is False
+
+
+def test_an_object_too_wide_for_a_drawer_below_a_handle_is_lowered_beside_the_handle():
+    """libero_10/3: the bowl (10.8 cm) into the bottom drawer, 15.2 cm inside, under the middle drawer's
+    handle sticking out over its back half: lowered at the region's centre it met the handle."""
+    floor = _corners([-0.11, 0.074, 0.918], [0.10, 0.236, 0.926])
+    front = _corners([-0.11, 0.066, 0.915], [0.10, 0.08, 0.982])
+    back = _corners([-0.11, 0.232, 0.918], [0.10, 0.239, 0.982])
+    handle = _corners([-0.055, 0.181, 1.007], [0.033, 0.196, 1.024])
+    bowl = _box([0.0, -0.11, 0.9], [0.108, -0.002, 0.951])
+    region = {"pos": np.array([-0.005, 0.156, 0.952]), "size": np.array([0.03, 0.076, 0.1]), "parent": "cab"}
+    objects = {"bowl": bowl, "cab": _box([-0.13, 0.035, 0.91], [0.12, 0.40, 1.128])}
+
+    def slot(parts):
+        priv = _priv([], objects=objects, regions={"bottom": region})
+        priv["obstacles"] = {"corners": np.stack(parts), "owner": ["cab"] * len(parts)}
+        return expert.inner_slot(priv, "bottom", "bowl", 0.926)
+
+    xy, gap = slot([floor, front, back])
+    np.testing.assert_allclose(xy, region["pos"][:2], atol=1e-9)  # clear of both walls: the centre
+    assert gap > 0.01
+    xy, gap = slot([floor, front, back, handle])
+    assert 0.12 < xy[1] < 0.14  # towards the front wall, as far from the handle as from it
+    assert abs((0.181 - (xy[1] + 0.054)) - (xy[1] - 0.054 - 0.08)) < 0.011

@@ -214,6 +214,7 @@ class DrawerConfig:
     open_steps: int = 8  # steps with the gripper opening after the pull
     phase_timeout: int = 70  # steps after which a move phase moves on
     pull_timeout: int = 120  # steps of pulling or pushing at most
+    push_tilt: float = 0.4  # close: the hand tilted this far from upright, fingertips towards the push (rad)
 
 
 class DrawerExpert:
@@ -248,6 +249,12 @@ class DrawerExpert:
             side = np.cross(self.d, [0.0, 0.0, 1.0])
             turn = (np.arctan2(side[1], side[0]) - np.arctan2(fa_cur[1], fa_cur[0]) + np.pi / 2) % np.pi
             rot = Rotation.from_euler("z", turn - np.pi / 2)
+            # fingers tilted towards the push: the wrist and forearm lean back from the cabinet (upright,
+            # link 5 met the cabinet's top with the bottom drawer 4.5 cm open) and the hand's front overhangs
+            # the fingertips by 0.4 cm instead of 2.3
+            k = np.cross([0.0, 0.0, -1.0], -self.d)
+            k = k / max(np.linalg.norm(k), 1e-9)
+            rot = Rotation.from_rotvec(config.push_tilt * k) * rot
         self.R_goal = rot.as_matrix() @ self.R0
         self.phase, self.t, self.done = "approach", 0, False
 

@@ -238,6 +238,34 @@ def inner_floor(priv: dict, region: str) -> float | bool:
     return float(hi[below, 2].max()) if below.any() else False
 
 
+def inner_slot(priv: dict, region: str, obj: str, floor: float, steps: int = 15) -> tuple[np.ndarray, float]:
+    """Where in an `In` region inside an articulated container to lower `obj` straight down: the point of
+    the region (xy (2,)) whose object footprint (its box, as it is turned now) clears most the container's
+    boxes standing above `floor` (walls, the handles of the drawers above it), and that clearance (m; < 0:
+    it cannot go down anywhere without touching them). libero_10/3's bowl, 10.8 cm across, clears the
+    bottom drawer's front wall and the middle drawer's handle only with the drawer pulled out to its end."""
+    reg = priv["regions"][region]
+    parent = reg.get("parent")
+    box = priv["objects"][obj]
+    u, narrow, wide = footprint(box)
+    obs = priv.get("obstacles") or {"corners": np.zeros((0, 8, 3)), "owner": []}
+    C = np.asarray(obs["corners"], np.float64).reshape(-1, 8, 3)
+    C = C[np.array([o == parent for o in obs["owner"]], bool)] if len(C) else C
+    C = C[C[..., 2].max(-1) > floor + 0.003] if len(C) else C
+    centre = np.asarray(reg["pos"], np.float64)[:2]
+    half = float(np.sort(np.abs(np.asarray(reg["size"], np.float64)))[-2])
+    best = None
+    for dx in np.linspace(-half, half, steps):
+        for dy in np.linspace(-half, half, steps):
+            p = centre + np.array([dx, dy])
+            gap = rect_gaps(C, p, u, narrow / 2, wide / 2)
+            g = float(gap.min()) if len(gap) else np.inf
+            key = (min(g, 0.01), -float(np.hypot(dx, dy)))  # the most clearance up to 1 cm, then central
+            if best is None or key > best[0]:
+                best = (key, p, g)
+    return np.asarray(best[1]), float(best[2])
+
+
 def _yaw(v: np.ndarray) -> float:
     return float(np.arctan2(v[1], v[0]))
 
@@ -303,8 +331,12 @@ class LiberoExpert:
         top = float(priv["objects"][parent]["hi"][2]) if parent in priv["objects"] else float(reg["pos"][2])
         if self._inside is None:
             self._inside = inner_floor(priv, self.target) if self.op == "in" else False
+            if self._inside is not False:
+                full = {**priv, "obstacles": self.obstacles}
+                self._slot, gap = inner_slot(full, self.target, self.obj, self._inside)
+                log.debug("%s: into %s at %s, clearance %.3f m", self.obj, self.target, self._slot, gap)
         if self._inside is not False:  # a drawer / cavity: lower onto its floor, not onto the cabinet's top
-            top = self._inside
+            return self._slot + self.offset, self._inside
         return np.asarray(reg["pos"])[:2] + self.offset, top
 
     def _carry_bottom(self, box: dict, txy: np.ndarray, ttop: float) -> float:
