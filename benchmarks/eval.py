@@ -50,7 +50,7 @@ def tiny_policy(folder: Path, device: str, action_std: float = 0.01):
     import torch
     from transformers.utils import logging as hf_logging
 
-    import ervla.sim as sim
+    import ervla.envs.tabletop as sim
     from ervla.data.stats import DatasetStats, RunningStats
     from ervla.model.config import tiny
     from ervla.model.ervla.model import ERVLA

@@ -49,9 +49,9 @@ class _BiasedWorld:
 
 def expert_factory(bias_m: float, jitter_m: float):
     """A policy factory for `evaluate`: the scripted expert with the given error (seeded per episode)."""
+    from ervla.envs.tabletop.expert import ExpertConfig, ScriptedExpert
+    from ervla.envs.tabletop.perturb import stream
     from ervla.eval.runner import ExpertPolicy
-    from ervla.sim.expert import ExpertConfig, ScriptedExpert
-    from ervla.sim.perturb import stream
 
     class ErrExpert(ExpertPolicy):
         def _build(self) -> None:

@@ -416,7 +416,7 @@ def main() -> None:
                               perturbations=jitter)  # fmt: skip
     vqa = None
     if target.vqa_scenes:
-        from ervla.sim.vqa import SceneVqaArgs, build_scene_vqa
+        from ervla.envs.tabletop.vqa import SceneVqaArgs, build_scene_vqa
 
         v_dir = out / "scene_vqa"
         if not (v_dir / "vqa.json").exists():
@@ -449,7 +449,7 @@ def main() -> None:
     cl = {p: closed_loop(ckpt, target, per_task, args.execute, p, args.num_envs, scales, seed0)
           for p in target.evals}  # fmt: skip
     if args.axes:
-        from ervla.sim.perturb import AXES
+        from ervla.envs.tabletop.perturb import AXES
 
         for axis in AXES:
             cl[f"{axis}={AXIS_STRENGTH:g}"] = closed_loop(

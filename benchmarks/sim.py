@@ -19,9 +19,9 @@ import time
 
 import numpy as np
 
-import ervla.sim as sim
+import ervla.envs.tabletop as sim
 from _common import pin_one_core
-from ervla.sim.expert import ScriptedExpert
+from ervla.envs.tabletop.expert import ScriptedExpert
 
 
 def expert_actions(task: str, seed: int) -> list[np.ndarray]:

@@ -15,7 +15,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-import ervla.sim as sim
+import ervla.envs.tabletop as sim
 
 
 def run_tier(job: tuple[str, str, int, int, str]) -> dict:

@@ -88,7 +88,7 @@ def _save_scenes(path: Path, scenes: list, key: dict) -> None:
 
 
 def _load_scenes(path: Path, key: dict) -> list | None:
-    from ervla.sim.catalog import CATALOG
+    from ervla.envs.tabletop.catalog import CATALOG
     from ervla.vlm.scenes import Scene, SceneObject
     from ervla.vlm.segmentation import LabelledScene
 

@@ -42,8 +42,7 @@ LAYERS: dict[str, int] = {
     # 2 producers and consumers of episodes that know nothing of policies: annotation, the simulator, models
     "ervla.annotate": 2,
     "ervla.viz": 2,  # pictures (captions, legends, colours) and the HTML viewer: data and annotations shown
-    "ervla.sim": 2,
-    "ervla.envs": 2,
+    "ervla.envs": 2,  # simulated environments with their experts and recording (tabletop: the embedded one)
     "ervla.model": 2,
     # 3 a trained model as a policy, and the trainer that makes one
     "ervla.policy": 3,

@@ -113,8 +113,8 @@ def test_sim_corpus_keeps_the_experts_rare_saturated_corrections(tmp_path):
 
     from ervla.data.corpus import Corpus, convert_dataset
     from ervla.data.outliers import OutlierError
+    from ervla.envs.tabletop.generate import GenerateArgs, generate
     from ervla.experiments.stages import build_sim_corpus
-    from ervla.sim.generate import GenerateArgs, generate
 
     demos = tmp_path / "sim" / "demos"
     generate(GenerateArgs(tasks="clearing/basic/red_can", episodes=2, out=demos, image_size=(32, 32)))

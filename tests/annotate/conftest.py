@@ -21,8 +21,9 @@ def synthetic_dataset(tmp_path_factory):
 @pytest.fixture(scope="session")
 def sim_episodes():
     """Two scripted-expert demonstrations with segmentation masks: a drawer task and a basket task."""
-    sim = pytest.importorskip("ervla.sim")  # first: it selects the headless GL backend before mujoco loads
-    from ervla.sim.record import RecordConfig
+    # first: it selects the headless GL backend before mujoco loads
+    sim = pytest.importorskip("ervla.envs.tabletop")
+    from ervla.envs.tabletop.record import RecordConfig
 
     out = []
     for task, seed in (("drawer/basic", 0), ("clearing/basic", 1)):

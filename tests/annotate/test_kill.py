@@ -102,7 +102,7 @@ def test_sigkill_of_sim_generate_with_two_workers_leaves_no_child(tmp_path):
     script = """
         import sys
         from pathlib import Path
-        from ervla.sim.generate import GenerateArgs, generate
+        from ervla.envs.tabletop.generate import GenerateArgs, generate
         generate(GenerateArgs(family="clearing", tier="basic", episodes=40, workers=2, image_size=(32, 32),
                               out=Path(sys.argv[1])))
     """

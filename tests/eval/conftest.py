@@ -9,7 +9,7 @@ import pytest
 
 
 def _sim_widths() -> tuple[int, int]:
-    import ervla.sim as sim
+    import ervla.envs.tabletop as sim
 
     env = sim.make("clearing/basic/empty_can", render_images=False)
     return env.observation_space["state"].shape[0], env.action_space.shape[0]

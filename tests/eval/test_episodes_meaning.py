@@ -26,7 +26,7 @@ def test_eval_logs_the_total_its_per_task_episodes_make(tmp_path, caplog):
 
 def test_generate_logs_that_its_episodes_are_the_total(tmp_path, caplog, monkeypatch):
     import ervla.data.lerobot
-    from ervla.sim.generate import GenerateArgs, generate
+    from ervla.envs.tabletop.generate import GenerateArgs, generate
 
     caplog.set_level(logging.INFO)
     monkeypatch.setattr(ervla.data.lerobot, "write_lerobot_dataset", lambda episodes, out, **kw: out)

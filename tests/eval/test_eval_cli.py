@@ -116,9 +116,9 @@ def test_checkpoint_default_references_include_the_expert(tiny_policy_dir, tmp_p
 
 
 def test_head_choice_executes_the_choice_heads_chunk(tiny_policy_dir, tmp_path, monkeypatch):
+    from ervla.envs.tabletop.env import TabletopEnv
     from ervla.model.ervla.model import ERVLA
     from ervla.policy import ErvlaPolicy
-    from ervla.sim.env import TabletopEnv
 
     loaded, preds, sent = [], [], []
     orig_load, orig_predict, orig_step = ErvlaPolicy.load.__func__, ERVLA.predict, TabletopEnv.step

@@ -59,7 +59,7 @@ def test_expert_is_never_cut_by_the_stall_rule():
 
 
 def test_only_the_policys_cameras_are_rendered(monkeypatch):
-    from ervla.sim.render import CameraRig
+    from ervla.envs.tabletop.render import CameraRig
 
     rendered: list[str] = []
     orig = CameraRig.rgb
@@ -82,7 +82,7 @@ def test_only_the_policys_cameras_are_rendered(monkeypatch):
 
 
 def test_batched_infer_equals_single_infer(tiny_policy):
-    import ervla.sim as sim
+    import ervla.envs.tabletop as sim
 
     obs = []
     for task, seed in ((CAN, 0), ("drawer/basic/blue_car", 1), (CAN, 2)):
@@ -142,8 +142,8 @@ class Ramp:
 
 @pytest.mark.parametrize("mode", EXEC_MODES)
 def test_executor_modes_run_in_the_runner(mode, monkeypatch):
+    from ervla.envs.tabletop.env import TabletopEnv
     from ervla.serve.executor import EXEC_MODES as SERVE_MODES
-    from ervla.sim.env import TabletopEnv
 
     assert SERVE_MODES == EXEC_MODES
     sent = []

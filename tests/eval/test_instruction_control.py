@@ -7,10 +7,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ervla.envs.tabletop.goals import resolve_instance
+from ervla.envs.tabletop.tasks import resolve_tasks
 from ervla.eval import EvalConfig, evaluate
 from ervla.eval.runner import shuffled_instructions
-from ervla.sim.goals import resolve_instance
-from ervla.sim.tasks import resolve_tasks
 
 TASKS = "clearing/distractors"
 
@@ -33,7 +33,7 @@ class InstructedExpert:
         self.told, self.expert = None, None
 
     def infer(self, obs):
-        from ervla.sim.expert import ExpertConfig, ScriptedExpert
+        from ervla.envs.tabletop.expert import ExpertConfig, ScriptedExpert
 
         if obs["instruction"] != self.told:
             self.told = obs["instruction"]
@@ -96,8 +96,8 @@ def test_an_instruction_follower_falls_to_chance_under_the_shuffled_control():
     went_for = [p.targets[0] for p in policies]
     own_targets = []
     for r in recs:
-        from ervla.sim.layout import sample_episode
-        from ervla.sim.perturb import Perturbations
+        from ervla.envs.tabletop.layout import sample_episode
+        from ervla.envs.tabletop.perturb import Perturbations
 
         setup = sample_episode(truth[(r.task_id, r.seed)], r.seed, Perturbations.parse(""))
         own_targets.append(tuple(t.obj for t in setup.task.targets))

@@ -40,9 +40,9 @@ def _sets(tiny_backbone_dir: Path) -> list[str]:
 @pytest.fixture(scope="module")
 def pretrained(tiny_backbone_dir, tmp_path_factory):
     """A simulator corpus (widths the tabletop evaluates) and a 'pre-training' run at horizon PRE_T."""
-    import ervla.sim as sim
+    import ervla.envs.tabletop as sim
     from ervla.data.corpus import write_corpus
-    from ervla.sim.record import RecordConfig, rollout_expert
+    from ervla.envs.tabletop.record import RecordConfig, rollout_expert
     from ervla.train.config import CorpusEntry, apply_overrides, debug_cpu
     from ervla.train.trainer import Trainer
 

@@ -25,9 +25,9 @@ STEPS, HORIZON, PX = 300, 40, 32
 def fitted(tmp_path_factory, tiny_backbone_dir):
     import torch
 
-    import ervla.sim as sim
+    import ervla.envs.tabletop as sim
     from ervla.data.corpus import write_corpus
-    from ervla.sim.record import RecordConfig, rollout_expert
+    from ervla.envs.tabletop.record import RecordConfig, rollout_expert
     from ervla.train.checkpoint import resolve_checkpoint
     from ervla.train.config import CorpusEntry, get_train_preset
     from ervla.train.trainer import Trainer

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ervla.sim.catalog import CATALOG
+from ervla.envs.tabletop.catalog import CATALOG
 from ervla.vlm.scenes import (
     HELDOUT_KINDS,
     PROPERTIES,
@@ -31,7 +31,7 @@ def _project(world, view: str, xyz: np.ndarray, H: int, W: int) -> np.ndarray:
 
 @pytest.mark.parametrize(("split", "index"), [("train", 0), ("train", 3), ("scenes", 1), ("compositions", 2)])
 def test_every_answer_matches_the_simulator_state(split, index):
-    from ervla.sim.goals import where
+    from ervla.envs.tabletop.goals import where
 
     cfg = SceneConfig(p_in_basket=0.5, p_closed=0.5)
     world = build_world(split, index, seed=11, cfg=cfg)

@@ -92,8 +92,8 @@ def test_rendered_owner_maps_are_the_corpus_scenes_segmentation(train_split, tmp
     """The owner maps `corpus_owners` renders for a training corpus are its records' scenes: the images
     re-render as the stored frames (JPEG apart), every box answer of a record is the box of that object's
     owned pixels, and a second call reads the cache without rendering."""
-    from ervla.sim.catalog import CATALOG
-    from ervla.sim.vqa import grid_box
+    from ervla.envs.tabletop.catalog import CATALOG
+    from ervla.envs.tabletop.vqa import grid_box
     from ervla.vlm import segmentation
     from ervla.vlm.probe import BOX_A, BOX_Q
     from ervla.vlm.segmentation import render_labelled

@@ -13,11 +13,11 @@ import tyro
 from ervla.annotate.cli import AnnotateArgs, AnnotateVizArgs
 from ervla.data.cli import CorpusArgs
 from ervla.data.report import InspectArgs, StatsArgs  # an argument dataclass lives with its code
+from ervla.envs.tabletop.cli import SimArgs
 from ervla.eval.cli import EvalArgs
 from ervla.experiments.ablations import StudyArgs
 from ervla.experiments.demo import DemoArgs
 from ervla.serve.cli import ServeArgs
-from ervla.sim.cli import SimArgs
 from ervla.train.cli import TrainArgs
 from ervla.train.fast_cli import FastArgs
 from ervla.train.lora_cli import MergeLoraArgs
@@ -76,7 +76,7 @@ COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec("inspect", InspectArgs, "ervla.data.report:inspect_dataset"),
     CommandSpec("stats", StatsArgs, "ervla.data.report:stats_dataset"),
     CommandSpec("demo", DemoArgs, "ervla.experiments.demo:run_demo"),
-    CommandSpec("sim", SimArgs, "ervla.sim.cli:run_sim"),
+    CommandSpec("sim", SimArgs, "ervla.envs.tabletop.cli:run_sim"),
     CommandSpec("annotate", AnnotateArgs, "ervla.annotate.cli:run_annotate", ANNOTATE_HELP),
     CommandSpec("corpus", CorpusArgs, "ervla.data.cli:run_corpus"),
     CommandSpec("train", TrainArgs, "ervla.train.cli:run_train"),

@@ -195,9 +195,10 @@ def write_corpus(
 
 
 def sim_setting(episodes: Sequence[Episode]) -> dict[str, Any] | None:
-    """What the simulator's episodes were generated with (their metadata, `ervla.sim.record`): the task ids,
-    layout spreads and perturbation settings, each value once in first-seen order; None when any episode is
-    not simulator data. A checkpoint trained on the corpus records it (`ervla.train.trained_for`)."""
+    """What the simulator's episodes were generated with (their metadata, `ervla.envs.tabletop.record`): the
+    task ids, layout spreads and perturbation settings, each value once in first-seen order; None when any
+    episode is not simulator data. A checkpoint trained on the corpus records it
+    (`ervla.train.trained_for`)."""
     if not episodes or any(ep.metadata.get("source") != "ervla.sim" for ep in episodes):
         return None
     out: dict[str, list] = {"tasks": [], "layout_spread": [], "perturbations": []}

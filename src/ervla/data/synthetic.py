@@ -2,7 +2,8 @@
 
 They exist so that I/O, normalization and annotation code can be exercised end to end on any machine:
 frames are rendered *from* the calibration, so the projected gripper point and the ground-truth boxes are
-consistent with the pixels by construction. The MuJoCo tabletop (`ervla.sim`) is the realistic source.
+consistent with the pixels by construction. The MuJoCo tabletop (`ervla.envs.tabletop`) is the realistic
+source.
 """
 
 from __future__ import annotations

@@ -138,7 +138,7 @@ def total_episodes_line(per_task: int, tasks: int, settings: int | None = None) 
 
 def task_error(text: str) -> str | None:
     """A one-line message for the first unknown name in a --tasks value (None when all resolve)."""
-    from ervla.sim.tasks import FAMILIES, TASKS, TIERS, resolve_tasks
+    from ervla.envs.tabletop.tasks import FAMILIES, TASKS, TIERS, resolve_tasks
 
     for name in filter(None, (n.strip() for n in text.split(","))):
         try:
@@ -158,7 +158,7 @@ def task_error(text: str) -> str | None:
 
 def check_args(args: EvalArgs) -> None:
     """Every user mistake as one ValueError naming the flag, its value and the fix (before any work)."""
-    from ervla.sim.scene import CAMERAS
+    from ervla.envs.tabletop.scene import CAMERAS
 
     if args.expert == (args.checkpoint is not None):
         raise ValueError("give exactly one of --checkpoint PATH or --expert")
@@ -315,7 +315,7 @@ def with_checkpoint_setting(args: EvalArgs) -> EvalArgs:
 
 def _untrained_tasks(selector: str, trained: list[str]) -> str | None:
     """'--tasks X (N of its M tasks were not trained on, e.g. ...)' or None when all were trained on."""
-    from ervla.sim.tasks import resolve_tasks
+    from ervla.envs.tabletop.tasks import resolve_tasks
 
     try:
         ids = [t.task_id for n in split_list(selector) for t in resolve_tasks(n)]

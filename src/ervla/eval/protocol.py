@@ -117,7 +117,7 @@ def policy_deviations(acting: Mapping[str, Any]) -> list[str]:
 
 
 def _task_ids(selector: str) -> frozenset[str]:
-    from ervla.sim.tasks import resolve_tasks
+    from ervla.envs.tabletop.tasks import resolve_tasks
 
     names = [n.strip() for n in selector.split(",") if n.strip()]
     return frozenset(t.task_id for n in names for t in resolve_tasks(n))
@@ -221,7 +221,7 @@ def protocol_record(cfg: Any, acting: Mapping[str, Any] | None, checkpoint: Mapp
     `acting` the policy's settings (`acting_settings`; None for the scripted expert), `checkpoint` its
     `checkpoint_facts` -> {"benchmark", every TabletopProtocol field, "task_count", "tiers", "seeds",
     "checkpoint", "fingerprint", "post_processing", "standard", "deviations"}."""
-    from ervla.sim.tasks import TIERS, resolve_tasks
+    from ervla.envs.tabletop.tasks import TIERS, resolve_tasks
 
     policy = dict(acting) if acting is not None else dict.fromkeys(_POLICY_FIELDS)
     proto = TabletopProtocol(

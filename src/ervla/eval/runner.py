@@ -1,4 +1,4 @@
-"""Closed-loop rollouts of a policy in the embedded tabletop benchmark (`ervla.sim`).
+"""Closed-loop rollouts of a policy in the embedded tabletop benchmark (`ervla.envs.tabletop`).
 
     result = evaluate(ErvlaPolicy.load("runs/policy"), EvalConfig(tasks="drawer/basic", episodes=5))
     result = evaluate(ExpertPolicy, EvalConfig(tasks="clearing"))  # a factory: called with each env
@@ -158,14 +158,14 @@ class EvalConfig:
                 f"instructions={self.instructions!r} unknown; choose from {', '.join(INSTRUCTION_MODES)}"
             )
         if self.cameras is not None:
-            from ervla.sim.scene import CAMERAS
+            from ervla.envs.tabletop.scene import CAMERAS
 
             bad = [c for c in self.cameras if c not in CAMERAS]
             if bad or not self.cameras:
                 raise ValueError(f"cameras={self.cameras} has unknown views {bad}; choose from {CAMERAS}")
         ms = self.max_steps
         if isinstance(ms, Mapping):
-            from ervla.sim.tasks import TIERS
+            from ervla.envs.tabletop.tasks import TIERS
 
             bad = [k for k in ms if k not in TIERS]
             if bad:
@@ -175,7 +175,7 @@ class EvalConfig:
         elif ms is not None and ms < 1:
             raise ValueError(f"max_steps={ms}; use None (the env's budget) or >= 1")
         for s in parse_perturbation_settings(self.perturbations):
-            from ervla.sim.perturb import Perturbations
+            from ervla.envs.tabletop.perturb import Perturbations
 
             Perturbations.parse(s)  # validates early
 
@@ -190,7 +190,7 @@ class EvalConfig:
         return self.max_steps
 
     def task_specs(self):
-        from ervla.sim.tasks import resolve_tasks
+        from ervla.envs.tabletop.tasks import resolve_tasks
 
         seen: dict[str, Any] = {}
         for name in filter(None, (n.strip() for n in self.tasks.split(","))):
@@ -288,7 +288,7 @@ class ExpertPolicy:
             self._build()
 
     def _build(self) -> None:
-        from ervla.sim.expert import ExpertConfig, ScriptedExpert
+        from ervla.envs.tabletop.expert import ExpertConfig, ScriptedExpert
 
         e = self.env
         self._expert = ScriptedExpert(e.world, e.setup.task, e.setup.seed, self.config or ExpertConfig())
@@ -311,7 +311,7 @@ class RandomPolicy:
         self._rng = np.random.default_rng(0)
 
     def reset(self) -> None:
-        from ervla.sim.perturb import stream
+        from ervla.envs.tabletop.perturb import stream
 
         seed = self.env.setup.seed if self.env.setup is not None else 0
         self._rng = stream(seed, "eval/random-policy")
@@ -403,8 +403,8 @@ class _Episode:
     ex = None  # a ChunkExecutor for the "ensemble"/"async" modes (set by `_Queries.start`)
 
     def __init__(self, index: int, setting: str, spec, seed: int, cfg: EvalConfig, env_kw: dict):
-        import ervla.sim as sim
-        from ervla.sim.perturb import Perturbations
+        import ervla.envs.tabletop as sim
+        from ervla.envs.tabletop.perturb import Perturbations
 
         pz = Perturbations.parse(setting)
         self.index, self.spec, self.seed, self.cfg = index, spec, seed, cfg
@@ -577,7 +577,7 @@ def evaluate(
     None = `policy_identity(policy)`. Give it where two objects stand for one policy (the workers of
     `ervla.eval.distributed`, a test's factories) or to name a checkpoint the way the CLI does.
     """
-    from ervla.sim.scene import CAMERAS
+    from ervla.envs.tabletop.scene import CAMERAS
 
     jobs = cfg.jobs()
     env_kw: dict[str, Any] = {"image_size": tuple(cfg.image_size), "render_images": cfg.render}
@@ -857,10 +857,10 @@ def estimate_cost(
     success end episodes sooner, so the real cost is usually lower. -> {"episodes", "max_steps",
     "step_s", "query_s", "max_queries", "max_s"}.
     """
-    from ervla.sim.env import step_budget
-    from ervla.sim.layout import sample_episode
-    from ervla.sim.perturb import Perturbations
-    from ervla.sim.scene import CAMERAS
+    from ervla.envs.tabletop.env import step_budget
+    from ervla.envs.tabletop.layout import sample_episode
+    from ervla.envs.tabletop.perturb import Perturbations
+    from ervla.envs.tabletop.scene import CAMERAS
 
     jobs = cfg.jobs()
     total = 0

@@ -1,9 +1,9 @@
 """`make demo` / `ervla demo`: the end-to-end path that exists today, on the embedded default.
 
-scripted-expert demonstrations in the MuJoCo tabletop (`ervla.sim`, written as LeRobot v3 by parallel
-workers) -> read back through `open_source` -> validate and inspect -> normalization stats -> an overlay
-picture of GT boxes and the projected gripper path, drawn from the *re-read* dataset so that the picture
-checks the round trip and the calibration too -> Embodied-CoT annotation of every frame (`ervla.annotate`)
+scripted-expert demonstrations in the MuJoCo tabletop (`ervla.envs.tabletop`, written as LeRobot v3 by
+parallel workers) -> read back through `open_source` -> validate and inspect -> normalization stats -> an
+overlay picture of GT boxes and the projected gripper path, drawn from the *re-read* dataset so that the
+picture checks the round trip and the calibration too -> Embodied-CoT annotation of every frame (`ervla.annotate`)
 -> a contact sheet of the annotations -> training shards that join frames with their CoT -> a tiny ERVLA
 (a random tiny Qwen3-VL built locally) trained with the learn-cpu recipe on scripted demonstrations of one
 fixed-layout task (clearing/basic/red_can) -> the checkpoint loaded as a policy and run closed loop on
@@ -90,7 +90,7 @@ def overlay_sheet(ep: Episode, steps: int = 4, scale: int = 3) -> np.ndarray:
 
 def _write_source(args: DemoArgs, root: Path) -> Path:
     if args.source == "sim":
-        from ervla.sim.generate import GenerateArgs, generate
+        from ervla.envs.tabletop.generate import GenerateArgs, generate
 
         gen = GenerateArgs(
             family=args.family,

@@ -45,7 +45,7 @@ def build_sim_corpus(
     from ervla.annotate.runner import annotate_dataset
     from ervla.annotate.schema import load_annotations
     from ervla.data.corpus import convert_dataset
-    from ervla.sim.generate import GenerateArgs, generate
+    from ervla.envs.tabletop.generate import GenerateArgs, generate
 
     shards = out / "corpus"
     if (shards / "corpus.json").exists():

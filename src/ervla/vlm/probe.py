@@ -187,7 +187,7 @@ def labelled_from_record(rec: dict[str, Any], split: str = "scenes") -> Labelled
     from the box questions (the simulator's segmentation boxes), owner maps painted from the boxes, largest
     first (a box over-covers its object, so a smaller object in front keeps its pixels). A split that keeps
     only some questions (train, compositions) names only some objects: its cells would be mislabelled."""
-    from ervla.sim.catalog import CATALOG
+    from ervla.envs.tabletop.catalog import CATALOG
     from ervla.vlm.scenes import Scene, SceneObject
 
     kinds = {k.name: k for k in CATALOG.values()}

@@ -18,11 +18,11 @@ action data. This module writes the vision-language data a VLM needs to know wha
     box         Where is the apple in the wrist view? Give its box ...       "[412, 230, 530, 377]"
 
 Labels: boxes come from the renderer's segmentation masks (occlusion-aware), locations from
-`ervla.sim.goals.where` after the scene settled, the gripper from the measured jaw closure, left/right from
-the objects' y (the robot's left; the front camera looks along +x, so it is the image's left too), and every
-semantic fact from the catalog's tags (`ervla.sim.catalog`), the same tags the task suite resolves its
-instructions with. "Left of" questions are only asked when the two objects are >= 4 cm apart in y, so no
-label hangs on a millimetre.
+`ervla.envs.tabletop.goals.where` after the scene settled, the gripper from the measured jaw closure,
+left/right from the objects' y (the robot's left; the front camera looks along +x, so it is the image's
+left too), and every semantic fact from the catalog's tags (`ervla.envs.tabletop.catalog`), the same tags
+the task suite resolves its instructions with. "Left of" questions are only asked when the two objects are
+>= 4 cm apart in y, so no label hangs on a millimetre.
 
 Splits (`SPLITS`): `train` never shows a held-out kind (`HELDOUT_KINDS`: attribute-object pairs whose
 attribute and object each appear elsewhere); `scenes` is new layouts of the training kinds (other seeds);
@@ -39,9 +39,9 @@ from typing import Any
 
 import numpy as np
 
-from ervla.sim.catalog import CATALOG, COLORS, ObjectKind
-from ervla.sim.perturb import Perturbations, stream
-from ervla.sim.tasks import Spawn, TaskSpec, q
+from ervla.envs.tabletop.catalog import CATALOG, COLORS, ObjectKind
+from ervla.envs.tabletop.perturb import Perturbations, stream
+from ervla.envs.tabletop.tasks import Spawn, TaskSpec, q
 
 log = logging.getLogger(__name__)
 
@@ -174,8 +174,8 @@ def sample_kinds(split: str, index: int, seed: int, cfg: SceneConfig) -> list[Ob
 def build_world(split: str, index: int, seed: int, cfg: SceneConfig = SceneConfig()) -> Any:
     """Sample and settle scene `index` of `split` -> the MuJoCo `World` (its objects, gripper and receptacles
     are what every label is read from)."""
-    from ervla.sim.layout import sample_episode
-    from ervla.sim.world import World
+    from ervla.envs.tabletop.layout import sample_episode
+    from ervla.envs.tabletop.world import World
 
     kinds = sample_kinds(split, index, seed, cfg)
     rng = stream(seed + index, f"vlm/{split}/scene")
@@ -198,9 +198,9 @@ def build_world(split: str, index: int, seed: int, cfg: SceneConfig = SceneConfi
 
 def observe(world: Any, split: str, index: int, cfg: SceneConfig = SceneConfig()) -> Scene:
     """Render a settled `World` and read every label back from it (see the module docstring)."""
-    from ervla.sim.goals import where
-    from ervla.sim.render import CameraRig, boxes_from_mask
-    from ervla.sim.vqa import grid_box
+    from ervla.envs.tabletop.goals import where
+    from ervla.envs.tabletop.render import CameraRig, boxes_from_mask
+    from ervla.envs.tabletop.vqa import grid_box
 
     H, W = cfg.image_size
     rig = CameraRig(world, H, W)
@@ -379,7 +379,7 @@ def scene_questions(scene: Scene, rng: np.random.Generator) -> list[QA]:
                 QA("spatial", f"Is the {a.name} to the left of the {b.name}?", ans, 2, (a.name, b.name))
             )
         # nearest to the basket: only when the nearest is clearly nearest (>= 4 cm margin)
-        from ervla.sim.scene import SceneLayout
+        from ervla.envs.tabletop.scene import SceneLayout
 
         bxy = np.array(SceneLayout(objects=()).basket_xy)
         d = sorted((float(np.linalg.norm(np.array(o.xy) - bxy)), o.name) for o in on_table)

@@ -23,7 +23,7 @@ class LabelledScene:
 def render_labelled(split: str, index: int, seed: int, cfg: Any) -> LabelledScene:
     """Scene `index` of `split` as `ervla vlm pretrain` renders it, plus its segmentation per view mapped to
     the scene's objects (the labels the probe targets are read from)."""
-    from ervla.sim.render import CameraRig
+    from ervla.envs.tabletop.render import CameraRig
     from ervla.vlm.scenes import build_world, observe
 
     world = build_world(split, index, seed, cfg)

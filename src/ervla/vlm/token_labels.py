@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ervla.sim.catalog import CATALOG, COLORS
+from ervla.envs.tabletop.catalog import CATALOG, COLORS
 
 log = logging.getLogger(__name__)
 

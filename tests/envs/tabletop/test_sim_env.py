@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import ervla.sim as sim
+import ervla.envs.tabletop as sim
 
 
 def test_observations_match_the_spaces():

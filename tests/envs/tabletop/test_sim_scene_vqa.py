@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ervla.data.vqa import VqaCorpus
-from ervla.sim.vqa import SceneVqaArgs, build_scene_vqa, grid_box
+from ervla.envs.tabletop.vqa import SceneVqaArgs, build_scene_vqa, grid_box
 
 BOX = re.compile(r"\[(\d+), (\d+), (\d+), (\d+)\]")
 
@@ -27,7 +27,7 @@ def test_grid_box_scales_x_by_width_and_clips():
 
 
 def test_scene_boxes_contain_the_projected_object_centre_and_layouts_vary(tmp_path):
-    from ervla.sim.env import EnvConfig, TabletopEnv
+    from ervla.envs.tabletop.env import EnvConfig, TabletopEnv
 
     args = SceneVqaArgs(tasks="clearing/basic/red_can", scenes=3, seed=200_000, out=tmp_path / "vqa")
     counts = build_scene_vqa(args)

@@ -19,11 +19,11 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ervla.sim.tasks import FAMILIES, TIERS, TaskSpec, tier_tasks
+from ervla.envs.tabletop.tasks import FAMILIES, TIERS, TaskSpec, tier_tasks
 
 if TYPE_CHECKING:  # the simulator itself loads on first use (this module is the CLI's argument type)
     from ervla.data.episode import Episode
-    from ervla.sim.env import TabletopEnv
+    from ervla.envs.tabletop.env import TabletopEnv
 
 log = logging.getLogger(__name__)
 RETRY_SEED_STRIDE = 1_000_003  # attempt k of episode seed s uses s + k * stride (far from other episodes)
@@ -71,7 +71,7 @@ def args_tasks(args: GenerateArgs) -> tuple[TaskSpec, ...]:
     """The tasks a generation run cycles through: `args.tasks` if given, else family x tier."""
     if not args.tasks:
         return selected_tasks(args.family, args.tier)
-    from ervla.sim.tasks import resolve_tasks
+    from ervla.envs.tabletop.tasks import resolve_tasks
 
     found: list[TaskSpec] = []
     for name in (n.strip() for n in args.tasks.split(",") if n.strip()):
@@ -96,8 +96,8 @@ def _init_worker() -> None:
 
 
 def _env_for(args: GenerateArgs) -> TabletopEnv:
-    from ervla.sim.env import EnvConfig, TabletopEnv
-    from ervla.sim.perturb import Perturbations
+    from ervla.envs.tabletop.env import EnvConfig, TabletopEnv
+    from ervla.envs.tabletop.perturb import Perturbations
 
     global _ENV, _ENV_KEY
     key = (args.image_size, args.perturbations, args.shadows, args.layout_spread, args.tasks)
@@ -118,8 +118,8 @@ def _env_for(args: GenerateArgs) -> TabletopEnv:
 def demonstrate(args: GenerateArgs, index: int) -> Episode:
     """Episode `index` of a generation run: a successful, validated expert demonstration."""
     from ervla.data.episode import validate
-    from ervla.sim.expert import ExpertConfig
-    from ervla.sim.record import RecordConfig, rollout_expert
+    from ervla.envs.tabletop.expert import ExpertConfig
+    from ervla.envs.tabletop.record import RecordConfig, rollout_expert
 
     tasks = args_tasks(args)
     task = tasks[index % len(tasks)]
@@ -153,7 +153,7 @@ def demonstrate(args: GenerateArgs, index: int) -> Episode:
 
 # --- driver side -------------------------------------------------------------------------------------
 def _check(args: GenerateArgs) -> None:
-    from ervla.sim.perturb import Perturbations
+    from ervla.envs.tabletop.perturb import Perturbations
 
     if args.episodes < 1:
         raise ValueError(f"episodes is {args.episodes}; generate at least 1")
@@ -162,7 +162,8 @@ def _check(args: GenerateArgs) -> None:
     if Perturbations.parse(args.perturbations).camera > 0:
         raise ValueError(
             "perturbations: 'camera' cannot be written to one LeRobot dataset (it stores one static "
-            "calibration per camera); evaluate camera perturbations online with ervla.sim.make instead"
+            "calibration per camera); evaluate camera perturbations online with ervla.envs.tabletop.make "
+            "instead"
         )
     if not args_tasks(args):
         raise ValueError(f"tasks={args.tasks!r} selects no task; see `ervla sim tasks`")
@@ -205,8 +206,8 @@ def _episodes(args: GenerateArgs, bar) -> Iterator[Episode]:
 def generate(args: GenerateArgs) -> Path:
     """Write `args.episodes` expert demonstrations as a LeRobot v3 dataset at `args.out`; returns the path."""
     from ervla.data.lerobot import write_lerobot_dataset
+    from ervla.envs.tabletop.record import ROBOT_TYPE
     from ervla.progress import progress_bar
-    from ervla.sim.record import ROBOT_TYPE
 
     _check(args)
     args = replace(args, out=Path(args.out), image_size=tuple(args.image_size))

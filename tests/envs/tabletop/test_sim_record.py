@@ -6,10 +6,10 @@ import json
 
 import numpy as np
 
-import ervla.sim as sim
+import ervla.envs.tabletop as sim
 from ervla.data.episode import find_problems
-from ervla.sim.record import RecordConfig
-from ervla.sim.render import boxes_from_mask
+from ervla.envs.tabletop.record import RecordConfig
+from ervla.envs.tabletop.render import boxes_from_mask
 
 
 def test_recorded_episode_validates_with_calibration(drawer_episode):

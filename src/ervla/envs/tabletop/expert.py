@@ -9,8 +9,8 @@ grasp and release, gripper transitions while still). Per episode the expert draw
 heights, arc heights and sideways bulges, pause lengths and grasp yaw from its "expert" random stream,
 and adds a small temporally-correlated tremor, so no two demonstrations move alike.
 
-Output per step: a 7-D EE-delta action (see `ervla.sim.world`) plus the current subtask label, which the
-recorder stores as ground-truth segments.
+Output per step: a 7-D EE-delta action (see `ervla.envs.tabletop.world`) plus the current subtask label, which
+the recorder stores as ground-truth segments.
 """
 
 from __future__ import annotations
@@ -24,9 +24,9 @@ from itertools import pairwise
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from ervla.sim.goals import TaskInstance, where
-from ervla.sim.perturb import stream
-from ervla.sim.scene import DRAWERS
+from ervla.envs.tabletop.goals import TaskInstance, where
+from ervla.envs.tabletop.perturb import stream
+from ervla.envs.tabletop.scene import DRAWERS
 
 log = logging.getLogger(__name__)
 R_TOP = Rotation.from_euler("xyz", (np.pi, 0.0, 0.0))  # top-down: jaws pointing at the table

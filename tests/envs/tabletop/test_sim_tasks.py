@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import pytest
 
-import ervla.sim as sim
-from ervla.sim.catalog import CATALOG
-from ervla.sim.layout import sample_episode
-from ervla.sim.perturb import Perturbations
-from ervla.sim.tasks import TASKS, resolve_tasks, tier_tasks
+import ervla.envs.tabletop as sim
+from ervla.envs.tabletop.catalog import CATALOG
+from ervla.envs.tabletop.layout import sample_episode
+from ervla.envs.tabletop.perturb import Perturbations
+from ervla.envs.tabletop.tasks import TASKS, resolve_tasks, tier_tasks
 
 
 def test_five_instructions_per_family_and_tier():

@@ -18,9 +18,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ervla.data.episode import Arm, Camera, Episode, ee_action_spec
-from ervla.sim.expert import ExpertConfig, ScriptedExpert
-from ervla.sim.perturb import stream
-from ervla.sim.render import boxes_from_mask
+from ervla.envs.tabletop.expert import ExpertConfig, ScriptedExpert
+from ervla.envs.tabletop.perturb import stream
+from ervla.envs.tabletop.render import boxes_from_mask
 
 log = logging.getLogger(__name__)
 ROBOT_TYPE = "ervla_tabletop_gripper"
@@ -110,7 +110,7 @@ class Recorder:
         fps = env.config.control.control_hz
         setup = env.setup
         meta = {
-            "source": "ervla.sim",
+            "source": "ervla.sim",  # the on-disk tag of simulator episodes (the package's name before envs/)
             "robot_type": ROBOT_TYPE,
             "task_id": setup.task.spec.task_id,
             "family": setup.task.spec.family,

@@ -31,7 +31,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ervla.sim.scene import Appearance, CameraPose
+from ervla.envs.tabletop.scene import Appearance, CameraPose
 
 AXES = ("camera", "robot_init", "language", "lighting", "table", "noise", "layout")
 

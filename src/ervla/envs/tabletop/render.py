@@ -1,7 +1,7 @@
 """Offscreen rendering of the scene's cameras: RGB, per-entity segmentation, depth, and GT boxes.
 
-`MUJOCO_GL` must name a headless backend before `mujoco` is first imported; `ervla.sim` defaults it to
-"egl" (OSMesa also works: `MUJOCO_GL=osmesa`). Shadows and reflections are off by default: on a CPU
+`MUJOCO_GL` must name a headless backend before `mujoco` is first imported; `ervla.envs.tabletop` defaults it
+to "egl" (OSMesa also works: `MUJOCO_GL=osmesa`). Shadows and reflections are off by default: on a CPU
 renderer they cost ~5x the rest of the frame and the policy does not need them.
 """
 

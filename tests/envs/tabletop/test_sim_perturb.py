@@ -7,11 +7,11 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-import ervla.sim as sim
-from ervla.sim.layout import sample_episode
-from ervla.sim.perturb import AXES, Perturbations, paraphrase, stream
-from ervla.sim.scene import Appearance, SceneLayout
-from ervla.sim.tasks import TASKS
+import ervla.envs.tabletop as sim
+from ervla.envs.tabletop.layout import sample_episode
+from ervla.envs.tabletop.perturb import AXES, Perturbations, paraphrase, stream
+from ervla.envs.tabletop.scene import Appearance, SceneLayout
+from ervla.envs.tabletop.tasks import TASKS
 
 SPEC = TASKS["clearing/distractors/can_among_fruit_bottles"]
 LIGHT = {"light_dir", "light_diffuse", "ambient", "headlight"}

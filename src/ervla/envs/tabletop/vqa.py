@@ -58,7 +58,7 @@ def scene_questions(
 ) -> list[tuple[str, str]]:
     """Per-view entity-id masks -> [(question, "[x1, y1, x2, y2]")] for every movable object visible."""
     from ervla.annotate.ground import display_name
-    from ervla.sim.render import boxes_from_mask
+    from ervla.envs.tabletop.render import boxes_from_mask
 
     qa = []
     for view, seg in segmentation.items():
@@ -77,9 +77,9 @@ def build_scene_vqa(args: SceneVqaArgs) -> dict[str, int]:
     """Write `args.scenes` records (images of every view + their box questions) to `args.out`, whole and
     atomically. Returns counts {"scenes", "records", "samples", "empty"} (empty: scenes where no object
     was visible enough to ask about; they are not written)."""
+    from ervla.envs.tabletop.env import EnvConfig, TabletopEnv
+    from ervla.envs.tabletop.perturb import Perturbations
     from ervla.progress import progress_bar
-    from ervla.sim.env import EnvConfig, TabletopEnv
-    from ervla.sim.perturb import Perturbations
 
     if args.scenes < 1:
         raise ValueError(f"scenes={args.scenes}; use >= 1")

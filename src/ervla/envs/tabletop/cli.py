@@ -8,8 +8,8 @@ from typing import Annotated
 
 import tyro
 
-from ervla.sim.generate import GenerateArgs
-from ervla.sim.vqa import SceneVqaArgs
+from ervla.envs.tabletop.generate import GenerateArgs
+from ervla.envs.tabletop.vqa import SceneVqaArgs
 
 log = logging.getLogger(__name__)
 
@@ -49,11 +49,11 @@ def run_sim(args: SimArgs) -> int:
         print_tasks(args.command.tasks)
         return 0
     if isinstance(args.command, SceneVqaArgs):
-        from ervla.sim.vqa import build_scene_vqa
+        from ervla.envs.tabletop.vqa import build_scene_vqa
 
         build_scene_vqa(args.command)
         return 0
-    from ervla.sim.generate import generate
+    from ervla.envs.tabletop.generate import generate
 
     log.info("wrote %s", generate(args.command))
     return 0
@@ -64,7 +64,7 @@ def print_tasks(name: str) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from ervla.sim.tasks import resolve_tasks
+    from ervla.envs.tabletop.tasks import resolve_tasks
 
     try:
         tasks = resolve_tasks(name)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-import ervla.sim as sim
+import ervla.envs.tabletop as sim
 from ervla.geometry import project_points
 
 IMAGE_SIZE = (96, 128)  # non-square: MuJoCo's fovy is vertical, which K must honour

@@ -8,7 +8,7 @@ from itertools import pairwise
 import numpy as np
 import pytest
 
-import ervla.sim as sim
+import ervla.envs.tabletop as sim
 
 
 @pytest.mark.parametrize("family", sim.FAMILIES)

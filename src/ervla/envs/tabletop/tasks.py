@@ -6,7 +6,7 @@ function or spatial references), "long_horizon" (several objects and receptacles
 code: what to spawn (tag queries with counts), which objects must end where (goals), and which must stay
 on the table. Targets are resolved against the sampled scene, so "the object that is not a fruit" is
 whichever object the seed put there. Success and progress are computed from simulator state in
-`ervla.sim.goals`.
+`ervla.envs.tabletop.goals`.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from ervla.sim.catalog import ObjectKind
+from ervla.envs.tabletop.catalog import ObjectKind
 
 Family = Literal["drawer", "clearing"]
 Tier = Literal["basic", "distractors", "semantic", "long_horizon"]
@@ -26,7 +26,7 @@ Select = Literal["all", "leftmost", "rightmost"]
 
 @dataclass(frozen=True)
 class Query:
-    """Selects object kinds by semantic tags (see `ervla.sim.catalog`)."""
+    """Selects object kinds by semantic tags (see `ervla.envs.tabletop.catalog`)."""
 
     all_of: frozenset[str] = frozenset()  # the kind must carry every one of these tags
     none_of: frozenset[str] = frozenset()  # ... and none of these
@@ -61,7 +61,7 @@ class Goal:
 class TaskSpec:
     """One instruction of the suite."""
 
-    task_id: str  # "<family>/<tier>/<slug>", the name `ervla.sim.make` accepts
+    task_id: str  # "<family>/<tier>/<slug>", the name `ervla.envs.tabletop.make` accepts
     instruction: str  # the canonical instruction (paraphrased only under the language perturbation)
     spawns: tuple[Spawn, ...]  # what is on the table (the goals' targets and the tier's distractors)
     goals: tuple[Goal, ...]  # where objects must end

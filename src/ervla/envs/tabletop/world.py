@@ -20,9 +20,9 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ervla.envs.tabletop.catalog import ObjectKind, object_kind
+from ervla.envs.tabletop.scene import CAMERAS, DRAWERS, SceneConfig, SceneLayout, build_mjcf
 from ervla.geometry import intrinsics_from_fovy, opengl_to_opencv, pose_matrix
-from ervla.sim.catalog import ObjectKind, object_kind
-from ervla.sim.scene import CAMERAS, DRAWERS, SceneConfig, SceneLayout, build_mjcf
 
 Vec3 = tuple[float, float, float]
 ACTION_DIM = 7

@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ervla.envs.tabletop.catalog import ObjectKind, object_kind
 from ervla.geometry import look_at
-from ervla.sim.catalog import ObjectKind, object_kind
 
 Vec3 = tuple[float, float, float]
 DRAWER_WALL_T = 0.006  # thickness of a drawer's inner walls (m)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-import ervla.sim as sim
-from ervla.sim.record import RecordConfig
+import ervla.envs.tabletop as sim
+from ervla.envs.tabletop.record import RecordConfig
 
 # Non-square images exercise the intrinsics convention (MuJoCo's fovy is vertical).
 IMAGE_SIZE = (96, 128)

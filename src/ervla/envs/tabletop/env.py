@@ -1,4 +1,4 @@
-"""The gymnasium environment: `ervla.sim.make(task, perturbations=..., seed=...)`.
+"""The gymnasium environment: `ervla.envs.tabletop.make(task, perturbations=..., seed=...)`.
 
 Observation (a dict):
   "images":  {camera: (H, W, 3) uint8} for each rendered camera ("front", "side", "wrist")
@@ -11,7 +11,8 @@ Observation (a dict):
              +pi and -pi dozens of times per episode, which a policy has to learn around.
   optionally "segmentation" {camera: (H, W) int16 entity ids} and "depth" {camera: (H, W) float32 m}
 Action: (7,) float32 EE deltas [dx, dy, dz, droll, dpitch, dyaw, gripper]; units and limits in
-`ervla.sim.world`. Reward is 1 on success, else 0; `terminated` on success, `truncated` at the step budget.
+`ervla.envs.tabletop.world`. Reward is 1 on success, else 0; `terminated` on success, `truncated` at the
+step budget.
 info: "success", "progress", "subtasks", "instruction", "task_id", "episode_seed", "step".
 
 Determinism: `reset(seed=s)` starts episode s exactly (same objects, layout, perturbations, frames);
@@ -31,15 +32,15 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from ervla.envs.tabletop import perturb
+from ervla.envs.tabletop.goals import GoalTracker
+from ervla.envs.tabletop.layout import EpisodeSetup, sample_episode
+from ervla.envs.tabletop.perturb import Perturbations, stream
+from ervla.envs.tabletop.render import CameraRig
+from ervla.envs.tabletop.scene import CAMERAS, SceneConfig
+from ervla.envs.tabletop.tasks import TASKS, TaskSpec, resolve_tasks
+from ervla.envs.tabletop.world import ControlConfig, World
 from ervla.geometry import matrix_to_rotation
-from ervla.sim import perturb
-from ervla.sim.goals import GoalTracker
-from ervla.sim.layout import EpisodeSetup, sample_episode
-from ervla.sim.perturb import Perturbations, stream
-from ervla.sim.render import CameraRig
-from ervla.sim.scene import CAMERAS, SceneConfig
-from ervla.sim.tasks import TASKS, TaskSpec, resolve_tasks
-from ervla.sim.world import ControlConfig, World
 
 log = logging.getLogger(__name__)
 

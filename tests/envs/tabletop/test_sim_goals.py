@@ -5,10 +5,10 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from ervla.sim.goals import GoalTracker, where
-from ervla.sim.layout import sample_episode
-from ervla.sim.tasks import TASKS
-from ervla.sim.world import World
+from ervla.envs.tabletop.goals import GoalTracker, where
+from ervla.envs.tabletop.layout import sample_episode
+from ervla.envs.tabletop.tasks import TASKS
+from ervla.envs.tabletop.world import World
 
 
 def _teleport(world: World, name: str, xyz) -> None:

@@ -8,7 +8,7 @@ import pytest
 
 from ervla.data.episode import find_problems
 from ervla.data.lerobot import LeRobotSource
-from ervla.sim.generate import GenerateArgs, generate
+from ervla.envs.tabletop.generate import GenerateArgs, generate
 
 
 def _files(root: Path) -> dict[str, bytes]:

@@ -11,12 +11,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ervla.sim import perturb
-from ervla.sim.catalog import CATALOG, ObjectKind
-from ervla.sim.goals import TaskInstance, resolve_instance
-from ervla.sim.perturb import Perturbations, stream
-from ervla.sim.scene import Appearance, PlacedObject, SceneConfig, SceneLayout
-from ervla.sim.tasks import TaskSpec
+from ervla.envs.tabletop import perturb
+from ervla.envs.tabletop.catalog import CATALOG, ObjectKind
+from ervla.envs.tabletop.goals import TaskInstance, resolve_instance
+from ervla.envs.tabletop.perturb import Perturbations, stream
+from ervla.envs.tabletop.scene import Appearance, PlacedObject, SceneConfig, SceneLayout
+from ervla.envs.tabletop.tasks import TaskSpec
 
 OBJECT_REGION = ((0.22, 0.56), (-0.30, 0.16))  # x and y range of object centres on the table (m)
 GRASP_CLEARANCE = 0.035  # free space kept between neighbouring objects for the fingers (m)

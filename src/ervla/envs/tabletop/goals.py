@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ervla.sim.catalog import object_kind
-from ervla.sim.scene import DRAWERS, TABLE_CENTRE_X, PlacedObject
-from ervla.sim.tasks import TaskSpec
+from ervla.envs.tabletop.catalog import object_kind
+from ervla.envs.tabletop.scene import DRAWERS, TABLE_CENTRE_X, PlacedObject
+from ervla.envs.tabletop.tasks import TaskSpec
 
 SETTLED_SPEED = 0.08  # m/s: a target still falling or rolling faster than this does not count yet
 OPENED = 0.08  # m: a drawer pulled out this far counts as opened

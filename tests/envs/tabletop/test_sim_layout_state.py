@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import ervla.sim as sim
+import ervla.envs.tabletop as sim
+from ervla.envs.tabletop.layout import OBJECT_REGION, sample_episode
+from ervla.envs.tabletop.tasks import TASKS
 from ervla.geometry import matrix_to_rotation
-from ervla.sim.layout import OBJECT_REGION, sample_episode
-from ervla.sim.tasks import TASKS
 
 
 def _poses(task: str, seed: int, spread: float):
@@ -62,7 +62,7 @@ def test_full_spread_keeps_the_suite_layouts():
 def test_state_is_continuous_rot6d():
     """A top-down gripper sits at |axis-angle| = pi, where one axis-angle dim flips sign between +pi and
     -pi; the rot6d state does not jump while the gripper turns."""
-    from ervla.sim.expert import ExpertConfig, ScriptedExpert
+    from ervla.envs.tabletop.expert import ExpertConfig, ScriptedExpert
 
     env = sim.make("clearing/basic/red_can", render_images=False)
     obs, _ = env.reset(seed=2)
@@ -83,7 +83,7 @@ def test_state_is_continuous_rot6d():
 
 def test_expert_seed_fixes_the_demonstration_style():
     """expert_seed: every episode of a fixed layout replays one motion style; without it styles differ."""
-    from ervla.sim.record import rollout_expert
+    from ervla.envs.tabletop.record import rollout_expert
 
     env = sim.make("clearing/basic/red_can", render_images=False, layout_spread=0.0)
 
@@ -101,8 +101,8 @@ def test_expert_seed_fixes_the_demonstration_style():
 def test_action_noise_perturbs_execution_but_records_the_expert(monkeypatch):
     """DART: executed TCP motion = expert action + correlated noise (std ~ action_noise); the expert's own
     action is what a demonstration stores, and it still succeeds; one style, two seeds -> two paths."""
-    from ervla.sim import record as rec_mod
-    from ervla.sim.expert import ScriptedExpert
+    from ervla.envs.tabletop import record as rec_mod
+    from ervla.envs.tabletop.expert import ScriptedExpert
 
     env = sim.make("clearing/basic/red_can", render_images=False, layout_spread=0.0)
     labels, executed = [], []
