@@ -27,7 +27,7 @@ def run_libero_eval(args) -> int:
     from ervla.eval.args import load_policy, output_dir, policy_settings, split_list, total_episodes_line
     from ervla.eval.libero.env import CAMERAS
     from ervla.eval.libero.expert import LiberoExpertPolicy
-    from ervla.eval.libero.protocol import LiberoEvalConfig, evaluate_libero
+    from ervla.eval.libero.protocol import LiberoEvalConfig, evaluate_libero, record_folder
     from ervla.eval.protocol import benchmark_protocol, protocol_line
     from ervla.eval.report import format_summary, write_report
     from ervla.paths import files_of, remove_leftovers
@@ -75,11 +75,8 @@ def run_libero_eval(args) -> int:
     if not args.expert and args.num_envs > 1:
         raise ValueError("--num-envs > 1 with a checkpoint: LIBERO workers share one policy; use 1")
     log.info("LIBERO: %s (step caps by suite)", total_episodes_line(cfg.episodes, len(tasks)))
-    records = out / "episodes"  # each finished episode at once: a killed run rerun continues from them
-    if args.overwrite and records.is_dir():
-        import shutil
-
-        shutil.rmtree(records)  # --overwrite starts afresh: the earlier run's episodes are not resumed
+    # each finished episode at once: a killed run rerun continues from them (--overwrite starts afresh)
+    records = record_folder(out, args.overwrite)
     result = evaluate_libero(policy, cfg, record_dir=records)
     skipped = [f"{t}: unsupported: {why}" for t, why in result.unsupported.items()]
     if not result.records:  # every task unsupported: nothing ran, so there is no report to write
