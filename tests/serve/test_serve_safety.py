@@ -670,3 +670,37 @@ def test_the_handshake_log_is_bounded_however_many_addresses_flood():
     assert 20 + counted == 5000 and "from 980 other address(es)" in lines[-1]
     hl.note("10.0.0.1", "HTTP 401 Unauthorized")  # a new window: the address has a line again
     assert lines[-1].startswith("refused a handshake from 10.0.0.1")
+
+
+def test_a_reset_with_an_episode_seed_gives_that_episode_its_own_noise(tiny_parts):
+    """Through the server every episode restarted the policy's seed (the same flow noise in every LIBERO-Plus
+    episode); a reset's episode_seed now seeds the episode as the in-process evaluator does."""
+    from ervla.policy import ErvlaPolicy, PolicyConfig
+
+    model, processor = tiny_parts
+    policy = ErvlaPolicy(model, processor, poisoned_stats(), cfg=PolicyConfig(seed=2, mode="no_cot"))
+    obs = good_obs(1, size=(32, 32))
+
+    def local(seed):
+        s = policy.new_session()
+        s.reset(episode_seed=seed)
+        return s.infer(obs)["actions"]
+
+    with (
+        PolicyServer(policy, port=0) as srv,
+        WebsocketClientPolicy("127.0.0.1", srv.port, connect_timeout_s=5) as c,
+    ):
+        got = {}
+        for seed in (5, 6, None, 5):
+            c.reset(episode_seed=seed)
+            got.setdefault(seed, []).append(c.infer(obs)["actions"])
+        for bad, why in ((True, "a bool"), (-1, "an int out of"), (2**63, "an int out of"),
+                         ("3", "a str"), (1.5, "a float")):  # fmt: skip
+            with pytest.raises(ServeError, match=f"episode_seed must be an int.*got {why}") as e:
+                c._request({"__control__": "reset", "episode_seed": bad})
+            assert e.value.field == "episode_seed"
+    np.testing.assert_array_equal(got[5][0], local(5))
+    np.testing.assert_array_equal(got[5][1], got[5][0])  # the same seed, the same episode
+    np.testing.assert_array_equal(got[6][0], local(6))
+    np.testing.assert_array_equal(got[None][0], local(None))  # no seed: the policy's own, as before
+    assert not np.array_equal(got[5][0], got[6][0]) and not np.array_equal(got[5][0], got[None][0])

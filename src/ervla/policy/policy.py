@@ -126,8 +126,10 @@ class PolicySession:
     def check_rtc(self, rtc: Any) -> tuple[np.ndarray, int]:
         return self.policy.check_rtc(rtc)
 
-    def reset(self) -> None:
-        self.episode.reset()
+    def reset(self, episode_seed: int | None = None) -> None:
+        """A new episode for this client; episode_seed as `ErvlaPolicy.reset` takes it (its own flow noise
+        per episode; None restarts the policy's seed)."""
+        self.episode = EpisodeState(self.policy._noise_seed(episode_seed))
 
 
 class ErvlaPolicy:

@@ -23,7 +23,9 @@ Protocol, one connection:
      quote client content beyond short key names, dtypes and shapes;
   4. ervla extension: the request {"__control__": "reset"} resets THIS connection's episode (CoT cache,
      refresh counter, noise generator) and is answered with {"reset": True, "server_timing": ...}; the
-     metadata lists it under "controls", so a client can tell an ervla server from an openpi one.
+     metadata lists it under "controls", so a client can tell an ervla server from an openpi one. An
+     optional "episode_seed" (an int in [0, 2**63)) gives the episode its own flow noise, as the in-process
+     evaluator seeds each episode; without it every episode restarts the policy's seed.
 
 Sessions: the model is shared; each connection gets its own episode state from `policy.new_session()`
 (an `ErvlaPolicy` has it). A policy without `new_session` is shared as it is (one episode for all).
@@ -58,6 +60,7 @@ import concurrent.futures
 import functools
 import hmac
 import http
+import inspect
 import json
 import logging
 import threading
@@ -324,6 +327,33 @@ class _DebugChatter(logging.LoggerAdapter):
 
     def log(self, level: int, msg: object, *args: Any, **kwargs: Any) -> None:
         super().log(logging.DEBUG if level == logging.INFO else level, msg, *args, **kwargs)
+
+
+MAX_EPISODE_SEED = 2**63 - 1  # a reset's episode_seed: a non-negative int64
+
+
+def episode_seed(request: Mapping[str, Any]) -> int | None:
+    """The optional "episode_seed" of a reset request: a non-negative int below 2**63 (a bool, float,
+    string or anything else is refused naming the field), or None when absent."""
+    seed = request.get("episode_seed")
+    if seed is None:
+        return None
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+        got = f"a {_tname(seed)}"  # the type only: client content is never quoted back
+    elif not 0 <= int(seed) <= MAX_EPISODE_SEED:
+        got = "an int out of that range"
+    else:
+        return int(seed)
+    raise RequestError("episode_seed", f"episode_seed must be an int in [0, 2**63) (the episode's own flow "
+                                       f"noise), got {got}")  # fmt: skip
+
+
+def reset_with_seed(policy: Any, seed: int | None) -> None:
+    """policy.reset(), handing over the episode seed when the policy takes one (as the evaluator does)."""
+    if seed is not None and "episode_seed" in inspect.signature(policy.reset).parameters:
+        policy.reset(episode_seed=seed)
+    else:
+        policy.reset()
 
 
 class _Session:
@@ -721,7 +751,8 @@ class PolicyServer:
                 raise RequestError(
                     CONTROL_KEY, f"unknown control {_name(control)}; supported: {list(CONTROLS)}"
                 )
-            self._model(t0, Job(session.policy.reset, cancelled=cancelled))  # in order with its inference
+            reset = functools.partial(reset_with_seed, session.policy, episode_seed(request))
+            self._model(t0, Job(reset, cancelled=cancelled))  # in order with its inference
             return {"reset": True}, 1
         obs = validate_observation(request, self.spec, self.limits, session.views)
         mode, stream = request_options(obs, session.policy)

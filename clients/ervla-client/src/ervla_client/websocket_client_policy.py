@@ -102,11 +102,16 @@ class WebsocketClientPolicy:
             return self._request(obs)
         return self._request({**obs, STREAM_COT_KEY: True}, on_cot)
 
-    def reset(self) -> None:
+    def reset(self, episode_seed: int | None = None) -> None:
         """Reset this session's episode (CoT cache, refresh counter, noise seed) on the server; a no-op if
-        the server has no reset control (an openpi server)."""
+        the server has no reset control (an openpi server). episode_seed (an int in [0, 2**63)) gives the
+        episode its own flow noise, as an in-process evaluation seeds each episode; None restarts the
+        server policy's seed, so every episode draws the same noise."""
         if "reset" in self._metadata.get("controls", ()):
-            self._request({CONTROL_KEY: "reset"})
+            request: dict = {CONTROL_KEY: "reset"}
+            if episode_seed is not None:
+                request["episode_seed"] = int(episode_seed)
+            self._request(request)
 
     def _request(self, payload: dict, on_cot: Callable[[str], None] | None = None) -> dict:
         frame = msgpack_numpy.packb(payload)

@@ -404,7 +404,9 @@ def run_task(
             o = start_episode(env, states[(first_init + j) % len(states)], name)
             for _ in range(SETTLE_STEPS):
                 o, *_ = env.step(NOOP)
-            client.reset()
+            # the episode's init state as its noise seed, as the in-process LIBERO evaluation seeds it:
+            # without it every episode would restart the server policy's seed and draw the same noise
+            client.reset(episode_seed=first_init + j)
             steps, queries, success, t0 = 0, 0, False, time.perf_counter()
             while steps < cap and not success:
                 req = observation(o, instruction, views, state)
