@@ -1,4 +1,5 @@
-"""`ervla eval`: evaluate a policy checkpoint (or the scripted expert) in the tabletop benchmark."""
+"""`ervla eval`: evaluate a policy checkpoint (or the scripted expert) in the tabletop benchmark (LIBERO and
+LIBERO-Plus hand over to `ervla.eval.libero`)."""
 
 from __future__ import annotations
 
@@ -40,8 +41,11 @@ def _run_eval(args: EvalArgs) -> int:
     set_inference_threads(args.threads, "ervla eval")
     libero = args.benchmark == "libero-plus" or is_libero_selector(args.tasks)
     args = with_benchmark_defaults(args, libero)
-    if libero and args.workers != 1:
-        raise ValueError(f"--workers {args.workers} applies to the tabletop; LIBERO uses --num-envs workers")
+    if args.benchmark == "libero-plus" and args.workers != 1:
+        raise ValueError(
+            f"--workers {args.workers} applies to the tabletop and LIBERO suites; LIBERO-Plus runs its "
+            "episodes through the policy server: drop --workers"
+        )
     if args.benchmark == "libero-plus":  # LIBERO-Plus through the policy server: ervla.eval.libero.plus
         from ervla.eval.libero.plus import run_libero_plus_eval
 

@@ -1,5 +1,6 @@
-"""Evaluation spread over workers: the episodes of one `EvalConfig` run in Ray tasks (a local Ray, or a
-cluster at an address) or local processes, each worker loading its own policy, and merge into one result.
+"""Evaluation spread over workers: the episodes of one tabletop `EvalConfig` (`evaluate_distributed`) or
+LIBERO `LiberoEvalConfig` (`evaluate_libero_distributed`) run in Ray tasks (a local Ray, or a cluster at an
+address) or local processes, each worker loading its own policy, and merge into one result.
 
 The full LIBERO protocol is ~13 h on 2 cores and LIBERO-Plus has 10,030 tasks, so episodes are the unit of
 work: each worker runs a shard of the job list and writes every finished episode's record at once into
@@ -71,16 +72,75 @@ class CheckpointView:
                    observation=spec, model=ModelFace(ERVLAConfig.load(folder / CONFIG_FILE)))  # fmt: skip
 
 
-def _run_shard(job: tuple[Any, EvalConfig, str, list[int], dict]) -> int:
-    """One worker: build the policy, run its episodes (records written as they finish, under the driver's
-    key) -> episodes run."""
+def split(todo: list[int], workers: int, contiguous: bool = False) -> list[list[int]]:
+    """`todo` (job indices) in at most `workers` non-empty shards: dealt round-robin (the tabletop: an env
+    per episode, so any mix balances), or in contiguous runs (LIBERO: a worker opens one env per task it
+    touches, ~2 GB and seconds each, so a run of a task's episodes shares one)."""
+    if contiguous:
+        n = len(todo)
+        parts = [todo[k * n // workers : (k + 1) * n // workers] for k in range(workers)]
+    else:
+        parts = [todo[k::workers] for k in range(workers)]
+    return [p for p in parts if p]
+
+
+def run_on_workers(
+    fn: Callable[[Any], tuple[int, Any]],
+    jobs: list[Any],
+    workers: int,
+    executor: str,
+    address: str | None,
+    total: int,
+) -> list[Any]:
+    """`fn` over `jobs` (one shard each) in `workers` Ray tasks ("ray": a local Ray started here with
+    `workers` CPUs, or the cluster at `address` joined) or local processes ("local"); fn(job) -> (episodes
+    it ran, payload); -> the payloads in the order the shards finished. The executor is closed on every
+    way out: a failing shard, or the driver interrupted, cancels the others (Ray's with force) and a Ray
+    started here shuts down with them; the LIBERO env processes die with their worker."""
+    from ervla.annotate.executors import make_executor
+
+    out: list[Any] = []
+    if not jobs:
+        return out
+    ex = make_executor(executor, workers, address)
+    try:
+        done = 0
+        for n, payload in ex.map_unordered(fn, jobs):
+            done += n
+            out.append(payload)
+            log.info("evaluation: %d of %d episodes done (%d workers)", done, total, len(jobs))
+    finally:
+        ex.close()
+    return out
+
+
+def _policy_of(source: Any) -> Any:
+    """A worker's policy: a policy class stays a per-episode / per-task factory; else source() loads it."""
     import torch
 
-    source, cfg, folder, indices, key = job
     torch.set_num_threads(1)  # one core per worker (the executor gives each one CPU)
-    policy = source if isinstance(source, type) else source()
-    evaluate(policy, cfg, record_dir=Path(folder), only=indices, policy_key=key)
-    return len(indices)
+    return source if isinstance(source, type) else source()
+
+
+def _run_shard(job: tuple[Any, EvalConfig, str, list[int], dict]) -> tuple[int, None]:
+    """One worker: build the policy, run its episodes (records written as they finish, under the driver's
+    key) -> (episodes run, None)."""
+    source, cfg, folder, indices, key = job
+    evaluate(_policy_of(source), cfg, record_dir=Path(folder), only=indices, policy_key=key)
+    return len(indices), None
+
+
+def _key_of(policy_source: Any, policy_key: Mapping[str, Any] | None) -> dict:
+    """The records' key of the policy the workers build: `policy_key`, or a policy class's name."""
+    if policy_key is None:
+        if not isinstance(policy_source, type):
+            raise ValueError(
+                f"evaluate_distributed({policy_source!r}) needs policy_key: the driver does not load the "
+                "policy, so give its identity for the records' key, e.g. checkpoint_identity(folder, cfg) "
+                "(ervla.eval.runner) for a checkpoint"
+            )
+        policy_key = policy_identity(policy_source)
+    return dict(policy_key)
 
 
 def evaluate_distributed(
@@ -100,37 +160,17 @@ def evaluate_distributed(
     `record_dir` are not run again.
     policy_key: the policy's identity in the records' key (`ervla.eval.runner.checkpoint_identity(folder,
     cfg)` for a checkpoint, what `ervla eval` passes); None is allowed for a policy class only (its name)."""
-    from ervla.annotate.executors import make_executor
-
     if workers < 1:
         raise ValueError(f"workers={workers}; use >= 1")
-    if policy_key is None:
-        if not isinstance(policy_source, type):
-            raise ValueError(
-                f"evaluate_distributed({policy_source!r}) needs policy_key: the driver does not load the "
-                "policy, so give its identity for the records' key, e.g. checkpoint_identity(folder, cfg) "
-                "(ervla.eval.runner) for a checkpoint"
-            )
-        policy_key = policy_identity(policy_source)
-    key = dict(policy_key)
+    key = _key_of(policy_source, policy_key)
     record_dir = Path(record_dir)
     record_dir.mkdir(parents=True, exist_ok=True)
     jobs = cfg.jobs()
     todo = [i for i, r in enumerate(recorded_episodes(record_dir, jobs, cfg, key)) if r is None]
-    shards = [todo[k::workers] for k in range(workers) if todo[k::workers]]
     shard_cfg = replace(cfg, progress=False)  # workers write no bars
     t0 = time.perf_counter()
-    if shards:
-        ex = make_executor(executor, workers, address)
-        try:
-            done = 0
-            for n in ex.map_unordered(
-                _run_shard, [(policy_source, shard_cfg, str(record_dir), s, key) for s in shards]
-            ):
-                done += n
-                log.info("evaluation: %d of %d episodes done (%d workers)", done, len(todo), len(shards))
-        finally:
-            ex.close()
+    shards = [(policy_source, shard_cfg, str(record_dir), s, key) for s in split(todo, workers)]
+    run_on_workers(_run_shard, shards, workers, executor, address, len(todo))
     records = recorded_episodes(record_dir, jobs, cfg, key)
     missing = [i for i, r in enumerate(records) if r is None]
     if missing:
@@ -138,3 +178,65 @@ def evaluate_distributed(
             f"{len(missing)} episode(s) have no record in {record_dir} after the workers ended"
         )
     return EvalResult(cfg, records=list(records), wall_s=time.perf_counter() - t0)
+
+
+def _run_libero_shard(job: tuple[Any, Any, str, list[int], dict]) -> tuple[int, dict[str, str]]:
+    """One LIBERO worker: build the policy (a checkpoint loads here, once; the scripted expert's class is
+    a factory per task), run its (task, episode) jobs with envs in the LIBERO venv, each record written as
+    it finishes under the driver's key -> (episodes run, {task id: why unsupported})."""
+    from ervla.eval.libero import protocol
+
+    source, cfg, folder, indices, key = job
+    result = protocol.evaluate_libero(
+        _policy_of(source), cfg, record_dir=Path(folder), only=indices, policy_key=key
+    )
+    return len(result.records), dict(result.unsupported)
+
+
+def evaluate_libero_distributed(
+    policy_source: Callable[[], Any] | type,
+    cfg: Any,
+    record_dir: Path,
+    workers: int = 2,
+    executor: str = "ray",
+    address: str | None = None,
+    policy_key: Mapping[str, Any] | None = None,
+) -> EvalResult:
+    """`ervla.eval.libero.protocol.evaluate_libero` over `workers` Ray tasks (or local processes), as
+    `evaluate_distributed` spreads the tabletop's: each worker loads the policy and runs a contiguous run
+    of the missing (task, episode) jobs, recording each finished episode in `record_dir` (shared; one file
+    per job, atomically); the driver reads the records back in job order into the one result, which equals
+    an in-process `evaluate_libero` of the same config and policy (its `unsupported` too). Episodes already
+    recorded are not run again, so a killed run rerun continues from them (with any worker count).
+
+    cfg: a `LiberoEvalConfig` (its `num_workers` env processes run inside each worker: >1 for factories
+    only, as in process). policy_source / policy_key: as `evaluate_distributed`'s (a checkpoint's key is
+    `checkpoint_identity(folder, cfg)`; the expert's class: its name)."""
+    from ervla.eval.libero.protocol import libero_records
+
+    if workers < 1:
+        raise ValueError(f"workers={workers}; use >= 1")
+    key = _key_of(policy_source, policy_key)
+    record_dir = Path(record_dir)
+    tasks = cfg.task_list()
+    n_ep = cfg.episodes
+    book = libero_records(tasks, cfg, None, record_dir, key)  # refuses another config's folder up front
+    todo = [i for i in range(len(book.keys)) if i not in book.done]
+    shard_cfg = replace(cfg, progress=False)  # workers write no bars
+    t0 = time.perf_counter()
+    shards = [(policy_source, shard_cfg, str(record_dir), s, key) for s in split(todo, workers, True)]
+    said: dict[str, str] = {}
+    for unsupported in run_on_workers(_run_libero_shard, shards, workers, executor, address, len(todo)):
+        said |= unsupported
+    book = libero_records(tasks, cfg, None, record_dir, key)
+    skipped = {ti for ti, t in enumerate(tasks) if t.task_id in said}
+    for i in [i for i in book.done if i // n_ep in skipped]:  # another worker's episodes of such a task
+        book.drop(i)  # (in process a task's are dropped together): a rerun asks the policy again
+    missing = [i for i in range(len(book.keys)) if i not in book.done and i // n_ep not in skipped]
+    if missing:
+        raise RuntimeError(
+            f"{len(missing)} LIBERO episode(s) have no record in {record_dir} after the workers ended"
+        )
+    result = EvalResult(cfg, records=book.records(), wall_s=time.perf_counter() - t0)
+    result.unsupported = {t.task_id: said[t.task_id] for t in tasks if t.task_id in said}
+    return result

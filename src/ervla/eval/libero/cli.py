@@ -8,6 +8,11 @@ state, --num-envs the number of env worker processes (~2 GB each), --image-size 
 tabletop-only flags (--perturbations, --max-steps per tier, --executor, --stall-steps, --references) are
 refused rather than ignored. Workers run in $ERVLA_LIBERO_PYTHON or the checkout's .libero/venv.
 
+--workers N spreads the episodes over N Ray tasks (a local Ray, or the cluster at --ray-address), each
+loading the policy and opening its own env workers (`ervla.eval.distributed.evaluate_libero_distributed`);
+the driver loads no weights (`CheckpointView` gives the report the checkpoint's settings) and merges the
+records into the report a --workers 1 run writes.
+
 Every finished episode is recorded in <out>/episodes/ at once (one file each, atomically, the tabletop's
 record format), so the same command rerun after a kill runs only the missing episodes and writes the
 uninterrupted report; records of another config or checkpoint there are refused by name (--overwrite
@@ -24,7 +29,15 @@ log = logging.getLogger(__name__)
 
 def run_libero_eval(args) -> int:
     """Evaluate `args` (an `ervla.eval.args.EvalArgs`) on LIBERO; returns the exit code."""
-    from ervla.eval.args import load_policy, output_dir, policy_settings, split_list, total_episodes_line
+    from ervla.eval.args import (
+        load_policy,
+        output_dir,
+        policy_config,
+        policy_settings,
+        split_list,
+        total_episodes_line,
+    )
+    from ervla.eval.distributed import CheckpointView
     from ervla.eval.libero.env import CAMERAS
     from ervla.eval.libero.expert import LiberoExpertPolicy
     from ervla.eval.libero.protocol import LiberoEvalConfig, evaluate_libero, record_folder
@@ -47,6 +60,12 @@ def run_libero_eval(args) -> int:
                 f"{flag} {value!r} does not apply to LIBERO suites; LIBERO-PRO perturbations are suites "
                 "(e.g. --tasks libero_object_lan): drop the flag"
             )
+    if args.workers < 1:
+        raise ValueError(f"--workers {args.workers}: use an integer >= 1")
+    if args.ray_address is not None and args.workers == 1:
+        raise ValueError(f"--ray-address {args.ray_address} runs --workers there; add --workers N (N > 1)")
+    if not args.expert and args.num_envs > 1:  # before any weight is read
+        raise ValueError("--num-envs > 1 with a checkpoint: LIBERO workers share one policy; use 1")
     if args.image_size[0] != args.image_size[1]:
         raise ValueError(f"--image-size {args.image_size[0]} {args.image_size[1]}: LIBERO cameras are square")
     max_steps = int(args.max_steps) if args.max_steps.strip() else None
@@ -71,13 +90,32 @@ def run_libero_eval(args) -> int:
         from dataclasses import replace
 
         cfg = replace(cfg, video_dir=out / "videos")
-    policy = LiberoExpertPolicy if args.expert else load_policy(args)
-    if not args.expert and args.num_envs > 1:
-        raise ValueError("--num-envs > 1 with a checkpoint: LIBERO workers share one policy; use 1")
+    if args.workers > 1:  # the workers load the policy; the driver reads the checkpoint's small files
+        policy = LiberoExpertPolicy if args.expert else CheckpointView.read(
+            args.checkpoint, policy_config(args), args.embodiment
+        )  # fmt: skip
+    else:
+        policy = LiberoExpertPolicy if args.expert else load_policy(args)
     log.info("LIBERO: %s (step caps by suite)", total_episodes_line(cfg.episodes, len(tasks)))
     # each finished episode at once: a killed run rerun continues from them (--overwrite starts afresh)
     records = record_folder(out, args.overwrite)
-    result = evaluate_libero(policy, cfg, record_dir=records)
+    if args.workers > 1:
+        import functools
+
+        from ervla.eval.distributed import evaluate_libero_distributed
+        from ervla.eval.runner import checkpoint_identity, policy_identity
+
+        # the loaded policy's `policy_identity`, from its files: a --workers 1 run's records resume here
+        key = policy_identity(policy) if args.expert else checkpoint_identity(
+            args.checkpoint, policy.cfg, args.embodiment
+        )  # fmt: skip
+        source = LiberoExpertPolicy if args.expert else functools.partial(load_policy, args)
+        log.info("%d Ray workers, each loading the policy and its own LIBERO envs", args.workers)
+        result = evaluate_libero_distributed(
+            source, cfg, records, args.workers, "ray", args.ray_address, policy_key=key
+        )
+    else:
+        result = evaluate_libero(policy, cfg, record_dir=records)
     skipped = [f"{t}: unsupported: {why}" for t, why in result.unsupported.items()]
     if not result.records:  # every task unsupported: nothing ran, so there is no report to write
         raise ValueError(f"none of the {len(tasks)} task(s) ran; " + "; ".join(skipped))

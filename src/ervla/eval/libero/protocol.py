@@ -196,13 +196,15 @@ def make_record(task: LiberoTask, episode: int, out: dict):
     return EpisodeRecord(**{k: v for k, v in kw.items() if k in known})
 
 
-def record_settings(cfg, policy) -> dict:
+def record_settings(cfg, policy, key=None) -> dict:
     """What a recorded LIBERO or LIBERO-Plus episode ran under: every `cfg` field that changes an episode
-    (not the progress bar, the worker count or the workers' interpreter path) and the acting policy."""
+    (not the progress bar, the worker count or the workers' interpreter path) and the acting policy (its
+    identity `key` where given, as the Ray driver, which loads no policy, gives it; else
+    `policy_identity(policy)`)."""
     d = cfg.to_dict()
     for k in ("progress", "num_workers", "python", "protocol"):
         d.pop(k, None)
-    return d | {"policy": policy_identity(policy)}
+    return d | {"policy": dict(key) if key is not None else policy_identity(policy)}
 
 
 def job_keys(tasks, cfg, digest: str) -> list[dict]:
@@ -271,7 +273,24 @@ def record_folder(out: Path, overwrite: bool) -> Path:
     return folder
 
 
-def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_factory=None, record_dir=None):
+def libero_records(tasks, cfg: LiberoEvalConfig, policy, record_dir, key=None) -> EpisodeRecords:
+    """The record book of an evaluation of `policy` (or of the policy named by `key`, its identity) on
+    `tasks` under `cfg`: the episodes already recorded in `record_dir`, each job's key (index ti *
+    episodes + j). A folder of another config or policy is refused here (ValueError)."""
+    from ervla.eval.runner import settings_digest
+
+    settings = record_settings(cfg, policy, key)
+    return EpisodeRecords(record_dir, job_keys(tasks, cfg, settings_digest(settings)), settings)
+
+
+def evaluate_libero(
+    policy,
+    cfg: LiberoEvalConfig = LiberoEvalConfig(),
+    env_factory=None,
+    record_dir=None,
+    policy_key=None,
+    only=None,
+):
     """Roll `policy` (a policy, or a factory `env -> policy`) out on every task x episode of `cfg`.
 
     A shared policy object needs num_workers=1 (it is reset between episodes); with several workers give a
@@ -282,30 +301,33 @@ def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_fact
     `ervla.eval.runner.write_episode_record`, as the tabletop's); episodes recorded there are not run again,
     so a killed evaluation rerun with the same config and policy continues where it stopped and gives the
     uninterrupted report. Records of another config or policy there are a ValueError naming the folder.
+    policy_key: the policy's identity in the records' key (None = `policy_identity(policy)`); the Ray
+    workers of `ervla.eval.distributed` give the driver's, so that their factories key as one policy.
+    only: run just these job indices (ti * episodes + j; a worker's shard); the result holds those.
     -> `ervla.eval.runner.EvalResult` (write it with `ervla.eval.report.write_report`).
     """
     from ervla.eval.libero.worker import LiberoWorkerEnv
-    from ervla.eval.runner import EvalResult, settings_digest
+    from ervla.eval.runner import EvalResult
 
     if is_policy_instance(policy) and cfg.num_workers > 1:
         raise ValueError("a shared policy object needs num_workers=1; pass a factory env -> policy instead")
     tasks = cfg.task_list()
     make = env_factory or (lambda t, c: LiberoWorkerEnv(t, c, python=cfg.python))
     n_ep = cfg.episodes
-    settings = record_settings(cfg, policy)
-    keys = job_keys(tasks, cfg, settings_digest(settings))
-    book = EpisodeRecords(record_dir, keys, settings)
+    book = libero_records(tasks, cfg, policy, record_dir, policy_key)
+    keys = book.keys
+    keep = set(range(len(keys))) if only is None else set(only)
     results: dict[tuple[int, int], Any] = {
-        divmod(i, n_ep): r for i, r in book.done.items()
+        divmod(i, n_ep): r for i, r in book.done.items() if i in keep
     }  # (task index, episode) -> record
     jobs: queue.Queue = queue.Queue()
     for ti in range(len(tasks)):
-        if any((ti, j) not in results for j in range(n_ep)):  # a finished task needs no env
-            jobs.put(ti)
+        if any((ti, j) not in results and ti * n_ep + j in keep for j in range(n_ep)):
+            jobs.put(ti)  # a finished task (or one outside this shard) needs no env
     unsupported: dict[str, str] = {}  # task id -> why its policy cannot attempt it
     errors: list[BaseException] = []
     lock = threading.Lock()
-    bar = _bar(len(keys) - len(results), cfg.progress)
+    bar = _bar(len(keep) - len(results), cfg.progress)
     t0 = time.perf_counter()
 
     def work() -> None:
@@ -319,7 +341,7 @@ def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_fact
             try:
                 pol = policy if is_policy_instance(policy) else policy(env)
                 for j in range(n_ep):
-                    if (ti, j) in results:  # recorded by an earlier, killed run
+                    if (ti, j) in results or ti * n_ep + j not in keep:  # recorded by a killed run
                         continue
                     vp = None
                     if cfg.save_videos:
@@ -342,7 +364,7 @@ def evaluate_libero(policy, cfg: LiberoEvalConfig = LiberoEvalConfig(), env_fact
                         del results[k]
                         book.drop(ti * n_ep + k[1])  # a rerun asks the policy again, as this run did
                     if bar is not None:
-                        bar.update(n_ep - len(done))
+                        bar.update(sum(ti * n_ep + j in keep for j in range(n_ep)) - len(done))
             except BaseException as e:
                 errors.append(e)
             finally:
