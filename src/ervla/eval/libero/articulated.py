@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ervla.eval.libero.panda import FINGER_REACH, POS_SCALE, servo
+from ervla.eval.libero.panda import FINGER_REACH, POS_SCALE, PhaseExpert, servo
 
 log = logging.getLogger(__name__)
 
@@ -98,7 +98,7 @@ def is_closed(art: dict, margin: float = 0.0) -> bool:
     return q > min(art["close_range"]) + margin
 
 
-class TurnOnExpert:
+class TurnOnExpert(PhaseExpert):
     """One episode of turning a knob on (see the module docstring); reads priv["articulations"].
 
     `target` overrides the config's angle: a hinged door pushed shut (the microwave) is the same push,
@@ -116,7 +116,7 @@ class TurnOnExpert:
         self.R_goal = np.asarray(priv["ee_rot"])
         self._aim(arts[0], 0.0)
         self.retries_left = config.retries
-        self.phase, self.t, self.done = "approach", 0, False
+        self._start()
 
     def _aim(self, art: dict, tall: float) -> None:
         """Pick the box to push (`lever`) and the pusher's circle round the axis, from the joint's state."""
@@ -140,12 +140,8 @@ class TurnOnExpert:
         a, e, _ = servo(priv, goal, self.R_goal, self.cfg.gain, speed, 1.0)  # closed: a compact pusher
         return a, e
 
-    def _next(self, phase: str) -> None:
-        self.phase, self.t = phase, 0
-
     def act(self, priv: dict) -> np.ndarray:
-        c = self.cfg
-        self.t += 1
+        c = self._step()
         art = priv["articulations"][self.name][0]
         top = lever(art, self.k)[2]
         pos = np.asarray(priv["ee_pos"])
@@ -217,7 +213,7 @@ class DrawerConfig:
     push_tilt: float = 0.4  # close: the hand tilted this far from upright, fingertips towards the push (rad)
 
 
-class DrawerExpert:
+class DrawerExpert(PhaseExpert):
     """Open or close a drawer (a slide joint); `mode` is "open" or "close".
 
     Open: the hand turns horizontal, fingers pointing into the drawer's front and closing vertically (the
@@ -256,7 +252,7 @@ class DrawerExpert:
             k = k / max(np.linalg.norm(k), 1e-9)
             rot = Rotation.from_rotvec(config.push_tilt * k) * rot
         self.R_goal = rot.as_matrix() @ self.R0
-        self.phase, self.t, self.done = "approach", 0, False
+        self._start()
 
     def _handle(self, art: dict) -> tuple[np.ndarray, float]:
         """(centre (3,) of the moving body's geom farthest along the opening direction, its front)."""
@@ -268,12 +264,8 @@ class DrawerExpert:
     def _move(self, priv, goal, speed=None, grip=-1.0):
         return servo(priv, goal, self.R_goal, self.cfg.gain, speed or self.cfg.max_speed, grip)
 
-    def _next(self, phase: str) -> None:
-        self.phase, self.t = phase, 0
-
     def act(self, priv: dict) -> np.ndarray:
-        c = self.cfg
-        self.t += 1
+        c = self._step()
         art = priv["articulations"][self.name][0]
         h, front = self._handle(art)
         pos = np.asarray(priv["ee_pos"])

@@ -29,6 +29,7 @@ from ervla.eval.libero.panda import (
     HAND_HALF_ACROSS,
     HAND_HALF_ALONG,
     OPEN_WIDTH,
+    PhaseExpert,
     servo,
 )
 from ervla.eval.libero.protocol import UnsupportedTask
@@ -275,7 +276,7 @@ def _wrap_half(a: float) -> float:
     return float((a + np.pi / 2) % np.pi - np.pi / 2)
 
 
-class LiberoExpert:
+class LiberoExpert(PhaseExpert):
     """One episode's scripted pick-and-place; `act(priv)` -> (7,) action, `done` when finished.
 
     `priv` is `LiberoEnv.privileged()`; the first one should carry "obstacles" for the grasp plan.
@@ -302,7 +303,7 @@ class LiberoExpert:
         self._plan(priv)
 
     def _plan(self, priv: dict) -> None:
-        self.phase, self.t, self.done = "approach", 0, False
+        self._start()
         self.grasp = plan_grasp({**priv, "obstacles": self.obstacles}, self.obj, self.cfg)
         _, v, _ = self.grasp.world(priv["objects"][self.obj])
         fx = np.asarray(priv["finger_axis"])[:2]
@@ -366,9 +367,6 @@ class LiberoExpert:
         a, e, _ = servo(priv, goal, self.R_goal, self.cfg.gain, self.cfg.max_speed, grip)
         return a, e
 
-    def _next(self, phase: str) -> None:
-        self.phase, self.t = phase, 0
-
     def _retry(self, priv: dict, why: str) -> bool:
         if self.retries_left <= 0:
             return False
@@ -378,8 +376,7 @@ class LiberoExpert:
         return True
 
     def act(self, priv: dict) -> np.ndarray:
-        c = self.cfg
-        self.t += 1
+        c = self._step()
         box = priv["objects"][self.obj]
         body, lo, hi = np.asarray(box["pos"]), float(box["lo"][2]), float(box["hi"][2])
         gxy, _, grasp_z = self.grasp.world(box)

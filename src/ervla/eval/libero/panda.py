@@ -1,6 +1,6 @@
 """The Panda arm as LIBERO drives it (robosuite 1.4, OSC_POSE): controller scales and the hand's
-geometry around the grip site, and the servo step, shared by the scripted experts (`expert`, `articulated`,
-`push`)."""
+geometry around the grip site, the servo step and the phase machine (`PhaseExpert`), shared by the
+scripted experts (`expert`, `articulated`, `push`)."""
 
 from __future__ import annotations
 
@@ -32,3 +32,23 @@ def servo(
     a[3:6] = np.clip(rv / ROT_SCALE * gain, -1.0, 1.0)
     a[6] = grip
     return a, float(np.linalg.norm(err)), float(np.linalg.norm(rv))
+
+
+class PhaseExpert:
+    """The state machine every scripted LIBERO expert runs (`expert`, `articulated`, `push`): its `phase`,
+    the steps `t` spent in it, `done`; subclasses hold a `cfg` and call `_step()` first in `act`."""
+
+    phase: str = "approach"
+    t: int = 0
+    done: bool = False
+
+    def _start(self, phase: str = "approach") -> None:
+        self.phase, self.t, self.done = phase, 0, False
+
+    def _next(self, phase: str) -> None:
+        self.phase, self.t = phase, 0
+
+    def _step(self):
+        """One more step in the current phase; -> the expert's config."""
+        self.t += 1
+        return self.cfg

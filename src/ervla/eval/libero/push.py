@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ervla.eval.libero.panda import FINGER_REACH, OPEN_WIDTH, POS_SCALE, servo
+from ervla.eval.libero.panda import FINGER_REACH, OPEN_WIDTH, POS_SCALE, PhaseExpert, servo
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +50,7 @@ def pushable(box: dict, target_is_region: bool) -> bool:
     return bool(target_is_region and size[2] < 0.03 and min(size[0], size[1]) > OPEN_WIDTH - 0.01)
 
 
-class PushExpert:
+class PushExpert(PhaseExpert):
     """One episode's push of `obj` to the xy point `target` (see the module docstring)."""
 
     def __init__(self, priv: dict, obj: str, target_xy, config: PushConfig = PushConfig()):
@@ -70,7 +70,7 @@ class PushExpert:
         own = [np.asarray(c) for c, o in zip(obs["corners"], obs["owner"], strict=True) if o == obj]
         self.floor = min(float(c[:, 2].max()) for c in own) if own else float(b["lo"][2])
         self.retries_left = config.retries
-        self.phase, self.t, self.done = "approach", 0, False
+        self._start()
 
     def _geometry(self, priv) -> tuple[np.ndarray, np.ndarray, float, float, float]:
         """(object origin xy, push direction u, object radius in xy, pushing z of the grip site, top z)."""
@@ -88,12 +88,8 @@ class PushExpert:
         a, e, _ = servo(priv, goal, self.R_goal, c.gain, cap or c.max_speed, 1.0)  # closed: a compact pusher
         return a, e
 
-    def _next(self, phase: str) -> None:
-        self.phase, self.t = phase, 0
-
     def act(self, priv: dict) -> np.ndarray:
-        c = self.cfg
-        self.t += 1
+        c = self._step()
         pos = np.asarray(priv["ee_pos"])
         p, u, radius, z_push, top = self._geometry(priv)
         start = p - u * c.behind
