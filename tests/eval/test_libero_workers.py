@@ -205,7 +205,7 @@ def _report(out) -> dict:
 
 
 def test_libero_over_workers_loads_no_weights_in_the_driver_and_reports_as_one_process(
-    libero_policy_dir, tmp_path, env, ray, guarded_weights
+    libero_policy_dir, tmp_path, monkeypatch, env, ray, guarded_weights
 ):
     """--checkpoint C --workers 2: the driver (whose from_pretrained raises) hands each worker a policy
     source and the records' key; each worker loads the weights once and runs 3 contiguous jobs (one task,
@@ -213,10 +213,16 @@ def test_libero_over_workers_loads_no_weights_in_the_driver_and_reports_as_one_p
     continues under --workers 2: the keys of the two ways agree."""
     from ervla.cli import main
 
+    def task_list(cfg):  # the driver's list travels with the shards: no worker lists the tasks again
+        assert ray["driver"], "a worker listed the tasks (a LIBERO venv process each)"
+        return TASKS
+
+    monkeypatch.setattr(lp.LiberoEvalConfig, "task_list", task_list)
     ckpt = ["--checkpoint", str(libero_policy_dir)]
     assert main(_argv(tmp_path / "ray", *ckpt, "--workers", "2", "--ray-address", "auto")) == 0
     assert len(guarded_weights) == 2 and ray["calls"] == [("ray", 2, "auto")] and ray["closed"] == 1
     assert ray["shards"] == [[0, 1, 2], [3, 4, 5]]
+    monkeypatch.setattr(lp.LiberoEvalConfig, "task_list", lambda self: TASKS)
     ray["driver"] = False  # a --workers 1 run loads the policy itself
     assert main(_argv(tmp_path / "one", *ckpt)) == 0
     ray["driver"] = True

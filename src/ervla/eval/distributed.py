@@ -180,15 +180,15 @@ def evaluate_distributed(
     return EvalResult(cfg, records=list(records), wall_s=time.perf_counter() - t0)
 
 
-def _run_libero_shard(job: tuple[Any, Any, str, list[int], dict]) -> tuple[int, dict[str, str]]:
+def _run_libero_shard(job: tuple[Any, Any, str, list[int], dict, tuple]) -> tuple[int, dict[str, str]]:
     """One LIBERO worker: build the policy (a checkpoint loads here, once; the scripted expert's class is
     a factory per task), run its (task, episode) jobs with envs in the LIBERO venv, each record written as
     it finishes under the driver's key -> (episodes run, {task id: why unsupported})."""
     from ervla.eval.libero import protocol
 
-    source, cfg, folder, indices, key = job
+    source, cfg, folder, indices, key, tasks = job
     result = protocol.evaluate_libero(
-        _policy_of(source), cfg, record_dir=Path(folder), only=indices, policy_key=key
+        _policy_of(source), cfg, record_dir=Path(folder), only=indices, policy_key=key, tasks=tasks
     )
     return len(result.records), dict(result.unsupported)
 
@@ -224,7 +224,8 @@ def evaluate_libero_distributed(
     todo = [i for i in range(len(book.keys)) if i not in book.done]
     shard_cfg = replace(cfg, progress=False)  # workers write no bars
     t0 = time.perf_counter()
-    shards = [(policy_source, shard_cfg, str(record_dir), s, key) for s in split(todo, workers, True)]
+    folder = str(record_dir)  # the driver's task list travels with each shard: no worker lists them again
+    shards = [(policy_source, shard_cfg, folder, s, key, tasks) for s in split(todo, workers, True)]
     said: dict[str, str] = {}
     for unsupported in run_on_workers(_run_libero_shard, shards, workers, executor, address, len(todo)):
         said |= unsupported

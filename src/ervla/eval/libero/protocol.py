@@ -290,6 +290,7 @@ def evaluate_libero(
     record_dir=None,
     policy_key=None,
     only=None,
+    tasks=None,
 ):
     """Roll `policy` (a policy, or a factory `env -> policy`) out on every task x episode of `cfg`.
 
@@ -304,6 +305,7 @@ def evaluate_libero(
     policy_key: the policy's identity in the records' key (None = `policy_identity(policy)`); the Ray
     workers of `ervla.eval.distributed` give the driver's, so that their factories key as one policy.
     only: run just these job indices (ti * episodes + j; a worker's shard); the result holds those.
+    tasks: `cfg.task_list()` as the caller resolved it (the Ray driver's, so no worker lists them again).
     -> `ervla.eval.runner.EvalResult` (write it with `ervla.eval.report.write_report`).
     """
     from ervla.eval.libero.worker import LiberoWorkerEnv
@@ -311,7 +313,7 @@ def evaluate_libero(
 
     if is_policy_instance(policy) and cfg.num_workers > 1:
         raise ValueError("a shared policy object needs num_workers=1; pass a factory env -> policy instead")
-    tasks = cfg.task_list()
+    tasks = cfg.task_list() if tasks is None else tuple(tasks)
     make = env_factory or (lambda t, c: LiberoWorkerEnv(t, c, python=cfg.python))
     n_ep = cfg.episodes
     book = libero_records(tasks, cfg, policy, record_dir, policy_key)
