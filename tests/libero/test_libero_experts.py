@@ -244,3 +244,61 @@ def test_an_object_too_wide_for_a_drawer_below_a_handle_is_lowered_beside_the_ha
     xy, gap = slot([floor, front, back, handle])
     assert 0.12 < xy[1] < 0.14  # towards the front wall, as far from the handle as from it
     assert abs((0.181 - (xy[1] + 0.054)) - (xy[1] - 0.054 - 0.08)) < 0.011
+
+
+def _microwave() -> list[np.ndarray]:
+    """libero_10/9's microwave: a cavity 0.944-1.088 high behind an opening at y = 0.252 facing -y, walls
+    left, right and behind, a 2 cm ceiling slab over it."""
+    return [
+        _corners([-0.152, 0.252, 0.92], [0.055, 0.42, 0.944]),  # floor
+        _corners([-0.152, 0.252, 1.088], [0.055, 0.421, 1.107]),  # ceiling
+        _corners([-0.181, 0.252, 0.92], [-0.152, 0.451, 1.107]),  # left wall
+        _corners([0.055, 0.252, 0.92], [0.164, 0.451, 1.107]),  # right wall
+        _corners([-0.152, 0.421, 0.92], [0.055, 0.451, 1.107]),  # back wall
+    ]
+
+
+def _mug(handle_dy: float) -> tuple[dict, list[np.ndarray]]:
+    """A 10.5 cm cup 10.3 cm tall at the origin with rim pieces ending at its top and a handle bar ending
+    1.7 cm below it, `handle_dy` out along y."""
+    rim = [_corners([0.047 * np.cos(a) - 0.008, 0.047 * np.sin(a) - 0.008, 0.916],
+                    [0.047 * np.cos(a) + 0.008, 0.047 * np.sin(a) + 0.008, 1.003])
+           for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)]  # fmt: skip
+    y0, y1 = sorted((handle_dy, handle_dy - np.sign(handle_dy) * 0.009))
+    bar = _corners([-0.009, y0, 0.927], [0.008, y1, 0.986])
+    parts = [*rim, bar]
+    lo, hi = np.min(parts, axis=(0, 1)), np.max(parts, axis=(0, 1))
+    return _box(lo, hi), parts
+
+
+def test_a_mug_goes_into_the_microwave_by_a_handle_pointing_out_of_it():
+    from ervla.eval.libero import insert
+
+    region = {"pos": np.array([-0.008, 0.35, 1.016]), "size": np.array([0.12, 0.084, 0.08]), "parent": "mw"}
+    oven = _microwave()
+
+    def scene(dy):
+        mug, parts = _mug(dy)
+        priv = _priv([["in", "mug", "heat"]], objects={"mug": mug}, regions={"heat": region})
+        owners = ["mw"] * len(oven) + ["mug"] * len(parts)
+        priv["obstacles"] = {"corners": np.stack(oven + parts), "owner": owners}
+        return priv
+
+    for dy, out in ((-0.088, True), (0.088, False)):
+        priv = scene(dy)
+        cav = insert.cavity(priv, "heat", 0.944)
+        np.testing.assert_allclose(cav["u_in"], [0.0, 1.0])  # in through the open side, +y
+        assert cav["ceiling"] == pytest.approx(1.088) and cav["front"] == pytest.approx(0.252)
+        side = np.array([-cav["u_in"][1], cav["u_in"][0]])
+        assert (cav["middle"] * side)[0] == pytest.approx(-0.0485)  # the opening's middle in x
+        h = insert.outward_handle(priv, "mug", cav["u_in"])
+        assert (h is not None) == out  # a handle pointing into the microwave cannot be held there
+    # the expert holds the handle top-down, pads over its upper part; slid in until the hand's front (3.5 cm
+    # ahead of the grip site) is `margin` short of the ceiling's edge, the cup's origin is inside the region
+    priv = scene(-0.088)
+    cav = insert.cavity(priv, "heat", 0.944)
+    e = insert.InsertExpert(priv, "mug", 0.944, cav, insert.outward_handle(priv, "mug", cav["u_in"]))
+    assert e.g[1] < -0.079 and 0.986 - 0.016 < e.g[2] < 0.986
+    deepest = cav["front"] - insert.InsertConfig().margin - 0.035
+    assert deepest + 0.0835 > region["pos"][1] - region["size"][1]
+    assert region["pos"][1] - region["size"][1] > cav["front"]  # the region starts inside the opening

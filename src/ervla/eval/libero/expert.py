@@ -507,6 +507,14 @@ def make_expert(priv: dict, config: LiberoExpertConfig = LiberoExpertConfig(), o
     knobs = [g[1] for g in priv["goal"] if len(g) == 2 and g[0].lower() == "turnon"]
     if knobs:
         return articulated.TurnOnExpert(priv, knobs[0])
+    if g and len(g) == 3 and op == "in" and g[1] in priv["objects"] and g[2] in priv.get("regions", {}):
+        from ervla.eval.libero.insert import InsertExpert, cavity, outward_handle
+
+        floor = inner_floor(priv, g[2])
+        cav = cavity(priv, g[2], floor) if floor is not False else None
+        handle = outward_handle(priv, g[1], cav["u_in"]) if cav is not None else None
+        if handle is not None:  # into a microwave by a handle pointing out of it
+            return InsertExpert(priv, g[1], floor, cav, handle)
     if g and len(g) == 3 and op == "on" and g[1] in priv["objects"] and g[2] in priv.get("regions", {}):
         from ervla.eval.libero.push import PushExpert, pushable
 
