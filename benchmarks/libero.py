@@ -35,14 +35,15 @@ miss scenes/lights/ ...; background: ...; layout: K of N tasks build here, the r
 (`--plus --plus-tasks 3 --suites libero_object,libero_goal`, 1188 s): libero_object 18/18, libero_goal
 15/15 (in both, layout's three were samples of one base task; the pick now spreads them over base tasks).
 
-Measured 2026-12-24 (one core shared with other jobs), init states 0-1 (`--suites <suite> --inits 2
---speed-steps 0`), with the moka pot pinched by its lid's knob, two objects for one region placed apart, the
-bowl lowered into the open drawer beside the handle above it, the drawer close pushed with the hand tilted
-and a stalled knob push retried on the button's bar: libero_10 18/20 = 90% (328 s; 10/9, the mug into the
-microwave, 0/2), libero_goal 18/20 = 90% (89 s; goal/3, open the top drawer and put the bowl inside, 0/2).
-Before them the same day: libero_goal 18/20, libero_10 12/20 (the two moka pot tasks, the bowl in the bottom
-drawer and the mug in the microwave 0/2 each). Per task and the causes of the failures: docs/libero.md.
-Earlier (2026-12-15): libero_object 60/60 and libero_spatial 60/60 (inits 0-5).
+Measured 2026-12-24 (one core shared with other jobs), init states 0-1 (`--suites libero_10,libero_goal
+--inits 2 --speed-steps 0`), with the moka pot pinched by its lid's knob, two objects for one region placed
+apart, the bowl lowered into the open drawer beside the handle above it, the drawer close pushed with the
+hand tilted, a stalled knob push retried on the button's bar and the mug put into the microwave by its
+handle (e10094d): libero_10 20/20 = 100% (116 s), libero_goal 18/20 = 90% (84 s; goal/3, open the top drawer
+and put the bowl inside, 0/2). Before them the same day: libero_goal 18/20, libero_10 12/20 (the two moka pot
+tasks, the bowl in the bottom drawer and the mug in the microwave 0/2 each). Every run, per task and the
+causes of the failures: docs/libero.md. Earlier (2026-12-15): libero_object 60/60 and libero_spatial 60/60
+(inits 0-5).
 """
 
 from __future__ import annotations
