@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 class InsertConfig:
     """Geometry and gains of the insertion."""
 
-    grasp_depth: float = 0.009  # grip site this far below the handle's top (the pads span 1.2 cm below to 0.4 above it)
+    grasp_depth: float = 0.009  # grip site this far below the handle's top (pads: 1.2 cm under, 0.4 over it)
     approach: float = 0.08  # grip site this far above the grasp before descending (m)
     lift: float = 0.012  # carried object's bottom this far above the cavity's floor (m)
     outside: float = 0.03  # object's near edge this far in front of the opening before sliding in (m)
