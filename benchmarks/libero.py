@@ -9,7 +9,7 @@ the scripted expert (privileged object poses, no rendering) from init states 0..
 settle steps and step caps; the official protocol is 50 init states per task (hours on 2 CPU cores). The
 speed part steps one task with two 128x128 cameras for `--speed-steps` random-free no-op-ish actions, with
 the floor reflections on (as reported numbers must be) and off (development), and prints the ratio.
-Envs run in worker processes (`ervla.eval.libero.worker`) in .libero/venv (scripts/setup_libero.sh).
+Envs run in worker processes (`ervla.envs.libero.worker`) in .libero/venv (scripts/setup_libero.sh).
 Other suites: `--suites libero_goal,libero_10`; a task whose goal no expert handles (a TurnOff, a hinged
 door to open) is listed as "unsupported: <reason>", counted apart from the success rate, and the run goes
 on; the exit code is 1 only when no task ran at all. Each suite's table is headed by the report's protocol
@@ -56,9 +56,9 @@ import numpy as np
 
 
 def _expert_success(suite: str, tasks: str, inits: int) -> list[dict]:
-    from ervla.eval.libero.expert import LiberoExpertPolicy
+    from ervla.envs.libero.expert import LiberoExpertPolicy
+    from ervla.envs.libero.worker import resolve_tasks_anywhere
     from ervla.eval.libero.protocol import LiberoEvalConfig, evaluate_libero
-    from ervla.eval.libero.worker import resolve_tasks_anywhere
 
     sel = f"{suite}/{tasks}" if tasks else suite
     t0 = time.perf_counter()
@@ -119,8 +119,8 @@ def _plus_families() -> tuple[str, ...]:
 
 
 def _speed(task_sel: str, steps: int) -> None:
-    from ervla.eval.libero.env import LiberoEnvConfig
-    from ervla.eval.libero.worker import LiberoWorkerEnv, resolve_tasks_anywhere
+    from ervla.envs.libero.env import LiberoEnvConfig
+    from ervla.envs.libero.worker import LiberoWorkerEnv, resolve_tasks_anywhere
 
     task = resolve_tasks_anywhere(task_sel)[0]
     rates = {}
@@ -160,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         suites = [x.strip() for x in args.suites.split(",") if x.strip()]
         ran = sum(_plus_expert(x, args.plus_tasks, args.plus_out) for x in suites)
         return 0 if ran else 1
-    from ervla.eval.libero.worker import default_python
+    from ervla.envs.libero.worker import default_python
 
     print(f"LIBERO benchmark (workers: {default_python()})")
     ran = 0  # episodes that ran, over every suite

@@ -9,7 +9,7 @@
 Stages (each cached under --out; delete its folder or pass --fresh to rerun it):
   1. record:   the scripted expert (privileged object poses) runs init states 0..demos-1 of every task with
                agentview + wrist rendered; successful rollouts are written as calibrated LeRobot folders
-               (`ervla.eval.libero.record`, one folder per scene calibration) -> <out>/demos
+               (`ervla.envs.libero.record`, one folder per scene calibration) -> <out>/demos
   2. annotate: `ervla.annotate` on each folder with require_calibration (every frame gets a gripper label
                from the scene's K, T) -> <folder>/annotations/ecot
   3. convert:  frames + annotations -> training shards, state as LIBERO's env gives it (eef pos, axis-angle,
@@ -53,8 +53,8 @@ EMBODIMENT = "libero"
 
 def record(out: Path, tasks: str, demos: int, image_size: int) -> dict:
     """Stage 1 -> rollouts.json's summary (cached when it exists)."""
-    from ervla.eval.libero.env import LiberoEnvConfig
-    from ervla.eval.libero.record import record_expert_demos, write_libero_demos
+    from ervla.envs.libero.env import LiberoEnvConfig
+    from ervla.envs.libero.record import record_expert_demos, write_libero_demos
     from ervla.io_utils import atomic_write_text
 
     done = out / "rollouts.json"
@@ -186,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     times: dict[str, float] = {}
 
     rec = record(args.out / "demos", args.tasks, args.demos, args.image_size)
-    # the recording's own wall time (also when cached; absent for demos written by `ervla.eval.libero.record`)
+    # the recording's own wall time (also when cached; absent for demos written by `ervla.envs.libero.record`)
     times["record"] = rec.get("wall_s", float("nan"))
     folders = [Path(f) for f in rec["folders"]]
     n_roll = len(rec["rollouts"])

@@ -325,7 +325,7 @@ def test_a_libero_study_evaluates_every_row_through_evaluate_libero(tmp_path, mo
     the snapping / clipping its checkpoint saved; study.json records LIBERO's protocol and the table ends
     with its line. LIBERO itself is faked here (its own tests run it)."""
     import ervla.eval.libero.protocol as lp
-    from ervla.eval.libero.suites import LiberoTask
+    from ervla.envs.libero.suites import LiberoTask
     from ervla.eval.runner import EvalResult
     from ervla.experiments.stages import build_sim_corpus
 
@@ -372,8 +372,8 @@ def test_a_libero_plus_study_evaluates_through_the_policy_server_call(tmp_path, 
     layout; the protocol is LIBERO-Plus's record (`plus_protocol`: the suite, the families run and those
     not, tasks per family, init states, image size, steps per query) with the checkpoint's fingerprint."""
     import ervla.eval.libero.plus as plus
+    from ervla.envs.libero.suites import LiberoTask
     from ervla.eval.libero.protocol import make_record
-    from ervla.eval.libero.suites import LiberoTask
     from ervla.eval.runner import EvalResult
     from ervla.experiments.stages import build_sim_corpus
 

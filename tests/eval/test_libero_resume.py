@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import ervla.eval.libero.protocol as lp
-from ervla.eval.libero.suites import LiberoTask
+from ervla.envs.libero.suites import LiberoTask
 
 TASKS = (
     LiberoTask("libero_object", 0, "pick_soup", "pick up the soup", "a.bddl", "a.npz"),
@@ -144,8 +144,8 @@ def test_a_record_folder_of_another_config_or_checkpoint_is_refused_by_name(tmp_
 def _cli(monkeypatch, factory: dict, policy=None):
     """`ervla eval` over the fake LIBERO: the env factory read from `factory` at each call; `policy` stands
     in for the loaded --checkpoint (else --expert gets a fake factory)."""
+    from ervla.envs.libero import expert
     from ervla.eval import args as eval_args
-    from ervla.eval.libero import expert
 
     class Expert(NoisyPolicy):  # the scripted expert's place: a factory env -> policy
         def __init__(self, env):

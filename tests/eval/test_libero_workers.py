@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import ervla.eval.libero.protocol as lp
-from ervla.eval.libero.suites import LiberoTask
+from ervla.envs.libero.suites import LiberoTask, UnsupportedTask
 
 TASKS = (
     LiberoTask("libero_object", 0, "pick_soup", "pick up the soup", "a.bddl", "a.npz"),
@@ -80,7 +80,7 @@ class FakeExpert:
 
     def __init__(self, env):
         if env.task.task_id in self.UNSUPPORTED:
-            raise lp.UnsupportedTask(f"no expert for {env.task.name}")
+            raise UnsupportedTask(f"no expert for {env.task.name}")
         self.rng = np.random.default_rng(0)
 
     def reset(self, episode_seed=None):
@@ -245,7 +245,7 @@ def test_a_distributed_libero_run_killed_after_k_episodes_and_rerun_gives_the_un
     """--expert --workers 2, killed in task 1's second episode (4 episodes recorded): the same command
     rerun runs only the 2 missing episodes and writes the report an uninterrupted --workers 1 run writes."""
     from ervla.cli import main
-    from ervla.eval.libero import expert
+    from ervla.envs.libero import expert
 
     monkeypatch.setattr(expert, "LiberoExpertPolicy", FakeExpert)
     assert main(_argv(tmp_path / "whole", "--expert")) == 0
@@ -268,7 +268,7 @@ def test_an_unsupported_task_over_workers_is_reported_as_in_one_process(tmp_path
     """A task the expert refuses (UnsupportedTask in a worker) is in the merged report's "unsupported",
     with no records, exactly as in a --workers 1 run; the other task's episodes are reported."""
     from ervla.cli import main
-    from ervla.eval.libero import expert
+    from ervla.envs.libero import expert
 
     monkeypatch.setattr(expert, "LiberoExpertPolicy", UnsupportedSecond)
     assert main(_argv(tmp_path / "one", "--expert")) == 0

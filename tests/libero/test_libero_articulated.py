@@ -24,7 +24,7 @@ def _priv(qpos: float, ee) -> dict:
 
 
 def test_lever_is_the_box_farthest_from_the_axis():
-    from ervla.eval.libero.articulated import lever
+    from ervla.envs.libero.articulated import lever
 
     p, r, top, k = lever(_priv(0.0, [0, 0, 1.2])["articulations"]["stove"][0])
     assert k == 1 and r == pytest.approx(0.04) and top == pytest.approx(0.93)
@@ -43,7 +43,7 @@ def _button() -> dict:
 
 
 def test_after_a_stall_the_push_goes_to_the_tall_bar_not_the_low_disc():
-    from ervla.eval.libero.articulated import TurnOnConfig, TurnOnExpert, lever
+    from ervla.envs.libero.articulated import TurnOnConfig, TurnOnExpert, lever
 
     art = _button()
     assert lever(art)[1] == pytest.approx(0.046)  # by centre: a disc piece (its 1.3 cm edge stalled at 0.47)
@@ -61,8 +61,8 @@ def test_after_a_stall_the_push_goes_to_the_tall_bar_not_the_low_disc():
 
 
 def test_knob_expert_starts_behind_the_lever_and_pushes_it_round():
-    from ervla.eval.libero.articulated import TurnOnExpert
-    from ervla.eval.libero.expert import make_expert
+    from ervla.envs.libero.articulated import TurnOnExpert
+    from ervla.envs.libero.expert import make_expert
 
     ex = make_expert(_priv(0.0, [0.0, 0.0, 1.2]))
     assert isinstance(ex, TurnOnExpert) and ex.phase == "approach"
@@ -81,7 +81,7 @@ def test_knob_expert_starts_behind_the_lever_and_pushes_it_round():
 
 
 def test_pick_and_place_goals_keep_the_pick_and_place_expert():
-    from ervla.eval.libero.expert import make_expert
+    from ervla.envs.libero.expert import make_expert
 
     with pytest.raises(ValueError, match=r"handle \(In\|On obj target\), \(Turnon knob\)"):
         make_expert({"goal": [["turnoff", "stove"]], "objects": {}})
@@ -104,8 +104,8 @@ class _GoalEnv:
 
 
 def test_several_goals_run_in_order_skipping_those_without_an_expert_or_already_done():
-    from ervla.eval.libero.articulated import TurnOnExpert
-    from ervla.eval.libero.expert import LiberoExpertPolicy
+    from ervla.envs.libero.articulated import TurnOnExpert
+    from ervla.envs.libero.expert import LiberoExpertPolicy
 
     goal = [["turnoff", "drawer"], ["turnon", "stove"], ["turnon", "stove2"]]
     env = _GoalEnv(goal, on={"turnon stove"})

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ervla.eval.libero.suites import libero_available
+from ervla.envs.libero.suites import libero_available
 
 pytestmark = [
     pytest.mark.libero,
@@ -25,8 +25,8 @@ def _nearest(mask: np.ndarray, uv: np.ndarray) -> float:
 def test_one_task_steps_with_images_state_calibration_and_success():
     import mujoco
 
-    from ervla.eval.libero.env import LiberoEnv, LiberoEnvConfig
-    from ervla.eval.libero.suites import resolve_tasks
+    from ervla.envs.libero.env import LiberoEnv, LiberoEnvConfig
+    from ervla.envs.libero.suites import resolve_tasks
     from ervla.geometry import project_points
 
     task = resolve_tasks("libero_object/0")[0]
@@ -64,7 +64,7 @@ def test_one_task_steps_with_images_state_calibration_and_success():
 
 
 def test_scripted_expert_solves_a_task_within_its_cap_in_a_worker():
-    from ervla.eval.libero.expert import LiberoExpertPolicy
+    from ervla.envs.libero.expert import LiberoExpertPolicy
     from ervla.eval.libero.protocol import LiberoEvalConfig, evaluate_libero
 
     cfg = LiberoEvalConfig(tasks="libero_object/0", episodes=1, render=False, progress=False)
@@ -78,10 +78,10 @@ def test_scripted_expert_solves_a_task_within_its_cap_in_a_worker():
 def test_recorded_rollout_writes_a_calibrated_lerobot_folder_with_gripper_labels(tmp_path):
     from ervla.annotate.project import project_episode
     from ervla.data.lerobot import LeRobotSource
-    from ervla.eval.libero.env import LiberoEnv, LiberoEnvConfig
-    from ervla.eval.libero.expert import LiberoExpertPolicy
-    from ervla.eval.libero.record import LiberoRecorder, write_libero_demos
-    from ervla.eval.libero.suites import resolve_tasks
+    from ervla.envs.libero.env import LiberoEnv, LiberoEnvConfig
+    from ervla.envs.libero.expert import LiberoExpertPolicy
+    from ervla.envs.libero.record import LiberoRecorder, write_libero_demos
+    from ervla.envs.libero.suites import resolve_tasks
 
     task = resolve_tasks("libero_object_lan/0")[0]
     env = LiberoEnv(task, LiberoEnvConfig(image_size=128))

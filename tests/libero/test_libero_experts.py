@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ervla.eval.libero import articulated, expert, push, suites
-from ervla.eval.libero.protocol import UnsupportedTask
+from ervla.envs.libero import articulated, expert, push, suites
+from ervla.envs.libero.suites import UnsupportedTask
 
 # LIBERO's wooden / white cabinet drawers: open below -0.14, closed above 0 (qpos decreases to open)
 CABINET = {"open_range": [-0.16, -0.14], "close_range": [0.0, 0.005]}
@@ -272,7 +272,7 @@ def _mug(handle_dy: float) -> tuple[dict, list[np.ndarray]]:
 
 
 def test_a_mug_goes_into_the_microwave_by_a_handle_pointing_out_of_it():
-    from ervla.eval.libero import insert
+    from ervla.envs.libero import insert
 
     region = {"pos": np.array([-0.008, 0.35, 1.016]), "size": np.array([0.12, 0.084, 0.08]), "parent": "mw"}
     oven = _microwave()

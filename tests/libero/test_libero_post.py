@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ervla.eval.libero.env import LiberoEnvConfig
+from ervla.envs.libero.env import LiberoEnvConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 VIEWS = ("agentview", "wrist")
@@ -40,8 +40,8 @@ class _Env:
 
 
 def _demos(n: int = 2, T: int = 16):
-    from ervla.eval.libero.record import LiberoRecorder
-    from ervla.eval.libero.suites import LiberoTask
+    from ervla.envs.libero.record import LiberoRecorder
+    from ervla.envs.libero.suites import LiberoTask
 
     task = LiberoTask("libero_object", 0, "pick", "pick up the soup", "x.bddl", "x.npz")
     rng = np.random.default_rng(0)
@@ -69,7 +69,7 @@ def _demos(n: int = 2, T: int = 16):
 
 
 def test_stages_give_a_policy_for_libero_observations(tmp_path):
-    from ervla.eval.libero.record import write_libero_demos
+    from ervla.envs.libero.record import write_libero_demos
     from ervla.policy import ErvlaPolicy
 
     lp = _bench()

@@ -12,10 +12,10 @@ import time
 import numpy as np
 import pytest
 
-from ervla.eval.libero.env import LiberoEnvConfig, quat2axisangle
-from ervla.eval.libero.expert import footprint
-from ervla.eval.libero.panda import OPEN_WIDTH
-from ervla.eval.libero.suites import STEP_CAPS, base_suite, is_libero_selector, variant
+from ervla.envs.libero.env import LiberoEnvConfig, quat2axisangle
+from ervla.envs.libero.expert import footprint
+from ervla.envs.libero.panda import OPEN_WIDTH
+from ervla.envs.libero.suites import STEP_CAPS, base_suite, is_libero_selector, variant
 
 
 def test_suites_map_to_base_caps_and_variants():
@@ -62,9 +62,9 @@ def test_env_config_refuses_bad_values_naming_the_field():
 
 
 def test_worker_answers_errors_and_exits_on_eof():
-    from ervla.eval.libero.worker import _read, _write
+    from ervla.envs.libero.worker import _read, _write
 
-    p = subprocess.Popen([sys.executable, "-m", "ervla.eval.libero.worker"], stdin=subprocess.PIPE,
+    p = subprocess.Popen([sys.executable, "-m", "ervla.envs.libero.worker"], stdin=subprocess.PIPE,
                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)  # fmt: skip
     _write(p.stdin, {"op": "reset", "seed": 0})
     reply = _read(p.stdout)
@@ -78,8 +78,8 @@ def test_worker_dies_with_its_parent():
     script = textwrap.dedent(
         """
         import subprocess, sys, time
-        from ervla.eval.libero.worker import preexec_die_with_parent
-        p = subprocess.Popen([sys.executable, "-m", "ervla.eval.libero.worker"], stdin=subprocess.PIPE,
+        from ervla.envs.libero.worker import preexec_die_with_parent
+        p = subprocess.Popen([sys.executable, "-m", "ervla.envs.libero.worker"], stdin=subprocess.PIPE,
                              stdout=subprocess.PIPE, preexec_fn=preexec_die_with_parent)
         print(p.pid, flush=True)
         time.sleep(60)
@@ -132,8 +132,8 @@ class _FakeEnv:
 def test_recorder_and_writer_keep_calibration_and_give_gripper_labels(tmp_path):
     from ervla.annotate.project import project_episode
     from ervla.data.lerobot import LeRobotSource
-    from ervla.eval.libero.record import LiberoRecorder, calibration_key, write_libero_demos
-    from ervla.eval.libero.suites import LiberoTask
+    from ervla.envs.libero.record import LiberoRecorder, calibration_key, write_libero_demos
+    from ervla.envs.libero.suites import LiberoTask
 
     task = LiberoTask("libero_object_lan", 0, "pick", "pick up the soup", "x.bddl", "x.npz")
     rec = LiberoRecorder(_FakeEnv())
@@ -185,7 +185,7 @@ def _box(center, half, yaw=0.0) -> dict:
 
 
 def test_rect_gaps_measure_separation_and_overlap():
-    from ervla.eval.libero.expert import rect_gaps
+    from ervla.envs.libero.expert import rect_gaps
 
     _, pts = _box([0.3, 0.0, 0.05], [0.05, 0.05, 0.05])
     far = rect_gaps(pts[None], np.zeros(2), np.array([1.0, 0.0]), 0.1, 0.02)
@@ -198,7 +198,7 @@ def test_rect_gaps_measure_separation_and_overlap():
 
 def test_grasp_plan_moves_the_hand_away_from_a_tall_neighbour():
     """The cream-cheese case of libero_object/1: the hand's long axis ran into the can beside it."""
-    from ervla.eval.libero.expert import plan_grasp
+    from ervla.envs.libero.expert import plan_grasp
 
     cheese, cheese_pts = _box([0.046, -0.103, 0.009], [0.041, 0.021, 0.009])
     can, can_pts = _box([0.1, -0.203, 0.038], [0.031, 0.031, 0.038])
@@ -215,7 +215,7 @@ def test_grasp_plan_moves_the_hand_away_from_a_tall_neighbour():
 
 
 def test_rim_grasp_takes_the_clear_side_of_a_bowl():
-    from ervla.eval.libero.expert import plan_grasp
+    from ervla.envs.libero.expert import plan_grasp
 
     bowl, _ = _box([0.0, 0.0, 0.925], [0.055, 0.055, 0.025])
     pieces = [  # the wall as 16 small boxes on a ring, like LIBERO's bowls

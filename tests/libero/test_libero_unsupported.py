@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from ervla.cli import main
-from ervla.eval.libero.suites import LiberoTask
+from ervla.envs.libero.suites import LiberoTask
 
 # task index -> goal predicates: 0 has no expert behaviour (TurnOff), 1 and 2 are run by a stand-in policy
 GOALS = {0: [["turnoff", "flat_stove"]], 1: [["on", "bowl", "plate"]], 2: [["on", "cup", "plate"]]}
@@ -69,14 +69,14 @@ class StandIn:
 
 @pytest.fixture
 def fake_libero(monkeypatch):
-    import ervla.eval.libero.expert
-    import ervla.eval.libero.worker
+    import ervla.envs.libero.expert
+    import ervla.envs.libero.worker
 
-    real = ervla.eval.libero.expert.LiberoExpertPolicy
-    monkeypatch.setattr(ervla.eval.libero.worker, "LiberoWorkerEnv", FakeEnv)
-    monkeypatch.setattr(ervla.eval.libero.worker, "resolve_tasks_anywhere", _tasks)
+    real = ervla.envs.libero.expert.LiberoExpertPolicy
+    monkeypatch.setattr(ervla.envs.libero.worker, "LiberoWorkerEnv", FakeEnv)
+    monkeypatch.setattr(ervla.envs.libero.worker, "resolve_tasks_anywhere", _tasks)
     # the real expert where it has no behaviour (so its own refusal is what is tested), a stand-in elsewhere
-    monkeypatch.setattr(ervla.eval.libero.expert, "LiberoExpertPolicy",
+    monkeypatch.setattr(ervla.envs.libero.expert, "LiberoExpertPolicy",
                         lambda env: real(env) if env.task.index == 0 else StandIn())  # fmt: skip
 
 
@@ -108,8 +108,8 @@ def test_nothing_ran_is_an_error_naming_why(fake_libero, tmp_path, capsys):
 
 
 def test_the_expert_names_an_unsupported_goal_as_such():
-    from ervla.eval.libero.expert import LiberoExpertPolicy
-    from ervla.eval.libero.protocol import UnsupportedTask
+    from ervla.envs.libero.expert import LiberoExpertPolicy
+    from ervla.envs.libero.suites import UnsupportedTask
 
     env = FakeEnv(_tasks("libero_goal/0")[0], None)
     with pytest.raises(UnsupportedTask, match=r"this task's goal is \[\['turnoff', 'flat_stove'\]\]"):

@@ -34,7 +34,7 @@ def run_eval(args: EvalArgs) -> int:
 
 
 def _run_eval(args: EvalArgs) -> int:
-    from ervla.eval.libero.suites import is_libero_selector
+    from ervla.envs.libero.suites import is_libero_selector
     from ervla.threads import set_inference_threads
 
     args = with_checkpoint_setting(args)  # a run folder / latest pointer; the trained-for defaults

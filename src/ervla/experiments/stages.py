@@ -193,7 +193,7 @@ def check_benchmark(args: EvalSettings, corpus: object) -> None:
     bench = benchmark_of(args)
     if bench == "tabletop":
         return
-    from ervla.eval.libero.suites import is_libero_selector
+    from ervla.envs.libero.suites import is_libero_selector
 
     if corpus is None:
         raise ValueError(

@@ -58,7 +58,7 @@ def bddl_table(root: Path) -> tuple[dict[str, set[str]], dict[str, Path]]:
 
 
 def main() -> None:
-    from ervla.eval.libero.suites import ensure_config_path
+    from ervla.envs.libero.suites import ensure_config_path
 
     ensure_config_path()
     import libero.libero as ll

@@ -29,6 +29,8 @@ log = logging.getLogger(__name__)
 
 def run_libero_eval(args) -> int:
     """Evaluate `args` (an `ervla.eval.args.EvalArgs`) on LIBERO; returns the exit code."""
+    from ervla.envs.libero.env import CAMERAS
+    from ervla.envs.libero.expert import LiberoExpertPolicy
     from ervla.eval.args import (
         load_policy,
         output_dir,
@@ -38,8 +40,6 @@ def run_libero_eval(args) -> int:
         total_episodes_line,
     )
     from ervla.eval.distributed import CheckpointView
-    from ervla.eval.libero.env import CAMERAS
-    from ervla.eval.libero.expert import LiberoExpertPolicy
     from ervla.eval.libero.protocol import LiberoEvalConfig, evaluate_libero, record_folder
     from ervla.eval.protocol import benchmark_protocol, protocol_line
     from ervla.eval.report import format_summary, write_report

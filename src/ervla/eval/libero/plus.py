@@ -315,7 +315,7 @@ def plus_python(explicit: str | None = None) -> str:
 
 
 class PlusExpertPolicy:
-    """The scripted LIBERO expert (`ervla.eval.libero.expert.LiberoExpertPolicy`) served to the LIBERO-Plus
+    """The scripted LIBERO expert (`ervla.envs.libero.expert.LiberoExpertPolicy`) served to the LIBERO-Plus
     client: it acts on the privileged state the client sends with each observation (`plus_client.
     privileged_state`, what `LiberoEnv.privileged()` gives in-process), one action per query. A task whose
     goal no expert handles raises `UnsupportedTask`, which the client records as unsupported."""
@@ -324,7 +324,7 @@ class PlusExpertPolicy:
     observation = None  # no spec: the server checks only the generic bounds
 
     def __init__(self) -> None:
-        from ervla.eval.libero.expert import LiberoExpertPolicy
+        from ervla.envs.libero.expert import LiberoExpertPolicy
 
         self._priv: dict | None = None
         self._expert = LiberoExpertPolicy(self)
@@ -389,8 +389,8 @@ def run_client(cfg: LiberoPlusEvalConfig, port: int, out_json: Path, jobs: PlusJ
     """Run plus_client.py against a server on `port` (a child that dies with this process), `jobs` keeping
     the record folder: it answers the client's task plan with the episodes recorded there and records each
     episode the client reports as it ends (`plus_client.MESSAGE_TAG` lines); -> the client's report."""
+    from ervla.envs.libero.worker import preexec_die_with_parent
     from ervla.eval.libero import plus_client
-    from ervla.eval.libero.worker import preexec_die_with_parent
 
     py = plus_python(cfg.python)
     cmd = [py, str(Path(plus_client.__file__).resolve()), "--port", str(port), "--suite", cfg.suite,

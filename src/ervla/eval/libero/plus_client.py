@@ -8,7 +8,7 @@ This file runs in LIBERO-Plus's own environment (scripts/setup_libero_plus.sh: n
 1.4.1), so it imports nothing from ervla, only the torch-free client package `ervla_client`
 (clients/ervla-client: numpy, msgpack, websockets), the same wire format the server imports;
 `ervla eval --benchmark libero-plus` puts it on the child's PYTHONPATH (run by hand:
-`PYTHONPATH=clients/ervla-client/src`). Observations are the ones `ervla.eval.libero.env.LiberoEnv`
+`PYTHONPATH=clients/ervla-client/src`). Observations are the ones `ervla.envs.libero.env.LiberoEnv`
 gives (pinhole-oriented agentview + wrist images, 7-D state [eef pos, axis-angle, gripper closure]);
 actions are (T, 7) OSC_POSE chunks.
 
@@ -276,21 +276,22 @@ def family_assets(index: AssetIndex, suite: str, names: list[str], families) -> 
 
 # --- the scripted expert's privileged state -----------------------------------------------------------------
 def scene_module():
-    """ervla's `eval/libero/scene.py` (numpy + mujoco only), loaded from beside this file: the client
-    imports no ervla package, and LiberoEnv.privileged() and this client share one geometry code."""
+    """ervla's `envs/libero/scene.py` (numpy + mujoco only), loaded by its path in this checkout: the
+    client imports no ervla package, and LiberoEnv.privileged() and this client share one geometry code."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("ervla_libero_scene", Path(__file__).with_name("scene.py"))
+    path = Path(__file__).resolve().parents[2] / "envs" / "libero" / "scene.py"  # eval/libero/ -> ervla/
+    spec = importlib.util.spec_from_file_location("ervla_libero_scene", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
 
 
-_ARTICULATION_GOALS = ("open", "close", "turnon", "turnoff")  # as ervla.eval.libero.env
+_ARTICULATION_GOALS = ("open", "close", "turnon", "turnoff")  # as ervla.envs.libero.env
 
 
 def privileged_state(env, o: dict, scene) -> dict:
-    """What `ervla.eval.libero.env.LiberoEnv.privileged(obstacles=True)` gives the scripted expert, from a
+    """What `ervla.envs.libero.env.LiberoEnv.privileged(obstacles=True)` gives the scripted expert, from a
     LIBERO-Plus env and its last observation: object boxes, goal regions, joints of what the goal opens or
     turns, every non-robot collision box, the EE pose and closure, the goal and which of it holds."""
     raw = env.env  # the bddl problem env under the wrapper

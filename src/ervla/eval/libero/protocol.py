@@ -29,9 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from ervla.eval.libero.env import LiberoEnvConfig
+from ervla.envs.libero.env import LiberoEnvConfig
+from ervla.envs.libero.suites import LiberoTask, UnsupportedTask
 from ervla.eval.libero.standards import STANDARD
-from ervla.eval.libero.suites import LiberoTask
 from ervla.eval.runner import (  # the tabletop loop's checks, episode reset, record files and key
     checked_actions,
     episode_outcome,
@@ -90,7 +90,7 @@ class LiberoEvalConfig:
 
     def task_list(self) -> tuple[LiberoTask, ...]:
         """The selected tasks (listed by a worker process when LIBERO is not installed here)."""
-        from ervla.eval.libero.worker import resolve_tasks_anywhere
+        from ervla.envs.libero.worker import resolve_tasks_anywhere
 
         return resolve_tasks_anywhere(self.tasks, self.python)
 
@@ -142,12 +142,6 @@ def protocol_line(protocol: dict) -> str:
 
 
 PolicyFactory = Callable[[Any], Any]  # env -> policy, called once per task and worker
-
-
-class UnsupportedTask(ValueError):
-    """A policy cannot attempt this task at all (the scripted expert has no behaviour for its goal, e.g.
-    a TurnOff or a hinged door to open): `evaluate_libero` reports the task as unsupported, with this
-    message as the reason, and goes on with the others."""
 
 
 def run_libero_episode(
@@ -308,7 +302,7 @@ def evaluate_libero(
     tasks: `cfg.task_list()` as the caller resolved it (the Ray driver's, so no worker lists them again).
     -> `ervla.eval.runner.EvalResult` (write it with `ervla.eval.report.write_report`).
     """
-    from ervla.eval.libero.worker import LiberoWorkerEnv
+    from ervla.envs.libero.worker import LiberoWorkerEnv
     from ervla.eval.runner import EvalResult
 
     if is_policy_instance(policy) and cfg.num_workers > 1:

@@ -8,7 +8,7 @@ Held by the outer bar of a handle that points out of the opening, the cup hangs 
 the hand stays in front of the ceiling's edge while the cup's body origin is inside the region. The expert
 pinches the handle's outermost box top-down (closing axis across the way in), lifts the object just above
 the cavity's floor, carries it in front of the opening, slides it in until the hand's front is `margin`
-short of the ceiling's edge, lets go and backs out. Same interface as `ervla.eval.libero.expert.LiberoExpert`:
+short of the ceiling's edge, lets go and backs out. Same interface as `ervla.envs.libero.expert.LiberoExpert`:
 `act(priv) -> (7,)`, `phase`, `done`.
 """
 
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ervla.eval.libero.panda import HAND_HALF_ACROSS, PhaseExpert, servo
+from ervla.envs.libero.panda import HAND_HALF_ACROSS, PhaseExpert, servo
 
 log = logging.getLogger(__name__)
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ervla.eval.libero.panda import (
+from ervla.envs.libero.panda import (
     FINGER_HALF_ACROSS,
     FINGER_REACH,
     HAND_BOTTOM,
@@ -32,7 +32,7 @@ from ervla.eval.libero.panda import (
     PhaseExpert,
     servo,
 )
-from ervla.eval.libero.protocol import UnsupportedTask
+from ervla.envs.libero.suites import UnsupportedTask
 
 log = logging.getLogger(__name__)
 
@@ -491,7 +491,7 @@ def make_expert(priv: dict, config: LiberoExpertConfig = LiberoExpertConfig(), o
     open or close (`articulated.DrawerExpert`), a hinged door to push shut (the knob's push, to the door's
     close threshold), a flat object too wide to grasp pushed to its region (`push.PushExpert`), else
     pick-and-place."""
-    from ervla.eval.libero import articulated
+    from ervla.envs.libero import articulated
 
     g = priv["goal"][0] if len(priv["goal"]) == 1 else None
     op = str(g[0]).lower() if g else ""
@@ -508,7 +508,7 @@ def make_expert(priv: dict, config: LiberoExpertConfig = LiberoExpertConfig(), o
     if knobs:
         return articulated.TurnOnExpert(priv, knobs[0])
     if g and len(g) == 3 and op == "in" and g[1] in priv["objects"] and g[2] in priv.get("regions", {}):
-        from ervla.eval.libero.insert import InsertExpert, cavity, outward_handle
+        from ervla.envs.libero.insert import InsertExpert, cavity, outward_handle
 
         floor = inner_floor(priv, g[2])
         cav = cavity(priv, g[2], floor) if floor is not False else None
@@ -516,7 +516,7 @@ def make_expert(priv: dict, config: LiberoExpertConfig = LiberoExpertConfig(), o
         if handle is not None:  # into a microwave by a handle pointing out of it
             return InsertExpert(priv, g[1], floor, cav, handle)
     if g and len(g) == 3 and op == "on" and g[1] in priv["objects"] and g[2] in priv.get("regions", {}):
-        from ervla.eval.libero.push import PushExpert, pushable
+        from ervla.envs.libero.push import PushExpert, pushable
 
         if g[2] not in priv["objects"] and pushable(priv["objects"][g[1]], True):
             return PushExpert(priv, g[1], priv["regions"][g[2]]["pos"])
@@ -532,7 +532,7 @@ def has_expert(goal) -> bool:
 def _order(goals: list, priv: dict) -> list:
     """Goals in the order an expert can do them: opening first (and a closed drawer that an `In` goal
     needs opened before it), closing last (after what goes inside)."""
-    from ervla.eval.libero.articulated import is_open
+    from ervla.envs.libero.articulated import is_open
 
     rank = {"open": 0, "close": 2}
     out = sorted(goals, key=lambda g: rank.get(str(g[0]).lower(), 1))

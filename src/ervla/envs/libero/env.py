@@ -27,7 +27,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ervla.eval.libero.suites import SETTLE_STEPS, LiberoTask, ensure_config_path
+from ervla.envs.libero.suites import SETTLE_STEPS, LiberoTask, ensure_config_path
 from ervla.geometry import intrinsics_from_fovy, matrix_to_rotation, opengl_to_opencv, pose_matrix
 from ervla_client.rotations import quat_xyzw_to_matrix
 from ervla_client.rotations import robosuite_quat2axisangle as quat2axisangle
@@ -202,7 +202,7 @@ class LiberoEnv:
         obstacles=True adds "obstacles" (`scene.obstacle_geoms`: every non-robot collision box), which
         experts read once per episode to plan a collision-free grasp.
         """
-        from ervla.eval.libero.scene import (
+        from ervla.envs.libero.scene import (
             articulations,
             finger_axis,
             object_boxes,

@@ -188,3 +188,9 @@ def is_libero_selector(tasks: str) -> bool:
     """True when an `ervla eval --tasks` value names LIBERO suites (every part starts with "libero_")."""
     parts = [p.strip() for p in tasks.split(",") if p.strip()]
     return bool(parts) and all(p.startswith("libero_") for p in parts)
+
+
+class UnsupportedTask(ValueError):
+    """A policy cannot attempt this task at all (the scripted expert has no behaviour for its goal, e.g.
+    a TurnOff or a hinged door to open): `ervla.eval.libero.protocol.evaluate_libero` reports the task as
+    unsupported, with this message as the reason, and goes on with the others."""

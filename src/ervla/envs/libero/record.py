@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from ervla.data.episode import Arm, Camera, Episode, ee_action_spec
-from ervla.eval.libero.env import LiberoEnvConfig
-from ervla.eval.libero.suites import LiberoTask
+from ervla.envs.libero.env import LiberoEnvConfig
+from ervla.envs.libero.suites import LiberoTask
 
 log = logging.getLogger(__name__)
 ROBOT_TYPE = "panda"
@@ -162,10 +162,10 @@ def record_expert_demos(
     """Scripted-expert rollouts of every task of `tasks` (a suite selector), filtered by success.
 
     -> (episodes kept, one summary row per rollout {task_id, episode, success, steps}). Envs run in a
-    worker subprocess (see `ervla.eval.libero.worker`) unless env_factory(task, config) says otherwise.
+    worker subprocess (see `ervla.envs.libero.worker`) unless env_factory(task, config) says otherwise.
     """
-    from ervla.eval.libero.expert import LiberoExpertPolicy
-    from ervla.eval.libero.worker import LiberoWorkerEnv, resolve_tasks_anywhere
+    from ervla.envs.libero.expert import LiberoExpertPolicy
+    from ervla.envs.libero.worker import LiberoWorkerEnv, resolve_tasks_anywhere
 
     cfg = config or LiberoEnvConfig()
     make = env_factory or (lambda t, c: LiberoWorkerEnv(t, c, python=python))
@@ -230,7 +230,7 @@ def write_libero_demos(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m ervla.eval.libero.record --tasks libero_object/0-1 --episodes 2 --out runs/libero-demos`.
+    """`python -m ervla.envs.libero.record --tasks libero_object/0-1 --episodes 2 --out runs/libero-demos`.
 
     Scripted-expert rollouts (rendered agentview + wrist), kept when they succeed, written as calibrated
     LeRobot folders (one per scene calibration) plus `rollouts.json` (every rollout's outcome). Then

@@ -4,7 +4,7 @@
     obs, info = env.reset(seed=0)          # same interface as LiberoEnv
 
 Why a subprocess: LIBERO needs mujoco<4 and robosuite 1.4 (its own venv), ~2 GB per env, and a crash in its
-renderer should not take the evaluator down. The child is `python -m ervla.eval.libero.worker` in any
+renderer should not take the evaluator down. The child is `python -m ervla.envs.libero.worker` in any
 interpreter that has the `libero` extra (default: `$ERVLA_LIBERO_PYTHON`, else this one); the policy stays
 in the parent. Messages are length-prefixed msgpack frames (`ervla.serve.msgpack_numpy`: arrays as raw
 bytes, never pickle) over the child's stdin/stdout; the child's own prints go to its stderr.
@@ -27,8 +27,8 @@ import threading
 from collections import deque
 from pathlib import Path
 
-from ervla.eval.libero.env import LiberoEnvConfig
-from ervla.eval.libero.suites import LiberoTask
+from ervla.envs.libero.env import LiberoEnvConfig
+from ervla.envs.libero.suites import LiberoTask
 from ervla_client import msgpack_numpy
 
 log = logging.getLogger(__name__)
@@ -92,7 +92,7 @@ class LiberoWorkerEnv:
         env.setdefault("MUJOCO_GL", "egl")
         self._stderr_tail: deque[str] = deque(maxlen=40)
         self._proc = subprocess.Popen(
-            [self.python, "-m", "ervla.eval.libero.worker"],
+            [self.python, "-m", "ervla.envs.libero.worker"],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -177,13 +177,13 @@ class LiberoWorkerEnv:
 
 def resolve_tasks_anywhere(selector: str, python: str | None = None) -> tuple[LiberoTask, ...]:
     """`suites.resolve_tasks` here when LIBERO imports in this interpreter, else in a worker process."""
-    from ervla.eval.libero.suites import libero_available, resolve_tasks
+    from ervla.envs.libero.suites import libero_available, resolve_tasks
 
     py = python or default_python()
     if os.path.abspath(py) == os.path.abspath(sys.executable) or libero_available():
         return resolve_tasks(selector)
     pipe = subprocess.PIPE
-    cmd = [py, "-m", "ervla.eval.libero.worker"]
+    cmd = [py, "-m", "ervla.envs.libero.worker"]
     p = subprocess.Popen(cmd, stdin=pipe, stdout=pipe, stderr=pipe, preexec_fn=preexec_die_with_parent)
     try:
         _write(p.stdin, {"op": "tasks", "selector": selector})
@@ -207,7 +207,7 @@ def serve(stdin, stdout) -> int:
     """The worker's loop: one LiberoEnv, one request at a time, until "close" or EOF."""
     import traceback
 
-    from ervla.eval.libero.env import LiberoEnv
+    from ervla.envs.libero.env import LiberoEnv
 
     env = None
     while True:
@@ -217,7 +217,7 @@ def serve(stdin, stdout) -> int:
         op = req.get("op")
         try:
             if op == "tasks":  # resolve a selector where LIBERO is installed (the parent may lack it)
-                from ervla.eval.libero.suites import resolve_tasks
+                from ervla.envs.libero.suites import resolve_tasks
 
                 result = [t.to_dict() for t in resolve_tasks(req["selector"])]
             elif op == "make":

@@ -9,7 +9,7 @@ drifted off it or passed the plate's edge (it slipped over the rim) rises and st
 long side (its closing axis) runs across the line, so it reaches no more than 4 cm past the plate's
 centre towards the cabinet. The push ends with the object's body origin within `tol` of the target's
 centre (LIBERO's `On` for a region tests the origin against the region's box and contact with its
-support). Same interface as `ervla.eval.libero.expert.LiberoExpert`: `act(priv) -> (7,)`, `phase`, `done`.
+support). Same interface as `ervla.envs.libero.expert.LiberoExpert`: `act(priv) -> (7,)`, `phase`, `done`.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ervla.eval.libero.panda import FINGER_REACH, OPEN_WIDTH, POS_SCALE, PhaseExpert, servo
+from ervla.envs.libero.panda import FINGER_REACH, OPEN_WIDTH, POS_SCALE, PhaseExpert, servo
 
 log = logging.getLogger(__name__)
 

@@ -7,7 +7,7 @@ lever as the moving body's collision box farthest from the hinge axis, goes abov
 drives the fingertips at full speed along the tangent of their circle round the hinge axis (a target a fixed
 angle ahead stalled near 0.45 rad: too little OSC force), pulled back onto the circle, until the joint angle
 passes `target` (the turn-on threshold plus a margin), and rises; a stalled push re-approaches. Same
-interface as `ervla.eval.libero.expert.LiberoExpert`: `act(priv) -> (7,)`, `phase`, `done`.
+interface as `ervla.envs.libero.expert.LiberoExpert`: `act(priv) -> (7,)`, `phase`, `done`.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ervla.eval.libero.panda import FINGER_REACH, POS_SCALE, PhaseExpert, servo
+from ervla.envs.libero.panda import FINGER_REACH, POS_SCALE, PhaseExpert, servo
 
 log = logging.getLogger(__name__)
 
