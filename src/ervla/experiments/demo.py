@@ -3,16 +3,15 @@
 scripted-expert demonstrations in the MuJoCo tabletop (`ervla.envs.tabletop`, written as LeRobot v3 by
 parallel workers) -> read back through `open_source` -> validate and inspect -> normalization stats -> an
 overlay picture of GT boxes and the projected gripper path, drawn from the *re-read* dataset so that the
-picture checks the round trip and the calibration too -> Embodied-CoT annotation of every frame (`ervla.annotate`)
--> a contact sheet of the annotations -> training shards that join frames with their CoT -> a tiny ERVLA
-(a random tiny Qwen3-VL built locally) trained with the learn-cpu recipe on scripted demonstrations of one
-fixed-layout task (clearing/basic/red_can) -> the checkpoint loaded as a policy and run closed loop on
-unseen episode seeds, beside the scripted expert and a random policy under the same step budget and stop
-rule; success and progress decided by the simulator. With the default 1500 steps the policy places the can
-in some of its unseen, start-jittered episodes (measured on 2 cores: 5/10, SR 0.50 [0.24, 0.76], 17.7 min
-end to end; benchmarks/learning.py measures the same recipe at other budgets). `--source synthetic` swaps
-the simulator for pinhole-drawn synthetic episodes (debug-cpu for 20 steps, no rollout then).
-"""
+picture checks the round trip and the calibration too -> Embodied-CoT annotation of every frame
+(`ervla.annotate`) -> a contact sheet of the annotations -> training shards that join frames with their CoT ->
+a tiny ERVLA (a random tiny Qwen3-VL built locally) trained with the learn-cpu recipe on scripted
+demonstrations of one fixed-layout task (clearing/basic/red_can) -> the checkpoint loaded as a policy and run
+closed loop on unseen episode seeds, beside the scripted expert and a random policy under the same step budget
+and stop rule; success and progress decided by the simulator. With the default 1500 steps the policy places
+the can in some of its unseen, start-jittered episodes (measured on 2 cores: 5/10, SR 0.50 [0.24, 0.76], 17.7
+min end to end; benchmarks/learning.py measures the same recipe at other budgets). `--source synthetic` swaps
+the simulator for pinhole-drawn synthetic episodes (debug-cpu for 20 steps, no rollout then). """
 
 from __future__ import annotations
 
