@@ -11,7 +11,7 @@ closed loop on unseen episode seeds, beside the scripted expert and a random pol
 and stop rule; success and progress decided by the simulator. With the default 1500 steps the policy places
 the can in some of its unseen, start-jittered episodes (measured on 2 cores: 5/10, SR 0.50 [0.24, 0.76], 17.7
 min end to end; benchmarks/learning.py measures the same recipe at other budgets). `--source synthetic` swaps
-the simulator for pinhole-drawn synthetic episodes (debug-cpu for 20 steps, no rollout then). """
+the simulator for pinhole-drawn synthetic episodes (debug-cpu for 20 steps, no rollout then)."""
 
 from __future__ import annotations
 
