@@ -83,13 +83,15 @@ TARGETS = {
     # current machine), 60 episodes each from a drawn range: flow at noise 0 0.73 / 0.77 / 0.92 on seeds
     # 0 / 1 / 2, choice 0.78 / 0.42 / 0.73 (docs/results/learning.md)
     "random": Target("clearing/basic", 1.0, 120, 10000, 7, 0.004, 0.1, ("",), overrides=READOUT),
-    # one policy for the basic tier of both families (issue 27 item 3; not yet measured): every task of
-    # clearing/basic and drawer/basic, randomized as "random", twice the demonstrations
+    # one policy for the basic tier of both families (issue 27 item 3): every task of clearing/basic and
+    # drawer/basic, randomized as "random", twice the demonstrations; measured (seed 0, 26000 steps, 91.4
+    # min on one core, 60 episodes per family): clearing 0.83 choice / 1.00 flow ODE, drawer 0.02 / 0.10
+    # (flow at noise 1: 0.73 / 0.15; docs/results/learning.md)
     "multi-basic": Target(
         "clearing/basic,drawer/basic",
         1.0,
         240,
-        12000,
+        26000,
         7,
         0.004,
         0.1,
