@@ -294,10 +294,7 @@ class DrawerExpert(PhaseExpert):
             if is_open(art, c.margin) or self.t > c.pull_timeout:
                 self._next("release")
         elif self.phase == "release":
-            a = np.zeros(7)
-            a[6] = -1.0
-            if self.t >= c.open_steps:
-                self._next("back")
+            a = self._release(c.open_steps, "back")
         elif self.phase == "back":  # out of the handle along d, then up and top-down again
             a, e, _ = self._move(priv, np.r_[(pos + self.d * 0.05)[:2], pos[2]])
             if self.t > 12:

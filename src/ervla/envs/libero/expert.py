@@ -430,10 +430,7 @@ class LiberoExpert(PhaseExpert):
             if abs(z - pos[2]) < c.tol or self.t > c.phase_timeout // 2:
                 self._next("release")
         elif self.phase == "release":
-            a = np.zeros(7)
-            a[6] = -1.0
-            if self.t >= c.open_steps:
-                self._next("retreat")
+            a = self._release(c.open_steps, "retreat")
         elif self.phase == "reopen":
             return self.act_reopen(priv)
         else:  # retreat

@@ -159,10 +159,7 @@ class InsertExpert(PhaseExpert):
                 log.debug("%s: in to %.3f along the way in (depth %.3f)", self.obj, pos[:2] @ self.u, lead)
                 self._next("release")
         elif self.phase == "release":
-            a = np.zeros(7)
-            a[6] = -1.0
-            if self.t >= c.open_steps:
-                self._next("back")
+            a = self._release(c.open_steps, "back")
         elif self.phase == "back":  # straight out along -u_in, then up
             a, e = self._move(priv, np.r_[pos[:2] - 0.05 * self.u, pos[2]], -1.0)
             if self.t > 12:

@@ -52,3 +52,11 @@ class PhaseExpert:
         """One more step in the current phase; -> the expert's config."""
         self.t += 1
         return self.cfg
+
+    def _release(self, steps: int, then: str) -> np.ndarray:
+        """The hand held still with its gripper opening; after `steps` steps of this phase, on to `then`."""
+        a = np.zeros(7)
+        a[6] = -1.0
+        if self.t >= steps:
+            self._next(then)
+        return a
