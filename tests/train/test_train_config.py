@@ -219,3 +219,18 @@ def test_the_row_group_cache_budget_is_split_over_the_corpora(tiny_backbone_dir,
     with pytest.raises(ZeroDivisionError):
         trainer.Trainer(cfg)
     assert opened == [150.0]
+
+
+def test_an_override_of_a_moved_field_names_its_new_home():
+    """The image cap left the data config (one resize, one cap): `--set data.sample.augment.max_pixels`
+    says where it lives now instead of a bare unknown-field error."""
+    with pytest.raises(
+        ValueError, match=r"augment\.max_pixels: the field moved; set model\.processor\.max_image_pixels"
+    ):
+        get_train_preset("learn-cpu", ["data.sample.augment.max_pixels=4096"])
+    assert (
+        get_train_preset(
+            "learn-cpu", ["model.processor.max_image_pixels=4096"]
+        ).model.processor.max_image_pixels
+        == 4096
+    )

@@ -67,7 +67,7 @@ def resolve_config(args: TrainArgs) -> TrainConfig:
     shorthand flags, in that order."""
     # imported here: the training config pulls in the model (transformers), and `ervla --help` or any
     # other subcommand must not pay for that at import time
-    from ervla.train.config import TrainConfig, apply_overrides, get_train_preset
+    from ervla.train.config import TrainConfig, apply_overrides, get_train_preset, refuse_moved
 
     if args.init_from is not None and args.resume is not None:
         raise ValueError(
@@ -88,6 +88,7 @@ def resolve_config(args: TrainArgs) -> TrainConfig:
             if args.ablation not in ABLATIONS:
                 raise ValueError(f"unknown ablation {args.ablation!r}; choose from {sorted(ABLATIONS)}")
             base = apply_overrides(base, ABLATIONS[args.ablation])
+        refuse_moved(args.overrides)
         cfg = apply_overrides(base, args.overrides)
     else:
         cfg = get_train_preset(args.preset, args.overrides, args.ablation)

@@ -18,7 +18,7 @@ from ervla.data.corpus import PRETRAIN_MIXTURE_WEIGHTS
 from ervla.data.samples import DeltaConfig, SampleConfig
 from ervla.model.config import ERVLAConfig, ProcessorConfig, get_preset
 from ervla.model.vlm.packing import PackingConfig
-from ervla.overrides import apply_overrides  # typed dotted overrides (--set); re-exported
+from ervla.overrides import OverrideError, apply_overrides  # typed dotted overrides (--set); re-exported
 
 TRAIN_CONFIG_FORMAT = "ervla.train_config/1"  # version tag of train_config.json
 Distributed = Literal["auto", "ddp", "fsdp", "deepspeed-zero2", "deepspeed-zero3"]
@@ -477,8 +477,24 @@ TRAIN_PRESETS: dict[str, Callable[[], TrainConfig]] = {
 }
 
 
+# overrides of fields that moved, with where their value lives now (an unknown-field error would not say)
+MOVED_FIELDS = {
+    "data.sample.augment.max_pixels": "model.processor.max_image_pixels (the one image cap; the data config "
+    "derives it from the model's)",
+}
+
+
+def refuse_moved(overrides: Sequence[str]) -> None:
+    """An OverrideError naming the new home of a moved field that an override still sets."""
+    for o in overrides:
+        key = o.split("=", 1)[0].strip()
+        if key in MOVED_FIELDS:
+            raise OverrideError(f"--set {key}: the field moved; set {MOVED_FIELDS[key]} instead")
+
+
 def get_train_preset(name: str, overrides: Sequence[str] = (), ablation: str | None = None) -> TrainConfig:
     """A named preset, then an ablation of `ABLATIONS`, then dotted overrides."""
+    refuse_moved(overrides)
     if name not in TRAIN_PRESETS:
         raise ValueError(f"unknown train preset {name!r}; choose from {sorted(TRAIN_PRESETS)}")
     cfg = TRAIN_PRESETS[name]()
