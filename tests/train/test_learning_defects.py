@@ -22,7 +22,8 @@ def test_one_image_cap_from_training_to_inference(tiny_backbone_dir):
 
     for name in ("debug-cpu", "learn-cpu"):
         assert not hasattr(get_train_preset(name).sample_config().augment, "max_pixels")
-    with pytest.raises(OverrideError, match=r"AugmentConfig has no field 'max_pixels'"):
+    moved = r"data\.sample\.augment\.max_pixels: the field moved; set model\.processor\.max_image_pixels"
+    with pytest.raises(OverrideError, match=moved):
         get_train_preset("debug-cpu", ["data.sample.augment.max_pixels=1024"])
     cfg = debug_cpu()
     proc = ErvlaProcessor.from_pretrained(tiny_backbone_dir, cfg.model.processor_config(), action_horizon=4)
