@@ -79,6 +79,13 @@ def main() -> None:
     p.add_argument("--noise-scale", type=float, default=0.0, help="flow noise of the flow head")
     p.add_argument("--execute", type=int, default=4, help="actions executed per chunk")
     p.add_argument("--num-envs", type=int, default=8, help="evaluation episodes in lockstep")
+    p.add_argument(
+        "--readout",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the position-keeping image readout (model.readout.kind=grid; not in the paper): randomized "
+        "layouts stayed at 0/20 without it (benchmarks/learning.py, random-half)",
+    )
     p.add_argument("--quick", action="store_true", help="a smoke run: 4 demos, 20 steps, 1 episode")
     p.add_argument("--out", type=Path, default=Path("runs/semantic"))
     args = p.parse_args()
@@ -86,7 +93,7 @@ def main() -> None:
     from ervla.eval.metrics import sr_difference, wilson
     from ervla.experiments.stages import build_sim_corpus, evaluate_checkpoint
     from ervla.train.config import ABLATIONS
-    from learning import train
+    from learning import READOUT, train
 
     table = {**ABLATIONS, "full-insulation": ("model.knowledge_insulation=true",)}
     rows = [r.strip() for r in args.rows.split(",") if r.strip()]
@@ -109,14 +116,16 @@ def main() -> None:
     for row in rows:
         for arm, backbone in backbones.items():
             for seed in seeds:
-                run = args.out / f"{row}-{arm}-s{seed}"
-                overrides = [*table[row], f"seed={seed}", "data.num_workers=0"]
+                run = args.out / f"{row}{'-readout' if args.readout else ''}-{arm}-s{seed}"
+                readout = list(READOUT) if args.readout else []
+                overrides = [*table[row], *readout, f"seed={seed}", "data.num_workers=0"]
                 ckpt, _ = train(corpus, run / "train", backbone, steps, overrides, None)
                 for name, (st, instr) in evals.items():
                     recs = evaluate_checkpoint(st, ckpt, "no_cot", episodes, max_steps, args.head, instr)
                     runs.setdefault((row, arm, name), []).append([bool(r["success"]) for r in recs])
     report: dict = {"vlm": str(args.vlm), "family": args.family, "steps": steps, "demos": demos,
-                    "episodes_per_task": episodes, "head": args.head, "seeds": seeds, "rows": {}}  # fmt: skip
+                    "episodes_per_task": episodes, "head": args.head, "noise_scale": args.noise_scale,
+              "readout": args.readout, "seeds": seeds, "rows": {}}  # fmt: skip
     print(f"\nSR on unseen seeds after {steps} learn-cpu steps on {tiers} ({demos} demos), {args.head} head, "
           f"seeds {seeds}:")  # fmt: skip
     print(f"  {'row':<18} {'backbone':<10} " + " ".join(f"{s:>22}" for s in SETTINGS))
