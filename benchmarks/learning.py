@@ -219,7 +219,7 @@ def closed_loop(
     """Every head of `heads`, the scripted expert and a random policy, on the same unseen seeds, step
     budget and stop rule."""
     from ervla.eval.cache import cache_path, cached
-    from ervla.eval.metrics import wilson
+    from ervla.eval.metrics import phase_rates, wilson
     from ervla.eval.protocol import protocol_line, tabletop_protocol
     from ervla.eval.runner import EvalConfig, evaluate, evaluate_references
     from ervla.policy import ErvlaPolicy, read_saved_config
@@ -231,7 +231,10 @@ def closed_loop(
     def rate(records) -> dict:
         n, k = len(records), sum(x.success for x in records)
         progress = float(np.mean([x.max_progress for x in records]))
-        return {"success_rate": k / n, "ci95": wilson(k, n), "episodes": n, "progress": progress}
+        # where the episodes got to: each phase's (open / pick / put) subtasks reached at any step
+        phases = phase_rates([x.subtasks for x in records if x.subtasks])
+        return {"success_rate": k / n, "ci95": wilson(k, n), "episodes": n, "progress": progress,
+                "phases_reached": phases}  # fmt: skip
 
     def summary(r) -> dict:
         groups: dict[str, list] = {}
@@ -499,8 +502,10 @@ def main() -> None:
             print(f"    {name:16s} SR {r['success_rate']:.2f}  95% CI [{lo:.2f}, {hi:.2f}]  "
                   f"max progress {r['progress']:.2f}  ({r['episodes']} episodes)")  # fmt: skip
             for g, b in r.get("by_family_tier", {}).items():
+                phases = ", ".join(f"{k} {v:.2f}" for k, v in (b.get("phases_reached") or {}).items())
                 print(f"      {g:24s} SR {b['success_rate']:.2f}  95% CI [{b['ci95'][0]:.2f}, "
-                      f"{b['ci95'][1]:.2f}]  ({b['episodes']} episodes)")  # fmt: skip
+                      f"{b['ci95'][1]:.2f}]  ({b['episodes']} episodes)"
+                      + (f"  reached: {phases}" if phases else ""))  # fmt: skip
     for name, table in curve.items():
         cells = [f"{h} {r['success_rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"
                  for h, r in table.items()]  # fmt: skip

@@ -45,3 +45,28 @@ def sr_difference(
     d = mean(a) - mean(b)
     diffs = boot(a) - boot(b)
     return d, float(np.quantile(diffs, 0.025)), float(np.quantile(diffs, 0.975))
+
+
+PHASES = ("open", "pick", "put")  # the verbs of the goal tracker's subtask names, in execution order
+
+
+def phase_of(subtask: str) -> str:
+    """A subtask's phase: "open the drawer" -> "open", "pick up the apple" -> "pick", "put ..." -> "put"."""
+    verb = subtask.split(" ", 1)[0]
+    if verb not in PHASES:
+        raise ValueError(f"subtask {subtask!r} starts with none of {PHASES} (ervla.envs.tabletop.goals)")
+    return verb
+
+
+def phase_rates(subtasks: list[dict[str, bool]]) -> dict[str, float]:
+    """Per phase, the mean over episodes of the fraction of that phase's subtasks reached at any step
+    (`EpisodeRecord.subtasks`): where failing episodes get to. Episodes without the phase (a clearing task
+    opens no drawer) and records without subtasks (written before the field) are not counted."""
+    sums: dict[str, list[float]] = {}
+    for reached in subtasks:
+        per: dict[str, list[bool]] = {}
+        for name, done in reached.items():
+            per.setdefault(phase_of(name), []).append(bool(done))
+        for phase, flags in per.items():
+            sums.setdefault(phase, []).append(sum(flags) / len(flags))
+    return {p: sum(sums[p]) / len(sums[p]) for p in PHASES if p in sums}

@@ -26,14 +26,20 @@ def _as_dict(r) -> dict:
 
 
 def _stats(rows: list[dict]) -> dict:
+    from ervla.eval.metrics import phase_rates
+
     n = len(rows)
     ok = sum(bool(r["success"]) for r in rows)
-    return {
+    out = {
         "episodes": n,
         "successes": ok,
         "success_rate": ok / n if n else 0.0,
         "progress_score": sum(float(r["progress"]) for r in rows) / n if n else 0.0,
     }
+    phases = phase_rates([r["subtasks"] for r in rows if r.get("subtasks")])
+    if phases:  # {"open", "pick", "put"}: fraction of each phase's subtasks reached at any step
+        out["phases_reached"] = phases
+    return out
 
 
 def _group(rows: list[dict], key: str, order: Iterable[str] = ()) -> dict[str, dict]:

@@ -243,6 +243,10 @@ class EpisodeRecord:
     # chunk seams s (the steps a new chunk took effect): how hard the motion jerks where chunks meet;
     # None without a seam (`seam_jerk`)
     seam_jerk: float | None = None
+    # each subtask of the task (goal tracker order, e.g. "open the drawer", "pick up the red toy car", "put
+    # ...") -> whether it was achieved at any step: where a failing episode got to, which the end-of-episode
+    # progress hides once an object is dropped again; {} in records written before the field
+    subtasks: dict[str, bool] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -419,6 +423,7 @@ class _Episode:
         self.obs, self.info = self.env.reset(seed=seed)
         self.steps = self.queries = 0
         self.best = float(self.info["progress"])
+        self.reached = dict(self.info["subtasks"])
         self.queue: deque[np.ndarray] = deque()
         self.actions: list[np.ndarray] = []  # every executed action (for the seam jerk)
         self.seams: list[int] = []  # broker queue: steps at which a new chunk took effect
@@ -454,6 +459,8 @@ class _Episode:
         self.obs, self.info = obs, info
         self.steps += 1
         self.best = max(self.best, float(info["progress"]))
+        for name, done in info["subtasks"].items():
+            self.reached[name] = self.reached.get(name, False) or bool(done)
         if self.frames is not None:
             self.frames.append(_frame(obs))
         if terminated:
@@ -483,7 +490,7 @@ class _Episode:
             success=bool(self.info["success"]), progress=float(self.info["progress"]), steps=self.steps,
             perturbations=self.label, instruction=told[1], told_task=told[0], max_progress=self.best,
             queries=self.queries, video=video, stop=self.stop or "budget", budget=budget,
-            seam_jerk=seam_jerk(self.actions, seams),
+            seam_jerk=seam_jerk(self.actions, seams), subtasks=dict(self.reached),
         )  # fmt: skip
 
 
@@ -937,6 +944,7 @@ def run_episode(env, policy: PolicyLike, seed: int, cfg: EvalConfig, video_path:
     frames = [_frame(obs)] if video_path is not None else None
     steps = queries = 0
     best = float(info["progress"])
+    reached = dict(info["subtasks"])
     stall, stop = _StallWatch(cfg), None
     while stop is None:
         imgs = obs.get("images", {})
@@ -950,6 +958,7 @@ def run_episode(env, policy: PolicyLike, seed: int, cfg: EvalConfig, video_path:
             obs, _, terminated, truncated, info = env.step(a)
             steps += 1
             best = max(best, float(info["progress"]))
+            reached = {k: reached.get(k, False) or bool(v) for k, v in info["subtasks"].items()}
             if frames is not None:
                 frames.append(_frame(obs))
             if terminated or (truncated and info["success"]):
@@ -960,8 +969,9 @@ def run_episode(env, policy: PolicyLike, seed: int, cfg: EvalConfig, video_path:
                 stop = "stalled"
             if stop is not None:
                 break
-    return episode_outcome(info, best, steps, queries, stop, int(env.max_steps), frames, video_path,
-                           env.config.control.control_hz)  # fmt: skip
+    out = episode_outcome(info, best, steps, queries, stop, int(env.max_steps), frames, video_path,
+                          env.config.control.control_hz)  # fmt: skip
+    return {**out, "subtasks": reached}
 
 
 def episode_outcome(
