@@ -283,7 +283,8 @@ def test_an_unsupported_task_over_workers_is_reported_as_in_one_process(tmp_path
 @pytest.mark.parametrize(
     ("extra", "named"),
     [
-        (["--benchmark", "libero-plus", "--workers", "2"], "LIBERO-Plus runs its episodes through"),
+        (["--benchmark", "libero-plus", "--ray-address", "auto"], "--ray-address auto runs --workers there"),
+        (["--benchmark", "libero-plus", "--workers", "0"], "--workers 0: use an integer >= 1"),
         (["--ray-address", "auto"], "--ray-address auto runs --workers there"),
     ],
 )

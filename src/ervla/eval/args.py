@@ -90,9 +90,10 @@ class EvalArgs:
     # torch intra-op threads of the policy: "auto" = the cores this process may use minus those other
     # processes keep busy (1-min load average), at least 1 (ervla.threads); or a count
     threads: str = "auto"
-    # episodes (tabletop or LIBERO; not LIBERO-Plus) spread over this many worker processes, each loading
-    # its own policy (Ray: a local one, or the cluster at --ray-address); every finished episode is recorded
-    # in <out>/episodes/ at once, and the same command rerun after a kill continues from them
+    # episodes (tabletop, LIBERO or LIBERO-Plus) spread over this many worker processes, each loading its
+    # own policy (Ray: a local one, or the cluster at --ray-address; LIBERO-Plus: each serves it to its own
+    # client); every finished episode is recorded in <out>/episodes/ at once, and the same command rerun
+    # after a kill continues from them
     workers: int = 1
     ray_address: str | None = None  # "auto" or "ray://host:10001": run the workers on that Ray cluster
 

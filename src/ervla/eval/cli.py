@@ -41,11 +41,6 @@ def _run_eval(args: EvalArgs) -> int:
     set_inference_threads(args.threads, "ervla eval")
     libero = args.benchmark == "libero-plus" or is_libero_selector(args.tasks)
     args = with_benchmark_defaults(args, libero)
-    if args.benchmark == "libero-plus" and args.workers != 1:
-        raise ValueError(
-            f"--workers {args.workers} applies to the tabletop and LIBERO suites; LIBERO-Plus runs its "
-            "episodes through the policy server: drop --workers"
-        )
     if args.benchmark == "libero-plus":  # LIBERO-Plus through the policy server: ervla.eval.libero.plus
         from ervla.eval.libero.plus import run_libero_plus_eval
 

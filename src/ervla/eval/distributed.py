@@ -1,6 +1,8 @@
-"""Evaluation spread over workers: the episodes of one tabletop `EvalConfig` (`evaluate_distributed`) or
-LIBERO `LiberoEvalConfig` (`evaluate_libero_distributed`) run in Ray tasks (a local Ray, or a cluster at an
-address) or local processes, each worker loading its own policy, and merge into one result.
+"""Evaluation spread over workers: the episodes of one tabletop `EvalConfig` (`evaluate_distributed`),
+LIBERO `LiberoEvalConfig` (`evaluate_libero_distributed`) or LIBERO-Plus `LiberoPlusEvalConfig`
+(`evaluate_libero_plus_distributed`: each worker serves its policy to its own client) run in Ray tasks
+(a local Ray, or a cluster at an address) or local processes, each worker loading its own policy, and
+merge into one result.
 
 The full LIBERO protocol is ~13 h on 2 cores and LIBERO-Plus has 10,030 tasks, so episodes are the unit of
 work: each worker runs a shard of the job list and writes every finished episode's record at once into
@@ -241,3 +243,88 @@ def evaluate_libero_distributed(
     result = EvalResult(cfg, records=book.records(), wall_s=time.perf_counter() - t0)
     result.unsupported = {t.task_id: said[t.task_id] for t in tasks if t.task_id in said}
     return result
+
+
+def _run_plus_shard(job: tuple[Any, Any, str, list[int], dict, list, float | None]) -> tuple[int, dict]:
+    """One LIBERO-Plus worker: build the policy (a checkpoint loads here, once), serve it on a free port
+    of this worker and run its own client over its share of the driver's plan (the rest is skipped),
+    each episode recorded as it ends under the driver's key -> (episodes in its share, its client's
+    report: this share's episodes, errors and unsupported tasks)."""
+    import tempfile
+
+    import torch
+
+    from ervla.eval.libero import plus
+
+    source, cfg, folder, indices, key, plan, timeout_s = job
+    torch.set_num_threads(1)  # one core per worker (the executor gives each one CPU)
+    policy = source()  # a policy class (the scripted expert's) or a loader: either builds one instance
+    jobs = plus.PlusJobs(cfg, policy, Path(folder), key=key, only=indices, plan=plan)
+    with tempfile.TemporaryDirectory() as tmp:  # the worker's client report travels back, not via disk
+        report = plus.serve_client(policy, cfg, Path(tmp), jobs, timeout_s)
+    return len(indices), report
+
+
+def _by_task(entries: list[dict], where: dict[str, int]) -> list[dict]:
+    """Each task's first entry, in plan order (a task split over two workers may fail in both)."""
+    first: dict[str, dict] = {}
+    for e in entries:
+        first.setdefault(e["task"], e)
+    return sorted(first.values(), key=lambda e: where[e["task"]])
+
+
+def evaluate_libero_plus_distributed(
+    policy_source: Callable[[], Any] | type,
+    cfg: Any,
+    work_dir: Path,
+    record_dir: Path,
+    workers: int = 2,
+    executor: str = "ray",
+    address: str | None = None,
+    policy_key: Mapping[str, Any] | None = None,
+    timeout_s: float | None = None,
+) -> tuple[EvalResult, dict]:
+    """`ervla.eval.libero.plus.evaluate_libero_plus` over `workers` Ray tasks (or local processes): the
+    driver reads the client's task plan (`plus.read_plan`: no server, no episode; the record folder is
+    keyed and checked there) and splits its missing (task, episode) jobs into contiguous runs; each worker
+    loads the policy, serves it on its own free port and runs its own client over its run (every other job
+    skipped), recording each finished episode in `record_dir` (shared; one file per job, atomically). The
+    driver merges the records and the clients' reports as `PlusJobs.finish` merges a resumed run's, so the
+    result and plus_report.json equal an in-process run's of the same config and policy, whatever the
+    worker count: an episode's init state and noise seed are fixed by its place in the plan. Nothing left
+    to run: one worker still runs the client (which skips every episode) for its report (assets, server).
+
+    cfg: a `LiberoPlusEvalConfig`. policy_source / policy_key: as `evaluate_distributed`'s (a checkpoint's
+    key is `checkpoint_identity(folder, cfg)`; a policy class, e.g. `PlusExpertPolicy`: its name).
+    -> (EvalResult, the merged client report), as `evaluate_libero_plus`."""
+    from ervla.eval.libero import plus
+
+    if workers < 1:
+        raise ValueError(f"workers={workers}; use >= 1")
+    key = _key_of(policy_source, policy_key)
+    record_dir, work_dir = Path(record_dir), Path(work_dir)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    jobs = plus.PlusJobs(cfg, None, record_dir, key=key)
+    plan = plus.read_plan(cfg, jobs, timeout_s)  # started: another run's records are refused here
+    todo = jobs.todo()
+    log.info("LIBERO-Plus: %d of %d episodes to run over %d Ray workers", len(todo), len(jobs.book.keys),
+             min(workers, max(1, len(todo))))  # fmt: skip
+    folder = str(record_dir)
+    shards = [(policy_source, cfg, folder, s, key, plan, timeout_s) for s in split(todo, workers, True)]
+    shards = shards or [(policy_source, cfg, folder, [], key, plan, timeout_s)]
+    reports = run_on_workers(_run_plus_shard, shards, workers, executor, address, len(todo))
+    where = {t["task"]: i for i, t in enumerate(plan)}
+    merged = dict(reports[0])  # suite, assets, server, plan: the same in every worker's
+    for part in ("errors", "unsupported"):
+        merged[part] = _by_task([e for r in reports for e in r.get(part, [])], where)
+    jobs = plus.PlusJobs(cfg, None, record_dir, key=key)
+    jobs.start(plan)  # every worker's records, read back
+    failed = {e["task"] for e in merged["errors"] + merged["unsupported"]}
+    n = cfg.episodes
+    missing = [i for i in jobs.todo() if plan[i // n]["task"] not in failed]
+    if missing:
+        raise RuntimeError(
+            f"{len(missing)} LIBERO-Plus episode(s) have no record in {record_dir} after the workers ended"
+        )
+    return plus.finish_plus(jobs, merged, work_dir, t0)

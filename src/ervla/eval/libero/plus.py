@@ -27,6 +27,13 @@ in-process LIBERO evaluation's record files, `ervla.eval.libero.protocol.Episode
 client's task plan, the config and the policy), and the same command rerun with the same --out tells the
 client which episodes to skip and writes the uninterrupted report; records of another config or checkpoint
 there are refused naming the folder, what differs and the fix (another --out, or --overwrite).
+
+--workers N (`ervla.eval.distributed.evaluate_libero_plus_distributed`): the driver reads the client's task
+plan (`read_plan`: no server, no episode; the record folder is checked there) and loads no weights (the
+report's settings come from the checkpoint's files, `CheckpointView`); N Ray workers each load the policy,
+serve it on their own free port and run their own client over a contiguous run of the missing episodes
+(`PlusJobs(only=...)` skips the rest), recording into the same folder; the driver merges as a resumed run,
+so the report equals a --workers 1 run's and a killed run continues with any N.
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ import json
 import logging
 import os
 import subprocess
+import tempfile
 import threading
 import time
 from collections import deque
@@ -352,8 +360,14 @@ class PlusExpertPolicy:
 
 
 def policy_layout(policy) -> tuple[tuple[tuple[str, str], ...], str]:
-    """(LIBERO camera -> policy view pairs, state layout) a loaded policy asks for; ValueError otherwise."""
+    """(LIBERO camera -> policy view pairs, state layout) a loaded policy (or the --workers driver's
+    `CheckpointView`) asks for; ValueError otherwise."""
     spec = policy.observation
+    if spec is None:  # a CheckpointView of a folder whose policy.json records no observation
+        raise ValueError(
+            f"the checkpoint {getattr(policy, 'source', '')} records no observation spec in policy.json, so "
+            "the --workers driver cannot tell its cameras and state without loading it: run --workers 1"
+        )
     state = {7: "ervla", 10: "rot6d"}.get(int(spec.state_dim))
     if state is None:
         raise ValueError(
@@ -384,12 +398,8 @@ def client_env() -> dict[str, str]:
     return env
 
 
-def run_client(cfg: LiberoPlusEvalConfig, port: int, out_json: Path, jobs: PlusJobs,
-               timeout_s: float | None = None) -> dict:  # fmt: skip
-    """Run plus_client.py against a server on `port` (a child that dies with this process), `jobs` keeping
-    the record folder: it answers the client's task plan with the episodes recorded there and records each
-    episode the client reports as it ends (`plus_client.MESSAGE_TAG` lines); -> the client's report."""
-    from ervla.envs.libero.worker import preexec_die_with_parent
+def client_command(cfg: LiberoPlusEvalConfig, port: int, out_json: Path) -> list[str]:
+    """The plus_client.py command line of `cfg` under the driver (`--driver`: the plan handshake)."""
     from ervla.eval.libero import plus_client
 
     py = plus_python(cfg.python)
@@ -405,6 +415,57 @@ def run_client(cfg: LiberoPlusEvalConfig, port: int, out_json: Path, jobs: PlusJ
         cmd += ["--privileged"]
     if cfg.init_dir is not None:
         cmd += ["--init-dir", str(cfg.init_dir)]
+    return cmd
+
+
+def read_plan(cfg: LiberoPlusEvalConfig, jobs: PlusJobs, timeout_s: float | None = None) -> list[dict]:
+    """The client's task plan, read without a server or an episode (the client sends it before it
+    connects; it is then killed): `jobs.start(plan)` keys the record folder, so another run's records there
+    are refused here (ValueError), before any worker loads a policy. -> the plan."""
+    from ervla.envs.libero.worker import preexec_die_with_parent
+    from ervla.eval.libero import plus_client
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = client_command(cfg, 0, Path(tmp) / "plan.json")
+        log.info("LIBERO-Plus task plan: %s", " ".join(cmd))
+        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, env=client_env(),
+                                preexec_fn=preexec_die_with_parent)  # fmt: skip
+        timer = threading.Timer(timeout_s, proc.kill) if timeout_s is not None else None
+        if timer is not None:
+            timer.start()
+        tail: deque[str] = deque(maxlen=30)
+        try:
+            for line in iter(proc.stdout.readline, b""):
+                text = line.decode("utf-8", "replace").rstrip()
+                msg = plus_client.read_message(text)
+                if msg is not None and "plan" in msg:
+                    jobs.start(msg["plan"])
+                    return list(msg["plan"])
+                tail.append(text)
+                log.info("libero-plus: %s", text)
+        finally:
+            if timer is not None:
+                timer.cancel()
+            proc.kill()  # waiting for the skip answer: it has built no env and run nothing
+            proc.wait()
+    last = "\n".join(tail)
+    raise RuntimeError(
+        f"the LIBERO-Plus client ({cmd[0]}) exited with code {proc.returncode} before sending its task "
+        f"plan:\n{last}"
+    )
+
+
+def run_client(cfg: LiberoPlusEvalConfig, port: int, out_json: Path, jobs: PlusJobs,
+               timeout_s: float | None = None) -> dict:  # fmt: skip
+    """Run plus_client.py against a server on `port` (a child that dies with this process), `jobs` keeping
+    the record folder: it answers the client's task plan with the episodes recorded there and records each
+    episode the client reports as it ends (`plus_client.MESSAGE_TAG` lines); -> the client's report."""
+    from ervla.envs.libero.worker import preexec_die_with_parent
+    from ervla.eval.libero import plus_client
+
+    cmd = client_command(cfg, port, out_json)
+    py = cmd[0]
     env = client_env()
     log.info("LIBERO-Plus client: %s", " ".join(cmd))
     tail: deque[str] = deque(maxlen=30)
@@ -489,29 +550,50 @@ class PlusJobs:
     EpisodeRecords`, the in-process LIBERO evaluation's), keyed by the client's task plan (which tasks run
     depends on the assets the client finds): episode j of plan task ti is job ti * episodes + j.
 
-    start(plan) -> the recorded (task, episode) pairs the client skips (another config's or policy's
-    records: the ValueError naming the folder); record(row) writes a finished episode at once;
-    finish(report) -> (records in job order, the client's report over every recorded episode)."""
+    start(plan) -> the (task, episode) pairs the client skips: those recorded, and those outside `only`
+    (another config's or policy's records: the ValueError naming the folder); record(row) writes a finished
+    episode at once; finish(report) -> (records in job order, the client's report over every recorded
+    episode).
+    key: the policy's identity in the records' key (None: `policy_identity(policy)`; the --workers driver,
+    which loads no policy, gives `checkpoint_identity`'s). only: the job indices this client may run (a
+    worker's share; None: all). plan: the plan the client must send (a worker's: the driver's; another one,
+    e.g. from a node with other assets, is a RuntimeError, not a silently different split)."""
 
-    def __init__(self, cfg: LiberoPlusEvalConfig, policy, record_dir: Path | None):
+    def __init__(self, cfg: LiberoPlusEvalConfig, policy, record_dir: Path | None, key=None,
+                 only=None, plan: list[dict] | None = None):  # fmt: skip
         from ervla.eval.libero.protocol import record_settings
         from ervla.eval.runner import settings_digest
 
         self.cfg, self.record_dir = cfg, record_dir
-        self.settings = record_settings(cfg, policy)
+        self.settings = record_settings(cfg, policy, key)
         self.digest = settings_digest(self.settings)
+        self.only = None if only is None else frozenset(only)
+        self.expected = None if plan is None else list(plan)
         self.plan: list[dict] = []
         self.book = None
 
     def start(self, plan: list[dict]) -> list[list]:
         from ervla.eval.libero.protocol import EpisodeRecords, job_keys
 
+        if self.expected is not None and list(plan) != self.expected:
+            raise RuntimeError(
+                f"this worker's LIBERO-Plus client planned {len(plan)} tasks, not the driver's "
+                f"{len(self.expected)} (or other ones): the nodes find other LIBERO-Plus assets; give every "
+                "node the same LIBERO-Plus install and assets, or run --workers 1"
+            )
         self.plan = list(plan)
         self.where = {t["task"]: i for i, t in enumerate(self.plan)}
         tasks = [(f"{self.cfg.suite}/{t['task']}", t["family"]) for t in self.plan]
         self.book = EpisodeRecords(self.record_dir, job_keys(tasks, self.cfg, self.digest), self.settings)
         n = self.cfg.episodes
-        return [[self.plan[i // n]["task"], i % n] for i in sorted(self.book.done)]
+        skip = set(self.book.done)
+        if self.only is not None:
+            skip |= set(range(len(self.book.keys))) - self.only
+        return [[self.plan[i // n]["task"], i % n] for i in sorted(skip)]
+
+    def todo(self) -> list[int]:
+        """The job indices with no record (after `start`)."""
+        return [i for i in range(len(self.book.keys)) if i not in self.book.done]
 
     def record(self, row: dict) -> None:
         self.book.write(self.where[row["task"]] * self.cfg.episodes + int(row["episode"]),
@@ -534,23 +616,14 @@ class PlusJobs:
         return self.book.records(), merged
 
 
-def evaluate_libero_plus(policy, cfg: LiberoPlusEvalConfig, work_dir: Path, timeout_s: float | None = None,
-                         record_dir: Path | None = None):  # fmt: skip
-    """Serve `policy` on a free local port and run the LIBERO-Plus client against it.
-
-    record_dir: where each finished episode is recorded at once (`PlusJobs`; None: in memory only). The
-    episodes recorded there by a killed run of the same config and policy are not run again, so the same
-    call continues it and gives the uninterrupted result; another config's or policy's records there are
-    a ValueError naming the folder, what differs and the fix.
-    -> (`ervla.eval.runner.EvalResult`, the client's report dict over every recorded episode). The server
-    stops when the client ends.
-    """
-    from ervla.eval.runner import EvalResult
+def serve_client(policy, cfg: LiberoPlusEvalConfig, work_dir: Path, jobs: PlusJobs,
+                 timeout_s: float | None = None) -> dict:  # fmt: skip
+    """Serve `policy` on a free local port and run the LIBERO-Plus client against it (`run_client`, its
+    report at work_dir/plus_report.json) -> the client's report (this run's episodes). The server stops
+    when the client ends."""
     from ervla.serve.server import PolicyServer, ServerLimits
 
     work_dir.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    jobs = PlusJobs(cfg, policy, record_dir)
     server = PolicyServer(  # one local client, which builds each task's env between requests: no idle cut
         policy,
         host="127.0.0.1",
@@ -560,14 +633,38 @@ def evaluate_libero_plus(policy, cfg: LiberoPlusEvalConfig, work_dir: Path, time
     )
     server.start()
     try:
-        report = run_client(cfg, server.port, work_dir / "plus_report.json", jobs, timeout_s)
+        return run_client(cfg, server.port, work_dir / "plus_report.json", jobs, timeout_s)
     finally:
         server.stop()
-    records, report = jobs.finish(report)
+
+
+def evaluate_libero_plus(policy, cfg: LiberoPlusEvalConfig, work_dir: Path, timeout_s: float | None = None,
+                         record_dir: Path | None = None):  # fmt: skip
+    """Serve `policy` on a free local port and run the LIBERO-Plus client against it (over several Ray
+    workers: `ervla.eval.distributed.evaluate_libero_plus_distributed`).
+
+    record_dir: where each finished episode is recorded at once (`PlusJobs`; None: in memory only). The
+    episodes recorded there by a killed run of the same config and policy are not run again, so the same
+    call continues it and gives the uninterrupted result; another config's or policy's records there are
+    a ValueError naming the folder, what differs and the fix.
+    -> (`ervla.eval.runner.EvalResult`, the client's report dict over every recorded episode). The server
+    stops when the client ends.
+    """
+    t0 = time.perf_counter()
+    jobs = PlusJobs(cfg, policy, record_dir)
+    report = serve_client(policy, cfg, work_dir, jobs, timeout_s)
+    return finish_plus(jobs, report, work_dir, t0)
+
+
+def finish_plus(jobs: PlusJobs, report: dict, work_dir: Path, t0: float):
+    """`jobs.finish(report)`, the merged report written as work_dir/plus_report.json -> (EvalResult,
+    report)."""
+    from ervla.eval.runner import EvalResult
     from ervla.io_utils import atomic_write_json
 
+    records, report = jobs.finish(report)
     atomic_write_json(work_dir / "plus_report.json", report)  # over every episode, resumed ones included
-    result = EvalResult(cfg, records)
+    result = EvalResult(jobs.cfg, records)
     result.wall_s = time.perf_counter() - t0
     return result, report
 
@@ -599,7 +696,8 @@ def write_plus_report(result, report: dict, cfg: LiberoPlusEvalConfig, policy, o
 
 def run_libero_plus_eval(args) -> int:
     """`ervla eval --benchmark libero-plus` (args: an `ervla.eval.args.EvalArgs`); returns the exit code."""
-    from ervla.eval.args import load_policy, output_dir
+    from ervla.eval.args import load_policy, output_dir, policy_config
+    from ervla.eval.distributed import CheckpointView
     from ervla.eval.libero.protocol import record_folder
     from ervla.eval.protocol import protocol_line
     from ervla.eval.report import format_summary
@@ -619,6 +717,10 @@ def run_libero_plus_eval(args) -> int:
             raise ValueError(f"{flag} {value!r} does not apply to --benchmark libero-plus: drop the flag")
     if args.image_size[0] != args.image_size[1]:
         raise ValueError(f"--image-size {args.image_size[0]} {args.image_size[1]}: LIBERO cameras are square")
+    if args.workers < 1:
+        raise ValueError(f"--workers {args.workers}: use an integer >= 1")
+    if args.ray_address is not None and args.workers == 1:
+        raise ValueError(f"--ray-address {args.ray_address} runs --workers there; add --workers N (N > 1)")
     if args.tasks == "all":
         raise ValueError(f"--benchmark libero-plus needs --tasks SUITE, one of {', '.join(SUITES)}")
     max_steps = int(args.max_steps) if args.max_steps.strip() else None
@@ -630,6 +732,9 @@ def run_libero_plus_eval(args) -> int:
     before = files_of(out) if args.overwrite else {}  # the old run's files, removed after the new one
     if args.expert:  # acts on privileged state; one camera is sent because every request carries images
         policy, views, state = PlusExpertPolicy(), (("agentview", "agentview"),), "ervla"
+    elif args.workers > 1:  # the workers load the policy; the driver reads the checkpoint's small files
+        policy = CheckpointView.read(args.checkpoint, policy_config(args), args.embodiment)
+        views, state = policy_layout(policy)
     else:
         policy = load_policy(args)
         views, state = policy_layout(policy)
@@ -642,7 +747,23 @@ def run_libero_plus_eval(args) -> int:
         "LIBERO-Plus %s: families %s, %d episode(s) per task", cfg.suite, cfg.families_arg(), cfg.episodes
     )
     records = record_folder(out, args.overwrite)  # each finished episode at once: a rerun continues
-    result, report = evaluate_libero_plus(policy, cfg, out, record_dir=records)
+    if args.workers > 1:
+        import functools
+
+        from ervla.eval.distributed import evaluate_libero_plus_distributed
+        from ervla.eval.runner import checkpoint_identity, policy_identity
+
+        # the loaded policy's `policy_identity`, from its files: a --workers 1 run's records resume here
+        key = policy_identity(PlusExpertPolicy) if args.expert else checkpoint_identity(
+            args.checkpoint, policy.cfg, args.embodiment
+        )  # fmt: skip
+        source = PlusExpertPolicy if args.expert else functools.partial(load_policy, args)
+        log.info("%d Ray workers, each serving the policy to its own LIBERO-Plus client", args.workers)
+        result, report = evaluate_libero_plus_distributed(
+            source, cfg, out, records, args.workers, "ray", args.ray_address, policy_key=key
+        )
+    else:
+        result, report = evaluate_libero_plus(policy, cfg, out, record_dir=records)
     who = "scripted expert" if args.expert else args.checkpoint
     paths, protocol = write_plus_report(result, report, cfg, policy, out,
                                         f"SR / PS: LIBERO-Plus {cfg.suite}, {who}")  # fmt: skip
