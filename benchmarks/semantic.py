@@ -17,11 +17,15 @@ Each checkpoint is evaluated closed loop on unseen seeds:
   - trained: the training tiers (can it do the skill at all);
   - paraphrased: the training tiers under the language perturbation (instructions never seen in training);
   - semantic: the semantic tier;
+  - long horizon: the `long_horizon` tier (several objects in turn: the plan must track which step it is in;
+    never in the action data either);
   - semantic, shuffled: the semantic tier with the instruction-shuffled control (each episode told another
     task's instruction), which must fall to chance.
-Printed: SR with a 95% Wilson interval per (row, backbone, setting) over all seeds, and the differences
-the claim needs with two-stage bootstrap intervals (seeds, then episodes): knowledge - random on
-semantic, and semantic - shuffled per backbone. Every training run and evaluation is cached under --out.
+Printed: SR, and the share of episodes whose own target was picked up at some step (did the policy go for
+the object the instruction means, whether or not it then placed it), each with a 95% Wilson interval per
+(row, backbone, setting) over all seeds, and the differences the claim needs with two-stage bootstrap
+intervals (seeds, then episodes): knowledge - random on semantic, and semantic - shuffled per backbone.
+Every training run and evaluation is cached under --out.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 log = logging.getLogger("semantic")
 
-SETTINGS = ("trained", "paraphrased", "semantic", "semantic, shuffled")
+SETTINGS = ("trained", "paraphrased", "semantic", "long horizon", "semantic, shuffled")
 
 
 @dataclass(frozen=True)
@@ -60,8 +64,18 @@ def settings(family: str, execute: int, num_envs: int, noise: float) -> dict[str
         "trained": (Settings(trained, 1.0, execute, "", num_envs, noise), "own"),
         "paraphrased": (Settings(trained, 1.0, execute, "language=1", num_envs, noise), "own"),
         "semantic": (Settings(semantic, 1.0, execute, "", num_envs, noise), "own"),
+        "long horizon": (Settings(f"{family}/long_horizon", 1.0, execute, "", num_envs, noise), "own"),
         "semantic, shuffled": (Settings(semantic, 1.0, execute, "", num_envs, noise), "shuffled"),
     }
+
+
+def target_picked(record: dict) -> bool:
+    """Whether every pick subtask of the episode's own task was reached at some step (its `subtasks`)."""
+    from ervla.eval.metrics import phase_of
+
+    reached = record.get("subtasks") or {}
+    flags = [done for name, done in reached.items() if phase_of(name) == "pick"]
+    return bool(flags) and all(flags)
 
 
 def main() -> None:
@@ -112,7 +126,11 @@ def main() -> None:
     tiers = f"{args.family}/basic,{args.family}/distractors"
     corpus = build_sim_corpus(args.out / "train_data", tiers, 1.0, demos, 0, None, workers=1)
     evals = settings(args.family, args.execute, args.num_envs, args.noise_scale)
+    # (row, arm, setting) -> per seed, per episode: success, and "the target was picked up at some step"
+    # (every pick subtask of the task reached: a policy that goes for the named object, whether or not it
+    # then places it; a wrong object picked does not count)
     runs: dict[tuple[str, str, str], list[list[bool]]] = {}
+    picks: dict[tuple[str, str, str], list[list[bool]]] = {}
     for row in rows:
         for arm, backbone in backbones.items():
             for seed in seeds:
@@ -123,36 +141,38 @@ def main() -> None:
                 for name, (st, instr) in evals.items():
                     recs = evaluate_checkpoint(st, ckpt, "no_cot", episodes, max_steps, args.head, instr)
                     runs.setdefault((row, arm, name), []).append([bool(r["success"]) for r in recs])
+                    picks.setdefault((row, arm, name), []).append([target_picked(r) for r in recs])
     report: dict = {"vlm": str(args.vlm), "family": args.family, "steps": steps, "demos": demos,
                     "episodes_per_task": episodes, "head": args.head, "noise_scale": args.noise_scale,
-              "readout": args.readout, "seeds": seeds, "rows": {}}  # fmt: skip
-    print(f"\nSR on unseen seeds after {steps} learn-cpu steps on {tiers} ({demos} demos), {args.head} head, "
+                    "readout": args.readout, "seeds": seeds, "rows": {}}  # fmt: skip
+    print(f"\nOn unseen seeds after {steps} learn-cpu steps on {tiers} ({demos} demos), {args.head} head, "
           f"seeds {seeds}:")  # fmt: skip
-    print(f"  {'row':<18} {'backbone':<10} " + " ".join(f"{s:>22}" for s in SETTINGS))
-    for row in rows:
-        for arm in backbones:
-            cells = []
-            for name in SETTINGS:
-                flat = [x for run in runs[(row, arm, name)] for x in run]
-                k, n = sum(flat), len(flat)
-                lo, hi = wilson(k, n)
-                cells.append(f"{k / n:.2f} [{lo:.2f}, {hi:.2f}]")
-                report["rows"].setdefault(f"{row}/{arm}", {})[name] = {
-                    "success_rate": k / n,
-                    "ci95": [lo, hi],
-                    "episodes": n,
-                    "by_seed": runs[(row, arm, name)],
-                }
-            print(f"  {row:<18} {arm:<10} " + " ".join(f"{c:>22}" for c in cells))
+    for title, metric, key in (("SR", runs, "success_rate"), ("target picked up", picks, "target_picked")):
+        print(f"  {title}:\n  {'row':<20} {'backbone':<10} " + " ".join(f"{s:>20}" for s in SETTINGS))
+        for row in rows:
+            for arm in backbones:
+                cells = []
+                for name in SETTINGS:
+                    flat = [x for run in metric[(row, arm, name)] for x in run]
+                    k, n = sum(flat), len(flat)
+                    lo, hi = wilson(k, n)
+                    cells.append(f"{k / n:.2f} [{lo:.2f}, {hi:.2f}]")
+                    cell = report["rows"].setdefault(f"{row}/{arm}", {}).setdefault(name, {"episodes": n})
+                    cell.update(
+                        {key: k / n, f"{key}_ci95": [lo, hi], f"{key}_by_seed": metric[(row, arm, name)]}
+                    )
+                print(f"  {row:<20} {arm:<10} " + " ".join(f"{c:>20}" for c in cells))
     print("\ndifferences (two-stage bootstrap over seeds, then episodes):")
-    for row in rows:
-        d = sr_difference(runs[(row, "knowledge", "semantic")], runs[(row, "random", "semantic")])
-        print(f"  {row}: semantic, knowledge - random: {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")
-        report["rows"][f"{row}/knowledge"]["semantic_vs_random"] = list(d)
-        for arm in backbones:
-            d = sr_difference(runs[(row, arm, "semantic")], runs[(row, arm, "semantic, shuffled")])
-            print(f"  {row}: {arm}, semantic - shuffled control: {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")
-            report["rows"][f"{row}/{arm}"]["semantic_vs_shuffled"] = list(d)
+    for title, metric, key in (("SR", runs, "success"), ("target picked", picks, "picked")):
+        for row in rows:
+            d = sr_difference(metric[(row, "knowledge", "semantic")], metric[(row, "random", "semantic")])
+            print(f"  {row}, {title}: semantic, knowledge - random: {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")
+            report["rows"][f"{row}/knowledge"][f"semantic_vs_random_{key}"] = list(d)
+            for arm in backbones:
+                d = sr_difference(metric[(row, arm, "semantic")], metric[(row, arm, "semantic, shuffled")])
+                print(f"  {row}, {title}: {arm}, semantic - shuffled control: {d[0]:+.2f} [{d[1]:+.2f}, "
+                      f"{d[2]:+.2f}]")  # fmt: skip
+                report["rows"][f"{row}/{arm}"][f"semantic_vs_shuffled_{key}"] = list(d)
     (args.out / "semantic.json").write_text(json.dumps(report, indent=2))
 
 
