@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "semantic.py"
 _spec = importlib.util.spec_from_file_location("semantic_bench", _PATH)
 semantic = importlib.util.module_from_spec(_spec)
+sys.modules["semantic_bench"] = semantic  # its dataclass resolves its module by name
 _spec.loader.exec_module(semantic)
 
 
