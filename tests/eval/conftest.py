@@ -1,4 +1,5 @@
-"""A tiny random ERVLA policy (choice head on) whose stats match the simulator's state and action widths."""
+"""Shared by tests/eval: a tiny random ERVLA policy (choice head on) whose stats match the simulator's state
+and action widths, and the fake LIBERO env (`FakeLiberoEnv`) of the LIBERO resume and workers tests."""
 
 from __future__ import annotations
 
@@ -56,3 +57,50 @@ def tiny_policy(tiny_policy_dir: Path):
     from ervla.policy import ErvlaPolicy
 
     return ErvlaPolicy.load(tiny_policy_dir)
+
+
+class Killed(RuntimeError):
+    """Raised by a `FakeLiberoEnv` at its `die_at_reset`-th reset: the evaluation process dies there."""
+
+
+class FakeLiberoEnv:
+    """A LIBERO env stand-in with the cameras and 7-D state of the real one (tests/libero runs the real one):
+    success once the summed first action dim passes the threshold `need[init state % len(need)]`, else the
+    step cap (8) ends the episode; the frames change with the sum and the step. `die_at_reset`: the n-th
+    reset over every env sharing `resets` raises `Killed`. A test module binds its own `need` table
+    (functools.partial) and passes the result as `evaluate_libero`'s env factory (task, env config)."""
+
+    max_steps = 8
+
+    def __init__(self, task, config, need: tuple[float, ...], die_at_reset=None, resets=None):
+        self.task, self.config, self.needs = task, config, tuple(need)
+        self.die_at_reset, self.resets = die_at_reset, resets if resets is not None else []
+
+    def _obs(self):
+        size = self.config.image_size
+        img = np.full((size, size, 3), int(100 + 50 * np.tanh(self.total)), np.uint8)
+        img[: self.t % size] = 30  # the frames change as the episode goes on
+        return {"images": {c: img for c in self.config.cameras},
+                "state": np.full(7, self.total, np.float32)}  # fmt: skip
+
+    def _info(self):
+        return {"progress": float(np.clip(self.total - self.need + 0.5, 0.0, 1.0)),
+                "success": self.total > self.need, "instruction": self.task.language,
+                "init_state": self.init}  # fmt: skip
+
+    def reset(self, seed=None):
+        self.resets.append((self.task.task_id, seed))
+        if self.die_at_reset is not None and len(self.resets) == self.die_at_reset:
+            raise Killed("the evaluation was killed here")
+        self.init, self.total, self.t = seed, 0.0, 0
+        self.need = self.needs[seed % len(self.needs)]
+        return self._obs(), self._info()
+
+    def step(self, action):
+        self.t += 1
+        self.total += float(action[0])
+        info = self._info()
+        return self._obs(), 0.0, info["success"], self.t >= self.max_steps, info
+
+    def close(self):
+        pass

@@ -12,6 +12,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import tests.eval.conftest as fakes
 
 import ervla.eval.libero.protocol as lp
 from ervla.envs.libero.suites import LiberoTask
@@ -25,46 +26,10 @@ CFG = lp.LiberoEvalConfig(
 )
 
 
-class Killed(RuntimeError):
-    pass
-
-
-class FakeLiberoEnv:
-    """A LIBERO env stand-in: success once the summed first action dim passes a threshold that depends
-    on the init state, else the step cap (8) ends the episode; `die_at_reset`: the n-th reset over every
-    env sharing `resets` raises `Killed` (the process dies there)."""
-
-    max_steps = 8
-
-    def __init__(self, task, config, die_at_reset=None, resets=None):
-        self.task, self.config = task, config
-        self.die_at_reset, self.resets = die_at_reset, resets if resets is not None else []
-
-    def _obs(self):
-        img = np.zeros((16, 16, 3), np.uint8)
-        return {"images": {"agentview": img, "wrist": img}, "state": np.full(7, self.total, np.float32)}
-
-    def _info(self):
-        ok = self.total > self.need
-        return {"progress": float(min(1.0, self.total / self.need)), "success": ok,
-                "instruction": self.task.language, "init_state": self.init}  # fmt: skip
-
-    def reset(self, seed=None):
-        self.resets.append((self.task.task_id, seed))
-        if self.die_at_reset is not None and len(self.resets) == self.die_at_reset:
-            raise Killed("the evaluation was killed here")
-        self.init, self.total, self.t = seed, 0.0, 0
-        self.need = (1.0, 2.4, 4.0)[seed % 3]  # init 0: easy, 1: a coin flip, 2: out of reach
-        return self._obs(), self._info()
-
-    def step(self, action):
-        self.t += 1
-        self.total += float(action[0])
-        info = self._info()
-        return self._obs(), 0.0, info["success"], self.t >= self.max_steps, info
-
-    def close(self):
-        pass
+# the fake LIBERO env (tests/eval/conftest.py) with this module's thresholds, by init state:
+# 0: easy, 1: a coin flip, 2: out of reach
+Killed = fakes.Killed
+FakeLiberoEnv = functools.partial(fakes.FakeLiberoEnv, need=(1.0, 2.4, 4.0))
 
 
 class NoisyPolicy:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import tests.eval.conftest as fakes
 
 import ervla.eval.libero.protocol as lp
 from ervla.envs.libero.suites import LiberoTask, UnsupportedTask
@@ -27,49 +28,10 @@ TASKS = (
 REPORT_KEYS = ("records", "summary", "protocol", "policy", "config", "unsupported")
 
 
-class Killed(RuntimeError):
-    pass
-
-
-class FakeLiberoEnv:
-    """A LIBERO env stand-in with the cameras and 7-D state of the real one: success once the summed first
-    action dim passes a threshold set by the init state (0: at once, 1: a coin flip, 2: out of reach), else
-    the step cap (8); `die_at_reset`: the n-th reset over every env sharing `resets` raises `Killed`."""
-
-    max_steps = 8
-
-    def __init__(self, task, config, die_at_reset=None, resets=None):
-        self.task, self.config = task, config
-        self.die_at_reset, self.resets = die_at_reset, resets if resets is not None else []
-
-    def _obs(self):
-        size = self.config.image_size
-        img = np.full((size, size, 3), int(100 + 50 * np.tanh(self.total)), np.uint8)
-        img[: self.t % size] = 30  # the frames change as the episode goes on
-        return {"images": {c: img for c in self.config.cameras},
-                "state": np.full(7, self.total, np.float32)}  # fmt: skip
-
-    def _info(self):
-        return {"progress": float(np.clip(self.total - self.need + 0.5, 0.0, 1.0)),
-                "success": self.total > self.need, "instruction": self.task.language,
-                "init_state": self.init}  # fmt: skip
-
-    def reset(self, seed=None):
-        self.resets.append((self.task.task_id, seed))
-        if self.die_at_reset is not None and len(self.resets) == self.die_at_reset:
-            raise Killed("the evaluation was killed here")
-        self.init, self.total, self.t = seed, 0.0, 0
-        self.need = (-1.0, 0.0, 5.0)[seed % 3]
-        return self._obs(), self._info()
-
-    def step(self, action):
-        self.t += 1
-        self.total += float(action[0])
-        info = self._info()
-        return self._obs(), 0.0, info["success"], self.t >= self.max_steps, info
-
-    def close(self):
-        pass
+# the fake LIBERO env (tests/eval/conftest.py) with this module's thresholds, by init state:
+# 0: at once, 1: a coin flip, 2: out of reach
+Killed = fakes.Killed
+FakeLiberoEnv = functools.partial(fakes.FakeLiberoEnv, need=(-1.0, 0.0, 5.0))
 
 
 class FakeExpert:
