@@ -49,10 +49,11 @@ class SeededPolicy:
 @pytest.fixture
 def ray(monkeypatch):
     """Ray replaced by in-process workers: each shard's job is pickled and unpickled (what Ray sends) and
-    run with `state["driver"]` False; the shards (job indices) and executor calls are kept in `state`."""
+    run with `state["driver"]` False; the shards (job indices), the jobs each worker's client ran (from its
+    report, by the plan) and the executor calls are kept in `state`."""
     import ervla.annotate.executors as executors
 
-    state = {"driver": True, "calls": [], "shards": [], "closed": 0}
+    state = {"driver": True, "calls": [], "shards": [], "ran": [], "closed": 0}
 
     class InProcessWorkers:
         def map_unordered(self, fn, jobs):
@@ -61,9 +62,13 @@ def ray(monkeypatch):
                 state["shards"].append(list(job[3]))
                 state["driver"] = False
                 try:
-                    yield fn(job)
+                    n, report = fn(job)
                 finally:
                     state["driver"] = True
+                where = {t["task"]: i for i, t in enumerate(job[5])}
+                eps = job[1].episodes
+                state["ran"].append(sorted(where[r["task"]] * eps + r["episode"] for r in report["episodes"]))
+                yield n, report
 
         def close(self):
             state["closed"] += 1
@@ -103,11 +108,13 @@ def test_the_plan_over_two_or_three_workers_gives_the_one_process_records_and_re
 
     two, two_client = _over_workers(CFG, tmp_path / "two", 2)
     assert ray["shards"] == [[0, 1, 2, 3], [4, 5, 6, 7]] and ray["calls"] == [("ray", 2, None)]
+    assert ray["ran"] == ray["shards"]  # each worker's client ran its own share, nothing else
     assert sorted(_starts(fake_plus)) == ran_one  # every episode once, over the two clients
     assert two == one and two_client == one_client
 
     three, three_client = _over_workers(CFG, tmp_path / "three", 3)
     assert ray["shards"][2:] == [[0, 1], [2, 3, 4], [5, 6, 7]]  # jobs 4 and 5 (task 2) in two workers
+    assert ray["ran"] == ray["shards"]
     assert sorted(_starts(fake_plus)) == ran_one
     assert three == one and three_client == one_client
     assert ray["closed"] == 2
@@ -134,17 +141,32 @@ def test_a_partial_record_folder_runs_only_its_missing_episodes_over_the_workers
     _starts(fake_plus)
     again, again_client = _over_workers(CFG, out, 3)
     assert ray["shards"][-3:] == [[2, 3], [4, 5], [6, 7]]  # the six missing, split three ways
+    assert ray["ran"] == ray["shards"][-3:]  # (the killed run's worker reported nothing)
     assert len(_starts(fake_plus)) == 6
     assert again == one and again_client == one_client
 
     for i in (1, 6):  # the one-process run killed before these two episodes and its report
         (tmp_path / "one" / "episodes" / f"episode-{i:06d}.json").unlink()
     resumed, resumed_client = _over_workers(CFG, tmp_path / "one", 2)
-    assert ray["shards"][-2:] == [[1], [6]] and len(_starts(fake_plus)) == 2
+    assert ray["shards"][-2:] == [[1], [6]] == ray["ran"][-2:] and len(_starts(fake_plus)) == 2
     assert resumed == one and resumed_client == one_client
 
     rerun, _ = _over_workers(CFG, tmp_path / "one", 2)  # all recorded: one worker's client skips them all
-    assert ray["shards"][-1] == [] and _starts(fake_plus) == [] and rerun == one
+    assert ray["shards"][-1] == [] == ray["ran"][-1] and _starts(fake_plus) == [] and rerun == one
+
+
+def test_a_task_that_breaks_in_a_worker_is_reported_and_dropped_as_in_one_process(
+    fake_plus, tmp_path, monkeypatch, ray
+):
+    """The first task's env raises in its second episode: its error comes back in the worker's client
+    report, the merged report lists it once and keeps none of its episodes (the recorded one is dropped,
+    so a rerun asks again), as the one-process run does."""
+    monkeypatch.setenv("FAKE_PLUS_FAIL_TASK", "pick_soup_view_0_0_100_2_4_initstate_0")
+    one, one_client = _run(SeededPolicy(), CFG, tmp_path / "one", tmp_path / "one" / "episodes")
+    two, two_client = _over_workers(CFG, tmp_path / "two", 2)
+    assert [e["task"] for e in two_client["errors"]] == ["pick_soup_view_0_0_100_2_4_initstate_0"]
+    assert len(two["records"]) == 6 and not (tmp_path / "two" / "episodes" / "episode-000000.json").exists()
+    assert two == one and two_client == one_client
 
 
 def test_a_record_folder_of_another_config_is_refused_by_the_driver_before_any_worker(
@@ -201,7 +223,7 @@ def test_the_workers_driver_loads_no_weights_and_a_checkpoint_reports_as_one_pro
             "--execute-steps", "2", "--max-steps", "8", "--no-progress"]  # fmt: skip
     assert main([*argv, "--workers", "2", "--ray-address", "auto", "--out", str(tmp_path / "ray")]) == 0
     assert len(guarded_weights) == 2 and ray["calls"] == [("ray", 2, "auto")]
-    assert ray["shards"] == [[0, 1, 2], [3, 4, 5]]
+    assert ray["shards"] == [[0, 1, 2], [3, 4, 5]] == ray["ran"]
     ray["driver"] = False  # a --workers 1 run loads the policy itself
     assert main([*argv, "--out", str(tmp_path / "one")]) == 0
     ray["driver"] = True
@@ -213,5 +235,5 @@ def test_the_workers_driver_loads_no_weights_and_a_checkpoint_reports_as_one_pro
     (tmp_path / "one" / "report.json").unlink()
     guarded_weights.clear()
     assert main([*argv, "--workers", "2", "--out", str(tmp_path / "one")]) == 0
-    assert ray["shards"][2:] == [[4]] and len(guarded_weights) == 1
+    assert ray["shards"][2:] == [[4]] == ray["ran"][2:] and len(guarded_weights) == 1
     assert _report(tmp_path / "one") == one
