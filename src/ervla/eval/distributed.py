@@ -304,6 +304,7 @@ def evaluate_libero_plus_distributed(
     key = _key_of(policy_source, policy_key)
     record_dir, work_dir = Path(record_dir), Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
+    (work_dir / "plus_report.json").unlink(missing_ok=True)  # an earlier run's is not this one's
     t0 = time.perf_counter()
     jobs = plus.PlusJobs(cfg, None, record_dir, key=key)
     plan = plus.read_plan(cfg, jobs, timeout_s)  # started: another run's records are refused here
