@@ -266,7 +266,15 @@ def closed_loop(
 
         out[name] = cached(cache_path(ckpt.parent.parent, name, [str(ckpt), h, setting]), run)["result"]
     if references:
-        out |= {name: summary(r) for name, r in evaluate_references(cfg).items()}
+        # the expert and the random policy depend on the setting only (not on the checkpoint): cached beside
+        # the run too, so each --axes axis or rerun evaluates them once
+        def refs() -> dict:
+            return {
+                "setting": setting,
+                "result": {k: summary(r) for k, r in evaluate_references(cfg).items()},
+            }
+
+        out |= cached(cache_path(ckpt.parent.parent, "references", [setting]), refs)["result"]
     return out
 
 

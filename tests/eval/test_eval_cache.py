@@ -55,3 +55,44 @@ def test_a_cache_that_is_not_an_object_is_refused_by_name(tmp_path):
     path.write_text("[1, 2]")
     with pytest.raises(ValueError, match=r"holds a JSON list, not an object; delete it"):
         cached(path, dict)
+
+
+def test_the_learning_benchmark_runs_the_references_once_per_setting(tmp_path, monkeypatch):
+    """benchmarks/learning.py's expert and random references depend on the setting only: each `--axes`
+    axis used to rerun both (minutes each) on every invocation; now they are cached beside the run."""
+    import importlib.util
+    import sys
+
+    import ervla.eval.runner as runner
+
+    spec = importlib.util.spec_from_file_location("learning_bench", Path("benchmarks/learning.py").resolve())
+    learning = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "learning_bench", learning)  # its dataclasses resolve it by name
+    spec.loader.exec_module(learning)
+
+    class Result:
+        def __init__(self):
+            self.records = [
+                runner.EpisodeRecord("clearing/basic/red_can", "clearing", "basic", 1, True, 1.0, 9, "none")
+            ]
+            self.wall_s = 0.1
+
+    calls = []
+
+    def references(cfg):
+        calls.append(cfg.perturbations)
+        return {"expert": Result(), "random": Result()}
+
+    monkeypatch.setattr(runner, "evaluate_references", references)
+    ckpt = tmp_path / "train" / "checkpoints" / "step-1"
+    ckpt.mkdir(parents=True)
+    target = learning.TARGETS["fixed"]
+
+    def run(pert: str) -> dict:
+        return learning.closed_loop(ckpt, target, 1, 4, pert, 1, (0.0,), 5, only=("no head",))
+
+    first = run("")
+    assert run("") == first and calls == [""]  # cached: the second call evaluates nothing
+    assert set(first) == {"expert", "random"} and first["expert"]["success_rate"] == 1.0
+    run("lighting=0.5")
+    assert calls == ["", "lighting=0.5"]  # another setting is another evaluation

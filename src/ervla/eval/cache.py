@@ -35,7 +35,8 @@ def cache_path(run: Path, name: str, key: Any) -> Path:
 
 def cached(path: Path, compute: Callable[[], dict[str, Any]]) -> dict[str, Any]:
     """The JSON object stored at `path`, else `compute()`'s, written whole (atomically: a killed run leaves
-    no half-written cache that a rerun would trust) and returned."""
+    no half-written cache that a rerun would trust) and returned as a rerun will read it (tuples as lists):
+    the first run and every later one see the same value."""
     if path.exists():
         value = json.loads(path.read_text())
         if not isinstance(value, dict):
@@ -45,4 +46,4 @@ def cached(path: Path, compute: Callable[[], dict[str, Any]]) -> dict[str, Any]:
     value = compute()
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(path, value, indent=None)
-    return value
+    return json.loads(path.read_text())
