@@ -104,3 +104,23 @@ class FakeLiberoEnv:
 
     def close(self):
         pass
+
+
+@pytest.fixture
+def guarded_weights(monkeypatch, ray):
+    """ERVLA.from_pretrained (where a checkpoint's weights are read) raises in the driver and counts the
+    workers' loads. `ray` is the requesting module's in-process Ray stand-in (its `state["driver"]` says
+    whether the driver or a worker runs)."""
+    from ervla.model.ervla.model import ERVLA
+
+    real = ERVLA.from_pretrained.__func__
+    loads = []
+
+    def from_pretrained(cls, path, torch_dtype=None):
+        if ray["driver"]:
+            raise AssertionError(f"the --workers driver loaded the weights of {path}")
+        loads.append(path)
+        return real(cls, path, torch_dtype)
+
+    monkeypatch.setattr(ERVLA, "from_pretrained", classmethod(from_pretrained))
+    return loads

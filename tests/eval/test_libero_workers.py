@@ -136,25 +136,6 @@ def ray(monkeypatch):
     return state
 
 
-@pytest.fixture
-def guarded_weights(monkeypatch, ray):
-    """ERVLA.from_pretrained (where a checkpoint's weights are read) raises in the driver and counts the
-    workers' loads."""
-    from ervla.model.ervla.model import ERVLA
-
-    real = ERVLA.from_pretrained.__func__
-    loads = []
-
-    def from_pretrained(cls, path, torch_dtype=None):
-        if ray["driver"]:
-            raise AssertionError(f"the --workers driver loaded the weights of {path}")
-        loads.append(path)
-        return real(cls, path, torch_dtype)
-
-    monkeypatch.setattr(ERVLA, "from_pretrained", classmethod(from_pretrained))
-    return loads
-
-
 def _argv(out, *extra):
     return ["eval", "--tasks", "libero_object/0-1", "--episodes", "3", "--image-size", "16", "16",
             "--execute-steps", "2", "--cameras", "agentview", "--no-progress", "--out", str(out),

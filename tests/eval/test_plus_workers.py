@@ -183,25 +183,6 @@ def test_a_record_folder_of_another_config_is_refused_by_the_driver_before_any_w
     assert len(ray["calls"]) == n and _starts(fake_plus) == []  # no worker started, no episode ran
 
 
-@pytest.fixture
-def guarded_weights(monkeypatch, ray):
-    """ERVLA.from_pretrained (where a checkpoint's weights are read) raises in the driver and counts the
-    workers' loads."""
-    from ervla.model.ervla.model import ERVLA
-
-    real = ERVLA.from_pretrained.__func__
-    loads = []
-
-    def from_pretrained(cls, path, torch_dtype=None):
-        if ray["driver"]:
-            raise AssertionError(f"the --workers driver loaded the weights of {path}")
-        loads.append(path)
-        return real(cls, path, torch_dtype)
-
-    monkeypatch.setattr(ERVLA, "from_pretrained", classmethod(from_pretrained))
-    return loads
-
-
 def _report(out):
     rep = json.loads((out / "report.json").read_text())
     rep.pop("wall_s", None)

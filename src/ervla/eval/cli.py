@@ -42,7 +42,7 @@ def _run_eval(args: EvalArgs) -> int:
     libero = args.benchmark == "libero-plus" or is_libero_selector(args.tasks)
     args = with_benchmark_defaults(args, libero)
     if args.benchmark == "libero-plus":  # LIBERO-Plus through the policy server: ervla.eval.libero.plus
-        from ervla.eval.libero.plus import run_libero_plus_eval
+        from ervla.eval.libero.cli import run_libero_plus_eval
 
         return run_libero_plus_eval(args)
     if is_libero_selector(args.tasks):  # LIBERO / LIBERO-PRO suites: ervla.eval.libero.cli

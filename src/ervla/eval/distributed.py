@@ -145,6 +145,22 @@ def _key_of(policy_source: Any, policy_key: Mapping[str, Any] | None) -> dict:
     return dict(policy_key)
 
 
+def worker_source(args: Any, policy: Any, expert: type) -> tuple[dict, Any]:
+    """(records key, what each worker builds its policy from) for an `ervla eval --workers N` run: the
+    scripted `expert` class, or the checkpoint that each worker loads itself (`ervla.eval.args.load_policy`;
+    `policy` is the driver's weightless `CheckpointView`). The key is the loaded policy's
+    `policy_identity`, from its files, so a --workers 1 run's records resume here and back."""
+    import functools
+
+    from ervla.eval.args import load_policy
+    from ervla.eval.runner import checkpoint_identity
+
+    if args.expert:
+        return policy_identity(expert), expert
+    key = checkpoint_identity(args.checkpoint, policy.cfg, args.embodiment)
+    return key, functools.partial(load_policy, args)
+
+
 def evaluate_distributed(
     policy_source: Callable[[], Any] | type,
     cfg: EvalConfig,

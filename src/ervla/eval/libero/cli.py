@@ -1,4 +1,5 @@
-"""`ervla eval --tasks libero_...`: the same command and report for LIBERO / LIBERO-PRO suites.
+"""`ervla eval --tasks libero_...`: the same command and report for LIBERO / LIBERO-PRO suites, and
+`ervla eval --benchmark libero-plus` (`run_libero_plus_eval`: the library is `ervla.eval.libero.plus`).
 
     ervla eval --expert --tasks libero_object/0-2 --episodes 3         # scripted expert, reduced protocol
     ervla eval --checkpoint runs/policy --tasks libero_10_lan --episodes 50
@@ -100,16 +101,9 @@ def run_libero_eval(args) -> int:
     # each finished episode at once: a killed run rerun continues from them (--overwrite starts afresh)
     records = record_folder(out, args.overwrite)
     if args.workers > 1:
-        import functools
+        from ervla.eval.distributed import evaluate_libero_distributed, worker_source
 
-        from ervla.eval.distributed import evaluate_libero_distributed
-        from ervla.eval.runner import checkpoint_identity, policy_identity
-
-        # the loaded policy's `policy_identity`, from its files: a --workers 1 run's records resume here
-        key = policy_identity(policy) if args.expert else checkpoint_identity(
-            args.checkpoint, policy.cfg, args.embodiment
-        )  # fmt: skip
-        source = LiberoExpertPolicy if args.expert else functools.partial(load_policy, args)
+        key, source = worker_source(args, policy, LiberoExpertPolicy)
         log.info("%d Ray workers, each loading the policy and its own LIBERO envs", args.workers)
         result = evaluate_libero_distributed(
             source, cfg, records, args.workers, "ray", args.ray_address, policy_key=key
@@ -130,3 +124,90 @@ def run_libero_eval(args) -> int:
     print(protocol_line(protocol))  # "standard" or every deviation, as report.json records it
     log.info("wrote %s (%.1f s)", paths["report"], result.wall_s)
     return 0
+
+
+def run_libero_plus_eval(args) -> int:
+    """`ervla eval --benchmark libero-plus` (args: an `ervla.eval.args.EvalArgs`); returns the exit code."""
+    from ervla.eval.args import load_policy, output_dir, policy_config
+    from ervla.eval.distributed import CheckpointView
+    from ervla.eval.libero.plus import (
+        LiberoPlusEvalConfig,
+        PlusExpertPolicy,
+        asset_lines,
+        evaluate_libero_plus,
+        paper_comparison,
+        parse_families,
+        policy_layout,
+        write_plus_report,
+    )
+    from ervla.eval.libero.protocol import record_folder
+    from ervla.eval.libero.standards import SUITES
+    from ervla.eval.protocol import protocol_line
+    from ervla.eval.report import format_summary
+    from ervla.paths import files_of, remove_leftovers
+
+    if args.checkpoint is None and not args.expert:
+        raise ValueError(
+            "--benchmark libero-plus evaluates a checkpoint through the policy server: give --checkpoint "
+            "PATH, or --expert for the scripted expert (the client then sends the simulator's state)"
+        )
+    if args.checkpoint is not None and args.expert:
+        raise ValueError("--benchmark libero-plus: give --checkpoint PATH or --expert, not both")
+    for flag, value, default in (("--executor", args.executor, "broker"), ("--num-envs", args.num_envs, 1),
+                                 ("--save-videos", args.save_videos, False),
+                                 ("--latency-ms", args.latency_ms, 0.0)):  # fmt: skip
+        if value != default:
+            raise ValueError(f"{flag} {value!r} does not apply to --benchmark libero-plus: drop the flag")
+    if args.image_size[0] != args.image_size[1]:
+        raise ValueError(f"--image-size {args.image_size[0]} {args.image_size[1]}: LIBERO cameras are square")
+    if args.workers < 1:
+        raise ValueError(f"--workers {args.workers}: use an integer >= 1")
+    if args.ray_address is not None and args.workers == 1:
+        raise ValueError(f"--ray-address {args.ray_address} runs --workers there; add --workers N (N > 1)")
+    if args.tasks == "all":
+        raise ValueError(f"--benchmark libero-plus needs --tasks SUITE, one of {', '.join(SUITES)}")
+    max_steps = int(args.max_steps) if args.max_steps.strip() else None
+    base = dict(suite=args.tasks.strip(), families=parse_families(args.perturbations), episodes=args.episodes,
+                first_init=args.seed, image_size=int(args.image_size[0]),
+                execute_steps=args.execute_steps or 5, max_steps=max_steps)  # fmt: skip
+    LiberoPlusEvalConfig(**base)  # flag errors before loading a model
+    out = output_dir(args)
+    before = files_of(out) if args.overwrite else {}  # the old run's files, removed after the new one
+    if args.expert:  # acts on privileged state; one camera is sent because every request carries images
+        policy, views, state = PlusExpertPolicy(), (("agentview", "agentview"),), "ervla"
+    elif args.workers > 1:  # the workers load the policy; the driver reads the checkpoint's small files
+        policy = CheckpointView.read(args.checkpoint, policy_config(args), args.embodiment)
+        views, state = policy_layout(policy)
+    else:
+        policy = load_policy(args)
+        views, state = policy_layout(policy)
+    if args.cameras != "auto":
+        from ervla.eval.args import split_list
+
+        views = tuple(p for p in views if p[0] in split_list(args.cameras))
+    cfg = LiberoPlusEvalConfig(**base, views=views, state=state, expert=bool(args.expert))
+    log.info(
+        "LIBERO-Plus %s: families %s, %d episode(s) per task", cfg.suite, cfg.families_arg(), cfg.episodes
+    )
+    records = record_folder(out, args.overwrite)  # each finished episode at once: a rerun continues
+    if args.workers > 1:
+        from ervla.eval.distributed import evaluate_libero_plus_distributed, worker_source
+
+        key, source = worker_source(args, policy, PlusExpertPolicy)
+        log.info("%d Ray workers, each serving the policy to its own LIBERO-Plus client", args.workers)
+        result, report = evaluate_libero_plus_distributed(
+            source, cfg, out, records, args.workers, "ray", args.ray_address, policy_key=key
+        )
+    else:
+        result, report = evaluate_libero_plus(policy, cfg, out, record_dir=records)
+    who = "scripted expert" if args.expert else args.checkpoint
+    paths, protocol = write_plus_report(result, report, cfg, policy, out,
+                                        f"SR / PS: LIBERO-Plus {cfg.suite}, {who}")  # fmt: skip
+    remove_leftovers(out, before)  # --overwrite replaces the whole folder
+    print(format_summary(result.summary()))
+    print(paper_comparison(cfg.suite, report["by_family"]))
+    for line in asset_lines(report):
+        print(line)
+    print(protocol_line(protocol))  # "standard" or every deviation, as report.json records it
+    log.info("wrote %s (%.1f s)", paths["report"], result.wall_s)
+    return 0 if result.records else 1
