@@ -99,6 +99,9 @@ TARGETS = {
         overrides=READOUT,
         shuffled_control=True,
     ),
+    # the drawer family alone, with multi-basic's drawer share (its 120 drawer demonstrations, half of its
+    # 26000 steps): multi-basic's drawer failure is the skill if this fails too, the mix if it does not
+    "drawer-basic": Target("drawer/basic", 1.0, 120, 13000, 7, 0.004, 0.1, ("",), overrides=READOUT),
     # then the distractors tier on top of it (targets named among look-alike objects)
     "multi-distractors": Target(
         "clearing/basic,drawer/basic,clearing/distractors,drawer/distractors",
