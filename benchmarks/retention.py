@@ -3,6 +3,7 @@ insulation keep it; the end-to-end No-Choice variant forgets most).
 
     python benchmarks/retention.py --vlm runs/vlm   # rows full, no-choice, no-choice-insulation
     python benchmarks/retention.py --vlm runs/vlm --rows full,full+vqa --seeds 0,1,2 --steps 800 --episodes 10
+    python benchmarks/retention.py --vlm runs/vlm --rows full --set optim.vlm_lr_scale=0.1   # a slower VLM
 
 For every row (an ablation of `ervla.train.config.ABLATIONS`; a '+vqa' suffix co-trains the pre-training's
 knowledge questions at --vqa-weight beside the actions, LM loss only) and seed: train
@@ -86,9 +87,17 @@ def main() -> None:
         default=0.5,
         help="mixture weight of the knowledge training split in rows named '<row>+vqa'",
     )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        help="a learn-cpu override for every row (dotted=value, repeatable), e.g. optim.vlm_lr_scale=0.1; "
+        "such runs get folders of their own",
+    )
     p.add_argument("--out", type=Path, default=Path("runs/retention"))
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    from ervla.eval.cache import cache_key
     from ervla.experiments.stages import build_sim_corpus
     from ervla.train.config import get_train_preset
     from ervla.vlm.retention import knowledge, retention
@@ -115,13 +124,17 @@ def main() -> None:
         },
         "rows": {},
     }
+    # extra --set overrides name their runs (a hash), so they never reuse a run trained without them
+    extra = f"-{cache_key(sorted(args.set))[:8]}" if args.set else ""
+    report["overrides"] = list(args.set)
     for row in rows:
         for seed in seeds:
-            run = out / f"{row}-s{seed}"
+            run = out / f"{row}-s{seed}{extra}"
             overrides = [
                 *table[row.removesuffix("+vqa")],
                 f"seed={seed}",
                 f"model.backbone.model_id={backbone}",
+                *args.set,
             ]
             # '+vqa': the VLM's own knowledge questions co-trained beside the actions (LM loss only)
             vqa = (str(args.vlm / "corpora" / "train"), args.vqa_weight) if row.endswith("+vqa") else None

@@ -148,18 +148,42 @@ def lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
     return lambda s: warmup_cosine(s, cfg.steps, o.warmup_steps, floor)
 
 
-def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict[str, Any]]:
-    """Weight decay on matrices only; biases, norms and 1-d token vectors are not decayed."""
-    decay, no_decay = [], []
-    for _, p in model.named_parameters():
+# wrapper modules that prefix parameter names (DDP / DeepSpeed, torch.compile, FSDP1, activation checkpoints)
+_WRAPPERS = frozenset({"module", "_orig_mod", "_fsdp_wrapped_module", "_checkpoint_wrapped_module"})
+VLM_PREFIX = "backbone.vlm."  # ERVLA / the AR baseline: the Hugging Face VLM inside `VLMBackbone`
+
+
+def is_vlm_parameter(name: str) -> bool:
+    """Whether `name` (from `named_parameters()` of the model, wrapped or not) is a VLM weight."""
+    return ".".join(part for part in name.split(".") if part not in _WRAPPERS).startswith(VLM_PREFIX)
+
+
+def param_groups(
+    model: torch.nn.Module, weight_decay: float, lr: float | None = None, vlm_lr_scale: float = 1.0
+) -> list[dict[str, Any]]:
+    """Weight decay on matrices only; biases, norms and 1-d token vectors are not decayed. With
+    vlm_lr_scale != 1 the VLM's weights get groups of their own at lr * vlm_lr_scale, after the heads'
+    (the logged LR is the heads'); at 1 the two groups of every earlier checkpoint, so resume still fits.
+    lr None: the groups carry no LR of their own (the optimizer's default applies)."""
+    groups: dict[tuple[bool, bool], list] = {(v, d): [] for v in (False, True) for d in (True, False)}
+    for name, p in model.named_parameters():
         if p.requires_grad:
-            (decay if p.ndim >= 2 else no_decay).append(p)
-    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+            groups[(vlm_lr_scale != 1.0 and is_vlm_parameter(name), p.ndim >= 2)].append(p)
+    out = []
+    for (vlm, decay), params in groups.items():
+        if vlm and vlm_lr_scale == 1.0:
+            continue  # nothing is sorted there at one LR
+        group = {"params": params, "weight_decay": weight_decay if decay else 0.0}
+        if lr is not None:
+            group["lr"] = lr * (vlm_lr_scale if vlm else 1.0)
+        out.append(group)
+    return out
 
 
 def build_optim(cfg: TrainConfig, model: torch.nn.Module):
-    """AdamW over the trained parameters (as the strategy has sharded them) and its LR schedule."""
-    optimizer = torch.optim.AdamW(
-        param_groups(model, cfg.optim.weight_decay), lr=cfg.optim.lr, betas=cfg.optim.betas, eps=cfg.optim.eps
-    )
+    """AdamW over the trained parameters (as the strategy has sharded them) and its LR schedule (each
+    group's peak times the same warmup-cosine multiplier)."""
+    o = cfg.optim
+    groups = param_groups(model, o.weight_decay, o.lr, o.vlm_lr_scale)
+    optimizer = torch.optim.AdamW(groups, lr=o.lr, betas=o.betas, eps=o.eps)
     return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))

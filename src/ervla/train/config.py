@@ -98,6 +98,16 @@ class OptimConfig:
     grad_clip: float = 1.0  # global gradient-norm clip (paper: 1.0)
     # EMA of the weights that checkpoints deploy (train/ema.py); 0 = off (the paper does not say)
     ema_decay: float = 0.0
+    # the VLM backbone's peak LR as a fraction of `lr` (same schedule), the heads keep `lr`: < 1 moves a
+    # pre-trained VLM less while fresh heads learn at full speed (1 = one LR for all, the paper)
+    vlm_lr_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not self.vlm_lr_scale > 0:
+            raise ValueError(
+                f"optim.vlm_lr_scale={self.vlm_lr_scale}: use a fraction > 0 of optim.lr (to keep the VLM "
+                "fixed, set model.knowledge_insulation=true with model.choice=false, or train LoRA adapters)"
+            )
 
 
 @dataclass(frozen=True)
