@@ -124,7 +124,7 @@ def main() -> None:
             rows["policy"].append(episode(env, policy, seed + j, args.execute))
             env.close()
             env = sim.make(task.strip(), layout_spread=1.0, render_images=False)
-            rows["expert"].append(episode(env, _Expert(ExpertPolicy, env), seed + j, 10**6))
+            rows["expert"].append(episode(env, ExpertAfterReset(ExpertPolicy, env), seed + j, 10**6))
             env.close()
             log.info("%s seed %d: policy %s", task, seed + j, rows["policy"][-1]["attempts"])
     report = {"checkpoint": str(args.checkpoint), "tasks": args.tasks, "seed": seed, "head": args.head,
@@ -145,7 +145,7 @@ def main() -> None:
     print(f"  report: {args.out / 'grasp_attempts.json'}")
 
 
-class _Expert:
+class ExpertAfterReset:
     """The scripted expert, built for the env after its reset (it reads the episode's state)."""
 
     def __init__(self, factory, env):

@@ -27,7 +27,9 @@ def test_the_yaw_error_is_folded_by_the_half_turn():
 
 def test_the_expert_grasps_the_car_where_and_as_it_lies():
     env = make("drawer/basic/red_car", render_images=False, layout_spread=1.0)
-    rec = grasp_attempts.episode(env, grasp_attempts._Expert(ExpertPolicy, env), seed=5, execute=10**6)
+    rec = grasp_attempts.episode(
+        env, grasp_attempts.ExpertAfterReset(ExpertPolicy, env), seed=5, execute=10**6
+    )
     env.close()
     assert rec["success"]
     s = grasp_attempts.summary([rec])
