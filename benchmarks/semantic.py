@@ -25,13 +25,17 @@ Printed: SR, and the share of episodes whose own target was picked up at some st
 the object the instruction means, whether or not it then placed it), each with a 95% Wilson interval per
 (row, backbone, setting) over all seeds, and the differences the claim needs with two-stage bootstrap
 intervals (seeds, then episodes): knowledge - random on semantic, and semantic - shuffled per backbone.
-Every training run and evaluation is cached under --out.
+Beside them, each run's knowledge retention (item 2): the held-out VQA accuracy of its backbone before and
+after action training (`ervla.vlm.retention`, the same questions as benchmarks/retention.py), so a row is
+judged on what it kept as well as on what it does.
+Every training run and evaluation is cached under --out; `--set` overrides get run folders of their own, and
+`--arms` trains one backbone's runs only (two processes can share one --out, one arm each, once its
+train_data exists; a last call with every arm prints the whole table from the caches).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from dataclasses import dataclass
@@ -100,13 +104,27 @@ def main() -> None:
         help="the position-keeping image readout (model.readout.kind=grid; not in the paper): randomized "
         "layouts stayed at 0/20 without it (benchmarks/learning.py, random-half)",
     )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        help="a learn-cpu override for every run (dotted=value, repeatable), e.g. optim.vlm_lr_scale=0.1; "
+        "such runs get folders of their own",
+    )
+    p.add_argument("--arms", default="knowledge,random", help="backbones trained, joined by ','")
+    p.add_argument(
+        "--questions", type=int, default=600, help="held-out VQA questions per split for retention (0 = none)"
+    )
     p.add_argument("--quick", action="store_true", help="a smoke run: 4 demos, 20 steps, 1 episode")
     p.add_argument("--out", type=Path, default=Path("runs/semantic"))
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    from ervla.eval.cache import cache_key
     from ervla.eval.metrics import sr_difference, wilson
     from ervla.experiments.stages import build_sim_corpus, evaluate_checkpoint
+    from ervla.io_utils import atomic_write_json
     from ervla.train.config import ABLATIONS
+    from ervla.vlm.retention import knowledge
     from learning import READOUT, train
 
     table = {**ABLATIONS, "full-insulation": ("model.knowledge_insulation=true",)}
@@ -115,6 +133,10 @@ def main() -> None:
     if bad:
         p.error(f"--rows {bad}: choose from {sorted(table)}")
     backbones = {"knowledge": args.vlm / "backbone", "random": args.vlm / "base"}
+    arms = [a.strip() for a in args.arms.split(",") if a.strip()]
+    if not arms or set(arms) - set(backbones):
+        p.error(f"--arms {args.arms!r}: choose from {sorted(backbones)}")
+    backbones = {a: f for a, f in backbones.items() if a in arms}
     for name, folder in backbones.items():
         if not (folder / "config.json").is_file():
             p.error(f"{folder} has no config.json ({name} backbone); run `ervla vlm pretrain --out "
@@ -131,20 +153,34 @@ def main() -> None:
     # then places it; a wrong object picked does not count)
     runs: dict[tuple[str, str, str], list[list[bool]]] = {}
     picks: dict[tuple[str, str, str], list[list[bool]]] = {}
+    kept: dict[tuple[str, str], list[dict]] = {}  # (row, arm) -> per seed, knowledge() after action training
+    before = {
+        arm: knowledge(folder, args.vlm, args.questions, args.out / f"knowledge_before-{arm}.json")
+        for arm, folder in backbones.items()
+        if args.questions
+    }
+    # extra --set overrides name their runs (a hash), so they never reuse a run trained without them
+    extra = f"-{cache_key(sorted(args.set))[:8]}" if args.set else ""
     for row in rows:
         for arm, backbone in backbones.items():
             for seed in seeds:
-                run = args.out / f"{row}{'-readout' if args.readout else ''}-{arm}-s{seed}"
+                run = args.out / f"{row}{'-readout' if args.readout else ''}-{arm}-s{seed}{extra}"
                 readout = list(READOUT) if args.readout else []
-                overrides = [*table[row], *readout, f"seed={seed}", "data.num_workers=0"]
+                overrides = [*table[row], *readout, f"seed={seed}", "data.num_workers=0", *args.set]
                 ckpt, _ = train(corpus, run / "train", backbone, steps, overrides, None)
+                if args.questions:
+                    after = knowledge(
+                        ckpt / "backbone", args.vlm, args.questions, run / "knowledge_after.json"
+                    )
+                    kept.setdefault((row, arm), []).append(after)
                 for name, (st, instr) in evals.items():
                     recs = evaluate_checkpoint(st, ckpt, "no_cot", episodes, max_steps, args.head, instr)
                     runs.setdefault((row, arm, name), []).append([bool(r["success"]) for r in recs])
                     picks.setdefault((row, arm, name), []).append([target_picked(r) for r in recs])
     report: dict = {"vlm": str(args.vlm), "family": args.family, "steps": steps, "demos": demos,
                     "episodes_per_task": episodes, "head": args.head, "noise_scale": args.noise_scale,
-                    "readout": args.readout, "seeds": seeds, "rows": {}}  # fmt: skip
+                    "readout": args.readout, "seeds": seeds, "overrides": list(args.set),
+                    "arms": list(backbones), "rows": {}}  # fmt: skip
     print(f"\nOn unseen seeds after {steps} learn-cpu steps on {tiers} ({demos} demos), {args.head} head, "
           f"seeds {seeds}:")  # fmt: skip
     for title, metric, key in (("SR", runs, "success_rate"), ("target picked up", picks, "target_picked")):
@@ -162,18 +198,51 @@ def main() -> None:
                         {key: k / n, f"{key}_ci95": [lo, hi], f"{key}_by_seed": metric[(row, arm, name)]}
                     )
                 print(f"  {row:<20} {arm:<10} " + " ".join(f"{c:>20}" for c in cells))
+    if kept:
+        print_retention(rows, list(backbones), before, kept, report)
     print("\ndifferences (two-stage bootstrap over seeds, then episodes):")
     for title, metric, key in (("SR", runs, "success"), ("target picked", picks, "picked")):
         for row in rows:
-            d = sr_difference(metric[(row, "knowledge", "semantic")], metric[(row, "random", "semantic")])
-            print(f"  {row}, {title}: semantic, knowledge - random: {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")
-            report["rows"][f"{row}/knowledge"][f"semantic_vs_random_{key}"] = list(d)
+            if len(backbones) == 2:
+                d = sr_difference(metric[(row, "knowledge", "semantic")], metric[(row, "random", "semantic")])
+                print(f"  {row}, {title}: semantic, knowledge - random: {d[0]:+.2f} [{d[1]:+.2f}, "
+                      f"{d[2]:+.2f}]")  # fmt: skip
+                report["rows"][f"{row}/knowledge"][f"semantic_vs_random_{key}"] = list(d)
             for arm in backbones:
                 d = sr_difference(metric[(row, arm, "semantic")], metric[(row, arm, "semantic, shuffled")])
                 print(f"  {row}, {title}: {arm}, semantic - shuffled control: {d[0]:+.2f} [{d[1]:+.2f}, "
                       f"{d[2]:+.2f}]")  # fmt: skip
                 report["rows"][f"{row}/{arm}"][f"semantic_vs_shuffled_{key}"] = list(d)
-    (args.out / "semantic.json").write_text(json.dumps(report, indent=2))
+    name = "semantic" + extra + ("" if len(backbones) == 2 else f"-{arms[0]}")
+    atomic_write_json(args.out / f"{name}.json", report)
+    log.info("wrote %s", args.out / f"{name}.json")
+
+
+def print_retention(
+    rows: list[str],
+    arms: list[str],
+    before: dict[str, dict],
+    kept: dict[tuple[str, str], list[dict]],
+    report: dict,
+) -> None:
+    """Each row's held-out VQA accuracy before / after action training (mean over seeds), the paired change
+    with its 95% interval (questions of every seed pooled), into `report` too."""
+    from ervla.vlm.retention import SPLITS, retention
+
+    print("\n  knowledge retention (held-out VQA, short answers):")
+    print(f"  {'row':<20} {'backbone':<10} " + " ".join(f"{s:>34}" for s in SPLITS))
+    for row in rows:
+        for arm in arms:
+            r = retention(before[arm], kept[(row, arm)])
+            cells = [
+                f"{r[s]['before']:.3f} -> {r[s]['after']:.3f} ({r[s]['delta']:+.3f} "
+                f"[{r[s]['delta_ci95'][0]:+.3f}, {r[s]['delta_ci95'][1]:+.3f}])"
+                for s in SPLITS
+            ]
+            print(f"  {row:<20} {arm:<10} " + " ".join(f"{c:>34}" for c in cells))
+            report["rows"][f"{row}/{arm}"]["retention"] = {
+                s: {k: v for k, v in r[s].items()} for s in SPLITS
+            } | {"after_by_seed": {s: [a[s]["short_accuracy"] for a in kept[(row, arm)]] for s in SPLITS}}
 
 
 if __name__ == "__main__":
