@@ -281,28 +281,16 @@ def closed_loop(
     return out
 
 
-# evaluation seeds are drawn per work folder from this range (training demonstrations use seeds from 0,
-# held-out ones from 50,000): a recipe tuned on one fixed range would overstate its rate, as the measured
-# 0.85 on seeds from 100,000 against 28/60 = 0.47 on two other ranges of the same checkpoint showed
-EVAL_SEEDS = (1_000_000, 1_000_000_000)
 MIN_EVAL_EPISODES = 60  # per head and setting: a 95% Wilson interval is then +-0.12 or tighter
 
 
 def eval_seed(out: Path, given: int | None) -> int:
-    """The first episode seed of this work folder's closed loop: --eval-seed, else the one drawn (from the
-    OS's entropy) at its first evaluation and recorded in <out>/eval_seed.json, so the folder's cached
-    evaluations, its curve and a rerun share one range."""
-    rec = out / "eval_seed.json"
-    if given is not None:
-        return given
-    if rec.exists():
-        return int(json.loads(rec.read_text())["seed"])
-    seed = int.from_bytes(os.urandom(8), "little") % (EVAL_SEEDS[1] - EVAL_SEEDS[0]) + EVAL_SEEDS[0]
-    from ervla.io_utils import atomic_write_json
+    """The first episode seed of this work folder's closed loop: --eval-seed, else the one drawn at its first
+    evaluation and recorded in <out>/eval_seed.json (`ervla.eval.seeds`), so the folder's cached evaluations,
+    its curve and a rerun share one range."""
+    from ervla.eval.seeds import folder_eval_seed
 
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(rec, {"seed": seed, "drawn_from": list(EVAL_SEEDS)}, indent=None)  # whole or absent
-    return seed
+    return folder_eval_seed(out, given)
 
 
 def open_loop(ckpt: Path, held_out: str, train_corpus: str, head: dict) -> dict:
@@ -355,6 +343,8 @@ def draw(out: Path) -> Path:
 
 
 def main() -> None:
+    from ervla.eval.seeds import EVAL_SEED_RANGE
+
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--target", choices=sorted(TARGETS), default="fixed")
     p.add_argument("--episodes", type=int, help="training demonstrations (default per target)")
@@ -369,7 +359,7 @@ def main() -> None:
         "--eval-seed",
         type=int,
         help=f"first episode seed of the closed loop (default: drawn once per work folder from "
-        f"[{EVAL_SEEDS[0]:,}, {EVAL_SEEDS[1]:,}) and recorded in <out>/eval_seed.json)",
+        f"[{EVAL_SEED_RANGE[0]:,}, {EVAL_SEED_RANGE[1]:,}) and recorded in <out>/eval_seed.json)",
     )
     p.add_argument(
         "--curve",

@@ -58,18 +58,25 @@ class Settings:
     perturbations: str  # e.g. "language=1"
     num_envs: int  # episodes in lockstep
     noise_scale: float  # the DiT's flow noise
+    eval_seed: int | None  # first episode seed (the --out folder's); None = the studies' former fixed 100,000
 
 
-def settings(family: str, execute: int, num_envs: int, noise: float) -> dict[str, tuple[Settings, str]]:
-    """Setting name -> (what to evaluate, instructions "own" / "shuffled")."""
+def settings(
+    family: str, execute: int, num_envs: int, noise: float, eval_seed: int | None = None
+) -> dict[str, tuple[Settings, str]]:
+    """Setting name -> (what to evaluate, instructions "own" / "shuffled"); every setting starts its episodes
+    at `eval_seed`, so all of them, and every row and arm, share one drawn range."""
     trained = f"{family}/basic,{family}/distractors"
     semantic = f"{family}/semantic"
     return {
-        "trained": (Settings(trained, 1.0, execute, "", num_envs, noise), "own"),
-        "paraphrased": (Settings(trained, 1.0, execute, "language=1", num_envs, noise), "own"),
-        "semantic": (Settings(semantic, 1.0, execute, "", num_envs, noise), "own"),
-        "long horizon": (Settings(f"{family}/long_horizon", 1.0, execute, "", num_envs, noise), "own"),
-        "semantic, shuffled": (Settings(semantic, 1.0, execute, "", num_envs, noise), "shuffled"),
+        "trained": (Settings(trained, 1.0, execute, "", num_envs, noise, eval_seed), "own"),
+        "paraphrased": (Settings(trained, 1.0, execute, "language=1", num_envs, noise, eval_seed), "own"),
+        "semantic": (Settings(semantic, 1.0, execute, "", num_envs, noise, eval_seed), "own"),
+        "long horizon": (
+            Settings(f"{family}/long_horizon", 1.0, execute, "", num_envs, noise, eval_seed),
+            "own",
+        ),
+        "semantic, shuffled": (Settings(semantic, 1.0, execute, "", num_envs, noise, eval_seed), "shuffled"),
     }
 
 
@@ -115,13 +122,19 @@ def main() -> None:
     p.add_argument(
         "--questions", type=int, default=600, help="held-out VQA questions per split for retention (0 = none)"
     )
+    p.add_argument(
+        "--eval-seed",
+        type=int,
+        help="first episode seed of every evaluation (default: drawn once per --out folder and recorded in "
+        "<out>/eval_seed.json; a folder evaluated before the record keeps the former fixed 100,000)",
+    )
     p.add_argument("--quick", action="store_true", help="a smoke run: 4 demos, 20 steps, 1 episode")
     p.add_argument("--out", type=Path, default=Path("runs/semantic"))
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     from ervla.eval.cache import cache_key
     from ervla.eval.metrics import sr_difference, wilson
-    from ervla.experiments.stages import build_sim_corpus, evaluate_checkpoint
+    from ervla.experiments.stages import build_sim_corpus, evaluate_checkpoint, study_eval_seed
     from ervla.io_utils import atomic_write_json
     from ervla.train.config import ABLATIONS
     from ervla.vlm.retention import knowledge
@@ -147,7 +160,8 @@ def main() -> None:
         demos, steps, episodes, max_steps = 4, 20, 1, 40
     tiers = f"{args.family}/basic,{args.family}/distractors"
     corpus = build_sim_corpus(args.out / "train_data", tiers, 1.0, demos, 0, None, workers=1)
-    evals = settings(args.family, args.execute, args.num_envs, args.noise_scale)
+    seed0 = study_eval_seed(args.out, args.eval_seed)
+    evals = settings(args.family, args.execute, args.num_envs, args.noise_scale, seed0)
     # (row, arm, setting) -> per seed, per episode: success, and "the target was picked up at some step"
     # (every pick subtask of the task reached: a policy that goes for the named object, whether or not it
     # then places it; a wrong object picked does not count)
@@ -179,10 +193,10 @@ def main() -> None:
                     picks.setdefault((row, arm, name), []).append([target_picked(r) for r in recs])
     report: dict = {"vlm": str(args.vlm), "family": args.family, "steps": steps, "demos": demos,
                     "episodes_per_task": episodes, "head": args.head, "noise_scale": args.noise_scale,
-                    "readout": args.readout, "seeds": seeds, "overrides": list(args.set),
+                    "readout": args.readout, "seeds": seeds, "eval_seed": seed0, "overrides": list(args.set),
                     "arms": list(backbones), "rows": {}}  # fmt: skip
     print(f"\nOn unseen seeds after {steps} learn-cpu steps on {tiers} ({demos} demos), {args.head} head, "
-          f"seeds {seeds}:")  # fmt: skip
+          f"seeds {seeds}, episodes from seed {seed0:,}:")  # fmt: skip
     for title, metric, key in (("SR", runs, "success_rate"), ("target picked up", picks, "target_picked")):
         print(f"  {title}:\n  {'row':<20} {'backbone':<10} " + " ".join(f"{s:>20}" for s in SETTINGS))
         for row in rows:

@@ -28,3 +28,9 @@ def test_every_setting_is_evaluated_on_its_tier():
     assert table["long horizon"][0].tasks == "clearing/long_horizon"
     assert table["semantic, shuffled"] == (table["semantic"][0], "shuffled")
     assert table["paraphrased"][0].perturbations == "language=1" and table["trained"][0].perturbations == ""
+
+
+def test_every_setting_starts_at_the_folders_seed():
+    table = semantic.settings("clearing", 4, 8, 0.0, eval_seed=4_242_424)
+    assert {st.eval_seed for st, _ in table.values()} == {4_242_424}
+    assert {st.eval_seed for st, _ in semantic.settings("clearing", 4, 8, 0.0).values()} == {None}

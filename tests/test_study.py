@@ -40,7 +40,13 @@ def test_quick_ablation_study_writes_one_table(tmp_path):
     assert ervla["head"] == "flow" and ervla["mode"] == "no_cot" and ervla["euler_steps"] == 10
     assert ervla["snap_binary"] and ervla["clip_actions"] and len(ervla["fingerprint"]) == 64
     assert ervla["post_processing"].startswith("the checkpoint recipe's own: snapping and clipping")
-    assert ervla["seeds"] == "100000-100000" and ervla["tasks"] == "clearing/basic/red_can"
+    # episodes from the folder's drawn range (recorded), never the former fixed 100,000
+    seed = json.loads((out / "eval_seed.json").read_text())["seed"]
+    assert (
+        seed >= 1_000_000
+        and ervla["seeds"] == f"{seed}-{seed}"
+        and ervla["tasks"] == "clearing/basic/red_can"
+    )
     ar = proto["runs"]["AR CoT+FAST"]["no_cot"][0]
     assert ar["head"] == "fast tokens" and ar["euler_steps"] is None and ar["noise_scale"] is None
     assert "4 actions executed per query (standard: the whole chunk)" in proto["deviations"]

@@ -120,8 +120,9 @@ def test_study_evaluations_act_with_the_checkpoints_saved_snapping_and_record_it
 
     monkeypatch.setattr(runner, "evaluate", fake_evaluate)
     args = SimpleNamespace(
-        tasks=CAN, layout_spread=0.0, execute_steps=4, perturbations="", num_envs=1, noise_scale=0.0
-    )
+        tasks=CAN, layout_spread=0.0, execute_steps=4, perturbations="", num_envs=1, noise_scale=0.0,
+        eval_seed=None,
+    )  # fmt: skip
     assert stages.evaluate_checkpoint(args, ckpt, "no_cot", 2, 6) == []
     cfg = seen["policy"].cfg
     assert cfg.snap_binary is False and cfg.clip_actions is False and cfg.noise_scale == 0.0

@@ -44,6 +44,7 @@ from ervla.experiments.stages import (
     checkpoint_protocol,
     evaluate_checkpoint,
     protocol_footer,
+    study_eval_seed,
     study_protocol,
     summarize,
 )
@@ -107,6 +108,10 @@ class StudyArgs:
     # flow sampling noise of the DiT's evaluation (PolicyConfig.noise_scale): 1 = a sample of the learned
     # distribution (the paper's / pi0's sampler), 0 = the ODE from the noise's mean; the AR row has no flow
     noise_scale: float = 1.0
+    # first episode seed of every evaluation; None = drawn once per --out folder (from 1,000,000 up) and
+    # recorded in <out>/eval_seed.json, so rows and seeds share episodes and no fixed range can be tuned on (a
+    # folder evaluated before the record keeps 100,000, the former fixed range, so its caches still hit)
+    eval_seed: int | None = None
     # evaluation perturbations, e.g. "robot_init=0.03": with one layout and an unjittered start a
     # deterministic head (the choice branch) repeats one rollout in every episode
     perturbations: str = ""
@@ -305,6 +310,7 @@ def run_study(args: StudyArgs) -> dict:
     check_benchmark(args, args.corpus)  # a LIBERO study that cannot run is refused before anything trains
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    args = replace(args, eval_seed=study_eval_seed(out, args.eval_seed))
     corpus = str(args.corpus) if args.corpus is not None else build_sim_corpus(
         out / "data", args.tasks, args.layout_spread, demos, expert_seed=args.expert_seed, image_size=size
     )  # fmt: skip

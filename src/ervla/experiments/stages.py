@@ -10,6 +10,7 @@ import numpy as np
 
 from ervla.eval.cache import cache_path, cached
 from ervla.eval.metrics import wilson
+from ervla.eval.seeds import LEGACY_EVAL_SEED, folder_eval_seed, has_cached_evaluations
 
 # the full ERVLA learns CoT with reasoning dropout (learn-cpu alone trains without CoT text, for speed)
 BASE_OVERRIDES = ("model.cot=true", "model.processor.p_cot=0.5")
@@ -25,6 +26,9 @@ class EvalSettings(Protocol):
     perturbations: str  # evaluation perturbations ("" = none)
     num_envs: int  # episodes run in lockstep
     noise_scale: float  # the DiT's flow sampling noise
+    # first episode seed of the evaluations: the study folder's (`ervla.eval.seeds.folder_eval_seed`); None =
+    # EVAL_SEED, the fixed range every study used before seeds were drawn per folder
+    eval_seed: int | None
 
 
 def build_sim_corpus(
@@ -86,7 +90,7 @@ def evaluate_checkpoint(
 
     post = _saved_post_processing(ckpt)
     bench = benchmark_of(args)
-    setting = {"mode": mode, "episodes": episodes, "seed": EVAL_SEED, "tasks": args.tasks,
+    setting = {"mode": mode, "episodes": episodes, "seed": eval_seed_of(args), "tasks": args.tasks,
                "layout_spread": args.layout_spread, "max_steps": max_steps,
                "execute_steps": execute_steps_of(args), "perturbations": args.perturbations,
                "num_envs": args.num_envs}  # fmt: skip
@@ -118,7 +122,19 @@ def evaluate_checkpoint(
     return cached(cache, run)["records"]
 
 
-EVAL_SEED = 100_000  # the first episode seed of a study's evaluations: seeds no demonstration was drawn from
+EVAL_SEED = LEGACY_EVAL_SEED  # a study's first episode seed where its folder drew none (seeds no demo uses)
+
+
+def eval_seed_of(args: EvalSettings) -> int:
+    """The first episode seed of a study's evaluations: its folder's (`args.eval_seed`), else EVAL_SEED."""
+    return EVAL_SEED if args.eval_seed is None else int(args.eval_seed)
+
+
+def study_eval_seed(out: Path, given: int | None) -> int:
+    """The first episode seed of the study (or benchmark) folder `out`: `given` (--eval-seed), else the one
+    recorded in <out>/eval_seed.json, else drawn and recorded now; a folder that already holds evaluations
+    from before the record keeps EVAL_SEED, so its caches still hit (`ervla.eval.seeds`)."""
+    return folder_eval_seed(out, given, legacy=has_cached_evaluations(out))
 
 
 def study_eval_config(
@@ -131,10 +147,11 @@ def study_eval_config(
     """The `EvalConfig` of a study's evaluation (`evaluate_checkpoint`, `checkpoint_protocol`)."""
     from ervla.eval.runner import EvalConfig
 
-    return EvalConfig(tasks=args.tasks, episodes=episodes, seed=EVAL_SEED, layout_spread=args.layout_spread,
-                      max_steps=max_steps, execute_steps=execute_steps_of(args),
-                      perturbations=args.perturbations, num_envs=args.num_envs, cameras=cameras,
-                      progress=False, instructions=instructions)  # fmt: skip
+    return EvalConfig(tasks=args.tasks, episodes=episodes, seed=eval_seed_of(args),
+                      layout_spread=args.layout_spread, max_steps=max_steps,
+                      execute_steps=execute_steps_of(args), perturbations=args.perturbations,
+                      num_envs=args.num_envs, cameras=cameras, progress=False,
+                      instructions=instructions)  # fmt: skip
 
 
 def _saved_post_processing(ckpt: Path) -> dict:
