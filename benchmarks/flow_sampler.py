@@ -87,8 +87,9 @@ def closed_loop_mask(ckpt: Path, mask: str, per_task: int) -> dict:
 
     import torch
 
+    from ervla.eval.config import EvalConfig
     from ervla.eval.metrics import wilson
-    from ervla.eval.runner import EvalConfig, evaluate
+    from ervla.eval.runner import evaluate
     from ervla.policy import ErvlaPolicy, read_saved_config
 
     keep = sorted({d for part in mask.split("+") for d in DIM_GROUPS[part]})

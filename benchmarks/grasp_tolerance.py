@@ -51,7 +51,7 @@ def expert_factory(bias_m: float, jitter_m: float):
     """A policy factory for `evaluate`: the scripted expert with the given error (seeded per episode)."""
     from ervla.envs.tabletop.expert import ExpertConfig, ScriptedExpert
     from ervla.envs.tabletop.perturb import stream
-    from ervla.eval.runner import ExpertPolicy
+    from ervla.eval.references import ExpertPolicy
 
     class ErrExpert(ExpertPolicy):
         def _build(self) -> None:
@@ -93,8 +93,9 @@ def main() -> None:
     if min(biases + jitters, default=0) < 0 or args.episodes < 1:
         p.error("--bias-mm / --jitter-mm >= 0 and --episodes >= 1")
 
+    from ervla.eval.config import EvalConfig
     from ervla.eval.metrics import wilson
-    from ervla.eval.runner import EvalConfig, evaluate
+    from ervla.eval.runner import evaluate
 
     cfg = EvalConfig(tasks="clearing/basic", episodes=args.episodes, seed=args.seed, layout_spread=1.0,
                      render=False, cameras=None, progress=False)  # fmt: skip

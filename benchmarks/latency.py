@@ -33,8 +33,9 @@ EXECUTORS = ("broker", "ensemble", "async", "rtc")
 def run_cell(policy, executor: str, delay_ms: float, args: argparse.Namespace) -> dict:
     """One executor at one delay: SR with its 95% Wilson interval, mean seam jerk, mean steps, wall time."""
     from ervla.envs.tabletop.world import ControlConfig
+    from ervla.eval.config import EvalConfig
     from ervla.eval.metrics import wilson
-    from ervla.eval.runner import EvalConfig, evaluate
+    from ervla.eval.runner import evaluate
 
     cfg = EvalConfig(
         tasks=args.tasks,

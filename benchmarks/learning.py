@@ -222,9 +222,11 @@ def closed_loop(
     """Every head of `heads`, the scripted expert and a random policy, on the same unseen seeds, step
     budget and stop rule."""
     from ervla.eval.cache import cache_path, cached
+    from ervla.eval.config import EvalConfig
     from ervla.eval.metrics import phase_rates, wilson
     from ervla.eval.protocol import protocol_line, tabletop_protocol
-    from ervla.eval.runner import EvalConfig, evaluate, evaluate_references
+    from ervla.eval.references import evaluate_references
+    from ervla.eval.runner import evaluate
     from ervla.policy import ErvlaPolicy, read_saved_config
 
     cfg = EvalConfig(tasks=target.tasks, episodes=episodes, seed=seed, layout_spread=target.layout_spread,
@@ -431,7 +433,7 @@ def main() -> None:
                                          overwrite=True))  # fmt: skip
         vqa = (str(v_dir), target.vqa_weight)
     overrides = [*target.overrides, *args.set]
-    from ervla.eval.runner import EvalConfig
+    from ervla.eval.config import EvalConfig
 
     n_tasks = len(EvalConfig(tasks=tasks).task_specs())
     per_task = args.eval_episodes or -(-MIN_EVAL_EPISODES // n_tasks)

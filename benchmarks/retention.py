@@ -39,8 +39,9 @@ def _rows() -> dict[str, tuple[str, ...]]:
 
 
 def closed_loop(ckpt: Path, heads: dict[str, dict], episodes: int, cache: Path) -> dict:
+    from ervla.eval.config import EvalConfig
     from ervla.eval.metrics import wilson
-    from ervla.eval.runner import EvalConfig, evaluate
+    from ervla.eval.runner import evaluate
     from ervla.io_utils import atomic_write_json
     from ervla.policy import ErvlaPolicy, PolicyConfig
 

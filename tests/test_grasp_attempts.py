@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from ervla.envs.tabletop.env import make
-from ervla.eval.runner import ExpertPolicy
+from ervla.eval.references import ExpertPolicy
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "grasp_attempts.py"
 _spec = importlib.util.spec_from_file_location("grasp_attempts", _PATH)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ervla.envs.tabletop.env import make
-from ervla.eval.runner import ExpertPolicy
+from ervla.eval.references import ExpertPolicy
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "grasp_tolerance.py"
 _spec = importlib.util.spec_from_file_location("grasp_tolerance", _PATH)

@@ -332,7 +332,7 @@ def test_a_libero_study_evaluates_every_row_through_evaluate_libero(tmp_path, mo
     with its line. LIBERO itself is faked here (its own tests run it)."""
     import ervla.eval.libero.protocol as lp
     from ervla.envs.libero.suites import LiberoTask
-    from ervla.eval.runner import EvalResult
+    from ervla.eval.config import EvalResult
     from ervla.experiments.stages import build_sim_corpus
 
     corpus = build_sim_corpus(tmp_path / "data", "clearing/basic/red_can", 0.0, 1, image_size=(64, 64))
@@ -379,8 +379,8 @@ def test_a_libero_plus_study_evaluates_through_the_policy_server_call(tmp_path, 
     not, tasks per family, init states, image size, steps per query) with the checkpoint's fingerprint."""
     import ervla.eval.libero.plus as plus
     from ervla.envs.libero.suites import LiberoTask
+    from ervla.eval.config import EvalResult
     from ervla.eval.libero.protocol import make_record
-    from ervla.eval.runner import EvalResult
     from ervla.experiments.stages import build_sim_corpus
 
     corpus = build_sim_corpus(tmp_path / "data", "clearing/basic/red_can", 0.0, 1, image_size=(64, 64))

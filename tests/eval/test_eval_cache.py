@@ -63,7 +63,8 @@ def test_the_learning_benchmark_runs_the_references_once_per_setting(tmp_path, m
     import importlib.util
     import sys
 
-    import ervla.eval.runner as runner
+    import ervla.eval.references as references_module
+    from ervla.eval.config import EpisodeRecord
 
     spec = importlib.util.spec_from_file_location("learning_bench", Path("benchmarks/learning.py").resolve())
     learning = importlib.util.module_from_spec(spec)
@@ -73,7 +74,7 @@ def test_the_learning_benchmark_runs_the_references_once_per_setting(tmp_path, m
     class Result:
         def __init__(self):
             self.records = [
-                runner.EpisodeRecord("clearing/basic/red_can", "clearing", "basic", 1, True, 1.0, 9, "none")
+                EpisodeRecord("clearing/basic/red_can", "clearing", "basic", 1, True, 1.0, 9, "none")
             ]
             self.wall_s = 0.1
 
@@ -83,7 +84,7 @@ def test_the_learning_benchmark_runs_the_references_once_per_setting(tmp_path, m
         calls.append(cfg.perturbations)
         return {"expert": Result(), "random": Result()}
 
-    monkeypatch.setattr(runner, "evaluate_references", references)
+    monkeypatch.setattr(references_module, "evaluate_references", references)
     ckpt = tmp_path / "train" / "checkpoints" / "step-1"
     ckpt.mkdir(parents=True)
     target = learning.TARGETS["fixed"]

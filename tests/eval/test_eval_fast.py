@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from ervla.eval import EvalConfig, ExpertPolicy, evaluate
-from ervla.eval.runner import EXEC_MODES, RandomPolicy, evaluate_references
+from ervla.eval.references import RandomPolicy, evaluate_references
+from ervla_client.executor import EXEC_MODES
 
 CAN = "clearing/basic/empty_can"
 TWO = "clearing/basic/empty_can,drawer/basic/blue_car"

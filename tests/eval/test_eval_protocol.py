@@ -8,8 +8,8 @@ from dataclasses import replace
 
 from ervla.cli import main
 from ervla.eval import load_report
+from ervla.eval.config import EvalConfig
 from ervla.eval.protocol import STANDARD, TabletopProtocol, merged_deviations, protocol_line, protocol_record
-from ervla.eval.runner import EvalConfig
 
 CAN = "clearing/basic/empty_can"
 QUICK = ["--episodes", "1", "--max-steps", "6", "--image-size", "24", "24", "--no-progress"]
@@ -105,6 +105,7 @@ def test_study_evaluations_act_with_the_checkpoints_saved_snapping_and_record_it
     from types import SimpleNamespace
 
     import ervla.eval.runner as runner
+    from ervla.eval.config import EvalResult
     from ervla.eval.protocol import acting_settings
     from ervla.experiments import stages
     from ervla.policy import ErvlaPolicy, read_saved_config
@@ -116,7 +117,7 @@ def test_study_evaluations_act_with_the_checkpoints_saved_snapping_and_record_it
 
     def fake_evaluate(policy, cfg):
         seen["policy"], seen["cfg"] = policy, cfg
-        return runner.EvalResult(cfg)
+        return EvalResult(cfg)
 
     monkeypatch.setattr(runner, "evaluate", fake_evaluate)
     args = SimpleNamespace(

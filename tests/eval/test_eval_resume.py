@@ -8,7 +8,7 @@ from dataclasses import replace
 import pytest
 
 from ervla.eval import EvalConfig, ExpertPolicy, evaluate
-from ervla.eval.runner import policy_identity
+from ervla.eval.records import policy_identity
 
 EXPERT = policy_identity(ExpertPolicy)  # the key's policy where a test's factories stand for the expert
 CFG = EvalConfig(
@@ -169,7 +169,7 @@ def test_records_written_before_the_key_named_the_policy_are_refused(tmp_path):
     so it is refused with that reason, the folder and the fix, never resumed."""
     import json
 
-    from ervla.eval.runner import job_key, settings_digest, write_episode_record
+    from ervla.eval.records import job_key, settings_digest, write_episode_record
 
     folder = tmp_path / "episodes"
     one = replace(CFG, episodes=1)
@@ -177,7 +177,7 @@ def test_records_written_before_the_key_named_the_policy_are_refused(tmp_path):
     f = folder / "episode-000000.json"
     entry = json.loads(f.read_text())
     old = {k: v for k, v in entry["settings"].items() if k != "policy"}  # what the old code stored
-    from ervla.eval.runner import EpisodeRecord
+    from ervla.eval.config import EpisodeRecord
 
     key = job_key(0, entry["job"]["task_id"], entry["job"]["seed"], entry["job"]["setting"],
                   settings_digest(old))  # fmt: skip

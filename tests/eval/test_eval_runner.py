@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ervla.eval import EvalConfig, ExpertPolicy, evaluate
-from ervla.eval.runner import parse_max_steps, parse_perturbation_settings
+from ervla.eval.config import parse_max_steps, parse_perturbation_settings
 
 TASKS = "drawer/basic/blue_car,clearing/basic/empty_can"
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from ervla.eval.args import EvalArgs, check_args, with_benchmark_defaults
-from ervla.eval.runner import EvalConfig, evaluate
+from ervla.eval.config import EvalConfig
+from ervla.eval.runner import evaluate
 
 T, K = 8, 4  # the fake's chunk length, actions executed per chunk
 

@@ -202,7 +202,7 @@ def test_the_libero_plus_report_records_the_policy_and_its_deviations(tmp_path, 
     import ervla.eval.libero.plus as plus
     from ervla.cli import main
     from ervla.eval import args as eval_args
-    from ervla.eval.runner import EvalResult
+    from ervla.eval.config import EvalResult
 
     ckpt = _checkpoint_folder(tmp_path, snap=False)
     policy = FakeCheckpoint("d" * 64, source=ckpt, snap_binary=True)

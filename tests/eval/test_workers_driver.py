@@ -72,9 +72,11 @@ def test_a_checkpoint_view_reads_what_the_loaded_policy_reports(tiny_policy_dir)
     """CheckpointView, from the folder's files, gives the loaded policy's views, settings, key and protocol
     record, with the flags over the saved config."""
     from ervla.eval.args import EvalArgs, load_policy, policy_config, policy_settings
+    from ervla.eval.config import EvalConfig
     from ervla.eval.distributed import CheckpointView
     from ervla.eval.protocol import tabletop_protocol
-    from ervla.eval.runner import EvalConfig, checkpoint_identity, policy_identity, policy_views
+    from ervla.eval.records import checkpoint_identity, policy_identity
+    from ervla.eval.runner import policy_views
 
     cfg = EvalConfig(tasks="clearing/basic/empty_can", episodes=2, progress=False)
     flagged = EvalArgs(checkpoint=tiny_policy_dir, noise_scale=0.5, head="choice", snap_binary=True)

@@ -9,8 +9,9 @@ import sys
 import typing
 from pathlib import Path
 
+from ervla.eval import config as eval_config
 from ervla.eval import runner
-from ervla.eval.runner import ExpertPolicy, RandomPolicy
+from ervla.eval.references import ExpertPolicy, RandomPolicy
 from ervla.policy.protocol import BatchedPolicy, PolicyLike, is_batched, is_policy, methods
 from ervla.serve.server import PolicyServer
 
@@ -67,7 +68,7 @@ def test_the_runner_and_the_server_ask_the_one_protocol():
     assert runner.is_policy_instance is is_policy
     hints = typing.get_type_hints(PolicyServer.__init__, vars(sys.modules[PolicyServer.__module__]))
     assert hints["policy"] is PolicyLike
-    assert typing.get_args(runner.PolicyFactory)[-1] is PolicyLike
+    assert typing.get_args(eval_config.PolicyFactory)[-1] is PolicyLike
 
 
 def test_no_second_definition_of_the_policy_protocol():

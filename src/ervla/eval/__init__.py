@@ -9,18 +9,10 @@ videos, and a JSON + PNG report.
 
 from __future__ import annotations
 
+from ervla.eval.config import EpisodeRecord, EvalConfig, EvalResult
+from ervla.eval.references import ExpertPolicy, RandomPolicy, evaluate_references
 from ervla.eval.report import aggregate, format_summary, load_report, plot_by_tier, plot_report, write_report
-from ervla.eval.runner import (
-    EpisodeRecord,
-    EvalConfig,
-    EvalResult,
-    ExpertPolicy,
-    RandomPolicy,
-    estimate_cost,
-    evaluate,
-    evaluate_references,
-    run_episode,
-)
+from ervla.eval.runner import estimate_cost, evaluate, run_episode
 
 __all__ = [
     "EpisodeRecord",

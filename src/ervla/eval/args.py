@@ -194,7 +194,7 @@ def check_args(args: EvalArgs) -> None:
         bad = [c for c in split_list(args.cameras) if c not in CAMERAS]
         if bad or not split_list(args.cameras):
             raise ValueError(f"--cameras {args.cameras!r}: unknown views {bad}; use 'auto' or of {CAMERAS}")
-    from ervla.eval.runner import REFERENCE_POLICIES
+    from ervla.eval.references import REFERENCE_POLICIES
 
     bad = [r for r in split_list(args.references) if r not in REFERENCE_POLICIES]
     if bad:
@@ -248,9 +248,10 @@ def load_policy(args: EvalArgs):
 def policy_key(args: EvalArgs) -> dict:
     """Which policy `args` evaluates, as the tabletop's episode records are keyed by it, from the
     checkpoint's small files alone (the --workers driver loads no policy): its fingerprint, its
-    `policy_config(args)` and its embodiment (`ervla.eval.runner.checkpoint_identity`, equal to the loaded
+    `policy_config(args)` and its embodiment (`ervla.eval.records.checkpoint_identity`, equal to the loaded
     policy's `policy_identity`); --expert: the scripted expert's name."""
-    from ervla.eval.runner import ExpertPolicy, checkpoint_identity, policy_identity
+    from ervla.eval.records import checkpoint_identity, policy_identity
+    from ervla.eval.references import ExpertPolicy
 
     if args.expert:
         return policy_identity(ExpertPolicy)

@@ -50,17 +50,11 @@ def _run_eval(args: EvalArgs) -> int:
 
         return run_libero_eval(args)
     from ervla.eval.args import policy_config
+    from ervla.eval.config import EvalConfig, parse_max_steps
     from ervla.eval.distributed import CheckpointView
+    from ervla.eval.references import ExpertPolicy, evaluate_references
     from ervla.eval.report import format_summary, write_report
-    from ervla.eval.runner import (
-        EvalConfig,
-        ExpertPolicy,
-        estimate_cost,
-        evaluate,
-        evaluate_references,
-        parse_max_steps,
-        policy_views,
-    )
+    from ervla.eval.runner import estimate_cost, evaluate, policy_views
 
     check_args(args)
     max_steps = parse_max_steps(args.max_steps)

@@ -28,7 +28,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from ervla.eval.runner import EvalConfig, EvalResult, evaluate, policy_identity, recorded_episodes
+from ervla.eval.config import EvalConfig, EvalResult
+from ervla.eval.records import policy_identity, recorded_episodes
+from ervla.eval.runner import evaluate
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +49,7 @@ class CheckpointView:
 
     cfg: Any  # the PolicyConfig the workers act with (the saved one with the command's flags over it)
     source: str  # the checkpoint folder
-    fingerprint: str  # its manifest's (`ervla.eval.runner.checkpoint_fingerprint`), what a load gives
+    fingerprint: str  # its manifest's (`ervla.eval.records.checkpoint_fingerprint`), what a load gives
     embodiment: str  # the embodiment a load acts as
     observation: Any  # that embodiment's stored ObservationSpec (its camera views); None = not recorded
     model: ModelFace  # model.cfg, as a loaded policy's model has it
@@ -56,7 +58,7 @@ class CheckpointView:
     def read(cls, folder: str | Path, cfg: Any, embodiment: str | None = None) -> CheckpointView:
         """`ErvlaPolicy.load(folder, cfg=cfg, embodiment=embodiment)`'s report-facing attributes, read
         from policy.json, ervla_config.json and the manifest alone."""
-        from ervla.eval.runner import checkpoint_identity
+        from ervla.eval.records import checkpoint_identity
         from ervla.io_utils import read_json_object
         from ervla.model.base import CONFIG_FILE
         from ervla.model.config import ERVLAConfig
@@ -153,7 +155,7 @@ def worker_source(args: Any, policy: Any, expert: type) -> tuple[dict, Any]:
     import functools
 
     from ervla.eval.args import load_policy
-    from ervla.eval.runner import checkpoint_identity
+    from ervla.eval.records import checkpoint_identity
 
     if args.expert:
         return policy_identity(expert), expert
@@ -176,7 +178,7 @@ def evaluate_distributed(
     policy_source: a picklable callable that returns the policy (e.g. functools.partial(ErvlaPolicy.load,
     path)), or a policy class used as a per-episode factory (`ExpertPolicy`). Episodes already recorded in
     `record_dir` are not run again.
-    policy_key: the policy's identity in the records' key (`ervla.eval.runner.checkpoint_identity(folder,
+    policy_key: the policy's identity in the records' key (`ervla.eval.records.checkpoint_identity(folder,
     cfg)` for a checkpoint, what `ervla eval` passes); None is allowed for a policy class only (its name)."""
     if workers < 1:
         raise ValueError(f"workers={workers}; use >= 1")

@@ -164,9 +164,11 @@ def learn_and_evaluate(args: DemoArgs) -> None:
     policy under the same step budget and stop rule; report.json + plot under out/eval, with the protocol
     record (`ervla.eval.protocol.tabletop_protocol`) and its line printed after the table."""
     from ervla.eval.args import policy_settings
+    from ervla.eval.config import EvalConfig
     from ervla.eval.protocol import protocol_line, tabletop_protocol
+    from ervla.eval.references import evaluate_references
     from ervla.eval.report import write_report
-    from ervla.eval.runner import EvalConfig, evaluate, evaluate_references
+    from ervla.eval.runner import evaluate
     from ervla.experiments.stages import build_sim_corpus
     from ervla.model.vlm.tiny import build_tiny_checkpoint
     from ervla.policy import ErvlaPolicy, read_saved_config

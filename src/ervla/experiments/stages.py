@@ -145,7 +145,7 @@ def study_eval_config(
     cameras: tuple[str, ...] | None = None,
 ):
     """The `EvalConfig` of a study's evaluation (`evaluate_checkpoint`, `checkpoint_protocol`)."""
-    from ervla.eval.runner import EvalConfig
+    from ervla.eval.config import EvalConfig
 
     return EvalConfig(tasks=args.tasks, episodes=episodes, seed=eval_seed_of(args),
                       layout_spread=args.layout_spread, max_steps=max_steps,

@@ -10,7 +10,7 @@ grasp -> descend -> close -> lift (an empty or slipping grasp opens, rises and p
 origin against the region) -> lower -> open -> retreat. Actions are OSC_POSE deltas (0.05 m, 0.5 rad per
 unit) from a clipped proportional law.
 
-It is a policy factory like `ervla.eval.runner.ExpertPolicy`: `LiberoExpertPolicy(env)` with `reset()` and
+It is a policy factory like `ervla.eval.references.ExpertPolicy`: `LiberoExpertPolicy(env)` with `reset()` and
 `infer(obs) -> {"actions": (1, 7)}` (one-action chunks keep it closed loop).
 """
 

@@ -516,8 +516,8 @@ def run_client(cfg: LiberoPlusEvalConfig, port: int, out_json: Path, jobs: PlusJ
 
 
 def row_record(row: dict, cfg: LiberoPlusEvalConfig):
-    """One client episode row as an `ervla.eval.runner.EpisodeRecord` (groups: the module docstring)."""
-    from ervla.eval.runner import EpisodeRecord
+    """One client episode row as an `ervla.eval.config.EpisodeRecord` (groups: the module docstring)."""
+    from ervla.eval.config import EpisodeRecord
 
     ok = bool(row["success"])
     return EpisodeRecord(
@@ -562,7 +562,7 @@ class PlusJobs:
     def __init__(self, cfg: LiberoPlusEvalConfig, policy, record_dir: Path | None, key=None,
                  only=None, plan: list[dict] | None = None):  # fmt: skip
         from ervla.eval.libero.protocol import record_settings
-        from ervla.eval.runner import settings_digest
+        from ervla.eval.records import settings_digest
 
         self.cfg, self.record_dir = cfg, record_dir
         self.settings = record_settings(cfg, policy, key)
@@ -647,7 +647,7 @@ def evaluate_libero_plus(policy, cfg: LiberoPlusEvalConfig, work_dir: Path, time
     episodes recorded there by a killed run of the same config and policy are not run again, so the same
     call continues it and gives the uninterrupted result; another config's or policy's records there are
     a ValueError naming the folder, what differs and the fix.
-    -> (`ervla.eval.runner.EvalResult`, the client's report dict over every recorded episode). The server
+    -> (`ervla.eval.config.EvalResult`, the client's report dict over every recorded episode). The server
     stops when the client ends.
     """
     t0 = time.perf_counter()
@@ -659,7 +659,7 @@ def evaluate_libero_plus(policy, cfg: LiberoPlusEvalConfig, work_dir: Path, time
 def finish_plus(jobs: PlusJobs, report: dict, work_dir: Path, t0: float):
     """`jobs.finish(report)`, the merged report written as work_dir/plus_report.json -> (EvalResult,
     report)."""
-    from ervla.eval.runner import EvalResult
+    from ervla.eval.config import EvalResult
     from ervla.io_utils import atomic_write_json
 
     records, report = jobs.finish(report)

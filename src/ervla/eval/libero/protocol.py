@@ -32,13 +32,8 @@ import numpy as np
 from ervla.envs.libero.env import LiberoEnvConfig
 from ervla.envs.libero.suites import LiberoTask, UnsupportedTask
 from ervla.eval.libero.standards import STANDARD
-from ervla.eval.runner import (  # the tabletop loop's checks, episode reset, record files and key
-    checked_actions,
-    episode_outcome,
-    is_policy_instance,
-    policy_identity,
-    reset_policy,
-)
+from ervla.eval.records import policy_identity
+from ervla.eval.runner import checked_actions, episode_outcome, is_policy_instance, reset_policy
 
 log = logging.getLogger(__name__)
 
@@ -181,8 +176,8 @@ def run_libero_episode(
 
 
 def make_record(task: LiberoTask, episode: int, out: dict):
-    """An `ervla.eval.runner.EpisodeRecord` of a LIBERO episode (fields it does not know are dropped)."""
-    from ervla.eval.runner import EpisodeRecord
+    """An `ervla.eval.config.EpisodeRecord` of a LIBERO episode (fields it does not know are dropped)."""
+    from ervla.eval.config import EpisodeRecord
 
     known = {f.name for f in dataclasses.fields(EpisodeRecord)}
     kw = {"task_id": task.task_id, "family": task.suite, "tier": task.base, "seed": episode}
@@ -202,10 +197,10 @@ def record_settings(cfg, policy, key=None) -> dict:
 
 
 def job_keys(tasks, cfg, digest: str) -> list[dict]:
-    """Every episode's record key (`ervla.eval.runner.job_key`), task by task, episode j at ti * episodes
+    """Every episode's record key (`ervla.eval.records.job_key`), task by task, episode j at ti * episodes
     + j; its seed is the init state it starts from. tasks: `LiberoTask`s, or (task id, setting) pairs
     (LIBERO-Plus: the setting is the perturbation family)."""
-    from ervla.eval.runner import job_key
+    from ervla.eval.records import job_key
 
     n = cfg.episodes
     pairs = [(t.task_id, t.variant) if isinstance(t, LiberoTask) else tuple(t) for t in tasks]
@@ -222,10 +217,10 @@ class EpisodeRecords:
 
     folder None: nothing is written (records live in memory only). Records of another config or policy in
     the folder are a ValueError naming the folder, what differs and the fix
-    (`ervla.eval.runner.read_episode_records`), raised by the constructor, before any episode runs."""
+    (`ervla.eval.records.read_episode_records`), raised by the constructor, before any episode runs."""
 
     def __init__(self, folder, keys: list[dict], settings: dict):
-        from ervla.eval.runner import read_episode_records
+        from ervla.eval.records import read_episode_records
 
         self.folder = Path(folder) if folder is not None else None
         self.keys, self.settings = keys, settings
@@ -237,7 +232,7 @@ class EpisodeRecords:
 
     def write(self, index: int, record) -> None:
         """Record job `index` as finished (one file, atomically: a kill leaves it whole or absent)."""
-        from ervla.eval.runner import write_episode_record
+        from ervla.eval.records import write_episode_record
 
         if self.folder is not None:
             write_episode_record(self.folder, self.keys[index], record, self.settings)
@@ -245,7 +240,7 @@ class EpisodeRecords:
 
     def drop(self, index: int) -> None:
         """Forget job `index` (its task turned out unsupported or unbuildable: a rerun asks again)."""
-        from ervla.eval.runner import record_file
+        from ervla.eval.records import record_file
 
         self.done.pop(index, None)
         if self.folder is not None:
@@ -271,7 +266,7 @@ def libero_records(tasks, cfg: LiberoEvalConfig, policy, record_dir, key=None) -
     """The record book of an evaluation of `policy` (or of the policy named by `key`, its identity) on
     `tasks` under `cfg`: the episodes already recorded in `record_dir`, each job's key (index ti *
     episodes + j). A folder of another config or policy is refused here (ValueError)."""
-    from ervla.eval.runner import settings_digest
+    from ervla.eval.records import settings_digest
 
     settings = record_settings(cfg, policy, key)
     return EpisodeRecords(record_dir, job_keys(tasks, cfg, settings_digest(settings)), settings)
@@ -293,17 +288,17 @@ def evaluate_libero(
     A task whose policy raises `UnsupportedTask` has no records; its reason is in `result.unsupported`
     {task id: reason} (report.json's "unsupported") and the other tasks run as usual.
     record_dir: where each finished episode's record is written at once (atomically, one file per episode,
-    `ervla.eval.runner.write_episode_record`, as the tabletop's); episodes recorded there are not run again,
+    `ervla.eval.records.write_episode_record`, as the tabletop's); episodes recorded there are not run again,
     so a killed evaluation rerun with the same config and policy continues where it stopped and gives the
     uninterrupted report. Records of another config or policy there are a ValueError naming the folder.
     policy_key: the policy's identity in the records' key (None = `policy_identity(policy)`); the Ray
     workers of `ervla.eval.distributed` give the driver's, so that their factories key as one policy.
     only: run just these job indices (ti * episodes + j; a worker's shard); the result holds those.
     tasks: `cfg.task_list()` as the caller resolved it (the Ray driver's, so no worker lists them again).
-    -> `ervla.eval.runner.EvalResult` (write it with `ervla.eval.report.write_report`).
+    -> `ervla.eval.config.EvalResult` (write it with `ervla.eval.report.write_report`).
     """
     from ervla.envs.libero.worker import LiberoWorkerEnv
-    from ervla.eval.runner import EvalResult
+    from ervla.eval.config import EvalResult
 
     if is_policy_instance(policy) and cfg.num_workers > 1:
         raise ValueError("a shared policy object needs num_workers=1; pass a factory env -> policy instead")
