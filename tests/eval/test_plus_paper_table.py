@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from ervla.eval.libero.plus import PAPER_TABLE, PLUS_TASKS, paper_comparison, paper_total
+from ervla.eval.libero.plus_table import PAPER_TABLE, PLUS_TASKS, paper_comparison, paper_total
 
 FAMILIES = ("camera", "robot", "language", "light", "background", "noise", "layout")  # Table 2's order
 

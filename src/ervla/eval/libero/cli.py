@@ -135,11 +135,11 @@ def run_libero_plus_eval(args) -> int:
         PlusExpertPolicy,
         asset_lines,
         evaluate_libero_plus,
-        paper_comparison,
         parse_families,
         policy_layout,
         write_plus_report,
     )
+    from ervla.eval.libero.plus_table import paper_comparison
     from ervla.eval.libero.protocol import record_folder
     from ervla.eval.libero.standards import SUITES
     from ervla.eval.protocol import protocol_line
