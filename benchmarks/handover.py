@@ -1,0 +1,132 @@
+"""Where in a multi-step task a policy fails: hand it the episode after the scripted expert has done the
+first subtask(s), on the same episodes it runs from the start.
+
+    python benchmarks/handover.py --checkpoint runs/drawer/d0/train/checkpoints/step-00013000 \
+        --tasks drawer/basic --episodes 6 --after 1 --out runs/drawer/handover
+
+For each episode seed, the policy runs twice: from the start (its own closed loop, as `ervla eval` runs it)
+and after a handover: the expert (`ExpertPolicy`, privileged state) acts until the task's first --after
+subtasks are done (e.g. "open the top drawer"), then the policy acts for the rest of the same step budget,
+told the same instruction. A policy that fails from the start but succeeds after the handover can do the
+later phases from where the expert leaves the scene, so its failure is in reaching that state on its own
+(its own opening leaves the arm, the drawer or the timing where the demonstrations never were); one that
+fails after the handover too cannot do the later phase itself. Printed: success and each phase reached
+(`ervla.eval.metrics.phase_of`: open / pick / put) from the start and after the handover, with 95% Wilson
+intervals and the difference of the success rates (bootstrap). Episode seeds are drawn (or --seed), recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import random
+from dataclasses import replace
+from pathlib import Path
+
+log = logging.getLogger("handover")
+
+
+def run(env, policy, expert, seed: int, after: int, execute: int) -> dict:
+    """One episode from `seed`: the expert acts until the first `after` subtasks are done (0: never), then
+    `policy`, `execute` actions per chunk, until success or the env's budget -> success, steps, the expert's
+    share and every subtask reached at any step."""
+    from ervla.eval.runner import checked_actions, reset_policy
+
+    obs, info = env.reset(seed=seed)
+    names = list(info["subtasks"])
+    handed = after == 0
+    if not handed:
+        expert.reset()
+    else:
+        reset_policy(policy, seed)
+    reached = dict.fromkeys(names, False)
+    queue: list = []
+    steps, expert_steps, done = 0, 0, False
+    while not done:
+        if not handed and all(info["subtasks"][n] for n in names[:after]):
+            handed = True
+            reset_policy(policy, seed)
+        if handed:
+            if not queue:
+                out = policy.infer({"images": obs.get("images", {}), "instruction": info["instruction"],
+                                    "state": obs["state"]})  # fmt: skip
+                queue = list(checked_actions(out)[:execute])
+            action = queue.pop(0)
+        else:
+            action = expert.infer({})["actions"][0]
+            expert_steps += 1
+        obs, _, terminated, truncated, info = env.step(action)
+        steps += 1
+        reached = {n: reached[n] or bool(info["subtasks"][n]) for n in names}
+        done = terminated or truncated
+    return {"seed": seed, "task": info["task_id"], "success": bool(info["success"]), "steps": steps,
+            "expert_steps": expert_steps, "handed_over": handed, "subtasks": reached}  # fmt: skip
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", type=Path, required=True, help="a policy or training checkpoint folder")
+    p.add_argument("--tasks", default="drawer/basic", help="tasks or tiers joined by ','")
+    p.add_argument("--episodes", type=int, default=6, help="episodes per task")
+    p.add_argument("--after", type=int, default=1, help="subtasks the expert does before the handover")
+    p.add_argument("--seed", type=int, default=None, help="first episode seed (default: drawn, recorded)")
+    p.add_argument("--head", choices=("flow", "choice"), default="flow")
+    p.add_argument("--noise-scale", type=float, default=0.0)
+    p.add_argument("--execute", type=int, default=4, help="actions executed per chunk")
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args()
+    if args.after < 1:
+        p.error(f"--after {args.after}: hand over after at least 1 subtask (0 is the run from the start)")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    import ervla.envs.tabletop as sim
+    from ervla.eval.config import EvalConfig
+    from ervla.eval.metrics import PHASES, phase_rates, sr_difference, wilson
+    from ervla.eval.references import ExpertPolicy
+    from ervla.policy import ErvlaPolicy, read_saved_config
+
+    seed = args.seed if args.seed is not None else random.SystemRandom().randrange(10**6, 10**9)
+    saved = read_saved_config(args.checkpoint)
+    policy = ErvlaPolicy.load(
+        args.checkpoint, cfg=replace(saved, head=args.head, noise_scale=args.noise_scale)
+    )
+    rows: dict[str, list[dict]] = {"from the start": [], "after the handover": []}
+    for spec in EvalConfig(tasks=args.tasks).task_specs():
+        env = sim.make(spec.task_id, layout_spread=1.0, cameras=("front", "wrist"), image_size=(128, 128))
+        expert = ExpertPolicy(env)
+        for j in range(args.episodes):
+            for name, after in (("from the start", 0), ("after the handover", args.after)):
+                rows[name].append(run(env, policy, expert, seed + j, after, args.execute))
+            start, handed = rows["from the start"][-1], rows["after the handover"][-1]
+            log.info(
+                "%s seed %d: start %s, handover %s",
+                spec.task_id,
+                seed + j,
+                start["success"],
+                handed["success"],
+            )
+        env.close()
+    report = {"checkpoint": str(args.checkpoint), "tasks": args.tasks, "episodes_per_task": args.episodes,
+              "after": args.after, "seed": seed, "head": args.head, "noise_scale": args.noise_scale,
+              "execute": args.execute, "summary": {}, "episodes": rows}  # fmt: skip
+    print(f"\n{args.tasks}, {args.episodes} episodes per task from seed {seed}, {args.head} head (noise "
+          f"{args.noise_scale:g}); handover after {args.after} subtask(s):")  # fmt: skip
+    for name, rs in rows.items():
+        k, n = sum(r["success"] for r in rs), len(rs)
+        lo, hi = wilson(k, n)
+        phases = phase_rates([r["subtasks"] for r in rs])
+        report["summary"][name] = {"success_rate": k / n, "ci95": [lo, hi], "episodes": n, "phases": phases}
+        ph = ", ".join(f"{ph} {phases[ph]:.2f}" for ph in PHASES if phases.get(ph) is not None)
+        print(f"  {name:<20} SR {k}/{n} = {k / n:.2f} [{lo:.2f}, {hi:.2f}]; reached: {ph}")
+    d = sr_difference([[r["success"] for r in rows["after the handover"]]],
+                      [[r["success"] for r in rows["from the start"]]])  # fmt: skip
+    report["summary"]["handover_minus_start"] = list(d)
+    print(
+        f"  after the handover - from the start: {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}] (bootstrap, episodes)"
+    )
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "handover.json").write_text(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,63 @@
+"""benchmarks/handover.py hands the episode over where it says (after the expert's first subtask, the same
+step budget), and benchmarks/target_pixels.py counts the target's own pixels at the start and the grasp."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+from ervla.envs.tabletop.env import make
+from ervla.eval.references import ExpertPolicy
+
+_ROOT = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, _ROOT / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+handover = _load("handover")
+target_pixels = _load("target_pixels")
+grasp_attempts = _load("grasp_attempts")
+
+
+class Still:
+    """A policy that holds the arm where it is (zero deltas, gripper open)."""
+
+    def reset(self) -> None:
+        pass
+
+    def infer(self, obs) -> dict:
+        a = np.zeros((4, 7), np.float32)
+        a[:, -1] = -1.0
+        return {"actions": a}
+
+
+def test_the_expert_does_only_the_first_subtask_and_the_policy_the_rest():
+    env = make("drawer/basic/red_car", render_images=False, layout_spread=1.0)
+    expert = ExpertPolicy(env)
+    still = handover.run(env, Still(), expert, seed=5, after=1, execute=4)
+    assert still["handed_over"] and 0 < still["expert_steps"] < still["steps"]
+    opened, *rest = still["subtasks"]
+    assert still["subtasks"][opened] and opened.startswith("open")  # the expert opened the drawer
+    assert not any(still["subtasks"][n] for n in rest) and not still["success"]  # nothing more happened
+    start = handover.run(env, Still(), expert, seed=5, after=0, execute=4)
+    assert start["expert_steps"] == 0 and not any(start["subtasks"].values())
+    assert start["steps"] == still["steps"]  # one step budget either way
+    # the expert handed to another expert (built at the handover, from the scene as it is) finishes the task
+    done = handover.run(env, grasp_attempts.ExpertAfterReset(ExpertPolicy, env), expert, 5, 1, 10**6)
+    env.close()
+    assert (
+        done["success"] and done["expert_steps"] == still["expert_steps"] and done["steps"] < still["steps"]
+    )
+
+
+def test_the_target_is_seen_at_the_start_and_fills_the_wrist_view_at_the_grasp():
+    rec = target_pixels.episode("drawer/basic/red_car", 5, 64, ("front", "wrist"))
+    assert rec["target"] == "red toy car" and 0 < rec["start"]["front"] < 64 * 64 // 10
+    assert "grasp" in rec and rec["grasp"]["wrist"] > 4 * rec["start"]["wrist"]  # the jaws are at the car
