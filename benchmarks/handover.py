@@ -11,7 +11,8 @@ told the same instruction. A policy that fails from the start but succeeds after
 later phases from where the expert leaves the scene, so its failure is in reaching that state on its own
 (its own opening leaves the arm, the drawer or the timing where the demonstrations never were); one that
 fails after the handover too cannot do the later phase itself. Printed: success and each phase reached
-(`ervla.eval.metrics.phase_of`: open / pick / put) from the start and after the handover, with 95% Wilson
+(`ervla.eval.metrics.phase_of`: open / pick / put) from the start and after the handover, where the
+policy closed its jaws (within NEAR_MM of the target, of a drawer handle, or elsewhere), with 95% Wilson
 intervals and the difference of the success rates (bootstrap). Episode seeds are drawn (or --seed), recorded.
 """
 
@@ -25,6 +26,9 @@ from dataclasses import replace
 from pathlib import Path
 
 log = logging.getLogger("handover")
+
+CLOSING = 0.05  # jaw closure (0 open, 1 closed) above which the jaws count as closing (grasp_attempts.py)
+NEAR_MM = 50.0  # a close this near a target or handle (horizontal TCP distance, mm) is at it
 
 
 def run(env, policy, expert, seed: int, after: int, execute: int) -> dict:
@@ -43,6 +47,9 @@ def run(env, policy, expert, seed: int, after: int, execute: int) -> dict:
     reached = dict.fromkeys(names, False)
     queue: list = []
     steps, expert_steps, done = 0, 0, False
+    world, target = env.world, env.setup.task.targets[0].obj
+    closes = {"target": 0, "handle": 0, "elsewhere": 0}  # the policy's closes of the jaws, by where
+    closure = world.gripper_closure()
     while not done:
         if not handed and all(info["subtasks"][n] for n in names[:after]):
             handed = True
@@ -59,9 +66,27 @@ def run(env, policy, expert, seed: int, after: int, execute: int) -> dict:
         obs, _, terminated, truncated, info = env.step(action)
         steps += 1
         reached = {n: reached[n] or bool(info["subtasks"][n]) for n in names}
-        done = terminated or truncated
+        now = world.gripper_closure()
+        if handed and closure <= CLOSING < now:
+            closes[close_site(world, target)] += 1
+        closure, done = now, terminated or truncated
     return {"seed": seed, "task": info["task_id"], "success": bool(info["success"]), "steps": steps,
-            "expert_steps": expert_steps, "handed_over": handed, "subtasks": reached}  # fmt: skip
+            "expert_steps": expert_steps, "handed_over": handed, "subtasks": reached,
+            "closes": closes}  # fmt: skip
+
+
+def close_site(world, target: str) -> str:
+    """Where the jaws close: within NEAR_MM (horizontally) of the target, of a drawer handle, or elsewhere."""
+    import numpy as np
+
+    from ervla.envs.tabletop.scene import DRAWERS
+
+    tcp = world.ee_pose()[0][:2]
+    if 1000 * np.linalg.norm(tcp - world.object_pos(target)[:2]) <= NEAR_MM:
+        return "target"
+    if any(1000 * np.linalg.norm(tcp - world.handle_pos(d)[:2]) <= NEAR_MM for d in DRAWERS):
+        return "handle"
+    return "elsewhere"
 
 
 def main() -> None:
@@ -117,7 +142,11 @@ def main() -> None:
         phases = phase_rates([r["subtasks"] for r in rs])
         report["summary"][name] = {"success_rate": k / n, "ci95": [lo, hi], "episodes": n, "phases": phases}
         ph = ", ".join(f"{ph} {phases[ph]:.2f}" for ph in PHASES if phases.get(ph) is not None)
-        print(f"  {name:<20} SR {k}/{n} = {k / n:.2f} [{lo:.2f}, {hi:.2f}]; reached: {ph}")
+        where = {w: sum(r["closes"][w] for r in rs) for w in ("target", "handle", "elsewhere")}
+        report["summary"][name]["policy_closes"] = where
+        print(f"  {name:<20} SR {k}/{n} = {k / n:.2f} [{lo:.2f}, {hi:.2f}]; reached: {ph}; the policy's "
+              f"closes at the target {where['target']}, a handle {where['handle']}, elsewhere "
+              f"{where['elsewhere']}")  # fmt: skip
     d = sr_difference([[r["success"] for r in rows["after the handover"]]],
                       [[r["success"] for r in rows["from the start"]]])  # fmt: skip
     report["summary"]["handover_minus_start"] = list(d)

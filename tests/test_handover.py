@@ -55,6 +55,8 @@ def test_the_expert_does_only_the_first_subtask_and_the_policy_the_rest():
     assert (
         done["success"] and done["expert_steps"] == still["expert_steps"] and done["steps"] < still["steps"]
     )
+    # where the jaws closed after the handover: the still policy never, the expert on the car
+    assert still["closes"] == {"target": 0, "handle": 0, "elsewhere": 0} and done["closes"]["target"] >= 1
 
 
 def test_the_target_is_seen_at_the_start_and_fills_the_wrist_view_at_the_grasp():
