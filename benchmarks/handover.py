@@ -49,6 +49,7 @@ def run(env, policy, expert, seed: int, after: int, execute: int) -> dict:
     steps, expert_steps, done = 0, 0, False
     world, target = env.world, env.setup.task.targets[0].obj
     closes = {"target": 0, "handle": 0, "elsewhere": 0}  # the policy's closes of the jaws, by where
+    points: list[dict] = []  # each of those closes: where the TCP and the target were (x, y in m)
     closure = world.gripper_closure()
     while not done:
         if not handed and all(info["subtasks"][n] for n in names[:after]):
@@ -68,11 +69,31 @@ def run(env, policy, expert, seed: int, after: int, execute: int) -> dict:
         reached = {n: reached[n] or bool(info["subtasks"][n]) for n in names}
         now = world.gripper_closure()
         if handed and closure <= CLOSING < now:
-            closes[close_site(world, target)] += 1
+            site = close_site(world, target)
+            closes[site] += 1
+            points.append({"step": steps, "site": site, "tcp": world.ee_pose()[0][:2].tolist(),
+                           "target": world.object_pos(target)[:2].tolist()})  # fmt: skip
         closure, done = now, terminated or truncated
     return {"seed": seed, "task": info["task_id"], "success": bool(info["success"]), "steps": steps,
             "expert_steps": expert_steps, "handed_over": handed, "subtasks": reached,
-            "closes": closes}  # fmt: skip
+            "closes": closes, "close_points": points}  # fmt: skip
+
+
+def tracking(points: list[list[dict]]) -> dict | None:
+    """Does the policy go where the target is? Over the episodes' first close not at a handle: the least-
+    squares slope of the TCP's x (y) on the target's x (y), their spreads and the median horizontal miss.
+    None with fewer than 3 such closes."""
+    import numpy as np
+
+    first = [next((c for c in ps if c["site"] != "handle"), None) for ps in points]
+    first = [c for c in first if c is not None]
+    if len(first) < 3:
+        return None
+    tcp, tgt = np.array([c["tcp"] for c in first]), np.array([c["target"] for c in first])
+    slope = [float(np.polyfit(tgt[:, i], tcp[:, i], 1)[0]) for i in range(2)]
+    return {"n": len(first), "slope": slope, "tcp_std_mm": (1000 * tcp.std(0)).tolist(),
+            "target_std_mm": (1000 * tgt.std(0)).tolist(),
+            "median_miss_mm": float(1000 * np.median(np.linalg.norm(tcp - tgt, axis=1)))}  # fmt: skip
 
 
 def close_site(world, target: str) -> str:
@@ -147,6 +168,15 @@ def main() -> None:
         print(f"  {name:<20} SR {k}/{n} = {k / n:.2f} [{lo:.2f}, {hi:.2f}]; reached: {ph}; the policy's "
               f"closes at the target {where['target']}, a handle {where['handle']}, elsewhere "
               f"{where['elsewhere']}")  # fmt: skip
+    for name, rs in rows.items():
+        t = tracking([r["close_points"] for r in rs])
+        report["summary"][name]["first_close_tracking"] = t
+        if t is not None:
+            sl, ts, gs = t["slope"], t["tcp_std_mm"], t["target_std_mm"]
+            print(f"  {name:<20} first close of each episode (n={t['n']}): TCP on target slope x "
+                  f"{sl[0]:.2f}, y {sl[1]:.2f} (1 = follows the target, 0 = goes to one place); TCP spread "
+                  f"{ts[0]:.0f} / {ts[1]:.0f} mm, target spread {gs[0]:.0f} / {gs[1]:.0f} mm; median miss "
+                  f"{t['median_miss_mm']:.0f} mm")  # fmt: skip
     d = sr_difference([[r["success"] for r in rows["after the handover"]]],
                       [[r["success"] for r in rows["from the start"]]])  # fmt: skip
     report["summary"]["handover_minus_start"] = list(d)

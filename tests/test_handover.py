@@ -7,6 +7,7 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from ervla.envs.tabletop.env import make
 from ervla.eval.references import ExpertPolicy
@@ -63,3 +64,14 @@ def test_the_target_is_seen_at_the_start_and_fills_the_wrist_view_at_the_grasp()
     rec = target_pixels.episode("drawer/basic/red_car", 5, 64, ("front", "wrist"))
     assert rec["target"] == "red toy car" and 0 < rec["start"]["front"] < 64 * 64 // 10
     assert "grasp" in rec and rec["grasp"]["wrist"] > 4 * rec["start"]["wrist"]  # the jaws are at the car
+
+
+def test_tracking_tells_a_policy_that_follows_the_target_from_one_that_goes_to_one_place():
+    targets = [[0.1 * i, -0.05 * i] for i in range(5)]
+    follows = [[{"site": "handle", "tcp": [9, 9], "target": t}, {"site": "elsewhere", "tcp": t, "target": t}]
+               for t in targets]  # fmt: skip
+    fixed = [[{"site": "elsewhere", "tcp": [0.2, 0.3], "target": t}] for t in targets]
+    f, c = handover.tracking(follows), handover.tracking(fixed)
+    assert f["slope"] == pytest.approx([1.0, 1.0]) and f["median_miss_mm"] == pytest.approx(0.0, abs=1e-9)
+    assert c["slope"] == pytest.approx([0.0, 0.0], abs=1e-9) and c["tcp_std_mm"] == pytest.approx([0.0, 0.0])
+    assert handover.tracking(fixed[:2]) is None  # too few closes to say
