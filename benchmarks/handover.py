@@ -157,26 +157,28 @@ def main() -> None:
               "execute": args.execute, "summary": {}, "episodes": rows}  # fmt: skip
     print(f"\n{args.tasks}, {args.episodes} episodes per task from seed {seed}, {args.head} head (noise "
           f"{args.noise_scale:g}); handover after {args.after} subtask(s):")  # fmt: skip
-    for name, rs in rows.items():
-        k, n = sum(r["success"] for r in rs), len(rs)
-        lo, hi = wilson(k, n)
-        phases = phase_rates([r["subtasks"] for r in rs])
-        report["summary"][name] = {"success_rate": k / n, "ci95": [lo, hi], "episodes": n, "phases": phases}
-        ph = ", ".join(f"{ph} {phases[ph]:.2f}" for ph in PHASES if phases.get(ph) is not None)
-        where = {w: sum(r["closes"][w] for r in rs) for w in ("target", "handle", "elsewhere")}
-        report["summary"][name]["policy_closes"] = where
-        print(f"  {name:<20} SR {k}/{n} = {k / n:.2f} [{lo:.2f}, {hi:.2f}]; reached: {ph}; the policy's "
-              f"closes at the target {where['target']}, a handle {where['handle']}, elsewhere "
-              f"{where['elsewhere']}")  # fmt: skip
-    for name, rs in rows.items():
-        t = tracking([r["close_points"] for r in rs])
-        report["summary"][name]["first_close_tracking"] = t
-        if t is not None:
-            sl, ts, gs = t["slope"], t["tcp_std_mm"], t["target_std_mm"]
-            print(f"  {name:<20} first close of each episode (n={t['n']}): TCP on target slope x "
-                  f"{sl[0]:.2f}, y {sl[1]:.2f} (1 = follows the target, 0 = goes to one place); TCP spread "
-                  f"{ts[0]:.0f} / {ts[1]:.0f} mm, target spread {gs[0]:.0f} / {gs[1]:.0f} mm; median miss "
-                  f"{t['median_miss_mm']:.0f} mm")  # fmt: skip
+    families = sorted({r["task"].split("/")[0] for r in rows["from the start"]})
+    for fam in families:
+        for name, all_rs in rows.items():
+            rs = [r for r in all_rs if r["task"].split("/")[0] == fam]
+            k, n = sum(r["success"] for r in rs), len(rs)
+            lo, hi = wilson(k, n)
+            phases = phase_rates([r["subtasks"] for r in rs])
+            where = {w: sum(r["closes"][w] for r in rs) for w in ("target", "handle", "elsewhere")}
+            t = tracking([r["close_points"] for r in rs])
+            report["summary"][f"{fam}, {name}"] = {"success_rate": k / n, "ci95": [lo, hi], "episodes": n,
+                                                   "phases": phases, "policy_closes": where,
+                                                   "first_close_tracking": t}  # fmt: skip
+            ph = ", ".join(f"{ph} {phases[ph]:.2f}" for ph in PHASES if phases.get(ph) is not None)
+            print(f"  {fam}, {name:<20} SR {k}/{n} = {k / n:.2f} [{lo:.2f}, {hi:.2f}]; reached: {ph}; the "
+                  f"policy's closes at the target {where['target']}, a handle {where['handle']}, elsewhere "
+                  f"{where['elsewhere']}")  # fmt: skip
+            if t is not None:
+                sl, ts, gs = t["slope"], t["tcp_std_mm"], t["target_std_mm"]
+                print(f"    first close not at a handle, per episode (n={t['n']}): TCP on target slope x "
+                      f"{sl[0]:.2f}, y {sl[1]:.2f} (1 = follows the target, 0 = goes to one place); TCP "
+                      f"spread {ts[0]:.0f} / {ts[1]:.0f} mm, target spread {gs[0]:.0f} / {gs[1]:.0f} mm; "
+                      f"median miss {t['median_miss_mm']:.0f} mm")  # fmt: skip
     d = sr_difference([[r["success"] for r in rows["after the handover"]]],
                       [[r["success"] for r in rows["from the start"]]])  # fmt: skip
     report["summary"]["handover_minus_start"] = list(d)
