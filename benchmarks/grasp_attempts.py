@@ -21,11 +21,14 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import random
-from dataclasses import replace
+import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
 import numpy as np
+
+from rollout_args import add_rollout_args, load_rollout_policy
 
 log = logging.getLogger("grasp_attempts")
 
@@ -98,25 +101,14 @@ def summary(episodes: list[dict]) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", type=Path, required=True, help="a policy or training checkpoint folder")
     p.add_argument("--tasks", default="drawer/basic/red_car,drawer/basic/blue_car,drawer/basic/yellow_car")
-    p.add_argument("--episodes", type=int, default=6, help="episodes per task")
-    p.add_argument("--seed", type=int, default=None, help="first episode seed (default: drawn, recorded)")
-    p.add_argument("--head", choices=("flow", "choice"), default="flow")
-    p.add_argument("--noise-scale", type=float, default=0.0)
-    p.add_argument("--execute", type=int, default=4, help="actions executed per chunk")
-    p.add_argument("--out", type=Path, required=True)
+    add_rollout_args(p)
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     import ervla.envs.tabletop as sim
     from ervla.eval import ExpertPolicy
-    from ervla.policy import ErvlaPolicy, read_saved_config
 
-    seed = args.seed if args.seed is not None else random.SystemRandom().randrange(10**6, 10**9)
-    saved = read_saved_config(args.checkpoint)
-    policy = ErvlaPolicy.load(
-        args.checkpoint, cfg=replace(saved, head=args.head, noise_scale=args.noise_scale)
-    )
+    policy, seed = load_rollout_policy(args)
     rows: dict[str, list[dict]] = {"policy": [], "expert": []}
     for task in args.tasks.split(","):
         for j in range(args.episodes):

@@ -21,9 +21,12 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import random
-from dataclasses import replace
+import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from rollout_args import add_rollout_args, load_rollout_policy
 
 log = logging.getLogger("handover")
 
@@ -112,15 +115,9 @@ def close_site(world, target: str) -> str:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", type=Path, required=True, help="a policy or training checkpoint folder")
     p.add_argument("--tasks", default="drawer/basic", help="tasks or tiers joined by ','")
-    p.add_argument("--episodes", type=int, default=6, help="episodes per task")
     p.add_argument("--after", type=int, default=1, help="subtasks the expert does before the handover")
-    p.add_argument("--seed", type=int, default=None, help="first episode seed (default: drawn, recorded)")
-    p.add_argument("--head", choices=("flow", "choice"), default="flow")
-    p.add_argument("--noise-scale", type=float, default=0.0)
-    p.add_argument("--execute", type=int, default=4, help="actions executed per chunk")
-    p.add_argument("--out", type=Path, required=True)
+    add_rollout_args(p)
     args = p.parse_args()
     if args.after < 1:
         p.error(f"--after {args.after}: hand over after at least 1 subtask (0 is the run from the start)")
@@ -129,13 +126,8 @@ def main() -> None:
     from ervla.eval.config import EvalConfig
     from ervla.eval.metrics import PHASES, phase_rates, sr_difference, wilson
     from ervla.eval.references import ExpertPolicy
-    from ervla.policy import ErvlaPolicy, read_saved_config
 
-    seed = args.seed if args.seed is not None else random.SystemRandom().randrange(10**6, 10**9)
-    saved = read_saved_config(args.checkpoint)
-    policy = ErvlaPolicy.load(
-        args.checkpoint, cfg=replace(saved, head=args.head, noise_scale=args.noise_scale)
-    )
+    policy, seed = load_rollout_policy(args)
     rows: dict[str, list[dict]] = {"from the start": [], "after the handover": []}
     for spec in EvalConfig(tasks=args.tasks).task_specs():
         env = sim.make(spec.task_id, layout_spread=1.0, cameras=("front", "wrist"), image_size=(128, 128))
