@@ -26,6 +26,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import numpy as np
+
+from grasp_attempts import folded_yaw_error, jaw_yaw
 from rollout_args import add_rollout_args, load_rollout_policy
 
 log = logging.getLogger("handover")
@@ -74,8 +77,14 @@ def run(env, policy, expert, seed: int, after: int, execute: int) -> dict:
         if handed and closure <= CLOSING < now:
             site = close_site(world, target)
             closes[site] += 1
-            points.append({"step": steps, "site": site, "tcp": world.ee_pose()[0][:2].tolist(),
-                           "target": world.object_pos(target)[:2].tolist()})  # fmt: skip
+            pos, rot = world.ee_pose()
+            r = world.object_rot(target)
+            # the jaws' turn against the target's heading, folded by their half-turn symmetry (a car is
+            # grasped across its width; for a can or bottle it means nothing)
+            yaw = folded_yaw_error(jaw_yaw(rot), float(np.arctan2(r[1, 0], r[0, 0])))
+            points.append({"step": steps, "site": site, "tcp": pos[:2].tolist(),
+                           "target": world.object_pos(target)[:2].tolist(),
+                           "yaw_deg": float(np.degrees(yaw))})  # fmt: skip
         closure, done = now, terminated or truncated
     return {"seed": seed, "task": info["task_id"], "success": bool(info["success"]), "steps": steps,
             "expert_steps": expert_steps, "handed_over": handed, "subtasks": reached,
@@ -86,8 +95,6 @@ def tracking(points: list[list[dict]]) -> dict | None:
     """Does the policy go where the target is? Over the episodes' first close not at a handle: the least-
     squares slope of the TCP's x (y) on the target's x (y), their spreads and the median horizontal miss.
     None with fewer than 3 such closes."""
-    import numpy as np
-
     first = [next((c for c in ps if c["site"] != "handle"), None) for ps in points]
     first = [c for c in first if c is not None]
     if len(first) < 3:
@@ -101,8 +108,6 @@ def tracking(points: list[list[dict]]) -> dict | None:
 
 def close_site(world, target: str) -> str:
     """Where the jaws close: within NEAR_MM (horizontally) of the target, of a drawer handle, or elsewhere."""
-    import numpy as np
-
     from ervla.envs.tabletop.scene import DRAWERS
 
     tcp = world.ee_pose()[0][:2]
@@ -165,6 +170,14 @@ def main() -> None:
             print(f"  {fam}, {name:<20} SR {k}/{n} = {k / n:.2f} [{lo:.2f}, {hi:.2f}]; reached: {ph}; the "
                   f"policy's closes at the target {where['target']}, a handle {where['handle']}, elsewhere "
                   f"{where['elsewhere']}")  # fmt: skip
+            at = [c for r in rs for c in r["close_points"] if c["site"] == "target"]
+            if at:
+                yaws = [c["yaw_deg"] for c in at]
+                miss = [1000 * float(np.linalg.norm(np.subtract(c["tcp"], c["target"]))) for c in at]
+                report["summary"][f"{fam}, {name}"]["target_closes"] = {"yaw_deg": yaws, "miss_mm": miss}
+                near = sum(y <= 15 for y in yaws)
+                print(f"    closes at the target (n={len(at)}): median miss {np.median(miss):.0f} mm, yaw "
+                      f"error median {np.median(yaws):.0f} deg ({near} within 15)")  # fmt: skip
             if t is not None:
                 sl, ts, gs = t["slope"], t["tcp_std_mm"], t["target_std_mm"]
                 print(f"    first close not at a handle, per episode (n={t['n']}): TCP on target slope x "
