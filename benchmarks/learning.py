@@ -286,15 +286,6 @@ def closed_loop(
 MIN_EVAL_EPISODES = 60  # per head and setting: a 95% Wilson interval is then +-0.12 or tighter
 
 
-def eval_seed(out: Path, given: int | None) -> int:
-    """The first episode seed of this work folder's closed loop: --eval-seed, else the one drawn at its first
-    evaluation and recorded in <out>/eval_seed.json (`ervla.eval.seeds`), so the folder's cached evaluations,
-    its curve and a rerun share one range."""
-    from ervla.eval.seeds import folder_eval_seed
-
-    return folder_eval_seed(out, given)
-
-
 def open_loop(ckpt: Path, held_out: str, train_corpus: str, head: dict) -> dict:
     """Held-out demonstrations: raw-unit action MAE of the policy vs the mean action, and image swaps."""
     from ervla.data.corpus import Corpus
@@ -345,7 +336,7 @@ def draw(out: Path) -> Path:
 
 
 def main() -> None:
-    from ervla.eval.seeds import EVAL_SEED_RANGE
+    from ervla.eval.seeds import EVAL_SEED_RANGE, folder_eval_seed
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--target", choices=sorted(TARGETS), default="fixed")
@@ -437,7 +428,7 @@ def main() -> None:
 
     n_tasks = len(EvalConfig(tasks=tasks).task_specs())
     per_task = args.eval_episodes or -(-MIN_EVAL_EPISODES // n_tasks)
-    seed0 = eval_seed(out, args.eval_seed)
+    seed0 = folder_eval_seed(out, args.eval_seed)  # drawn once per work folder, recorded
     if args.curve == 1 or args.curve < 0:
         p.error(f"--curve {args.curve}: give 0 (final checkpoint only) or a count >= 2")
     probe_s = 0.0

@@ -134,7 +134,8 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     from ervla.eval.cache import cache_key
     from ervla.eval.metrics import sr_difference, wilson
-    from ervla.experiments.stages import build_sim_corpus, evaluate_checkpoint, study_eval_seed
+    from ervla.eval.seeds import folder_eval_seed
+    from ervla.experiments.stages import build_sim_corpus, evaluate_checkpoint
     from ervla.io_utils import atomic_write_json
     from ervla.train.config import ABLATIONS
     from ervla.vlm.retention import knowledge
@@ -160,7 +161,7 @@ def main() -> None:
         demos, steps, episodes, max_steps = 4, 20, 1, 40
     tiers = f"{args.family}/basic,{args.family}/distractors"
     corpus = build_sim_corpus(args.out / "train_data", tiers, 1.0, demos, 0, None, workers=1)
-    seed0 = study_eval_seed(args.out, args.eval_seed)
+    seed0 = folder_eval_seed(args.out, args.eval_seed, legacy_if_evaluated=True)
     evals = settings(args.family, args.execute, args.num_envs, args.noise_scale, seed0)
     # (row, arm, setting) -> per seed, per episode: success, and "the target was picked up at some step"
     # (every pick subtask of the task reached: a policy that goes for the named object, whether or not it

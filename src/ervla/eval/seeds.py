@@ -22,14 +22,15 @@ LEGACY_EVAL_SEED = 100_000  # the studies' fixed first episode seed before seeds
 RECORD = "eval_seed.json"  # the record's file name inside a work folder
 
 
-def folder_eval_seed(folder: Path, given: int | None = None, legacy: bool = False) -> int:
+def folder_eval_seed(folder: Path, given: int | None = None, legacy_if_evaluated: bool = False) -> int:
     """The first episode seed of `folder`'s evaluations.
 
     given: an explicit seed (a flag): returned as is, nothing recorded.
-    legacy: the folder already holds evaluations made before seeds were drawn per folder; it keeps
-        LEGACY_EVAL_SEED (recorded as such), so its cached evaluations still hit and its tables still compare.
-    Otherwise the seed recorded in <folder>/eval_seed.json, or one drawn now from EVAL_SEED_RANGE and recorded
-    (atomically: whole or absent)."""
+    Otherwise the seed recorded in <folder>/eval_seed.json; without a record, one drawn now from
+    EVAL_SEED_RANGE and recorded (atomically: whole or absent), except that with `legacy_if_evaluated` a
+    folder already holding cached evaluations (`has_cached_evaluations`, made before seeds were drawn per
+    folder) keeps LEGACY_EVAL_SEED, recorded as such, so its caches still hit and its tables still compare.
+    The folder is searched for such evaluations only while it has no record."""
     if given is not None:
         if given < 0:
             raise ValueError(f"eval seed {given}: give a non-negative episode seed")
@@ -45,7 +46,7 @@ def folder_eval_seed(folder: Path, given: int | None = None, legacy: bool = Fals
                 f"{rec}: seed {seed!r} is not a non-negative integer; delete it to draw a new range"
             )
         return seed
-    if legacy:
+    if legacy_if_evaluated and has_cached_evaluations(folder):
         seed, how = LEGACY_EVAL_SEED, {"legacy": "evaluated before seeds were drawn per folder"}
     else:
         lo, hi = EVAL_SEED_RANGE
@@ -60,5 +61,5 @@ def folder_eval_seed(folder: Path, given: int | None = None, legacy: bool = Fals
 
 def has_cached_evaluations(folder: Path) -> bool:
     """Whether `folder` already holds evaluations of the `ervla.eval.cache` layout (<run>/eval/*.json) from
-    before its seed was recorded: such a folder is a legacy one (`folder_eval_seed(legacy=True)`)."""
+    before its seed was recorded: a legacy folder (`folder_eval_seed(legacy_if_evaluated=True)`)."""
     return any(Path(folder).glob("**/eval/*.json"))

@@ -37,6 +37,7 @@ from typing import Annotated, Literal
 import tyro
 
 from ervla.eval.metrics import sr_difference
+from ervla.eval.seeds import folder_eval_seed
 from ervla.experiments.stages import (
     BASE_OVERRIDES,
     build_sim_corpus,
@@ -44,7 +45,6 @@ from ervla.experiments.stages import (
     checkpoint_protocol,
     evaluate_checkpoint,
     protocol_footer,
-    study_eval_seed,
     study_protocol,
     summarize,
 )
@@ -310,7 +310,7 @@ def run_study(args: StudyArgs) -> dict:
     check_benchmark(args, args.corpus)  # a LIBERO study that cannot run is refused before anything trains
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    args = replace(args, eval_seed=study_eval_seed(out, args.eval_seed))
+    args = replace(args, eval_seed=folder_eval_seed(out, args.eval_seed, legacy_if_evaluated=True))
     corpus = str(args.corpus) if args.corpus is not None else build_sim_corpus(
         out / "data", args.tasks, args.layout_spread, demos, expert_seed=args.expert_seed, image_size=size
     )  # fmt: skip

@@ -203,12 +203,12 @@ def run_backbone_study(args: Any) -> dict:
     """Train + evaluate every backbone of `args.families`; writes out/study.json and out/table.md."""
     import numpy as np
 
+    from ervla.eval.seeds import folder_eval_seed
     from ervla.experiments.stages import (
         build_sim_corpus,
         check_benchmark,
         checkpoint_protocol,
         evaluate_checkpoint,
-        study_eval_seed,
         study_protocol,
         summarize,
     )
@@ -222,7 +222,7 @@ def run_backbone_study(args: Any) -> dict:
     check_benchmark(args, args.corpus)  # a LIBERO study that cannot run is refused before anything trains
     out = BACKBONES_OUT if Path(args.out) == ABLATIONS_OUT else Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    args = replace(args, eval_seed=study_eval_seed(out, args.eval_seed))
+    args = replace(args, eval_seed=folder_eval_seed(out, args.eval_seed, legacy_if_evaluated=True))
     corpus = str(args.corpus) if args.corpus is not None else build_sim_corpus(
         out / "data", args.tasks, args.layout_spread, demos, expert_seed=args.expert_seed, image_size=size
     )  # fmt: skip

@@ -10,7 +10,7 @@ import numpy as np
 
 from ervla.eval.cache import cache_path, cached
 from ervla.eval.metrics import wilson
-from ervla.eval.seeds import LEGACY_EVAL_SEED, folder_eval_seed, has_cached_evaluations
+from ervla.eval.seeds import LEGACY_EVAL_SEED
 
 # the full ERVLA learns CoT with reasoning dropout (learn-cpu alone trains without CoT text, for speed)
 BASE_OVERRIDES = ("model.cot=true", "model.processor.p_cot=0.5")
@@ -27,7 +27,7 @@ class EvalSettings(Protocol):
     num_envs: int  # episodes run in lockstep
     noise_scale: float  # the DiT's flow sampling noise
     # first episode seed of the evaluations: the study folder's (`ervla.eval.seeds.folder_eval_seed`); None =
-    # EVAL_SEED, the fixed range every study used before seeds were drawn per folder
+    # LEGACY_EVAL_SEED, the fixed range every study used before seeds were drawn per folder
     eval_seed: int | None
 
 
@@ -122,19 +122,10 @@ def evaluate_checkpoint(
     return cached(cache, run)["records"]
 
 
-EVAL_SEED = LEGACY_EVAL_SEED  # a study's first episode seed where its folder drew none (seeds no demo uses)
-
-
 def eval_seed_of(args: EvalSettings) -> int:
-    """The first episode seed of a study's evaluations: its folder's (`args.eval_seed`), else EVAL_SEED."""
-    return EVAL_SEED if args.eval_seed is None else int(args.eval_seed)
-
-
-def study_eval_seed(out: Path, given: int | None) -> int:
-    """The first episode seed of the study (or benchmark) folder `out`: `given` (--eval-seed), else the one
-    recorded in <out>/eval_seed.json, else drawn and recorded now; a folder that already holds evaluations
-    from before the record keeps EVAL_SEED, so its caches still hit (`ervla.eval.seeds`)."""
-    return folder_eval_seed(out, given, legacy=has_cached_evaluations(out))
+    """The first episode seed of a study's evaluations: its folder's (`args.eval_seed`), else the former fixed
+    range (`ervla.eval.seeds.LEGACY_EVAL_SEED`: seeds no demonstration uses)."""
+    return LEGACY_EVAL_SEED if args.eval_seed is None else int(args.eval_seed)
 
 
 def study_eval_config(
