@@ -45,6 +45,11 @@ def run(env, policy, expert, seed: int, after: int, execute: int) -> dict:
 
     obs, info = env.reset(seed=seed)
     names = list(info["subtasks"])
+    if after >= len(names):  # the expert would finish the task: nothing left to hand over
+        raise ValueError(
+            f"--after {after}: {info['task_id']} has {len(names)} subtasks ({', '.join(names)}); hand over "
+            f"after fewer than {len(names)}"
+        )
     handed = after == 0
     if not handed:
         expert.reset()

@@ -255,9 +255,9 @@ def print_retention(
                 for s in SPLITS
             ]
             print(f"  {row:<20} {arm:<10} " + " ".join(f"{c:>34}" for c in cells))
-            report["rows"][f"{row}/{arm}"]["retention"] = {
-                s: {k: v for k, v in r[s].items()} for s in SPLITS
-            } | {"after_by_seed": {s: [a[s]["short_accuracy"] for a in kept[(row, arm)]] for s in SPLITS}}
+            report["rows"][f"{row}/{arm}"]["retention"] = {s: dict(r[s]) for s in SPLITS} | {
+                "after_by_seed": {s: [a[s]["short_accuracy"] for a in kept[(row, arm)]] for s in SPLITS}
+            }
 
 
 if __name__ == "__main__":

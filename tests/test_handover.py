@@ -52,6 +52,8 @@ def test_the_expert_does_only_the_first_subtask_and_the_policy_the_rest():
     assert start["steps"] == still["steps"]  # one step budget either way
     # the expert handed to another expert (built at the handover, from the scene as it is) finishes the task
     done = handover.run(env, grasp_attempts.ExpertAfterReset(ExpertPolicy, env), expert, 5, 1, 10**6)
+    with pytest.raises(ValueError, match="--after 3: drawer/basic/red_car has 3 subtasks"):
+        handover.run(env, Still(), expert, seed=5, after=3, execute=4)  # nothing would be left to hand over
     env.close()
     assert (
         done["success"] and done["expert_steps"] == still["expert_steps"] and done["steps"] < still["steps"]
