@@ -121,13 +121,54 @@ AXIS_STRENGTH = 0.5
 VIEWS = ("front", "wrist")
 
 
+def tiny_config(pairs: list[str]):
+    """`--tiny` key=value pairs -> the TinyVLMConfig the work folder's backbone is built with; a value is
+    cast to its field's type (patch_size=8: 8 x 8 image tokens per 128-pixel view instead of 4 x 4)."""
+    from dataclasses import fields
+
+    from ervla.model.vlm.tiny import TinyVLMConfig
+
+    known = {f.name: f for f in fields(TinyVLMConfig)}
+    changes = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or key not in known or key == "tokenizer_corpus":
+            names = ", ".join(k for k in known if k != "tokenizer_corpus")
+            raise SystemExit(f"--tiny {pair!r}: give key=value with a key of TinyVLMConfig ({names})")
+        kind = type(getattr(TinyVLMConfig(), key))
+        try:
+            changes[key] = kind(value) if kind is not bool else value.lower() in ("1", "true", "yes")
+        except ValueError:
+            raise SystemExit(f"--tiny {pair!r}: {key} takes a {kind.__name__}") from None
+    return replace(TinyVLMConfig(), **changes)
+
+
+def ensure_backbone(backbone: Path, tiny) -> None:
+    """Build the work folder's tiny backbone once, and refuse a folder built with other `--tiny` sizes (its
+    cached training would silently be of another model)."""
+    from ervla.io_utils import atomic_write_json
+    from ervla.model.vlm.tiny import build_tiny_checkpoint
+
+    record = backbone / "tiny_vlm.json"
+    want = {k: v for k, v in asdict(tiny).items() if k != "tokenizer_corpus"}
+    if (backbone / "config.json").exists():
+        # folders built before --tiny existed hold the default sizes
+        have = json.loads(record.read_text()) if record.exists() else None
+        default = {k: v for k, v in asdict(type(tiny)()).items() if k != "tokenizer_corpus"}
+        if (have or default) != want:
+            raise SystemExit(
+                f"{backbone} was built with other tiny-VLM sizes ({have or 'the defaults'}) than --tiny asks "
+                f"({want}); give another --out for the new sizes"
+            )
+        return
+    build_tiny_checkpoint(backbone, tiny)
+    atomic_write_json(record, want)
+
+
 def _config(corpus: str, out: Path, backbone: Path, steps: int, overrides: list[str],
             vqa: tuple[str, float] | None):  # fmt: skip
-    from ervla.model.vlm.tiny import build_tiny_checkpoint
     from ervla.train.config import CorpusEntry, get_train_preset
 
-    if not (backbone / "config.json").exists():
-        build_tiny_checkpoint(backbone)
     cfg = get_train_preset(
         "learn-cpu",
         [f"model.backbone.model_id={backbone}", f"output_dir={out}", f"steps={steps}",
@@ -373,6 +414,9 @@ def main() -> None:
     p.add_argument("--set", action="append", default=[], help="extra learn-cpu overrides (dotted=value)")
     p.add_argument("--vqa-scenes", type=int, help="simulator scenes of object-box VQA mixed into training")
     p.add_argument("--vqa-weight", type=float, help="mixture weight of that VQA corpus (demonstrations: 1)")
+    p.add_argument("--tiny", action="append", default=[],
+                   help="tiny-VLM size key=value (a TinyVLMConfig field; patch_size=8 gives 8 x 8 tokens per "
+                        "view), built into the work folder's backbone once")  # fmt: skip
     p.add_argument("--out", type=Path, default=None, help="work folder (default runs/learning/<target>)")
     p.add_argument("--fresh", action="store_true", help="delete the work folder first")
     p.add_argument(
@@ -390,6 +434,7 @@ def main() -> None:
         p.error(f"--flow-noise-scales {args.flow_noise_scales!r}: use numbers >= 0 joined by ',' (1,0)")
     if not scales or min(scales) < 0:
         p.error(f"--flow-noise-scales {args.flow_noise_scales!r}: use numbers >= 0 joined by ',' (1,0)")
+    tiny = tiny_config(args.tiny)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     import torch
 
@@ -431,6 +476,7 @@ def main() -> None:
     seed0 = folder_eval_seed(out, args.eval_seed)  # drawn once per work folder, recorded
     if args.curve == 1 or args.curve < 0:
         p.error(f"--curve {args.curve}: give 0 (final checkpoint only) or a count >= 2")
+    ensure_backbone(out / "tiny-backbone", tiny)
     probe_s = 0.0
     if args.minutes is not None:
         done = out / "train" / "train_wall_s.json"
@@ -464,7 +510,7 @@ def main() -> None:
                                         only=("choice head", "flow, noise 0"))  # fmt: skip
     report = {"target": args.target, **asdict(target), "demonstrations": n_demo,
               "steps": n_steps, "train_wall_min": wall / 60, "probe_min": probe_s / 60, "cores": cores,
-              "checkpoint": str(ckpt),
+              "checkpoint": str(ckpt), "tiny": args.tiny,
               "overrides": overrides, "eval_seed": seed0, "eval_episodes_per_task": per_task,
               "closed_loop": cl, "curve": curve, "open_loop": ol}  # fmt: skip
     from ervla.eval.protocol import protocol_line
@@ -485,6 +531,7 @@ def main() -> None:
         f"{args.num_envs} envs in lockstep"
         + (f"; scene VQA {target.vqa_scenes}, weight {target.vqa_weight:g}" if target.vqa_scenes else "")
         + (f"; overrides {' '.join(overrides)}" if overrides else "")
+        + (f"; tiny VLM {' '.join(args.tiny)}" if args.tiny else "")
     )
     for pert, table in cl.items():
         print(f"  closed loop, {pert if pert else 'start as demonstrated'}:")
