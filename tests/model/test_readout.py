@@ -108,6 +108,29 @@ def test_grid_readout_keeps_position():
     torch.testing.assert_close(readout(text, image, owner, [(4, 4)], 1), base, rtol=0, atol=0)
 
 
+def test_a_grid_finer_than_the_tokens_is_named_once(caplog):
+    """readout.grid=8 on a 4 x 4 token grid pools each token into 2 x 2 equal cells: the user is told, once,
+    and told the fix; a grid the tokens can fill says nothing."""
+    H = 8
+    hidden = torch.randn(1, 16, H)
+    image = torch.ones(1, 16, dtype=torch.bool)
+    owner = torch.zeros(1, 16, dtype=torch.long)
+    fine = GridReadout(ReadoutConfig(kind="grid", grid=8, channels=2, hidden=4), H, num_views=1)
+    cells = torch.nn.functional.adaptive_avg_pool2d(torch.arange(16.0).view(1, 1, 4, 4), (8, 8))
+    assert cells.unique().numel() == 16  # 64 cells, 16 distinct: each token repeated
+    with caplog.at_level("WARNING", logger="ervla.model.ervla.readout"):
+        fine(hidden, image, owner, [(4, 4)], 1)
+        fine(hidden, image, owner, [(4, 4)], 1)
+    coarse = [r for r in caplog.records if "readout.grid=8 is finer" in r.getMessage()]
+    assert len(coarse) == 1 and "readout.grid <= 4" in coarse[0].getMessage()
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="ervla.model.ervla.readout"):
+        GridReadout(ReadoutConfig(kind="grid", grid=4, channels=2, hidden=4), H, 1)(
+            hidden, image, owner, [(4, 4)], 1
+        )
+    assert not caplog.records
+
+
 def test_samples_without_the_configured_views_get_no_readout():
     """A sample holding one image where two views are configured (auxiliary VQA) reads zeros and sends
     no gradient into its tokens; the other sample is unaffected."""

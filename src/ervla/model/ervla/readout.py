@@ -19,6 +19,7 @@ count is not the configured number of views (auxiliary VQA) get a zero readout a
 from __future__ import annotations
 
 import itertools
+import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
@@ -26,6 +27,8 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,7 @@ class GridReadout(nn.Module):
         self.norm = nn.LayerNorm(hidden_size)
         self.cell = nn.Linear(hidden_size, cfg.channels)
         self.mlp = nn.Sequential(nn.Linear(num_views * cfg.grid**2 * cfg.channels, cfg.hidden), nn.GELU())
+        self._warned_coarse = False
 
     def forward(
         self, hidden: Tensor, image_mask: Tensor, owner: Tensor, grids: list[tuple[int, int]], n: int
@@ -97,6 +101,17 @@ class GridReadout(nn.Module):
                 f"the batch has {feats.shape[0]} image tokens but its image grids {grids} hold {sum(sizes)}"
             )
         g = self.cfg.grid
+        coarse = [rc for rc in grids if min(rc) < g]
+        if coarse and not self._warned_coarse:
+            # adaptive pooling to more cells than tokens repeats tokens: the finer grid adds parameters and
+            # no detail (the learn-cpu tiny VLM has 4 x 4 tokens per 128-pixel view, so readout.grid=8 there
+            # reads what grid=4 reads)
+            logger.warning(
+                "readout.grid=%d is finer than the image token grid %s: cells repeat tokens, add no detail; "
+                "use readout.grid <= %d, or more tokens per view (larger images, a smaller patch size)",
+                g, coarse[0], min(coarse[0]),
+            )  # fmt: skip
+            self._warned_coarse = True
         per_sample: list[list[Tensor]] = [[] for _ in range(n)]
         starts = [0, *itertools.accumulate(sizes)][:-1]
         owners = who[torch.tensor(starts, dtype=torch.long, device=who.device)].tolist()  # one host sync
