@@ -46,6 +46,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 log = logging.getLogger("semantic")
 
 SETTINGS = ("trained", "paraphrased", "semantic", "long horizon", "semantic, shuffled")
+# the row comparisons the paper headlines (row a - row b, ablation names of `ervla.train.config.ABLATIONS`),
+# printed when both rows ran: what the choice branch buys over end-to-end DiT conditioning, what CoT buys,
+# what insulation buys without the choice branch, and what it costs ERVLA
+ROW_PAIRS = (
+    ("full", "no-choice"),
+    ("full", "no-cot"),
+    ("no-choice-insulation", "no-choice"),
+    ("full", "full-insulation"),
+)
 
 
 @dataclass(frozen=True)
@@ -228,6 +237,7 @@ def main() -> None:
                 print(f"  {row}, {title}: {arm}, semantic - shuffled control: {d[0]:+.2f} [{d[1]:+.2f}, "
                       f"{d[2]:+.2f}]")  # fmt: skip
                 report["rows"][f"{row}/{arm}"][f"semantic_vs_shuffled_{key}"] = list(d)
+    print_row_differences(rows, list(backbones), runs, kept, report)
     name = "semantic" + extra + ("" if len(backbones) == 2 else f"-{arms[0]}")
     atomic_write_json(args.out / f"{name}.json", report)
     log.info("wrote %s", args.out / f"{name}.json")
@@ -258,6 +268,57 @@ def print_retention(
             report["rows"][f"{row}/{arm}"]["retention"] = {s: dict(r[s]) for s in SPLITS} | {
                 "after_by_seed": {s: [a[s]["short_accuracy"] for a in kept[(row, arm)]] for s in SPLITS}
             }
+
+
+def paper_delta(a: str, b: str) -> float | None:
+    """The paper's LIBERO-Plus total of row a minus row b (Table 2, SR points), None where it has no row."""
+    from ervla.experiments.ablations import PAPER_LIBERO_PLUS, ROWS
+
+    name = {key: title for title, key in ROWS.items() if isinstance(key, str)}
+    pa, pb = PAPER_LIBERO_PLUS.get(name.get(a, "")), PAPER_LIBERO_PLUS.get(name.get(b, ""))
+    return None if pa is None or pb is None else pa - pb
+
+
+def print_row_differences(
+    rows: list[str],
+    arms: list[str],
+    runs: dict[tuple[str, str, str], list[list[bool]]],
+    kept: dict[tuple[str, str], list[dict]],
+    report: dict,
+) -> None:
+    """For each of ROW_PAIRS whose rows both ran: SR(a) - SR(b) per setting and held-out VQA accuracy after
+    action training (a - b) per split, each with a two-stage bootstrap interval (training seeds, then
+    episodes / questions), beside the paper's LIBERO-Plus difference of the same rows (the paper measures
+    no retention: its claim there is a direction, not a number)."""
+    from ervla.eval.metrics import sr_difference
+    from ervla.vlm.retention import SPLITS
+
+    pairs = [(a, b) for a, b in ROW_PAIRS if a in rows and b in rows]
+    if not pairs:
+        return
+    print("\nrow differences, a - b (two-stage bootstrap over seeds, then episodes / questions):")
+    for a, b in pairs:
+        paper = paper_delta(a, b)
+        cite = f"paper, LIBERO-Plus total: {paper:+.1f} points" if paper is not None else "paper: no such row"
+        for arm in arms:
+            out: dict = {"paper_libero_plus_points": paper}
+            cells = []
+            for name in SETTINGS:
+                d = sr_difference(runs[(a, arm, name)], runs[(b, arm, name)])
+                out[name] = list(d)
+                cells.append(f"{name} {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")
+            if (a, arm) in kept and (b, arm) in kept:
+                for split in SPLITS:
+                    per_seed = [
+                        [[bool(c) for c in k[split]["correct"]] for k in kept[(r, arm)]] for r in (a, b)
+                    ]
+                    d = sr_difference(*per_seed)
+                    out[f"retention_{split}"] = list(d)
+                    cells.append(f"retained {split} {d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]")
+            print(f"  {a} - {b}, {arm} ({cite}):")
+            for c in cells:
+                print(f"    {c}")
+            report.setdefault("row_differences", {})[f"{a}-{b}/{arm}"] = out
 
 
 if __name__ == "__main__":

@@ -34,3 +34,32 @@ def test_every_setting_starts_at_the_folders_seed():
     table = semantic.settings("clearing", 4, 8, 0.0, eval_seed=4_242_424)
     assert {st.eval_seed for st, _ in table.values()} == {4_242_424}
     assert {st.eval_seed for st, _ in semantic.settings("clearing", 4, 8, 0.0).values()} == {None}
+
+
+def test_paper_delta_reads_table_2_for_the_rows_it_has():
+    assert abs(semantic.paper_delta("full", "no-choice") - (86.9 - 61.9)) < 1e-9
+    assert abs(semantic.paper_delta("no-choice-insulation", "no-choice") - (76.5 - 61.9)) < 1e-9
+    assert semantic.paper_delta("full", "full-insulation") is None  # not a row of the paper
+
+
+def test_row_differences_name_the_better_row_and_the_retention_gap(capsys):
+    """Row a places every episode and keeps every answer, row b none: the differences are +1 with an interval
+    that excludes 0; pairs whose rows did not both run are not printed."""
+    ok, bad = [[True] * 6, [True] * 6], [[False] * 6, [False] * 6]
+    runs = {}
+    for name in semantic.SETTINGS:
+        runs[("full", "knowledge", name)] = ok
+        runs[("no-choice", "knowledge", name)] = bad
+    answers = {s: {"correct": [1] * 20} for s in ("scenes", "compositions")}
+    forgot = {s: {"correct": [0] * 15 + [1] * 5} for s in ("scenes", "compositions")}
+    kept = {("full", "knowledge"): [answers, answers], ("no-choice", "knowledge"): [forgot, forgot]}
+    report: dict = {}
+    semantic.print_row_differences(["full", "no-choice"], ["knowledge"], runs, kept, report)
+    cell = report["row_differences"]["full-no-choice/knowledge"]
+    assert cell["semantic"][0] == 1.0 and cell["semantic"][1] > 0
+    assert abs(cell["retention_scenes"][0] - 0.75) < 1e-9 and cell["retention_scenes"][1] > 0
+    assert abs(cell["paper_libero_plus_points"] - 25.0) < 1e-9
+    assert "full - no-choice" in capsys.readouterr().out
+    report = {}
+    semantic.print_row_differences(["full"], ["knowledge"], runs, kept, report)
+    assert report == {}
