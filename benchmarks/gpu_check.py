@@ -308,7 +308,7 @@ def _sync(ctx: Context) -> None:
 
 def _reset_peak(ctx: Context) -> None:
     if ctx.cuda:
-        torch.cuda.reset_peak_memorysynthetic_stats(ACTION_DIM, STATE_DIM)
+        torch.cuda.reset_peak_memory_stats()
 
 
 def _peak(ctx: Context) -> float | str:
