@@ -158,7 +158,9 @@ def read_episode_records(
             )
         out[i] = EpisodeRecord(**entry["record"])
     done = sum(r is not None for r in out)
-    if done:
+    if done == len(keys):  # a cache hit, or the merge of workers' records: nothing is resumed
+        log.info("all %d episodes already recorded in %s", done, folder)
+    elif done:
         log.info("resuming: %d of %d episodes already recorded in %s", done, len(keys), folder)
     return out
 
