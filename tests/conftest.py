@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import pytest
@@ -17,6 +18,21 @@ def _one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture(autouse=True)
+def _root_logging_restored():
+    """A CLI main() run in-process adds stream handlers on the sys.stderr of that moment, which is pytest's
+    capture of the test and is closed after it; left on the root logger they made every later record (a
+    policy server's thread logging "connection ... closed" in another test) print a '--- Logging error ---'
+    trace. The handlers and levels a test adds are removed / restored when it ends."""
+    root, ervla = logging.getLogger(), logging.getLogger("ervla")
+    handlers, levels = list(root.handlers), (root.level, ervla.level)
+    yield
+    for h in [h for h in root.handlers if h not in handlers]:
+        root.removeHandler(h)
+    root.setLevel(levels[0])
+    ervla.setLevel(levels[1])
 
 
 @pytest.fixture(scope="session")
