@@ -46,6 +46,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 log = logging.getLogger("semantic")
 
 SETTINGS = ("trained", "paraphrased", "semantic", "long horizon", "semantic, shuffled")
+MODES = ("no_cot", "cot")  # policy modes a checkpoint is judged in: act directly, or reason first (CoT rows)
+
+
+def column(setting: str, mode: str) -> str:
+    """A table column: the setting, marked with its mode unless it is no_cot (the default)."""
+    return setting if mode == "no_cot" else f"{setting} [{mode}]"
+
+
 # the row comparisons the paper headlines (row a - row b, ablation names of `ervla.train.config.ABLATIONS`),
 # printed when both rows ran: what the choice branch buys over end-to-end DiT conditioning, what CoT buys,
 # what insulation buys without the choice branch, and what it costs ERVLA
@@ -89,6 +97,21 @@ def settings(
     }
 
 
+def cot_names_target(record: dict) -> bool | None:
+    """Whether the first CoT the policy wrote in the episode names the episode's first target (the object of
+    its first pick subtask, "pick up the <name>"); None without a CoT (a /no_cot episode, an older record).
+    For the semantic tier this is the mechanism itself: the instruction does not name the object, so a CoT
+    that does resolved "the thing you can eat" to "the apple"."""
+    from ervla.eval.metrics import phase_of
+
+    cots = record.get("cot") or []
+    picks = [name for name in record.get("subtasks") or {} if phase_of(name) == "pick"]
+    if not cots or not picks:
+        return None
+    target = picks[0].split(" the ", 1)[-1].strip().lower()
+    return target in cots[0].lower()
+
+
 def target_picked(record: dict) -> bool:
     """Whether every pick subtask of the episode's own task was reached at some step (its `subtasks`)."""
     from ervla.eval.metrics import phase_of
@@ -129,6 +152,12 @@ def main() -> None:
     )
     p.add_argument("--arms", default="knowledge,random", help="backbones trained, joined by ','")
     p.add_argument(
+        "--modes",
+        default="no_cot",
+        help="policy modes every checkpoint is judged in, joined by ',': no_cot, cot (the VLM writes its CoT "
+        "first; needs a row trained with CoT, e.g. --set model.cot=true --set model.processor.p_cot=0.5)",
+    )
+    p.add_argument(
         "--questions", type=int, default=600, help="held-out VQA questions per split for retention (0 = none)"
     )
     p.add_argument(
@@ -165,6 +194,10 @@ def main() -> None:
             p.error(f"{folder} has no config.json ({name} backbone); run `ervla vlm pretrain --out "
                     f"{args.vlm}` with the tiny-knowledge base first")  # fmt: skip
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    if not modes or set(modes) - set(MODES):
+        p.error(f"--modes {args.modes!r}: choose from {', '.join(MODES)}")
+    columns = [column(name, mode) for name in SETTINGS for mode in modes]
     demos, steps, episodes, max_steps = args.demos, args.steps, args.episodes, None
     if args.quick:
         demos, steps, episodes, max_steps = 4, 20, 1, 40
@@ -177,6 +210,7 @@ def main() -> None:
     # then places it; a wrong object picked does not count)
     runs: dict[tuple[str, str, str], list[list[bool]]] = {}
     picks: dict[tuple[str, str, str], list[list[bool]]] = {}
+    named: dict[tuple[str, str, str], list[bool]] = {}  # (row, arm, cot column) -> "the CoT names the target"
     kept: dict[tuple[str, str], list[dict]] = {}  # (row, arm) -> per seed, knowledge() after action training
     before = {
         arm: knowledge(folder, args.vlm, args.questions, args.out / f"knowledge_before-{arm}.json")
@@ -192,27 +226,34 @@ def main() -> None:
                 readout = list(READOUT) if args.readout else []
                 overrides = [*table[row], *readout, f"seed={seed}", "data.num_workers=0", *args.set]
                 ckpt, _ = train(corpus, run / "train", backbone, steps, overrides, None)
+                if "cot" in modes:
+                    check_cot_trained(ckpt)
                 if args.questions:
                     after = knowledge(
                         ckpt / "backbone", args.vlm, args.questions, run / "knowledge_after.json"
                     )
                     kept.setdefault((row, arm), []).append(after)
                 for name, (st, instr) in evals.items():
-                    recs = evaluate_checkpoint(st, ckpt, "no_cot", episodes, max_steps, args.head, instr)
-                    runs.setdefault((row, arm, name), []).append([bool(r["success"]) for r in recs])
-                    picks.setdefault((row, arm, name), []).append([target_picked(r) for r in recs])
+                    for mode in modes:
+                        recs = evaluate_checkpoint(st, ckpt, mode, episodes, max_steps, args.head, instr)
+                        col = column(name, mode)
+                        runs.setdefault((row, arm, col), []).append([bool(r["success"]) for r in recs])
+                        picks.setdefault((row, arm, col), []).append([target_picked(r) for r in recs])
+                        said = [x for x in map(cot_names_target, recs) if x is not None]
+                        if mode != "no_cot":
+                            named.setdefault((row, arm, col), []).extend(said)
     report: dict = {"vlm": str(args.vlm), "family": args.family, "steps": steps, "demos": demos,
                     "episodes_per_task": episodes, "head": args.head, "noise_scale": args.noise_scale,
-                    "readout": args.readout, "seeds": seeds, "eval_seed": seed0, "overrides": list(args.set),
-                    "arms": list(backbones), "rows": {}}  # fmt: skip
+                    "readout": args.readout, "seeds": seeds, "modes": modes, "eval_seed": seed0,
+                    "overrides": list(args.set), "arms": list(backbones), "rows": {}}  # fmt: skip
     print(f"\nOn unseen seeds after {steps} learn-cpu steps on {tiers} ({demos} demos), {args.head} head, "
           f"seeds {seeds}, episodes from seed {seed0:,}:")  # fmt: skip
     for title, metric, key in (("SR", runs, "success_rate"), ("target picked up", picks, "target_picked")):
-        print(f"  {title}:\n  {'row':<20} {'backbone':<10} " + " ".join(f"{s:>20}" for s in SETTINGS))
+        print(f"  {title}:\n  {'row':<20} {'backbone':<10} " + " ".join(f"{s:>20}" for s in columns))
         for row in rows:
             for arm in backbones:
                 cells = []
-                for name in SETTINGS:
+                for name in columns:
                     flat = [x for run in metric[(row, arm, name)] for x in run]
                     k, n = sum(flat), len(flat)
                     lo, hi = wilson(k, n)
@@ -222,22 +263,39 @@ def main() -> None:
                         {key: k / n, f"{key}_ci95": [lo, hi], f"{key}_by_seed": metric[(row, arm, name)]}
                     )
                 print(f"  {row:<20} {arm:<10} " + " ".join(f"{c:>20}" for c in cells))
+    if named:
+        print("\n  the first CoT names the episode's target (episodes with a CoT):")
+        for (row, arm, col), said in named.items():
+            lo, hi = wilson(sum(said), len(said)) if said else (0.0, 1.0)
+            print(f"  {row:<20} {arm:<10} {col:<28} {sum(said)}/{len(said)} [{lo:.2f}, {hi:.2f}]")
+            report["rows"][f"{row}/{arm}"][col]["cot_names_target"] = [sum(said), len(said)]
     if kept:
         print_retention(rows, list(backbones), before, kept, report)
     print("\ndifferences (two-stage bootstrap over seeds, then episodes):")
     for title, metric, key in (("SR", runs, "success"), ("target picked", picks, "picked")):
         for row in rows:
-            if len(backbones) == 2:
-                d = sr_difference(metric[(row, "knowledge", "semantic")], metric[(row, "random", "semantic")])
-                print(f"  {row}, {title}: semantic, knowledge - random: {d[0]:+.2f} [{d[1]:+.2f}, "
-                      f"{d[2]:+.2f}]")  # fmt: skip
-                report["rows"][f"{row}/knowledge"][f"semantic_vs_random_{key}"] = list(d)
-            for arm in backbones:
-                d = sr_difference(metric[(row, arm, "semantic")], metric[(row, arm, "semantic, shuffled")])
-                print(f"  {row}, {title}: {arm}, semantic - shuffled control: {d[0]:+.2f} [{d[1]:+.2f}, "
-                      f"{d[2]:+.2f}]")  # fmt: skip
-                report["rows"][f"{row}/{arm}"][f"semantic_vs_shuffled_{key}"] = list(d)
-    print_row_differences(rows, list(backbones), runs, kept, report)
+            for mode in modes:
+                sem, tag = column("semantic", mode), "" if mode == "no_cot" else f"_{mode}"
+                if len(backbones) == 2:
+                    d = sr_difference(metric[(row, "knowledge", sem)], metric[(row, "random", sem)])
+                    print(f"  {row}, {title}: {sem}, knowledge - random: {d[0]:+.2f} [{d[1]:+.2f}, "
+                          f"{d[2]:+.2f}]")  # fmt: skip
+                    report["rows"][f"{row}/knowledge"][f"semantic_vs_random_{key}{tag}"] = list(d)
+                for arm in backbones:
+                    d = sr_difference(
+                        metric[(row, arm, sem)], metric[(row, arm, column("semantic, shuffled", mode))]
+                    )
+                    print(f"  {row}, {title}: {arm}, {sem} - shuffled control: {d[0]:+.2f} [{d[1]:+.2f}, "
+                          f"{d[2]:+.2f}]")  # fmt: skip
+                    report["rows"][f"{row}/{arm}"][f"semantic_vs_shuffled_{key}{tag}"] = list(d)
+            if "cot" in modes and "no_cot" in modes:  # the paper's CoT claim on the same checkpoints
+                for arm in backbones:
+                    for name in ("semantic", "long horizon", "trained"):
+                        d = sr_difference(metric[(row, arm, column(name, "cot"))], metric[(row, arm, name)])
+                        print(f"  {row}, {title}: {arm}, {name}, cot - no_cot: {d[0]:+.2f} [{d[1]:+.2f}, "
+                              f"{d[2]:+.2f}]")  # fmt: skip
+                        report["rows"][f"{row}/{arm}"][f"cot_vs_no_cot_{name}_{key}"] = list(d)
+    print_row_differences(rows, list(backbones), runs, kept, report, columns)
     name = "semantic" + extra + ("" if len(backbones) == 2 else f"-{arms[0]}")
     atomic_write_json(args.out / f"{name}.json", report)
     log.info("wrote %s", args.out / f"{name}.json")
@@ -270,6 +328,21 @@ def print_retention(
             }
 
 
+def check_cot_trained(ckpt: Path) -> None:
+    """`--modes cot` judges a policy that writes its CoT first: refuse a checkpoint trained without CoT text
+    (its VLM never learned to write one, and `cot` mode would decode noise before acting)."""
+    from ervla.io_utils import read_json_object
+
+    model = read_json_object(Path(ckpt) / "ervla_config.json")
+    cot, p_cot = bool(model.get("cot")), float((model.get("processor") or {}).get("p_cot", 0.0))
+    if not cot or p_cot <= 0:
+        raise SystemExit(
+            f"--modes cot: {ckpt} was trained without CoT (model.cot={cot}, "
+            f"model.processor.p_cot={p_cot:g}); train the rows with --set model.cot=true "
+            "--set model.processor.p_cot=0.5, or judge them with --modes no_cot"
+        )
+
+
 def paper_delta(a: str, b: str) -> float | None:
     """The paper's LIBERO-Plus total of row a minus row b (Table 2, SR points), None where it has no row."""
     from ervla.experiments.ablations import PAPER_LIBERO_PLUS, ROWS
@@ -285,6 +358,7 @@ def print_row_differences(
     runs: dict[tuple[str, str, str], list[list[bool]]],
     kept: dict[tuple[str, str], list[dict]],
     report: dict,
+    columns: tuple[str, ...] | list[str] = SETTINGS,
 ) -> None:
     """For each of ROW_PAIRS whose rows both ran: SR(a) - SR(b) per setting and held-out VQA accuracy after
     action training (a - b) per split, each with a two-stage bootstrap interval (training seeds, then
@@ -303,7 +377,7 @@ def print_row_differences(
         for arm in arms:
             out: dict = {"paper_libero_plus_points": paper}
             cells = []
-            for name in SETTINGS:
+            for name in columns:
                 d = sr_difference(runs[(a, arm, name)], runs[(b, arm, name)])
                 out[name] = list(d)
                 cells.append(f"{name} {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")

@@ -63,3 +63,27 @@ def test_row_differences_name_the_better_row_and_the_retention_gap(capsys):
     report = {}
     semantic.print_row_differences(["full"], ["knowledge"], runs, kept, report)
     assert report == {}
+
+
+def test_the_cot_names_the_target_of_the_first_pick():
+    rec = {"subtasks": {"pick up the red can": False, "put the red can into the basket": False}}
+    assert semantic.cot_names_target({**rec, "cot": ["subtask: pick up the Red Can"]})
+    assert not semantic.cot_names_target({**rec, "cot": ["subtask: pick up the blue bottle", "the red can"]})
+    assert semantic.cot_names_target(rec) is None  # /no_cot, or a record from before the field
+    assert semantic.cot_names_target({"cot": ["x"], "subtasks": {"open the drawer": True}}) is None
+    assert (
+        semantic.column("semantic", "no_cot") == "semantic"
+        and semantic.column("semantic", "cot") != "semantic"
+    )
+
+
+def test_cot_mode_refuses_a_checkpoint_trained_without_cot(tmp_path):
+    import json
+
+    import pytest
+
+    (tmp_path / "ervla_config.json").write_text(json.dumps({"cot": False, "processor": {"p_cot": 0.0}}))
+    with pytest.raises(SystemExit, match=r"model\.cot=true"):
+        semantic.check_cot_trained(tmp_path)
+    (tmp_path / "ervla_config.json").write_text(json.dumps({"cot": True, "processor": {"p_cot": 0.5}}))
+    semantic.check_cot_trained(tmp_path)

@@ -169,6 +169,9 @@ class EvalConfig:
         return d
 
 
+COT_KEPT, COT_CHARS = 8, 500  # an episode record keeps this many distinct CoT texts, each cut to this length
+
+
 @dataclass(frozen=True)
 class EpisodeRecord:
     """The outcome of one closed-loop episode."""
@@ -197,6 +200,10 @@ class EpisodeRecord:
     # ...") -> whether it was achieved at any step: where a failing episode got to, which the end-of-episode
     # progress hides once an object is dropped again; {} in records written before the field
     subtasks: dict[str, bool] = field(default_factory=dict)
+    # the CoT texts the policy wrote (its "cot" output), each new one once, in order, at most COT_KEPT of
+    # at most COT_CHARS characters: what a /cot policy reasoned (did it name the object the instruction
+    # means?); [] for /no_cot and in records written before the field
+    cot: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -49,7 +49,15 @@ from typing import Any
 
 import numpy as np
 
-from ervla.eval.config import EpisodeRecord, EvalConfig, EvalResult, PolicyFactory, perturbation_label
+from ervla.eval.config import (
+    COT_CHARS,
+    COT_KEPT,
+    EpisodeRecord,
+    EvalConfig,
+    EvalResult,
+    PolicyFactory,
+    perturbation_label,
+)
 from ervla.eval.records import (
     jobs_key,
     policy_identity,
@@ -148,6 +156,7 @@ class _Episode:
         self.actions: list[np.ndarray] = []  # every executed action (for the seam jerk)
         self.seams: list[int] = []  # broker queue: steps at which a new chunk took effect
         self.stall = _StallWatch(cfg)
+        self.cots: list[str] = []  # the CoT texts the policy wrote (note_cot)
         self.stop: str | None = None
         self.video_path = None
         self.frames = None
@@ -164,7 +173,16 @@ class _Episode:
         text = self.info["instruction"] if self.told is None else self.told[1]
         return {"images": imgs, "instruction": text, "state": self.obs["state"]}
 
+    def note_cot(self, out: Mapping[str, Any]) -> None:
+        """Keep a CoT text the policy wrote when it is new (a refreshed CoT often repeats the last one)."""
+        text = out.get("cot") if isinstance(out, Mapping) else None
+        if isinstance(text, str) and text and len(self.cots) < COT_KEPT:
+            text = text[:COT_CHARS]
+            if not self.cots or self.cots[-1] != text:
+                self.cots.append(text)
+
     def give(self, out: Mapping[str, Any]) -> None:
+        self.note_cot(out)
         chunk = checked_actions(out)
         n = len(chunk) if self.cfg.execute_steps is None else min(self.cfg.execute_steps, len(chunk))
         self.queue.extend(chunk[:n])
@@ -210,7 +228,7 @@ class _Episode:
             success=bool(self.info["success"]), progress=float(self.info["progress"]), steps=self.steps,
             perturbations=self.label, instruction=told[1], told_task=told[0], max_progress=self.best,
             queries=self.queries, video=video, stop=self.stop or "budget", budget=budget,
-            seam_jerk=seam_jerk(self.actions, seams), subtasks=dict(self.reached),
+            seam_jerk=seam_jerk(self.actions, seams), subtasks=dict(self.reached), cot=list(self.cots),
         )  # fmt: skip
 
 
@@ -261,9 +279,11 @@ class _Queries:
         if cfg.executor != "broker" or delay > 0:
             from ervla_client.executor import ChunkExecutor
 
-            def chunk_fn(obs, rtc=None, fn=fn, rtc_fn=rtc_fn):
+            def chunk_fn(obs, rtc=None, fn=fn, rtc_fn=rtc_fn, ep=ep):
                 with self._lock:  # async/rtc requests run in worker threads; the policy runs one at a time
-                    return checked_actions(fn(obs) if rtc is None else rtc_fn(obs, rtc))
+                    out = fn(obs) if rtc is None else rtc_fn(obs, rtc)
+                    ep.note_cot(out)
+                    return checked_actions(out)
 
             ep.ex = ChunkExecutor(
                 chunk_fn, cfg.executor, execute_steps=cfg.execute_steps, ensemble_decay=cfg.ensemble_decay,
