@@ -166,12 +166,18 @@ def main() -> None:
         help="first episode seed of every evaluation (default: drawn once per --out folder and recorded in "
         "<out>/eval_seed.json; a folder evaluated before the record keeps the former fixed 100,000)",
     )
+    p.add_argument(
+        "--cached-only",
+        action="store_true",
+        help="train and evaluate nothing: print the table from the runs and evaluations already cached (a "
+        "seed, row or setting not yet made is left out, and each difference uses the seeds both sides have)",
+    )
     p.add_argument("--quick", action="store_true", help="a smoke run: 4 demos, 20 steps, 1 episode")
     p.add_argument("--out", type=Path, default=Path("runs/semantic"))
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     from ervla.eval.cache import cache_key
-    from ervla.eval.metrics import sr_difference, wilson
+    from ervla.eval.metrics import wilson
     from ervla.eval.seeds import folder_eval_seed
     from ervla.experiments.stages import build_sim_corpus, evaluate_checkpoint
     from ervla.io_utils import atomic_write_json
@@ -225,17 +231,22 @@ def main() -> None:
                 run = args.out / f"{row}{'-readout' if args.readout else ''}-{arm}-s{seed}{extra}"
                 readout = list(READOUT) if args.readout else []
                 overrides = [*table[row], *readout, f"seed={seed}", "data.num_workers=0", *args.set]
+                if args.cached_only and not (run / "train" / "train_wall_s.json").exists():
+                    continue  # never trained (or not to its end)
                 ckpt, _ = train(corpus, run / "train", backbone, steps, overrides, None)
                 if "cot" in modes:
                     check_cot_trained(ckpt)
-                if args.questions:
-                    after = knowledge(
-                        ckpt / "backbone", args.vlm, args.questions, run / "knowledge_after.json"
-                    )
+                after_file = run / "knowledge_after.json"
+                if args.questions and not (args.cached_only and not after_file.exists()):
+                    after = knowledge(ckpt / "backbone", args.vlm, args.questions, after_file)
                     kept.setdefault((row, arm), []).append(after)
                 for name, (st, instr) in evals.items():
                     for mode in modes:
-                        recs = evaluate_checkpoint(st, ckpt, mode, episodes, max_steps, args.head, instr)
+                        recs = evaluate_checkpoint(
+                            st, ckpt, mode, episodes, max_steps, args.head, instr, args.cached_only
+                        )
+                        if recs is None:  # --cached-only: not evaluated yet
+                            continue
                         col = column(name, mode)
                         runs.setdefault((row, arm, col), []).append([bool(r["success"]) for r in recs])
                         picks.setdefault((row, arm, col), []).append([target_picked(r) for r in recs])
@@ -254,6 +265,9 @@ def main() -> None:
             for arm in backbones:
                 cells = []
                 for name in columns:
+                    if (row, arm, name) not in metric:  # --cached-only: not evaluated
+                        cells.append("-")
+                        continue
                     flat = [x for run in metric[(row, arm, name)] for x in run]
                     k, n = sum(flat), len(flat)
                     lo, hi = wilson(k, n)
@@ -274,27 +288,25 @@ def main() -> None:
     print("\ndifferences (two-stage bootstrap over seeds, then episodes):")
     for title, metric, key in (("SR", runs, "success"), ("target picked", picks, "picked")):
         for row in rows:
+            label, cell = f"  {row}, {title}", report["rows"]
             for mode in modes:
                 sem, tag = column("semantic", mode), "" if mode == "no_cot" else f"_{mode}"
-                if len(backbones) == 2:
-                    d = sr_difference(metric[(row, "knowledge", sem)], metric[(row, "random", sem)])
-                    print(f"  {row}, {title}: {sem}, knowledge - random: {d[0]:+.2f} [{d[1]:+.2f}, "
-                          f"{d[2]:+.2f}]")  # fmt: skip
-                    report["rows"][f"{row}/knowledge"][f"semantic_vs_random_{key}{tag}"] = list(d)
+                if len(backbones) == 2:  # the semantic tier, and the trained ones: does pre-training help
+                    pairs = ((sem, "semantic_vs_random"), (column("trained", mode), "trained_vs_random"))
+                    for name, field in pairs:
+                        show_difference(f"{label}: {name}, knowledge - random", metric,
+                                        (row, "knowledge", name), (row, "random", name), cell,
+                                        f"{row}/knowledge", f"{field}_{key}{tag}")  # fmt: skip
                 for arm in backbones:
-                    d = sr_difference(
-                        metric[(row, arm, sem)], metric[(row, arm, column("semantic, shuffled", mode))]
-                    )
-                    print(f"  {row}, {title}: {arm}, {sem} - shuffled control: {d[0]:+.2f} [{d[1]:+.2f}, "
-                          f"{d[2]:+.2f}]")  # fmt: skip
-                    report["rows"][f"{row}/{arm}"][f"semantic_vs_shuffled_{key}{tag}"] = list(d)
+                    show_difference(f"{label}: {arm}, {sem} - shuffled control", metric, (row, arm, sem),
+                                    (row, arm, column("semantic, shuffled", mode)), cell, f"{row}/{arm}",
+                                    f"semantic_vs_shuffled_{key}{tag}")  # fmt: skip
             if "cot" in modes and "no_cot" in modes:  # the paper's CoT claim on the same checkpoints
                 for arm in backbones:
                     for name in ("semantic", "long horizon", "trained"):
-                        d = sr_difference(metric[(row, arm, column(name, "cot"))], metric[(row, arm, name)])
-                        print(f"  {row}, {title}: {arm}, {name}, cot - no_cot: {d[0]:+.2f} [{d[1]:+.2f}, "
-                              f"{d[2]:+.2f}]")  # fmt: skip
-                        report["rows"][f"{row}/{arm}"][f"cot_vs_no_cot_{name}_{key}"] = list(d)
+                        show_difference(f"{label}: {arm}, {name}, cot - no_cot", metric,
+                                        (row, arm, column(name, "cot")), (row, arm, name), cell,
+                                        f"{row}/{arm}", f"cot_vs_no_cot_{name}_{key}")  # fmt: skip
     print_row_differences(rows, list(backbones), runs, kept, report, columns)
     name = "semantic" + extra + ("" if len(backbones) == 2 else f"-{arms[0]}")
     atomic_write_json(args.out / f"{name}.json", report)
@@ -316,6 +328,8 @@ def print_retention(
     print(f"  {'row':<20} {'backbone':<10} " + " ".join(f"{s:>34}" for s in SPLITS))
     for row in rows:
         for arm in arms:
+            if (row, arm) not in kept:  # --cached-only: not measured
+                continue
             r = retention(before[arm], kept[(row, arm)])
             cells = [
                 f"{r[s]['before']:.3f} -> {r[s]['after']:.3f} ({r[s]['delta']:+.3f} "
@@ -323,9 +337,21 @@ def print_retention(
                 for s in SPLITS
             ]
             print(f"  {row:<20} {arm:<10} " + " ".join(f"{c:>34}" for c in cells))
-            report["rows"][f"{row}/{arm}"]["retention"] = {s: dict(r[s]) for s in SPLITS} | {
+            report["rows"].setdefault(f"{row}/{arm}", {})["retention"] = {s: dict(r[s]) for s in SPLITS} | {
                 "after_by_seed": {s: [a[s]["short_accuracy"] for a in kept[(row, arm)]] for s in SPLITS}
             }
+
+
+def show_difference(label: str, metric: dict, a: tuple, b: tuple, rows: dict, row: str, field: str) -> None:
+    """Print metric[a] - metric[b] with its two-stage bootstrap interval and keep it in rows[row][field];
+    nothing where a side was not evaluated (--cached-only)."""
+    from ervla.eval.metrics import sr_difference
+
+    if a not in metric or b not in metric:
+        return
+    d = sr_difference(metric[a], metric[b])
+    print(f"{label}: {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")
+    rows.setdefault(row, {})[field] = list(d)
 
 
 def check_cot_trained(ckpt: Path) -> None:
@@ -378,6 +404,8 @@ def print_row_differences(
             out: dict = {"paper_libero_plus_points": paper}
             cells = []
             for name in columns:
+                if (a, arm, name) not in runs or (b, arm, name) not in runs:  # --cached-only: not evaluated
+                    continue
                 d = sr_difference(runs[(a, arm, name)], runs[(b, arm, name)])
                 out[name] = list(d)
                 cells.append(f"{name} {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")
@@ -389,6 +417,8 @@ def print_row_differences(
                     d = sr_difference(*per_seed)
                     out[f"retention_{split}"] = list(d)
                     cells.append(f"retained {split} {d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]")
+            if not cells:  # --cached-only: neither a setting nor retention on both sides
+                continue
             print(f"  {a} - {b}, {arm} ({cite}):")
             for c in cells:
                 print(f"    {c}")

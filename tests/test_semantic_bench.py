@@ -87,3 +87,18 @@ def test_cot_mode_refuses_a_checkpoint_trained_without_cot(tmp_path):
         semantic.check_cot_trained(tmp_path)
     (tmp_path / "ervla_config.json").write_text(json.dumps({"cot": True, "processor": {"p_cot": 0.5}}))
     semantic.check_cot_trained(tmp_path)
+
+
+def test_a_difference_with_a_side_not_evaluated_is_left_out(capsys):
+    """--cached-only: a setting one side never ran prints nothing; one both ran prints its interval."""
+    metric = {
+        ("full", "knowledge", "semantic"): [[True, False]],
+        ("full", "random", "semantic"): [[False, False]],
+    }
+    rows: dict = {}
+    semantic.show_difference("x", metric, ("full", "knowledge", "semantic"), ("full", "random", "trained"),
+                             rows, "full/knowledge", "f")  # fmt: skip
+    assert rows == {} and capsys.readouterr().out == ""
+    semantic.show_difference("x", metric, ("full", "knowledge", "semantic"), ("full", "random", "semantic"),
+                             rows, "full/knowledge", "f")  # fmt: skip
+    assert rows["full/knowledge"]["f"][0] == 0.5 and capsys.readouterr().out.startswith("x: +0.50")

@@ -124,7 +124,13 @@ def test_study_evaluations_act_with_the_checkpoints_saved_snapping_and_record_it
         tasks=CAN, layout_spread=0.0, execute_steps=4, perturbations="", num_envs=1, noise_scale=0.0,
         eval_seed=None,
     )  # fmt: skip
+    # cached_only (benchmarks/semantic.py --cached-only): nothing evaluated yet -> None, and nothing runs
+    assert stages.evaluate_checkpoint(args, ckpt, "no_cot", 2, 6, cached_only=True) is None and not seen
     assert stages.evaluate_checkpoint(args, ckpt, "no_cot", 2, 6) == []
+    seen_first = dict(seen)
+    seen.clear()
+    assert stages.evaluate_checkpoint(args, ckpt, "no_cot", 2, 6, cached_only=True) == [] and not seen
+    seen.update(seen_first)
     cfg = seen["policy"].cfg
     assert cfg.snap_binary is False and cfg.clip_actions is False and cfg.noise_scale == 0.0
     proto = stages.checkpoint_protocol(args, ckpt, "no_cot", 2, 6)

@@ -77,9 +77,11 @@ def evaluate_checkpoint(
     max_steps: int | None,
     head: str = "flow",
     instructions: str = "own",
-) -> list[dict]:
+    cached_only: bool = False,
+) -> list[dict] | None:
     """Episode records of one checkpoint in one mode, cached beside the run (keyed by every setting that
     changes them): a study that is stopped, or rerun with more rows, does not evaluate a run twice.
+    cached_only: return the cached records, or None where this evaluation was never made (nothing runs).
     head: "flow" (the DiT) or "choice"; instructions: "own" or "shuffled" (the control, `EvalConfig`).
     The policy acts with what the checkpoint saved (its recipe's snapping / clipping: the paper presets
     neither, the CPU recipes both), with mode, noise scale and head overridden."""
@@ -105,6 +107,8 @@ def evaluate_checkpoint(
     if post != {"snap_binary": True, "clip_actions": True}:  # what every study evaluation used to act with
         setting["post_processing"] = post
     cache = cache_path(ckpt.parent.parent, mode, setting)
+    if cached_only and not cache.exists():
+        return None
 
     def run() -> dict:
         # fields of the saved PolicyConfig changed: a whole PolicyConfig here would replace the checkpoint's

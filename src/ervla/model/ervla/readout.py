@@ -101,8 +101,8 @@ class GridReadout(nn.Module):
                 f"the batch has {feats.shape[0]} image tokens but its image grids {grids} hold {sum(sizes)}"
             )
         g = self.cfg.grid
-        coarse = [rc for rc in grids if min(rc) < g]
-        if coarse and not self._warned_coarse:
+        coarse = [] if self._warned_coarse else [rc for rc in grids if min(rc) < g]
+        if coarse:
             # adaptive pooling to more cells than tokens repeats tokens: the finer grid adds parameters and
             # no detail (the learn-cpu tiny VLM has 4 x 4 tokens per 128-pixel view, so readout.grid=8 there
             # reads what grid=4 reads)
