@@ -158,6 +158,12 @@ def main() -> None:
         "first; needs a row trained with CoT, e.g. --set model.cot=true --set model.processor.p_cot=0.5)",
     )
     p.add_argument(
+        "--settings",
+        default=",".join(SETTINGS),
+        help="evaluation settings, joined by ',' (in the order they run; the rest are left out): "
+        + ", ".join(SETTINGS),
+    )
+    p.add_argument(
         "--questions", type=int, default=600, help="held-out VQA questions per split for retention (0 = none)"
     )
     p.add_argument(
@@ -203,14 +209,18 @@ def main() -> None:
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     if not modes or set(modes) - set(MODES):
         p.error(f"--modes {args.modes!r}: choose from {', '.join(MODES)}")
-    columns = [column(name, mode) for name in SETTINGS for mode in modes]
+    chosen = [n.strip() for n in args.settings.split(",") if n.strip()]
+    if not chosen or set(chosen) - set(SETTINGS):
+        p.error(f"--settings {args.settings!r}: choose from {', '.join(SETTINGS)}")
+    columns = [column(name, mode) for name in chosen for mode in modes]
     demos, steps, episodes, max_steps = args.demos, args.steps, args.episodes, None
     if args.quick:
         demos, steps, episodes, max_steps = 4, 20, 1, 40
     tiers = f"{args.family}/basic,{args.family}/distractors"
     corpus = build_sim_corpus(args.out / "train_data", tiers, 1.0, demos, 0, None, workers=1)
     seed0 = folder_eval_seed(args.out, args.eval_seed, legacy_if_evaluated=True)
-    evals = settings(args.family, args.execute, args.num_envs, args.noise_scale, seed0)
+    every = settings(args.family, args.execute, args.num_envs, args.noise_scale, seed0)
+    evals = {name: every[name] for name in chosen}
     # (row, arm, setting) -> per seed, per episode: success, and "the target was picked up at some step"
     # (every pick subtask of the task reached: a policy that goes for the named object, whether or not it
     # then places it; a wrong object picked does not count)

@@ -6,6 +6,8 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import pytest
+
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "semantic.py"
 _spec = importlib.util.spec_from_file_location("semantic_bench", _PATH)
 semantic = importlib.util.module_from_spec(_spec)
@@ -102,3 +104,19 @@ def test_a_difference_with_a_side_not_evaluated_is_left_out(capsys):
     semantic.show_difference("x", metric, ("full", "knowledge", "semantic"), ("full", "random", "semantic"),
                              rows, "full/knowledge", "f")  # fmt: skip
     assert rows["full/knowledge"]["f"][0] == 0.5 and capsys.readouterr().out.startswith("x: +0.50")
+
+
+def test_an_unknown_setting_is_refused_by_name(tmp_path, monkeypatch, capsys):
+    # the check runs before any backbone, corpus or training is touched
+    (tmp_path / "backbone").mkdir()
+    (tmp_path / "backbone" / "config.json").write_text("{}")
+    (tmp_path / "base").mkdir()
+    (tmp_path / "base" / "config.json").write_text("{}")
+    argv = ["semantic.py", "--vlm", str(tmp_path), "--settings", "semantic,shuffled", "--out", str(tmp_path)]
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as exc:
+        semantic.main()
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "--settings 'semantic,shuffled'" in err and "semantic, shuffled" in err
+    assert not (tmp_path / "train_data").exists()
