@@ -49,6 +49,11 @@ SETTINGS = ("trained", "paraphrased", "semantic", "long horizon", "semantic, shu
 MODES = ("no_cot", "cot")  # policy modes a checkpoint is judged in: act directly, or reason first (CoT rows)
 
 
+def setting_key(setting: str) -> str:
+    """A setting's name on the command line (--settings): "semantic, shuffled" -> "semantic-shuffled"."""
+    return setting.replace(", ", "-").replace(" ", "-")
+
+
 def column(setting: str, mode: str) -> str:
     """A table column: the setting, marked with its mode unless it is no_cot (the default)."""
     return setting if mode == "no_cot" else f"{setting} [{mode}]"
@@ -159,9 +164,9 @@ def main() -> None:
     )
     p.add_argument(
         "--settings",
-        default=",".join(SETTINGS),
+        default=",".join(map(setting_key, SETTINGS)),
         help="evaluation settings, joined by ',' (in the order they run; the rest are left out): "
-        + ", ".join(SETTINGS),
+        + ", ".join(map(setting_key, SETTINGS)),
     )
     p.add_argument(
         "--questions", type=int, default=600, help="held-out VQA questions per split for retention (0 = none)"
@@ -209,9 +214,11 @@ def main() -> None:
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     if not modes or set(modes) - set(MODES):
         p.error(f"--modes {args.modes!r}: choose from {', '.join(MODES)}")
-    chosen = [n.strip() for n in args.settings.split(",") if n.strip()]
-    if not chosen or set(chosen) - set(SETTINGS):
-        p.error(f"--settings {args.settings!r}: choose from {', '.join(SETTINGS)}")
+    by_key = {setting_key(name): name for name in SETTINGS}
+    keys = [n.strip() for n in args.settings.split(",") if n.strip()]
+    if not keys or set(keys) - set(by_key):
+        p.error(f"--settings {args.settings!r}: choose from {', '.join(by_key)}")
+    chosen = [by_key[k] for k in keys]
     columns = [column(name, mode) for name in chosen for mode in modes]
     demos, steps, episodes, max_steps = args.demos, args.steps, args.episodes, None
     if args.quick:

@@ -113,10 +113,13 @@ def test_an_unknown_setting_is_refused_by_name(tmp_path, monkeypatch, capsys):
     (tmp_path / "base").mkdir()
     (tmp_path / "base" / "config.json").write_text("{}")
     argv = ["semantic.py", "--vlm", str(tmp_path), "--settings", "semantic,shuffled", "--out", str(tmp_path)]
+    assert [semantic.setting_key(n) for n in semantic.SETTINGS] == [
+        "trained", "paraphrased", "semantic", "long-horizon", "semantic-shuffled"
+    ]  # fmt: skip
     monkeypatch.setattr(sys, "argv", argv)
     with pytest.raises(SystemExit) as exc:
         semantic.main()
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert "--settings 'semantic,shuffled'" in err and "semantic, shuffled" in err
+    assert "--settings 'semantic,shuffled'" in err and "semantic-shuffled" in err
     assert not (tmp_path / "train_data").exists()
