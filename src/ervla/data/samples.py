@@ -26,6 +26,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ervla.data.goal import GoalConfig, goal_target
 from ervla.data.images import AugmentConfig, draw_augment
 from ervla.data.normalize import PAD_WIDTH, Normalizer, pad_to_width
 from ervla.data.stats import DatasetStats, stats_from_running
@@ -84,6 +85,9 @@ class SampleConfig:
     # the action limit for 13 steps, 32 std out) make a batch's loss 30x the usual and each such batch is a
     # loss spike that sets training back; clipping bounds what one step can contribute
     target_clip: float = 0.0
+    # the grasp goal target (`ervla.data.goal`; not in the paper): each sample also carries the normalized
+    # state change to the episode's next gripper close, for the model's goal head (model.loss_weights.goal)
+    goal: GoalConfig = field(default_factory=GoalConfig)
 
     def __post_init__(self) -> None:
         if self.horizon is not None and self.horizon < 1:
@@ -234,12 +238,18 @@ def build_sample(
     train: bool = True,
 ) -> dict[str, Any]:
     """One corpus frame {"images", "instruction", "cot", "frame"} + its episode arrays -> a processor sample
-    with normalized, padded "state" (W,), "actions" (T, W), "action_mask" (T, W)."""
+    with normalized, padded "state" (W,), "actions" (T, W), "action_mask" (T, W), and with `cfg.goal` on
+    "goal" (W,), "goal_mask" (W,) (`ervla.data.goal`)."""
     t = int(frame["frame"])
     chunk, step_mask = action_chunk(actions, states, t, cfg)
     views = sorted(frame["images"])
     augments = {v: draw_augment(cfg.augment, rng if train else None) for v in views}
+    goal = {}
+    if cfg.goal.enabled:
+        to_norm = lambda x: norm.normalize(STATE_KEY, x)  # noqa: E731
+        goal = goal_target(actions, states, t, to_norm, cfg.goal, cfg.padded_width)
     return {
+        **goal,
         "images": {v: frame["images"][v] for v in views},  # as decoded: the processor resizes them once
         "augment": {v: a for v, a in augments.items() if a is not None},  # each view's crop + photometric
         "instruction": frame["instruction"],

@@ -7,7 +7,8 @@ Every ablation of the paper's tables is one field of `ERVLAConfig`, read in one 
   cot                   -> `ERVLAConfig.processor_config` (p_cot forced to 0: no CoT text, no CoT labels)
   p_cot                 -> `processor.p_cot` (reasoning dropout, read by the processor)
   cot field ablation    -> `processor.cot_fields`
-Not in the paper: `readout` (a position-keeping image readout for the heads, a CPU-scale lever).
+Not in the paper: `readout` (a position-keeping image readout for the heads, a CPU-scale lever) and
+`loss_weights.goal` / `goal_head` (an auxiliary grasp-goal regression, `ervla.model.ervla.goal_head`).
 The component configs live beside their modules (`DiTConfig` in dit.py, ...) and are re-exported here.
 """
 
@@ -26,6 +27,7 @@ from ervla.io_utils import atomic_write_text
 from ervla.model.ervla.choice import ChoiceConfig
 from ervla.model.ervla.dit import DiTConfig
 from ervla.model.ervla.flow import FlowConfig
+from ervla.model.ervla.goal_head import GoalHeadConfig
 from ervla.model.ervla.readout import ReadoutConfig
 from ervla.model.vlm.backbone import BackboneConfig
 from ervla.model.vlm.processor import ProcessorConfig
@@ -49,12 +51,14 @@ CONFIG_FORMAT = "ervla.model_config/1"  # version tag of the saved config JSON
 
 @dataclass(frozen=True)
 class LossWeights:
-    """L = vlm * L_vlm + flow * L_flow + choice * L_choice + score * L_score (Sec. 2.3; values not given)."""
+    """L = vlm * L_vlm + flow * L_flow + choice * L_choice + score * L_score (Sec. 2.3; values not given),
+    + goal * L_goal where the optional grasp-goal head is on (`ervla.model.ervla.goal_head`)."""
 
     vlm: float = 1.0  # CoT token cross-entropy
     flow: float = 1.0  # rectified-flow velocity MSE of the DiT
     choice: float = 1.0  # best-of-N masked MAE of the choice branch
     score: float = 1.0  # MSE of the scores to the detached candidate errors
+    goal: float = 0.0  # grasp-goal MSE of the goal head (not in the paper; 0 = no goal head at all)
 
     def __post_init__(self) -> None:
         for name, value in dataclasses.asdict(self).items():
@@ -101,6 +105,9 @@ class ERVLAConfig:
     # an image readout for the heads besides the VLM (ervla.model.ervla.readout; the paper's model: kind
     # "none")
     readout: ReadoutConfig = field(default_factory=ReadoutConfig)
+    # the grasp-goal head's size (ervla.model.ervla.goal_head; not in the paper): built only when
+    # loss_weights.goal > 0, and trained on data.sample.goal's targets
+    goal_head: GoalHeadConfig = field(default_factory=GoalHeadConfig)
 
     def __post_init__(self) -> None:
         if self.model_type not in ("ervla", "ar_fast"):
@@ -111,6 +118,11 @@ class ERVLAConfig:
             )
         if self.action_dim < 1:
             raise ValueError(f"action_dim={self.action_dim}; it must be >= 1 (paper: 60)")
+        if self.model_type == "ar_fast" and self.loss_weights.goal > 0:
+            raise ValueError(
+                f"loss_weights.goal={self.loss_weights.goal} with model_type='ar_fast': the AR baseline has "
+                "no goal head; set it to 0"
+            )
         if self.model_type == "ar_fast" and self.backbone.lora.enabled:
             # its 1024 <fast_i> tokens are rows added to the embedding table after the backbone is built:
             # LoRA's frozen table would keep them at their initial mean row (only ERVLA's own tokens have

@@ -204,6 +204,15 @@ class TrainConfig:
         data.sample holds only what is the data's own (truncation, deltas, augmentation). The image size is
         not the data's at all: the processor resizes each image once, to its adapter's size under
         model.processor.max_image_pixels."""
+        # the grasp goal is two switches, the targets (data) and the head (model): one alone does nothing.
+        # Checked here, where the data pipeline is derived, not in __post_init__: overrides set one at a time
+        goal_data, goal_loss = self.data.sample.goal.enabled, self.model.loss_weights.goal > 0
+        if goal_data != goal_loss:
+            raise ValueError(
+                f"data.sample.goal.gripper_dim={self.data.sample.goal.gripper_dim} but "
+                f"model.loss_weights.goal={self.model.loss_weights.goal}: the grasp goal needs both (the "
+                "gripper command's action dim, and a weight > 0) or neither"
+            )
         s, m = self.data.sample, self.model
         views = s.views if s.views is not None else m.processor.views
         return replace(s, horizon=m.horizon, width=m.action_dim, views=views)

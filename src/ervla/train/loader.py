@@ -19,8 +19,9 @@ from ervla.model.vlm.processor import ErvlaProcessor
 
 logger = logging.getLogger(__name__)
 
-MODEL_KEYS = ("state", "actions", "action_mask", "slots", "sources", "pack_stats")  # not model inputs
-PACK_EXTRAS = ("state", "actions", "action_mask", "slots")  # per-sample tensors reordered by packing
+# not model inputs (the goal pair: only with data.sample.goal, `ervla.data.goal`)
+MODEL_KEYS = ("state", "actions", "action_mask", "slots", "sources", "pack_stats", "goal", "goal_mask")
+PACK_EXTRAS = ("state", "actions", "action_mask", "slots", "goal", "goal_mask")  # reordered by packing
 
 
 def seed_of(*parts: int) -> int:
@@ -67,6 +68,14 @@ class MicroBatches(torch.utils.data.Dataset):
         batch["action_mask"] = torch.as_tensor(np.stack([s["action_mask"] for s in samples]))
         batch["slots"] = torch.as_tensor(np.asarray(slots, dtype=np.int64))
         batch["sources"] = [s["source"] for s in samples]
+        if any("goal" in s for s in samples):  # an action-free (VQA) sample has no goal: masked out
+            width = batch["state"].shape[1]
+            batch["goal"] = torch.as_tensor(
+                np.stack([s.get("goal", np.zeros(width, np.float32)) for s in samples])
+            )
+            batch["goal_mask"] = torch.as_tensor(
+                np.stack([s.get("goal_mask", np.zeros(width, bool)) for s in samples])
+            )
         if self.packing is not None:
             batch = self._pack(batch)
         return batch
@@ -74,7 +83,7 @@ class MicroBatches(torch.utils.data.Dataset):
     def _pack(self, batch: dict[str, Any]) -> dict[str, Any]:
         """FFD-pack this draw: per-sample tensors (and the slots that seed each sample's flow noise) follow
         their sample into the packed order; samples over the budget are dropped and counted."""
-        extras = {k: batch[k] for k in PACK_EXTRAS}
+        extras = {k: batch[k] for k in PACK_EXTRAS if k in batch}
         inputs = {k: v for k, v in batch.items() if k not in MODEL_KEYS}
         merge = int(getattr(self.processor.image_processor, "merge_size", 2))  # image tokens per patch grid
         packed, stats = pack_batch(inputs, self.packing, extras=extras, merge_size=merge)

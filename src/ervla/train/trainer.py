@@ -165,9 +165,10 @@ class Trainer:
             t.append(sample_time(1, mcfg.flow, gen))
         dev = self.acc.device
         noise_t, t_t = torch.stack(noise).to(dev), torch.cat(t).to(dev)
+        goal = {k: batch[k] for k in ("goal", "goal_mask") if k in batch}  # data.sample.goal's targets
         with self.acc.autocast():
             return self.model(
-                inputs, batch["state"], batch["actions"], batch["action_mask"], noise=noise_t, t=t_t
+                inputs, batch["state"], batch["actions"], batch["action_mask"], noise=noise_t, t=t_t, **goal
             )
 
     def fit(self) -> list[dict[str, Any]]:

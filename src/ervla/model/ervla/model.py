@@ -30,6 +30,7 @@ from ervla.model.config import ERVLAConfig
 from ervla.model.ervla.choice import ChoiceHead, candidate_errors, choice_loss, score_loss, select
 from ervla.model.ervla.dit import ActionDiT, DiTContext, vlm_key_mask
 from ervla.model.ervla.flow import euler_sample, flow_loss, interpolate, sample_time, velocity_target
+from ervla.model.ervla.goal_head import GoalHead, goal_loss
 from ervla.model.ervla.readout import GridReadout, config_image_token_id, image_grids
 from ervla.model.ervla.rtc import RtcGuide, prefix_distance, rtc_euler_sample
 from ervla.model.vlm.backbone import BackboneOutput, VLMBackbone
@@ -39,6 +40,7 @@ logger = logging.getLogger(__name__)
 
 HEADS_FILE = "ervla_heads.safetensors"  # DiT + choice head (the backbone saves its own parameters)
 LOSS_KEYS = ("loss", "vlm", "flow", "choice", "score")  # keys of the dict `forward` returns
+GOAL_KEY = "goal"  # one more key `forward` returns where the grasp-goal head is on (loss_weights.goal > 0)
 PER_SAMPLE_KEYS = ("vlm/sample", "flow/sample", "choice/sample", "score/sample")  # forward(per_sample=True)
 
 
@@ -82,6 +84,11 @@ class ERVLA(ActionModel):
             for lin in heads:
                 nn.init.zeros_(lin.weight)
                 nn.init.zeros_(lin.bias)
+        # optional grasp-goal regression (not in the paper): on the readout's features, else the score state
+        self.goal_head = None
+        if cfg.loss_weights.goal > 0:
+            width = cfg.readout.hidden if self.readout is not None else backbone.hidden_size
+            self.goal_head = GoalHead(cfg.goal_head, width, cfg.action_dim)
         # `compile_dit`'s torch.compile'd DiT forward (None = eager); a plain function, not a submodule, so
         # the state dict and checkpoints are the same either way
         self._dit_compiled: Callable[..., Tensor] | None = None
@@ -174,6 +181,8 @@ class ERVLA(ActionModel):
         t: Tensor | None = None,
         generator: torch.Generator | None = None,
         per_sample: bool = False,
+        goal: Tensor | None = None,
+        goal_mask: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """Training losses.
 
@@ -184,6 +193,8 @@ class ERVLA(ActionModel):
         A packed batch (`ervla.model.vlm.packing.pack_batch`) holds B = N samples: per-sample tensors in its
         packed sample order (pass them to pack_batch as `extras`). per_sample=True adds the terms per
         sample, "vlm/sample", "flow/sample", "choice/sample", "score/sample" (B,) (diagnostics).
+        goal (B, action_dim) and goal_mask (B, action_dim) bool: `ervla.data.goal`'s targets, required where
+        the goal head is on (loss_weights.goal > 0), which adds "goal" (its masked MSE) to the dict.
         """
         cfg, lw = self.cfg, self.cfg.loss_weights
         B, T, D = actions.shape
@@ -240,7 +251,23 @@ class ERVLA(ActionModel):
             + lw.score * losses["score"]
         )
         keys = LOSS_KEYS + (PER_SAMPLE_KEYS if per_sample else ())
+        if self.goal_head is not None:
+            losses[GOAL_KEY] = self._goal_loss(out, seen, goal, goal_mask)
+            losses["loss"] = losses["loss"] + lw.goal * losses[GOAL_KEY]
+            keys += (GOAL_KEY,)
         return {k: losses[k] for k in keys}
+
+    def _goal_loss(
+        self, out: BackboneOutput, seen: Tensor | None, goal: Tensor | None, goal_mask: Tensor | None
+    ) -> Tensor:
+        """The goal head's masked MSE on the readout's features (else the score state) of this pass."""
+        if goal is None or goal_mask is None:
+            raise ValueError(
+                f"model.loss_weights.goal={self.cfg.loss_weights.goal} but the batch has no goal targets; "
+                "set data.sample.goal.gripper_dim (the gripper command's action dim) or loss_weights.goal=0"
+            )
+        features = seen if seen is not None else out.score_hidden
+        return goal_loss(self.goal_head(features), goal, goal_mask)
 
     @torch.no_grad()
     def sample_actions(
