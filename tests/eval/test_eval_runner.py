@@ -131,3 +131,11 @@ def test_cli_expert(tmp_path, capsys):
     assert "overall" in capsys.readouterr().out
     with pytest.raises(ValueError, match="exactly one"):
         run_eval(EvalArgs(out=tmp_path))
+
+
+def test_the_runners_action_width_is_the_tabletop_worlds():
+    """runner.ACTION_DIM is a copy (the runner does not import mujoco's world); it must not drift."""
+    from ervla.envs.tabletop.world import ACTION_DIM
+    from ervla.eval import runner
+
+    assert runner.ACTION_DIM == ACTION_DIM

@@ -70,6 +70,8 @@ from ervla.policy.protocol import PolicyLike, is_batched, is_policy
 
 log = logging.getLogger(__name__)
 
+# the tabletop world's action width (`ervla.envs.tabletop.world.ACTION_DIM`), not imported from it: the
+# world imports mujoco, which a runner driving another benchmark's env need not load (a test keeps them equal)
 ACTION_DIM = 7
 
 
