@@ -88,3 +88,23 @@ def make_sample():
         return {"images": images, "instruction": instruction, "cot": copy.deepcopy(cot), **kw}
 
     return make
+
+
+TWO_VIEWS = ("cam0", "cam1")  # the fixed camera order of the two-view batches (image readout, goal head)
+
+
+@pytest.fixture(scope="session")
+def two_view_processor(tiny_backbone_dir: Path):
+    """ErvlaProcessor of the tiny checkpoint with a fixed view order (`TWO_VIEWS`), no CoT, T = 4."""
+    from ervla.model.vlm.processor import ErvlaProcessor, ProcessorConfig
+
+    return ErvlaProcessor.from_pretrained(tiny_backbone_dir, ProcessorConfig(views=TWO_VIEWS, p_cot=0.0), 4)
+
+
+@pytest.fixture
+def two_view_batch(two_view_processor, make_sample):
+    """Three samples, their two views of other shapes (64 x 64 and 64 x 96), processed for training."""
+    import random
+
+    samples = [make_sample(s, sizes={"cam0": (64, 64), "cam1": (64, 96)}) for s in range(3)]
+    return two_view_processor(samples, train=True, rng=random.Random(0))

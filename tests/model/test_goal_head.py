@@ -5,39 +5,26 @@ the VLM) but not the DiT, it needs the targets, and it persists."""
 from __future__ import annotations
 
 import copy
-import random
 
 import pytest
 import torch
+from tests.model.test_readout import GRID
+from tests.model.test_readout import build as build_readout
 
 from ervla.model.config import LossWeights, tiny
 from ervla.model.ervla.model import ERVLA, GOAL_KEY, LOSS_KEYS
 from ervla.model.ervla.readout import ReadoutConfig
-from ervla.model.vlm.processor import ErvlaProcessor, ProcessorConfig
 
 T, D = 4, 60
-VIEWS = ("cam0", "cam1")
-GRID = ReadoutConfig(kind="grid", grid=2, channels=4, hidden=16)
-
-
-@pytest.fixture(scope="module")
-def processor(tiny_backbone_dir):
-    return ErvlaProcessor.from_pretrained(tiny_backbone_dir, ProcessorConfig(views=VIEWS, p_cot=0.0), T)
 
 
 @pytest.fixture
-def batch(processor, make_sample):
-    samples = [make_sample(s, sizes={"cam0": (64, 64), "cam1": (64, 64)}) for s in range(3)]
-    return processor(samples, train=True, rng=random.Random(0))
+def batch(two_view_batch):
+    return two_view_batch
 
 
 def build(backbone, backbone_cfg, goal: float, readout: ReadoutConfig = GRID) -> ERVLA:
-    torch.manual_seed(0)
-    proc = ProcessorConfig(views=VIEWS, p_cot=0.0)
-    return ERVLA(
-        tiny(backbone=backbone_cfg, processor=proc, readout=readout, loss_weights=LossWeights(goal=goal)),
-        backbone,
-    )
+    return build_readout(backbone, backbone_cfg, readout, loss_weights=LossWeights(goal=goal))
 
 
 def data(n: int, seed: int = 0) -> dict[str, torch.Tensor]:

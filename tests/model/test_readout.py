@@ -5,31 +5,25 @@ gradients reach the VLM unless insulated, packing and persistence keep it."""
 from __future__ import annotations
 
 import copy
-import random
 
 import pytest
 import torch
+from tests.model.conftest import TWO_VIEWS
 
 from ervla.model.config import tiny
 from ervla.model.ervla.model import ERVLA, LOSS_KEYS
 from ervla.model.ervla.readout import GridReadout, ReadoutConfig
 from ervla.model.vlm.packing import PackingConfig, pack_batch
-from ervla.model.vlm.processor import ErvlaProcessor, ProcessorConfig
+from ervla.model.vlm.processor import ProcessorConfig
 
 T, D = 4, 60
-VIEWS = ("cam0", "cam1")
+VIEWS = TWO_VIEWS
 GRID = ReadoutConfig(kind="grid", grid=2, channels=4, hidden=16)
 
 
-@pytest.fixture(scope="module")
-def processor(tiny_backbone_dir):
-    return ErvlaProcessor.from_pretrained(tiny_backbone_dir, ProcessorConfig(views=VIEWS, p_cot=0.0), T)
-
-
 @pytest.fixture
-def batch(processor, make_sample):
-    samples = [make_sample(s, sizes={"cam0": (64, 64), "cam1": (64, 96)}) for s in range(3)]
-    return processor(samples, train=True, rng=random.Random(0))
+def batch(two_view_batch):
+    return two_view_batch
 
 
 def build(backbone, backbone_cfg, readout: ReadoutConfig = GRID, **kw) -> ERVLA:
