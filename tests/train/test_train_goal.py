@@ -1,5 +1,6 @@
 """The grasp goal end to end in training: both switches or neither, the loader carries the targets, the
-loop logs the goal loss and trains the goal head (`ervla.data.goal`, `ervla.model.ervla.goal_head`)."""
+loop logs the goal loss, validates, and trains the goal head (`ervla.data.goal`,
+`ervla.model.ervla.goal_head`)."""
 
 from __future__ import annotations
 
@@ -43,13 +44,16 @@ def test_training_logs_the_goal_loss_and_trains_its_head(train_config):
         seen.append(batch)
         return batch
 
-    cfg = with_goal(
-        train_config(steps=3, val=ValConfig(every=0), checkpoint=CheckpointConfig(every=100)), GOAL, 1.0
-    )
+    base = train_config(steps=3, val=ValConfig(every=2, batches=1), checkpoint=CheckpointConfig(every=100))
+    cfg = with_goal(base, GOAL, 1.0)
     trainer = Trainer(cfg, batch_hook=keep)
+    validated = []
+    validate = trainer.validate
+    trainer.validate = lambda: validated.append(validate()) or validated[-1]
     before = {n: p.detach().clone() for n, p in trainer.unwrapped.goal_head.named_parameters()}
     history = trainer.fit()
     assert all("goal" in r and r["goal"] > 0 and torch.isfinite(torch.tensor(r["goal"])) for r in history)
+    assert len(validated) == 1 and validated[0]  # validation ran (at step 2), on batches with the goal
     after = dict(trainer.unwrapped.goal_head.named_parameters())
     assert any(not torch.equal(before[n], after[n].detach()) for n in before)
     b = seen[0]

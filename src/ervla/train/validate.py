@@ -64,7 +64,8 @@ class Validator:
             out = model.predict(
                 inputs, batch["state"], dim_mask=mask.any(1), generator=gen, num_steps=self.cfg.val.num_steps
             )
-            losses = model(inputs, batch["state"], target, mask, generator=gen)
+            goal = {k: batch[k] for k in ("goal", "goal_mask") if k in batch}  # data.sample.goal's targets
+            losses = model(inputs, batch["state"], target, mask, generator=gen, **goal)
             hidden = model.backbone(inputs, batch["state"], compute_lm_loss=False).hidden
         w = mask.float()
         denom = w.sum().clamp_min(1)
