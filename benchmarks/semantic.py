@@ -235,6 +235,7 @@ def main() -> None:
     picks: dict[tuple[str, str, str], list[list[bool]]] = {}
     named: dict[tuple[str, str, str], list[bool]] = {}  # (row, arm, cot column) -> "the CoT names the target"
     kept: dict[tuple[str, str], list[dict]] = {}  # (row, arm) -> per seed, knowledge() after action training
+    trained: list[Path] = []  # the training run folders of the table (for its cost)
     before = {
         arm: knowledge(folder, args.vlm, args.questions, args.out / f"knowledge_before-{arm}.json")
         for arm, folder in backbones.items()
@@ -251,6 +252,7 @@ def main() -> None:
                 if args.cached_only and not (run / "train" / "train_wall_s.json").exists():
                     continue  # never trained (or not to its end)
                 ckpt, _ = train(corpus, run / "train", backbone, steps, overrides, None)
+                trained.append(run / "train")
                 if "cot" in modes:
                     check_cot_trained(ckpt)
                 after_file = run / "knowledge_after.json"
@@ -325,9 +327,27 @@ def main() -> None:
                                         (row, arm, column(name, "cot")), (row, arm, name), cell,
                                         f"{row}/{arm}", f"cot_vs_no_cot_{name}_{key}")  # fmt: skip
     print_row_differences(rows, list(backbones), runs, kept, report, columns)
+    report["cost"] = print_cost(trained)
     name = "semantic" + extra + ("" if len(backbones) == 2 else f"-{arms[0]}")
     atomic_write_json(args.out / f"{name}.json", report)
     log.info("wrote %s", args.out / f"{name}.json")
+
+
+def print_cost(trained: list[Path]) -> dict:
+    """What the table cost: the training runs' wall time (each on the cores it had) and that of the
+    evaluations cached under them (`stages.evaluation_wall_s`; those cached before the field are counted,
+    untimed)."""
+    import json
+
+    from ervla.experiments.stages import evaluation_wall_s
+
+    train_s = sum(json.loads((t / "train_wall_s.json").read_text())["wall_s"] for t in trained)
+    evals = [evaluation_wall_s(t) for t in trained]
+    eval_s, timed, n = (sum(e[i] for e in evals) for i in range(3))
+    print(f"\n  cost: {len(trained)} training runs, {train_s / 3600:.1f} h of training wall time; "
+          f"{n} evaluations, {timed} of them timed: {eval_s / 3600:.1f} h")  # fmt: skip
+    return {"training_runs": len(trained), "train_wall_h": train_s / 3600, "evaluations": n,
+            "evaluations_timed": timed, "eval_wall_h": eval_s / 3600}  # fmt: skip
 
 
 def print_retention(

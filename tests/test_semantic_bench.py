@@ -123,3 +123,23 @@ def test_an_unknown_setting_is_refused_by_name(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert "--settings 'semantic,shuffled'" in err and "semantic-shuffled" in err
     assert not (tmp_path / "train_data").exists()
+
+
+def test_the_cost_line_sums_training_and_the_timed_evaluations(tmp_path, capsys):
+    import json
+
+    runs = []
+    for i, (train_s, walls) in enumerate(((1800.0, [600.0, None]), (3600.0, [1200.0]))):
+        t = tmp_path / f"run{i}" / "train"
+        (t / "eval").mkdir(parents=True)
+        (t / "train_wall_s.json").write_text(json.dumps({"wall_s": train_s, "steps": 10}))
+        for j, w in enumerate(walls):
+            rec = {"records": []} if w is None else {"records": [], "wall_s": w}
+            (t / "eval" / f"e{j}.json").write_text(json.dumps(rec))
+        runs.append(t)
+    cost = semantic.print_cost(runs)
+    assert cost == {"training_runs": 2, "train_wall_h": 1.5, "evaluations": 3, "evaluations_timed": 2,
+                    "eval_wall_h": 0.5}  # fmt: skip
+    assert "2 training runs, 1.5 h of training wall time; 3 evaluations, 2 of them timed: 0.5 h" in (
+        capsys.readouterr().out
+    )

@@ -131,6 +131,12 @@ def test_study_evaluations_act_with_the_checkpoints_saved_snapping_and_record_it
     seen.clear()
     assert stages.evaluate_checkpoint(args, ckpt, "no_cot", 2, 6, cached_only=True) == [] and not seen
     seen.update(seen_first)
+    # the cache records its wall time, which the study's cost line sums per run folder; an older cache
+    # without one is counted, untimed
+    wall, timed, n = stages.evaluation_wall_s(ckpt.parent.parent)
+    assert (timed, n) == (1, 1) and wall >= 0.0
+    (ckpt.parent.parent / "eval" / "old.json").write_text('{"records": []}')
+    assert stages.evaluation_wall_s(ckpt.parent.parent)[1:] == (1, 2)
     cfg = seen["policy"].cfg
     assert cfg.snap_binary is False and cfg.clip_actions is False and cfg.noise_scale == 0.0
     proto = stages.checkpoint_protocol(args, ckpt, "no_cot", 2, 6)

@@ -3,6 +3,8 @@ checkpoint's closed-loop evaluation cached beside its run, and the summary of ep
 
 from __future__ import annotations
 
+import json
+import time
 from pathlib import Path
 from typing import Protocol
 
@@ -111,6 +113,7 @@ def evaluate_checkpoint(
         return None
 
     def run() -> dict:
+        start = time.perf_counter()
         # fields of the saved PolicyConfig changed: a whole PolicyConfig here would replace the checkpoint's
         # snapping / clipping with PolicyConfig's defaults (both on) whatever its recipe saved
         acting = replace(read_saved_config(ckpt), mode=mode, noise_scale=args.noise_scale, head=head)
@@ -121,9 +124,23 @@ def evaluate_checkpoint(
             records = [r.to_dict() for r in evaluate(policy, cfg).records]
         else:  # the library calls behind `ervla eval --tasks libero_*` / `--benchmark libero-plus`
             records = _evaluate_libero(bench, policy, args, episodes, max_steps, cache.with_suffix(""))
-        return {"setting": setting, "checkpoint": str(ckpt), "records": records}
+        # the wall time, so a study can state what its table cost (`evaluation_wall_s`)
+        wall = time.perf_counter() - start
+        return {"setting": setting, "checkpoint": str(ckpt), "records": records, "wall_s": wall}
 
     return cached(cache, run)["records"]
+
+
+def evaluation_wall_s(run: Path) -> tuple[float, int, int]:
+    """The evaluations cached under a training run folder (`evaluate_checkpoint`'s, <run>/eval/*.json):
+    their summed wall seconds, how many recorded one, and how many there are (caches written before the
+    field have none)."""
+    total, timed, files = 0.0, 0, sorted((run / "eval").glob("*.json"))
+    for f in files:
+        wall = json.loads(f.read_text()).get("wall_s")
+        if wall is not None:
+            total, timed = total + float(wall), timed + 1
+    return total, timed, len(files)
 
 
 def eval_seed_of(args: EvalSettings) -> int:
