@@ -331,6 +331,39 @@ def main() -> None:
     name = "semantic" + extra + ("" if len(backbones) == 2 else f"-{arms[0]}")
     atomic_write_json(args.out / f"{name}.json", report)
     log.info("wrote %s", args.out / f"{name}.json")
+    panels = study_panels(report, rows, list(backbones), chosen, modes)
+    if panels:
+        from ervla.eval.learning_plot import draw_panels
+
+        title = f"semantic study ({args.family}): closed-loop success rate"
+        sub = f"{steps} steps, {args.head} head, seeds {seeds}, {episodes} per task from seed {seed0:,}"
+        log.info("picture: %s", draw_panels(panels, args.out / f"{name}.png", title, sub))
+
+
+def study_panels(report: dict, rows: list[str], arms: list[str], names: list[str], modes: list[str]) -> list:
+    """The picture of the table, as `ervla.eval.learning_plot` panels: one per row, a group of bars per
+    setting, one bar per backbone and mode ("knowledge", "knowledge, cot", ...) with its Wilson interval;
+    what was not evaluated is left out."""
+    from ervla.eval.learning_plot import Group, Panel
+
+    panels = []
+    for row in rows:
+        groups = []
+        for name in names:
+            bars = []
+            for arm in arms:
+                for mode in modes:
+                    cell = report["rows"].get(f"{row}/{arm}", {}).get(column(name, mode))
+                    if cell and "success_rate" in cell:
+                        label = arm if mode == "no_cot" else f"{arm}, {mode}"
+                        stats = {"success_rate": cell["success_rate"], "ci95": cell["success_rate_ci95"],
+                                 "episodes": cell["episodes"]}  # fmt: skip
+                        bars.append((label, stats))
+            if bars:
+                groups.append(Group(name, tuple(bars), ()))
+        if groups:
+            panels.append(Panel(f"{row}: SR by setting", tuple(groups)))
+    return panels
 
 
 def print_cost(trained: list[Path]) -> dict:

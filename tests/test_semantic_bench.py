@@ -143,3 +143,24 @@ def test_the_cost_line_sums_training_and_the_timed_evaluations(tmp_path, capsys)
     assert "2 training runs, 1.5 h of training wall time; 3 evaluations, 2 of them timed: 0.5 h" in (
         capsys.readouterr().out
     )
+
+
+def test_the_picture_has_a_bar_per_backbone_and_mode_and_leaves_out_what_was_not_run(tmp_path):
+    from ervla.eval.learning_plot import draw_panels
+
+    def cell(sr: float) -> dict:
+        return {"success_rate": sr, "success_rate_ci95": [sr / 2, sr * 2], "episodes": 60}
+
+    report = {"rows": {
+        "full/knowledge": {"semantic": cell(0.2), "semantic [cot]": cell(0.3), "trained": cell(0.5)},
+        "full/random": {"semantic": cell(0.05)},
+    }}  # fmt: skip
+    panels = semantic.study_panels(report, ["full", "no-cot"], ["knowledge", "random"],
+                                   ["trained", "semantic", "long horizon"], ["no_cot", "cot"])  # fmt: skip
+    assert [p.title for p in panels] == ["full: SR by setting"]  # no-cot never ran
+    groups = {g.label: [name for name, _ in g.bars] for g in panels[0].groups}
+    assert groups == {"trained": ["knowledge"], "semantic": ["knowledge", "knowledge, cot", "random"]}
+    semantic_bars = dict(panels[0].groups[1].bars)
+    assert semantic_bars["knowledge, cot"] == {"success_rate": 0.3, "ci95": [0.15, 0.6], "episodes": 60}
+    out = draw_panels(panels, tmp_path / "s.png", "t", "sub")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

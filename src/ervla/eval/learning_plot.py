@@ -163,9 +163,16 @@ def _legend(d, items: list[tuple[str, Any]], font, x0: int, y: int, width: int) 
 
 def plot_learning(rep: Mapping[str, Any], path: str | Path, title: str = "") -> Path:
     """learning.json `rep` as one PNG at `path` (see the module docstring); written atomically."""
+    target = rep.get("target")
+    title = title or (f"learning benchmark ({target}): " if target else "") + "closed-loop success rate"
+    return draw_panels(learning_panels(rep), path, title, _subtitle(rep))
+
+
+def draw_panels(panels: Sequence[Panel], path: str | Path, title: str, subtitle: str = "") -> Path:
+    """Panels of SR bars with their intervals and reference lines as one PNG at `path`, written atomically
+    (the learning benchmark's picture, and any study that groups SR the same way)."""
     from PIL import Image, ImageDraw, ImageFont
 
-    panels = learning_panels(rep)
     colors = head_colors(panels)
     font = ImageFont.load_default(size=15)
     small = ImageFont.load_default(size=13)
@@ -185,10 +192,8 @@ def plot_learning(rep: Mapping[str, Any], path: str | Path, title: str = "") -> 
     H = head + len(panels) * (PANEL_H + foot + 34) + 10
     img = Image.new("RGB", (W, H), "white")
     d = ImageDraw.Draw(img)
-    target = rep.get("target")
-    title = title or (f"learning benchmark ({target}): " if target else "") + "closed-loop success rate"
     d.text((LEFT, 10), title, fill="black", font=big)
-    d.text((LEFT, 38), _subtitle(rep), fill=(60, 60, 60), font=small)
+    d.text((LEFT, 38), subtitle, fill=(60, 60, 60), font=small)
     _legend(d, items, font, LEFT, 80, W - LEFT - RIGHT)
     top = head
     for panel in panels:
