@@ -28,6 +28,10 @@ intervals (seeds, then episodes): knowledge - random on semantic, and semantic -
 Beside them, each run's knowledge retention (item 2): the held-out VQA accuracy of its backbone before and
 after action training (`ervla.vlm.retention`, the same questions as benchmarks/retention.py), so a row is
 judged on what it kept as well as on what it does.
+`--settings` picks (and orders) the settings evaluated, e.g. `--settings semantic,long-horizon` for a CoT
+row's first look. The table is also drawn (<out>/semantic-<hash>.png: a panel per row, a bar per backbone
+and mode), and its cost is printed: the training runs' wall time and that of the evaluations cached under
+them.
 Every training run and evaluation is cached under --out; `--set` overrides get run folders of their own, and
 `--arms` trains one backbone's runs only (two processes can share one --out, one arm each, once its
 train_data exists; a last call with every arm prints the whole table from the caches).
