@@ -161,6 +161,14 @@ def main() -> None:
     )
     p.add_argument("--arms", default="knowledge,random", help="backbones trained, joined by ','")
     p.add_argument(
+        "--versus-set",
+        action="append",
+        default=None,
+        help="the --set overrides of a baseline table in the same --out (repeatable; 'none' = the table "
+        "without overrides), e.g. the same study trained without CoT: each row's cached no_cot evaluations "
+        "and retention there are compared with this table's, seed for seed (nothing is trained for it)",
+    )
+    p.add_argument(
         "--modes",
         default="no_cot",
         help="policy modes every checkpoint is judged in, joined by ',': no_cot, cot (the VLM writes its CoT "
@@ -205,6 +213,12 @@ def main() -> None:
     bad = [r for r in rows if r not in table]
     if bad:
         p.error(f"--rows {bad}: choose from {sorted(table)}")
+    for row in rows:  # a --set of the key a row is defined by would silently make it another row
+        own = {o.split("=", 1)[0] for o in table[row]}
+        clash = [o for o in args.set if o.split("=", 1)[0] in own]
+        if clash:
+            p.error(f"--set {clash} overrides row {row!r}'s own switch {table[row]}; drop it, or name "
+                    "the row whose switch it is")  # fmt: skip
     backbones = {"knowledge": args.vlm / "backbone", "random": args.vlm / "base"}
     arms = [a.strip() for a in args.arms.split(",") if a.strip()]
     if not arms or set(arms) - set(backbones):
@@ -276,6 +290,17 @@ def main() -> None:
                         said = [x for x in map(cot_names_target, recs) if x is not None]
                         if mode != "no_cot":
                             named.setdefault((row, arm, col), []).extend(said)
+    versus: tuple[dict, dict, dict] = ({}, {}, {})
+    if args.versus_set is not None:
+        base_set = [o for o in args.versus_set if o != "none"]
+        folders = {
+            (row, arm, seed): [args.out / f"{row}{'-readout' if args.readout else ''}-{arm}-s{seed}{x}"
+                               for x in (extra, f"-{cache_key(sorted(base_set))[:8]}" if base_set else "")]
+            for row in rows for arm in backbones for seed in seeds
+        }  # fmt: skip
+        versus = load_versus(
+            folders, table, backbones, base_set, args, corpus, steps, evals, episodes, max_steps
+        )
     report: dict = {"vlm": str(args.vlm), "family": args.family, "steps": steps, "demos": demos,
                     "episodes_per_task": episodes, "head": args.head, "noise_scale": args.noise_scale,
                     "readout": args.readout, "seeds": seeds, "modes": modes, "eval_seed": seed0,
@@ -331,6 +356,9 @@ def main() -> None:
                                         (row, arm, column(name, "cot")), (row, arm, name), cell,
                                         f"{row}/{arm}", f"cot_vs_no_cot_{name}_{key}")  # fmt: skip
     print_row_differences(rows, list(backbones), runs, kept, report, columns)
+    if args.versus_set is not None:
+        cols = [(column(name, mode), name) for name in chosen for mode in modes]
+        print_versus(rows, list(backbones), runs, kept, *versus, args.versus_set, report, cols)
     report["cost"] = print_cost(trained)
     name = "semantic" + extra + ("" if len(backbones) == 2 else f"-{arms[0]}")
     atomic_write_json(args.out / f"{name}.json", report)
@@ -441,6 +469,93 @@ def check_cot_trained(ckpt: Path) -> None:
             f"model.processor.p_cot={p_cot:g}); train the rows with --set model.cot=true "
             "--set model.processor.p_cot=0.5, or judge them with --modes no_cot"
         )
+
+
+def load_versus(
+    folders: dict, table: dict, backbones: dict, base_set: list[str], args, corpus, steps: int, evals: dict,
+    episodes: int, max_steps: int | None
+) -> tuple[dict, dict, dict]:  # fmt: skip
+    """The --versus-set table's cached runs: per (row, arm, setting) and seed, the no_cot episodes' success;
+    per (row, arm) and seed, the retention after training; per row, whether this table trained with CoT and
+    that one without. folders: (row, arm, seed) -> [this run folder, the baseline's]. Nothing is trained
+    or evaluated: a seed or setting the baseline never made is left out."""
+    from ervla.experiments.stages import evaluate_checkpoint
+    from ervla.vlm.retention import knowledge
+    from learning import READOUT, train
+
+    runs: dict[tuple[str, str, str], list[list[bool]]] = {}
+    kept: dict[tuple[str, str], list[dict]] = {}
+    cot: dict[str, bool] = {}
+    for (row, arm, seed), (mine, base) in folders.items():
+        if not (base / "train" / "train_wall_s.json").exists():
+            continue
+        readout = list(READOUT) if args.readout else []
+        overrides = [*table[row], *readout, f"seed={seed}", "data.num_workers=0", *base_set]
+        ckpt, _ = train(corpus, base / "train", backbones[arm], steps, overrides, None)
+        cot[row] = trained_with_cot(mine / "train") and not trained_with_cot(base / "train")
+        if (base / "knowledge_after.json").exists() and args.questions:
+            after = knowledge(ckpt / "backbone", args.vlm, args.questions, base / "knowledge_after.json")
+            kept.setdefault((row, arm), []).append(after)
+        for name, (st, instr) in evals.items():
+            recs = evaluate_checkpoint(st, ckpt, "no_cot", episodes, max_steps, args.head, instr, True)
+            if recs is not None:
+                runs.setdefault((row, arm, name), []).append([bool(r["success"]) for r in recs])
+    return runs, kept, cot
+
+
+def trained_with_cot(train_dir: Path) -> bool:
+    """Whether a run trained with CoT text (its train_config.json: model.cot and a p_cot > 0)."""
+    from ervla.io_utils import read_json_object
+
+    model = read_json_object(Path(train_dir) / "train_config.json").get("model") or {}
+    return bool(model.get("cot")) and float((model.get("processor") or {}).get("p_cot", 0.0)) > 0
+
+
+def print_versus(
+    rows: list[str],
+    arms: list[str],
+    runs: dict[tuple[str, str, str], list[list[bool]]],
+    kept: dict[tuple[str, str], list[dict]],
+    versus: dict[tuple[str, str, str], list[list[bool]]],
+    versus_kept: dict[tuple[str, str], list[dict]],
+    versus_cot: dict[str, bool],
+    versus_set: list[str],
+    report: dict,
+    cols: list[tuple[str, str]],
+) -> None:
+    """This table's row - the same row of the --versus-set table (its no_cot mode), per column of this table
+    (cols: (column, its setting); a [cot] column is this table's test-time CoT against the baseline acting
+    directly) and retained split, with two-stage bootstrap intervals; where this table trained with CoT and
+    that one without, the paper's ERVLA - No CoT (LIBERO-Plus) beside it."""
+    from ervla.eval.metrics import sr_difference
+    from ervla.vlm.retention import SPLITS
+
+    print(f"\nthis table - the table of --versus-set {' '.join(versus_set)} (same rows, seeds and episodes):")
+    for row in rows:
+        paper = paper_delta(row, "no-cot") if versus_cot.get(row) else None
+        cite = f"; paper's ERVLA - No CoT, LIBERO-Plus: {paper:+.1f} points" if paper is not None else ""
+        for arm in arms:
+            out: dict = {"paper_libero_plus_points": paper}
+            cells = []
+            for col, name in cols:
+                if (row, arm, col) in runs and (row, arm, name) in versus:
+                    d = sr_difference(runs[(row, arm, col)], versus[(row, arm, name)])
+                    out[col] = list(d)
+                    cells.append(f"{col} {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")
+            if (row, arm) in kept and (row, arm) in versus_kept:
+                for split in SPLITS:
+                    sides = (kept[(row, arm)], versus_kept[(row, arm)])
+                    d = sr_difference(
+                        *[[[bool(c) for c in k[split]["correct"]] for k in side] for side in sides]
+                    )
+                    out[f"retention_{split}"] = list(d)
+                    cells.append(f"retained {split} {d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]")
+            if not cells:
+                continue
+            print(f"  {row}, {arm}{cite}:")
+            for c in cells:
+                print(f"    {c}")
+            report.setdefault("versus", {"versus_set": list(versus_set)})[f"{row}/{arm}"] = out
 
 
 def paper_delta(a: str, b: str) -> float | None:

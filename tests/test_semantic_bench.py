@@ -164,3 +164,41 @@ def test_the_picture_has_a_bar_per_backbone_and_mode_and_leaves_out_what_was_not
     assert semantic_bars["knowledge, cot"] == {"success_rate": 0.3, "ci95": [0.15, 0.6], "episodes": 60}
     out = draw_panels(panels, tmp_path / "s.png", "t", "sub")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_set_that_overrides_a_rows_own_switch_is_refused(tmp_path, monkeypatch, capsys):
+    """--rows no-cot --set model.cot=true would train the no-cot row with CoT: refused by name."""
+    argv = ["semantic.py", "--vlm", str(tmp_path), "--rows", "full,no-cot", "--set", "model.cot=true",
+            "--out", str(tmp_path)]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as exc:
+        semantic.main()
+    assert exc.value.code == 2
+    assert "overrides row 'no-cot''s own switch ('model.cot=false',)" in capsys.readouterr().err
+    assert not (tmp_path / "train_data").exists()
+
+
+def test_this_table_against_a_baseline_table_per_column_with_the_papers_no_cot_delta(tmp_path, capsys):
+    import json
+
+    for name, cot, p_cot in (("with", True, 0.5), ("without", False, 0.5)):
+        (tmp_path / name).mkdir()
+        model = {"cot": cot, "processor": {"p_cot": p_cot}}
+        (tmp_path / name / "train_config.json").write_text(json.dumps({"model": model}))
+    assert semantic.trained_with_cot(tmp_path / "with") and not semantic.trained_with_cot(
+        tmp_path / "without"
+    )
+    runs = {("full", "knowledge", "semantic"): [[True] * 30 + [False] * 30],
+            ("full", "knowledge", "semantic [cot]"): [[True] * 45 + [False] * 15]}  # fmt: skip
+    versus = {("full", "knowledge", "semantic"): [[True] * 6 + [False] * 54]}
+    report: dict = {}
+    cols = [("semantic", "semantic"), ("semantic [cot]", "semantic"), ("trained", "trained")]
+    semantic.print_versus(
+        ["full"], ["knowledge"], runs, {}, versus, {}, {"full": True}, ["none"], report, cols
+    )
+    out = capsys.readouterr().out
+    paper = semantic.paper_delta("full", "no-cot")
+    assert paper is not None and f"paper's ERVLA - No CoT, LIBERO-Plus: {paper:+.1f} points" in out
+    d = report["versus"]["full/knowledge"]
+    assert d["semantic"][0] == pytest.approx(0.4) and d["semantic [cot]"][0] == pytest.approx(0.65)
+    assert d["semantic"][1] > 0.2 and "trained" not in d  # resolved; a column the baseline lacks is left out
