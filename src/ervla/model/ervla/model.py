@@ -1,6 +1,7 @@
 """The ERVLA model: VLM backbone + choice branch + DiT flow-matching expert on the (truncated) KV cache.
 
     L = l_vlm L_vlm + l_flow L_flow + l_choice L_choice + l_score L_score       (paper Sec. 2.3)
+    (+ l_goal L_goal where the optional grasp-goal head is on: `ervla.model.ervla.goal_head`, not the paper's)
 
 One backbone pass per step gives the CoT cross-entropy, the control-query hidden states (choice branch) and
 the per-layer cache. The DiT then reads the cache of the semantic prefix [0, m_cond) of every sample
