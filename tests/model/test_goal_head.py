@@ -120,3 +120,14 @@ def test_the_head_persists(tiny_backbone, tiny_backbone_cfg, batch, tmp_path):
 def test_the_ar_baseline_refuses_a_goal_weight():
     with pytest.raises(ValueError, match=r"loss_weights\.goal=1\.0 with model_type='ar_fast'"):
         tiny(model_type="ar_fast", loss_weights=LossWeights(goal=1.0))
+
+
+def test_predict_returns_the_goal_only_with_a_head(tiny_backbone, tiny_backbone_cfg, batch):
+    d = data(3)
+    on = build(copy.deepcopy(tiny_backbone), tiny_backbone_cfg, goal=1.0).eval()
+    off = build(copy.deepcopy(tiny_backbone), tiny_backbone_cfg, goal=0.0).eval()
+    got = on.predict(batch, d["state"], noise=d["noise"])
+    assert got["goal"].shape == (3, D) and "goal" not in off.predict(batch, d["state"], noise=d["noise"])
+    with torch.no_grad():  # the same features as the training loss reads
+        seen = on.image_readout(on.backbone(batch, d["state"], compute_lm_loss=False), batch)
+        torch.testing.assert_close(got["goal"], on.goal_head(seen))

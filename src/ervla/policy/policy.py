@@ -546,7 +546,7 @@ class ErvlaPolicy:
         chunk = self._head_chunk(out).float().cpu().numpy()
         guarded = [self._guard_chunk(chunk[i], o["state"]) for i, o in enumerate(observations)]
         act = (time.perf_counter() - t1) / len(samples)
-        return [
+        results = [
             {
                 "actions": actions,
                 "cot": s.get("cot_text"),
@@ -556,6 +556,22 @@ class ErvlaPolicy:
             }
             for (actions, clipped), s, mode, timing in zip(guarded, samples, modes, timings, strict=True)
         ]
+        if "goal" in out:  # a model trained with the grasp goal: where it expects the next grasp (diagnostic)
+            goal = out["goal"].float().cpu().numpy()
+            for i, (r, o) in enumerate(zip(results, observations, strict=True)):
+                grasp = self.grasp_state(goal[i], o["state"])
+                if np.isfinite(grasp).all():  # a reply carries only finite numbers (it may reach a robot)
+                    r["grasp_state"] = grasp
+        return results
+
+    def grasp_state(self, goal: np.ndarray, state: Any) -> np.ndarray:
+        """The goal head's normalized, padded state change (D,) + the raw state (S,) -> the raw state (S,)
+        float32 the model expects at the episode's next gripper close (`ervla.data.goal`'s target)."""
+        norm = self._state_norm.normalizer
+        raw = np.asarray(state, dtype=np.float64)
+        now = norm.normalize(self.state_key, raw)
+        change = np.asarray(goal, np.float64)[: raw.shape[-1]]
+        return norm.unnormalize(self.state_key, now + change).astype(np.float32)
 
     def generate_cot(self, sample: Mapping[str, Any]) -> str:
         """Greedy CoT text for one observation (images + instruction)."""

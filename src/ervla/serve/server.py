@@ -8,11 +8,13 @@ Protocol, one connection:
      {"name", "sha256"}, "action_limits", "max_message_bytes";
   2. each binary frame from the client is a packed observation {"images": {view: (H, W, 3) uint8},
      "instruction": str, "state": (S,) number}; the reply is the packed policy output {"actions": (T, D)
-     float32, "cot", "mode", "timing", "clipped": (D,) values clipped per dim} plus "server_timing"
-     {"infer_ms", "prev_total_ms"} (as openpi's server). Optional request fields (`request_options`):
-     "mode" ("/no_cot", "/cot", "refresh=k"; absent = the start-up mode; advertised under "modes") and
-     "stream_cot" (true: a CoT generated for the request is first sent alone as {"cot": text}, as soon as
-     it is written; without it every request gets exactly one reply, as an openpi client expects) and
+     float32, "cot", "mode", "timing", "clipped": (D,) values clipped per dim, and from a model trained with
+     the grasp goal "grasp_state": (S,) float32, the state it expects at its next gripper close} plus
+     "server_timing" {"infer_ms", "prev_total_ms"} (as openpi's server). Optional request fields
+     (`request_options`): "mode" ("/no_cot", "/cot", "refresh=k"; absent = the start-up mode; advertised
+     under "modes") and "stream_cot" (true: a CoT generated for the request is first sent alone as
+     {"cot": text}, as soon as it is written; without it every request gets exactly one reply, as an openpi
+     client expects) and
      "rtc" (real-time chunking: {"prefix": (P, D) the previous chunk's actions from this step on, "delay":
      d}, checked by `policy.check_rtc`: P within the horizon, finite, d <= P; advertised under "rtc");
   3. a bad request gets one *text* frame holding JSON {"error": {"type", "field", "message"}} and the

@@ -308,8 +308,10 @@ class ERVLA(ActionModel):
     ) -> dict[str, Tensor]:
         """Like `sample_actions`, plus the choice branch from the same backbone pass (when it exists):
         {"actions" (B, T, D), "choice_actions" (B, T, D) best-scored candidate, "candidates" (B, N, T, D),
-        "scores" (B, N)}. With rtc the flow chunk is RTC-guided and the choice is prefix-consistent: the
-        lowest score + rtc.cfg.choice_penalty * the candidate's `prefix_distance` ("scores" stay raw)."""
+        "scores" (B, N)}, and with a goal head "goal" (B, D), its predicted normalized state change to the
+        next grasp (a diagnostic: it never acts). With rtc the flow chunk is RTC-guided and the choice is
+        prefix-consistent: the lowest score + rtc.cfg.choice_penalty * the candidate's `prefix_distance`
+        ("scores" stay raw)."""
         out = self.backbone(batch, state, compute_lm_loss=False)
         seen = self.image_readout(out, batch)  # one readout for both heads
         chunk = self._sample(out, batch, state, dim_mask, noise, num_steps, generator, seen, rtc)
@@ -320,6 +322,8 @@ class ERVLA(ActionModel):
                 cands = cands * dim_mask.to(cands).view(-1, 1, 1, cands.shape[-1])
             ranked = scores if rtc is None else scores + rtc.cfg.choice_penalty * prefix_distance(cands, rtc)
             result |= {"choice_actions": select(cands, ranked), "candidates": cands, "scores": scores}
+        if self.goal_head is not None:
+            result["goal"] = self.goal_head(seen if seen is not None else out.score_hidden)
         return result
 
     def _sample(
