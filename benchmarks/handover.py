@@ -62,6 +62,7 @@ def run(env, policy, expert, seed: int, after: int, execute: int) -> dict:
     closes = {"target": 0, "handle": 0, "elsewhere": 0}  # the policy's closes of the jaws, by where
     points: list[dict] = []  # each of those closes: where the TCP and the target were (x, y in m)
     closure = world.gripper_closure()
+    goals: list[dict] = []  # a goal-head policy's predicted next grasp while that grasp is the target's
     while not done:
         if not handed and all(info["subtasks"][n] for n in names[:after]):
             handed = True
@@ -71,6 +72,8 @@ def run(env, policy, expert, seed: int, after: int, execute: int) -> dict:
                 out = policy.infer({"images": obs.get("images", {}), "instruction": info["instruction"],
                                     "state": obs["state"]})  # fmt: skip
                 queue = list(checked_actions(out)[:execute])
+                if "grasp_state" in out and next_grasp_is_target(names, reached):
+                    goals.append(goal_error(out["grasp_state"], world, target, steps))
             action = queue.pop(0)
         else:
             action = expert.infer({})["actions"][0]
@@ -93,7 +96,31 @@ def run(env, policy, expert, seed: int, after: int, execute: int) -> dict:
         closure, done = now, terminated or truncated
     return {"seed": seed, "task": info["task_id"], "success": bool(info["success"]), "steps": steps,
             "expert_steps": expert_steps, "handed_over": handed, "subtasks": reached,
-            "closes": closes, "close_points": points}  # fmt: skip
+            "closes": closes, "close_points": points, "goal_points": goals}  # fmt: skip
+
+
+def next_grasp_is_target(names: list[str], reached: dict[str, bool]) -> bool:
+    """Whether the episode's next grasp is its first target's: every subtask before the first pick is done
+    (a drawer opened) and that pick is not."""
+    from ervla.eval.metrics import phase_of
+
+    pick = next((i for i, n in enumerate(names) if phase_of(n) == "pick"), None)
+    return pick is not None and all(reached[n] for n in names[:pick]) and not reached[names[pick]]
+
+
+def goal_error(grasp_state: np.ndarray, world, target: str, step: int) -> dict:
+    """A goal-head policy's predicted grasp (its "grasp_state": position, rotation, gripper) against the
+    target where it lies now: the horizontal miss (mm) and the jaws' yaw error to its heading (degrees,
+    folded as at a close)."""
+    from ervla.envs.tabletop.env import STATE_ROTATION
+    from ervla.geometry import rotation_to_matrix
+
+    g = np.asarray(grasp_state, np.float64)
+    rot = rotation_to_matrix(g[3:9], STATE_ROTATION)
+    r = world.object_rot(target)
+    yaw = folded_yaw_error(jaw_yaw(rot), float(np.arctan2(r[1, 0], r[0, 0])))
+    miss = 1000 * float(np.linalg.norm(g[:2] - world.object_pos(target)[:2]))
+    return {"step": step, "miss_mm": miss, "yaw_deg": float(np.degrees(yaw))}
 
 
 def tracking(points: list[list[dict]]) -> dict | None:
@@ -183,6 +210,16 @@ def main() -> None:
                 near = sum(y <= 15 for y in yaws)
                 print(f"    closes at the target (n={len(at)}): median miss {np.median(miss):.0f} mm, yaw "
                       f"error median {np.median(yaws):.0f} deg ({near} within 15)")  # fmt: skip
+            goals = [g for r in rs for g in r.get("goal_points") or []]
+            if goals:  # a goal-head policy: does its representation hold the target's place and heading?
+                yaws, miss = [g["yaw_deg"] for g in goals], [g["miss_mm"] for g in goals]
+                report["summary"][f"{fam}, {name}"]["goal_head"] = {
+                    "queries": len(goals), "median_yaw_deg": float(np.median(yaws)),
+                    "within_15_deg": sum(y <= 15 for y in yaws), "median_miss_mm": float(np.median(miss)),
+                }  # fmt: skip
+                print(f"    the goal head's predicted grasp while the target's pick is next (n={len(goals)} "
+                      f"queries): median miss {np.median(miss):.0f} mm, yaw error median "
+                      f"{np.median(yaws):.0f} deg ({sum(y <= 15 for y in yaws)} within 15)")  # fmt: skip
             if t is not None:
                 sl, ts, gs = t["slope"], t["tcp_std_mm"], t["target_std_mm"]
                 print(f"    first close not at a handle, per episode (n={t['n']}): TCP on target slope x "

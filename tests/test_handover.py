@@ -77,3 +77,47 @@ def test_tracking_tells_a_policy_that_follows_the_target_from_one_that_goes_to_o
     assert f["slope"] == pytest.approx([1.0, 1.0]) and f["median_miss_mm"] == pytest.approx(0.0, abs=1e-9)
     assert c["slope"] == pytest.approx([0.0, 0.0], abs=1e-9) and c["tcp_std_mm"] == pytest.approx([0.0, 0.0])
     assert handover.tracking(fixed[:2]) is None  # too few closes to say
+
+
+class Oracle(Still):
+    """Holds still, and reports the target's own pose as its predicted next grasp (a goal head's output)."""
+
+    def __init__(self, env) -> None:
+        self.env = env
+
+    def infer(self, obs) -> dict:
+        from ervla.envs.tabletop.env import STATE_ROTATION
+        from ervla.geometry import matrix_to_rotation
+
+        world, target = self.env.world, self.env.setup.task.targets[0].obj
+        pos, rot = world.ee_pose()
+        r = world.object_rot(target)
+        turn = float(np.arctan2(r[1, 0], r[0, 0])) - grasp_attempts.jaw_yaw(rot)
+        c, s = np.cos(turn), np.sin(turn)
+        rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        grasp = np.concatenate(
+            [world.object_pos(target)[:2], pos[2:3], matrix_to_rotation(rz @ rot, STATE_ROTATION), [0.0]]
+        )
+        return {**super().infer(obs), "grasp_state": grasp.astype(np.float32)}
+
+
+def test_a_goal_heads_predicted_grasp_is_scored_only_while_the_targets_pick_is_next():
+    env = make("drawer/basic/red_car", render_images=False, layout_spread=1.0)
+    expert = ExpertPolicy(env)
+    handed = handover.run(env, Oracle(env), expert, seed=5, after=1, execute=4)
+    start = handover.run(env, Oracle(env), expert, seed=5, after=0, execute=4)
+    plain = handover.run(env, Still(), expert, seed=5, after=1, execute=4)
+    env.close()
+    goals = handed["goal_points"]
+    assert (
+        len(goals) > 10 and max(g["yaw_deg"] for g in goals) < 1.0 and max(g["miss_mm"] for g in goals) < 1.0
+    )
+    assert start["goal_points"] == []  # from the start the drawer stays shut: the next grasp is the handle's
+    assert plain["goal_points"] == []  # no goal head, nothing scored
+    names = ["open the top drawer", "pick up the red car", "put the red car in the top drawer"]
+    reached = dict.fromkeys(names, False)
+    assert not handover.next_grasp_is_target(names, reached)
+    reached[names[0]] = True
+    assert handover.next_grasp_is_target(names, reached)
+    reached[names[1]] = True
+    assert not handover.next_grasp_is_target(names, reached)
