@@ -252,6 +252,7 @@ def main() -> None:
     runs: dict[tuple[str, str, str], list[list[bool]]] = {}
     picks: dict[tuple[str, str, str], list[list[bool]]] = {}
     named: dict[tuple[str, str, str], list[bool]] = {}  # (row, arm, cot column) -> "the CoT names the target"
+    wrote: dict[tuple[str, str, str], list[int]] = {}  # (row, arm, cot column) -> [episodes with a CoT, all]
     kept: dict[tuple[str, str], list[dict]] = {}  # (row, arm) -> per seed, knowledge() after action training
     trained: list[Path] = []  # the training run folders of the table (for its cost)
     before = {
@@ -290,6 +291,9 @@ def main() -> None:
                         said = [x for x in map(cot_names_target, recs) if x is not None]
                         if mode != "no_cot":
                             named.setdefault((row, arm, col), []).extend(said)
+                            n_wrote = sum(bool(r.get("cot")) for r in recs)  # an empty CoT acts /no_cot
+                            w = wrote.setdefault((row, arm, col), [0, 0])
+                            w[0], w[1] = w[0] + n_wrote, w[1] + len(recs)
     versus: tuple[dict, dict, dict] = ({}, {}, {})
     if args.versus_set is not None:
         base_set = [o for o in args.versus_set if o != "none"]
@@ -326,11 +330,15 @@ def main() -> None:
                     )
                 print(f"  {row:<20} {arm:<10} " + " ".join(f"{c:>20}" for c in cells))
     if named:
-        print("\n  the first CoT names the episode's target (episodes with a CoT):")
+        print("\n  the first CoT names the episode's target (episodes with a CoT; an episode whose every CoT "
+              "came out empty acted /no_cot):")  # fmt: skip
         for (row, arm, col), said in named.items():
             lo, hi = wilson(sum(said), len(said)) if said else (0.0, 1.0)
-            print(f"  {row:<20} {arm:<10} {col:<28} {sum(said)}/{len(said)} [{lo:.2f}, {hi:.2f}]")
-            report["rows"][f"{row}/{arm}"][col]["cot_names_target"] = [sum(said), len(said)]
+            n_wrote, total = wrote[(row, arm, col)]
+            print(f"  {row:<20} {arm:<10} {col:<28} {sum(said)}/{len(said)} [{lo:.2f}, {hi:.2f}]; "
+                  f"{n_wrote} of {total} episodes wrote a CoT")  # fmt: skip
+            cell = report["rows"][f"{row}/{arm}"][col]
+            cell["cot_names_target"], cell["episodes_with_cot"] = [sum(said), len(said)], [n_wrote, total]
     if kept:
         print_retention(rows, list(backbones), before, kept, report)
     print("\ndifferences (two-stage bootstrap over seeds, then episodes):")

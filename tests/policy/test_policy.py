@@ -274,3 +274,19 @@ def test_sessions_keep_their_own_episode_state(policy):
     for e, g in zip(expected, got, strict=True):
         np.testing.assert_array_equal(e["actions"], g["actions"])
         assert e["cot"] == g["cot"]
+
+
+def test_an_empty_cot_acts_no_cot_and_is_warned_about_once(policy, monkeypatch, caplog):
+    """A model that writes nothing for an instruction it never saw does so at every query: one warning,
+    then a count, not a log line per observation."""
+    from ervla.model.vlm.processor import COT_CLOSE
+
+    close = policy.processor.token_ids[COT_CLOSE]
+    monkeypatch.setattr(policy.model.backbone, "generate_cot", lambda *a, **k: torch.tensor([[close]]))
+    policy.cfg = dataclasses.replace(policy.cfg, mode="cot")
+    policy.reset()
+    with caplog.at_level("WARNING", logger="ervla.policy.policy"):
+        outs = [policy.infer(obs(i)) for i in range(3)]
+    assert all(o["cot"] is None or o["cot"] == "" for o in outs)
+    assert policy.empty_cots == 3
+    assert sum("empty CoT" in r.getMessage() for r in caplog.records) == 1

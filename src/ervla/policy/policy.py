@@ -178,6 +178,7 @@ class ErvlaPolicy:
         self.norm_mode = norm_mode  # per-key or global normalization mode (the training one)
         cfg = PolicyConfig() if cfg is None else cfg  # None = the defaults
         self.cfg = cfg  # inference mode, steps, seed
+        self.empty_cots = 0  # CoTs generated empty (each acted /no_cot); warned about once, then counted
         self.state_key, self.action_key = state_key, action_key  # stats keys of state and action
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
         self.model.to(self.device)
@@ -581,7 +582,13 @@ class ErvlaPolicy:
         )
         text = self.processor.decode_cot(new[0])
         if not text:
-            logger.warning("the model generated an empty CoT; acting with /no_cot for this observation")
+            # warned once: a model that cannot write a CoT for an unseen instruction does so at every query
+            self.empty_cots += 1
+            if self.empty_cots == 1:
+                logger.warning(
+                    "the model generated an empty CoT; acting with /no_cot for this observation (further "
+                    "empty CoTs are counted in policy.empty_cots, not logged)"
+                )
         return text
 
     def _to_device(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
