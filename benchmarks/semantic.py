@@ -206,7 +206,7 @@ def main() -> None:
     from ervla.io_utils import atomic_write_json
     from ervla.train.config import ABLATIONS
     from ervla.vlm.retention import knowledge
-    from learning import READOUT, train
+    from learning import train
 
     table = {**ABLATIONS, "full-insulation": ("model.knowledge_insulation=true",)}
     rows = [r.strip() for r in args.rows.split(",") if r.strip()]
@@ -265,9 +265,8 @@ def main() -> None:
     for row in rows:
         for arm, backbone in backbones.items():
             for seed in seeds:
-                run = args.out / f"{row}{'-readout' if args.readout else ''}-{arm}-s{seed}{extra}"
-                readout = list(READOUT) if args.readout else []
-                overrides = [*table[row], *readout, f"seed={seed}", "data.num_workers=0", *args.set]
+                run = run_folder(args.out, row, args.readout, arm, seed, args.set)
+                overrides = run_overrides(table[row], args.readout, seed, args.set)
                 if args.cached_only and not (run / "train" / "train_wall_s.json").exists():
                     continue  # never trained (or not to its end)
                 ckpt, _ = train(corpus, run / "train", backbone, steps, overrides, None)
@@ -298,8 +297,8 @@ def main() -> None:
     if args.versus_set is not None:
         base_set = [o for o in args.versus_set if o != "none"]
         folders = {
-            (row, arm, seed): [args.out / f"{row}{'-readout' if args.readout else ''}-{arm}-s{seed}{x}"
-                               for x in (extra, f"-{cache_key(sorted(base_set))[:8]}" if base_set else "")]
+            (row, arm, seed): [run_folder(args.out, row, args.readout, arm, seed, sets)
+                               for sets in (args.set, base_set)]
             for row in rows for arm in backbones for seed in seeds
         }  # fmt: skip
         versus = load_versus(
@@ -479,6 +478,22 @@ def check_cot_trained(ckpt: Path) -> None:
         )
 
 
+def run_folder(out: Path, row: str, readout: bool, arm: str, seed: int, sets: list[str]) -> Path:
+    """One training run's folder under --out: row, readout, backbone, seed, and a hash of the --set
+    overrides (so runs trained with other overrides never share a folder)."""
+    from ervla.eval.cache import cache_key
+
+    extra = f"-{cache_key(sorted(sets))[:8]}" if sets else ""
+    return out / f"{row}{'-readout' if readout else ''}-{arm}-s{seed}{extra}"
+
+
+def run_overrides(row_switches: tuple[str, ...], readout: bool, seed: int, sets: list[str]) -> list[str]:
+    """The learn-cpu overrides of one training run: the row's switches, the readout, the seed, the --set."""
+    from learning import READOUT
+
+    return [*row_switches, *(READOUT if readout else ()), f"seed={seed}", "data.num_workers=0", *sets]
+
+
 def load_versus(
     folders: dict, table: dict, backbones: dict, base_set: list[str], args, corpus, steps: int, evals: dict,
     episodes: int, max_steps: int | None
@@ -489,7 +504,7 @@ def load_versus(
     or evaluated: a seed or setting the baseline never made is left out."""
     from ervla.experiments.stages import evaluate_checkpoint
     from ervla.vlm.retention import knowledge
-    from learning import READOUT, train
+    from learning import train
 
     runs: dict[tuple[str, str, str], list[list[bool]]] = {}
     kept: dict[tuple[str, str], list[dict]] = {}
@@ -497,8 +512,7 @@ def load_versus(
     for (row, arm, seed), (mine, base) in folders.items():
         if not (base / "train" / "train_wall_s.json").exists():
             continue
-        readout = list(READOUT) if args.readout else []
-        overrides = [*table[row], *readout, f"seed={seed}", "data.num_workers=0", *base_set]
+        overrides = run_overrides(table[row], args.readout, seed, base_set)
         ckpt, _ = train(corpus, base / "train", backbones[arm], steps, overrides, None)
         cot[row] = trained_with_cot(mine / "train") and not trained_with_cot(base / "train")
         if (base / "knowledge_after.json").exists() and args.questions:

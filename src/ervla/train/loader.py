@@ -19,9 +19,9 @@ from ervla.model.vlm.processor import ErvlaProcessor
 
 logger = logging.getLogger(__name__)
 
-# not model inputs (the goal pair: only with data.sample.goal, `ervla.data.goal`)
-MODEL_KEYS = ("state", "actions", "action_mask", "slots", "sources", "pack_stats", "goal", "goal_mask")
-PACK_EXTRAS = ("state", "actions", "action_mask", "slots", "goal", "goal_mask")  # reordered by packing
+GOAL_KEYS = ("goal", "goal_mask")  # the grasp-goal targets: only with data.sample.goal (`ervla.data.goal`)
+MODEL_KEYS = ("state", "actions", "action_mask", "slots", "sources", "pack_stats", *GOAL_KEYS)  # not inputs
+PACK_EXTRAS = ("state", "actions", "action_mask", "slots", *GOAL_KEYS)  # per-sample tensors packing reorders
 
 
 def seed_of(*parts: int) -> int:

@@ -61,6 +61,7 @@ from ervla.train.checkpoint import (
 from ervla.train.config import TrainConfig
 from ervla.train.ema import EMA, LIVE_FILE, restore_live
 from ervla.train.loader import (
+    GOAL_KEYS,
     MODEL_KEYS,
     MicroBatches,
     cpu_threads_beside_loader,
@@ -165,7 +166,7 @@ class Trainer:
             t.append(sample_time(1, mcfg.flow, gen))
         dev = self.acc.device
         noise_t, t_t = torch.stack(noise).to(dev), torch.cat(t).to(dev)
-        goal = {k: batch[k] for k in ("goal", "goal_mask") if k in batch}  # data.sample.goal's targets
+        goal = {k: batch[k] for k in GOAL_KEYS if k in batch}  # data.sample.goal's targets
         with self.acc.autocast():
             return self.model(
                 inputs, batch["state"], batch["actions"], batch["action_mask"], noise=noise_t, t=t_t, **goal

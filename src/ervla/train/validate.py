@@ -13,7 +13,7 @@ from ervla.data.corpus import MixtureDataset
 from ervla.model.ervla.choice import candidate_errors
 from ervla.model.vlm.processor import ErvlaProcessor
 from ervla.train.config import TrainConfig
-from ervla.train.loader import MODEL_KEYS, MicroBatches, seed_of, to_device
+from ervla.train.loader import GOAL_KEYS, MODEL_KEYS, MicroBatches, seed_of, to_device
 
 
 class Validator:
@@ -64,7 +64,7 @@ class Validator:
             out = model.predict(
                 inputs, batch["state"], dim_mask=mask.any(1), generator=gen, num_steps=self.cfg.val.num_steps
             )
-            goal = {k: batch[k] for k in ("goal", "goal_mask") if k in batch}  # data.sample.goal's targets
+            goal = {k: batch[k] for k in GOAL_KEYS if k in batch}  # data.sample.goal's targets
             losses = model(inputs, batch["state"], target, mask, generator=gen, **goal)
             hidden = model.backbone(inputs, batch["state"], compute_lm_loss=False).hidden
         w = mask.float()
