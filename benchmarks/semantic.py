@@ -33,6 +33,7 @@ row's first look. The table is also drawn (<out>/semantic-<hash>.png: a panel pe
 and mode), and its cost is printed: the training runs' wall time and that of the evaluations cached under
 them.
 Every training run and evaluation is cached under --out; `--set` overrides get run folders of their own, and
+`--vqa-weight` co-trains every run on the VLM pre-training split (the paper co-trains on VLM data).
 `--arms` trains one backbone's runs only (two processes can share one --out, one arm each, once its
 train_data exists; a last call with every arm prints the whole table from the caches).
 """
@@ -161,6 +162,15 @@ def main() -> None:
     )
     p.add_argument("--arms", default="knowledge,random", help="backbones trained, joined by ','")
     p.add_argument(
+        "--vqa-weight",
+        type=float,
+        default=0.0,
+        help="co-train every run on the VLM pre-training's own training split (<vlm>/corpora/train, the "
+        "paper's co-training with VLM data) at this mixture weight beside the demonstrations' 1 (0 = none). "
+        "Retention is measured on the held-out scenes and compositions, which that split never holds. Such "
+        "runs get folders of their own; a --versus-set baseline is always the table without it",
+    )
+    p.add_argument(
         "--versus-set",
         action="append",
         default=None,
@@ -219,6 +229,15 @@ def main() -> None:
         if clash:
             p.error(f"--set {clash} overrides row {row!r}'s own switch {table[row]}; drop it, or name "
                     "the row whose switch it is")  # fmt: skip
+    if args.vqa_weight < 0:
+        p.error(f"--vqa-weight {args.vqa_weight}: give a mixture weight >= 0 (0 = no VQA co-training)")
+    vqa = None
+    if args.vqa_weight > 0:
+        split = args.vlm / "corpora" / "train"
+        if not (split / "vqa.json").is_file():
+            p.error(f"--vqa-weight: {split} holds no vqa.json; give the `ervla vlm pretrain --out` folder "
+                    "that wrote it as --vlm, or drop --vqa-weight")  # fmt: skip
+        vqa = (str(split), args.vqa_weight)
     backbones = {"knowledge": args.vlm / "backbone", "random": args.vlm / "base"}
     arms = [a.strip() for a in args.arms.split(",") if a.strip()]
     if not arms or set(arms) - set(backbones):
@@ -261,15 +280,15 @@ def main() -> None:
         if args.questions
     }
     # extra --set overrides name their runs (a hash), so they never reuse a run trained without them
-    extra = f"-{cache_key(sorted(args.set))[:8]}" if args.set else ""
+    extra = f"-{cache_key(sorted(folder_key(args.set, args.vqa_weight)))[:8]}" if args.set or vqa else ""
     for row in rows:
         for arm, backbone in backbones.items():
             for seed in seeds:
-                run = run_folder(args.out, row, args.readout, arm, seed, args.set)
+                run = run_folder(args.out, row, args.readout, arm, seed, args.set, args.vqa_weight)
                 overrides = run_overrides(table[row], args.readout, seed, args.set)
                 if args.cached_only and not (run / "train" / "train_wall_s.json").exists():
                     continue  # never trained (or not to its end)
-                ckpt, _ = train(corpus, run / "train", backbone, steps, overrides, None)
+                ckpt, _ = train(corpus, run / "train", backbone, steps, overrides, vqa)
                 trained.append(run / "train")
                 if "cot" in modes:
                     check_cot_trained(ckpt)
@@ -297,8 +316,8 @@ def main() -> None:
     if args.versus_set is not None:
         base_set = [o for o in args.versus_set if o != "none"]
         folders = {
-            (row, arm, seed): [run_folder(args.out, row, args.readout, arm, seed, sets)
-                               for sets in (args.set, base_set)]
+            (row, arm, seed): [run_folder(args.out, row, args.readout, arm, seed, args.set, args.vqa_weight),
+                               run_folder(args.out, row, args.readout, arm, seed, base_set)]
             for row in rows for arm in backbones for seed in seeds
         }  # fmt: skip
         versus = load_versus(
@@ -307,7 +326,8 @@ def main() -> None:
     report: dict = {"vlm": str(args.vlm), "family": args.family, "steps": steps, "demos": demos,
                     "episodes_per_task": episodes, "head": args.head, "noise_scale": args.noise_scale,
                     "readout": args.readout, "seeds": seeds, "modes": modes, "eval_seed": seed0,
-                    "overrides": list(args.set), "arms": list(backbones), "rows": {}}  # fmt: skip
+                    "overrides": list(args.set), "vqa_weight": args.vqa_weight, "arms": list(backbones),
+                    "rows": {}}  # fmt: skip
     print(f"\nOn unseen seeds after {steps} learn-cpu steps on {tiers} ({demos} demos), {args.head} head, "
           f"seeds {seeds}, episodes from seed {seed0:,}:")  # fmt: skip
     for title, metric, key in (("SR", runs, "success_rate"), ("target picked up", picks, "target_picked")):
@@ -478,12 +498,21 @@ def check_cot_trained(ckpt: Path) -> None:
         )
 
 
-def run_folder(out: Path, row: str, readout: bool, arm: str, seed: int, sets: list[str]) -> Path:
+def folder_key(sets: list[str], vqa_weight: float = 0.0) -> list[str]:
+    """What names a run beyond its row, arm and seed: the --set overrides, and the VQA co-training weight
+    when there is one (a pseudo-override, so a run without VQA keeps the folder it always had)."""
+    return [*sets, f"vqa_weight={vqa_weight:g}"] if vqa_weight > 0 else list(sets)
+
+
+def run_folder(
+    out: Path, row: str, readout: bool, arm: str, seed: int, sets: list[str], vqa_weight: float = 0.0
+) -> Path:
     """One training run's folder under --out: row, readout, backbone, seed, and a hash of the --set
-    overrides (so runs trained with other overrides never share a folder)."""
+    overrides and VQA co-training (so runs trained with other overrides never share a folder)."""
     from ervla.eval.cache import cache_key
 
-    extra = f"-{cache_key(sorted(sets))[:8]}" if sets else ""
+    key = folder_key(sets, vqa_weight)
+    extra = f"-{cache_key(sorted(key))[:8]}" if key else ""
     return out / f"{row}{'-readout' if readout else ''}-{arm}-s{seed}{extra}"
 
 

@@ -202,3 +202,35 @@ def test_this_table_against_a_baseline_table_per_column_with_the_papers_no_cot_d
     d = report["versus"]["full/knowledge"]
     assert d["semantic"][0] == pytest.approx(0.4) and d["semantic [cot]"][0] == pytest.approx(0.65)
     assert d["semantic"][1] > 0.2 and "trained" not in d  # resolved; a column the baseline lacks is left out
+
+
+def test_vqa_co_training_gets_a_folder_of_its_own_and_leaves_the_old_ones_named_as_before(tmp_path):
+    """A run without VQA keeps the folder it always had (its cache stays valid); with VQA it is another run,
+    and another weight is another run again."""
+    sets = ["optim.vlm_lr_scale=0.1"]
+    plain = semantic.run_folder(tmp_path, "full", True, "knowledge", 0, sets)
+    assert plain == semantic.run_folder(tmp_path, "full", True, "knowledge", 0, sets, 0.0)
+    from ervla.eval.cache import cache_key
+
+    assert plain.name == f"full-readout-knowledge-s0-{cache_key(sorted(sets))[:8]}"
+    with_vqa = {semantic.run_folder(tmp_path, "full", True, "knowledge", 0, sets, w) for w in (0.3, 0.5)}
+    assert plain not in with_vqa and len(with_vqa) == 2
+    # no --set at all: VQA alone still names the run
+    assert (
+        semantic.run_folder(tmp_path, "full", True, "knowledge", 0, [], 0.3).name
+        != "full-readout-knowledge-s0"
+    )
+
+
+def test_vqa_co_training_needs_the_pretraining_split(tmp_path, monkeypatch, capsys):
+    """--vqa-weight with a --vlm folder that has no corpora/train/vqa.json is refused before any work."""
+    for name in ("backbone", "base"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text("{}")
+    argv = ["semantic.py", "--vlm", str(tmp_path), "--vqa-weight", "0.3", "--out", str(tmp_path / "out")]
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as exc:
+        semantic.main()
+    assert exc.value.code == 2
+    assert "corpora/train holds no vqa.json" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
