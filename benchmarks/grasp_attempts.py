@@ -107,19 +107,22 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     import ervla.envs.tabletop as sim
     from ervla.eval import ExpertPolicy
+    from ervla.eval.config import task_episode_seed
 
     policy, seed = load_rollout_policy(args)
     rows: dict[str, list[dict]] = {"policy": [], "expert": []}
-    for task in args.tasks.split(","):
+    for k, task in enumerate(args.tasks.split(",")):
         for j in range(args.episodes):
+            s = task_episode_seed(seed, args.episodes, args.task_seeds, k, j)
             env = sim.make(task.strip(), layout_spread=1.0, cameras=("front", "wrist"), image_size=(128, 128))
-            rows["policy"].append(episode(env, policy, seed + j, args.execute))
+            rows["policy"].append(episode(env, policy, s, args.execute))
             env.close()
             env = sim.make(task.strip(), layout_spread=1.0, render_images=False)
-            rows["expert"].append(episode(env, ExpertAfterReset(ExpertPolicy, env), seed + j, 10**6))
+            rows["expert"].append(episode(env, ExpertAfterReset(ExpertPolicy, env), s, 10**6))
             env.close()
-            log.info("%s seed %d: policy %s", task, seed + j, rows["policy"][-1]["attempts"])
-    report = {"checkpoint": str(args.checkpoint), "tasks": args.tasks, "seed": seed, "head": args.head,
+            log.info("%s seed %d: policy %s", task, s, rows["policy"][-1]["attempts"])
+    report = {"checkpoint": str(args.checkpoint), "tasks": args.tasks, "seed": seed,
+              "task_seeds": args.task_seeds, "head": args.head,
               "noise_scale": args.noise_scale, "execute": args.execute,
               "summary": {k: summary(v) for k, v in rows.items()}, "episodes": rows}  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)

@@ -160,31 +160,30 @@ def main() -> None:
         p.error(f"--after {args.after}: hand over after at least 1 subtask (0 is the run from the start)")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     import ervla.envs.tabletop as sim
-    from ervla.eval.config import EvalConfig
+    from ervla.eval.config import EvalConfig, task_episode_seed
     from ervla.eval.metrics import PHASES, phase_rates, sr_difference, wilson
     from ervla.eval.references import ExpertPolicy
 
     policy, seed = load_rollout_policy(args)
     rows: dict[str, list[dict]] = {"from the start": [], "after the handover": []}
-    for spec in EvalConfig(tasks=args.tasks).task_specs():
+    for k, spec in enumerate(EvalConfig(tasks=args.tasks).task_specs()):
         env = sim.make(spec.task_id, layout_spread=1.0, cameras=("front", "wrist"), image_size=(128, 128))
         expert = ExpertPolicy(env)
         for j in range(args.episodes):
+            s = task_episode_seed(seed, args.episodes, args.task_seeds, k, j)  # the layouts `ervla eval` runs
             for name, after in (("from the start", 0), ("after the handover", args.after)):
-                rows[name].append(run(env, policy, expert, seed + j, after, args.execute))
+                rows[name].append(run(env, policy, expert, s, after, args.execute))
             start, handed = rows["from the start"][-1], rows["after the handover"][-1]
             log.info(
-                "%s seed %d: start %s, handover %s",
-                spec.task_id,
-                seed + j,
-                start["success"],
-                handed["success"],
+                "%s seed %d: start %s, handover %s", spec.task_id, s, start["success"], handed["success"]
             )
         env.close()
     report = {"checkpoint": str(args.checkpoint), "tasks": args.tasks, "episodes_per_task": args.episodes,
-              "after": args.after, "seed": seed, "head": args.head, "noise_scale": args.noise_scale,
-              "execute": args.execute, "summary": {}, "episodes": rows}  # fmt: skip
-    print(f"\n{args.tasks}, {args.episodes} episodes per task from seed {seed}, {args.head} head (noise "
+              "after": args.after, "seed": seed, "task_seeds": args.task_seeds, "head": args.head,
+              "noise_scale": args.noise_scale, "execute": args.execute, "summary": {},
+              "episodes": rows}  # fmt: skip
+    print(f"\n{args.tasks}, {args.episodes} episodes per task from seed {seed} ({args.task_seeds} across "
+          f"tasks), {args.head} head (noise "
           f"{args.noise_scale:g}); handover after {args.after} subtask(s):")  # fmt: skip
     families = sorted({r["task"].split("/")[0] for r in rows["from the start"]})
     for fam in families:

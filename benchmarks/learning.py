@@ -259,9 +259,10 @@ def heads(noise_scales: tuple[float, ...]) -> dict[str, dict]:
 def closed_loop(
     ckpt: Path, target: Target, episodes: int, execute: int, perturbations: str, envs: int,
     noise_scales: tuple[float, ...], seed: int, references: bool = True, only: tuple[str, ...] = (),
+    task_seeds: str = "distinct",
 ) -> dict:  # fmt: skip
     """Every head of `heads`, the scripted expert and a random policy, on the same unseen seeds, step
-    budget and stop rule."""
+    budget and stop rule; task_seeds: `EvalConfig.task_seeds`."""
     from ervla.eval.cache import cache_path, cached
     from ervla.eval.config import EvalConfig
     from ervla.eval.metrics import phase_rates, wilson
@@ -272,7 +273,7 @@ def closed_loop(
 
     cfg = EvalConfig(tasks=target.tasks, episodes=episodes, seed=seed, layout_spread=target.layout_spread,
                      perturbations=perturbations, cameras=VIEWS, execute_steps=execute,
-                     num_envs=envs, progress=True)  # fmt: skip
+                     num_envs=envs, progress=True, task_seeds=task_seeds)  # fmt: skip
 
     def rate(records) -> dict:
         n, k = len(records), sum(x.success for x in records)
@@ -291,7 +292,8 @@ def closed_loop(
 
     # each head's result is cached beside the checkpoint, keyed by the head and every evaluation setting:
     # a rerun with another --flow-noise-scales evaluates only the new heads
-    setting = {k: v for k, v in asdict(cfg).items() if k != "progress"}
+    # keyed without task_seeds when it is "shared", so caches written before the field (all shared) still hit
+    setting = {k: v for k, v in asdict(cfg).items() if k != "progress" and (k, v) != ("task_seeds", "shared")}
     out = {}
     table = heads(noise_scales)
     if target.shuffled_control:
@@ -377,7 +379,7 @@ def draw(out: Path) -> Path:
 
 
 def main() -> None:
-    from ervla.eval.seeds import EVAL_SEED_RANGE, folder_eval_seed
+    from ervla.eval.seeds import EVAL_SEED_RANGE, folder_eval_seed, folder_task_seeds
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--target", choices=sorted(TARGETS), default="fixed")
@@ -394,6 +396,14 @@ def main() -> None:
         type=int,
         help=f"first episode seed of the closed loop (default: drawn once per work folder from "
         f"[{EVAL_SEED_RANGE[0]:,}, {EVAL_SEED_RANGE[1]:,}) and recorded in <out>/eval_seed.json)",
+    )
+    p.add_argument(
+        "--task-seeds",
+        choices=("distinct", "shared"),
+        help="how the tasks share the seeds out: distinct (a range per task, its own layouts) or shared "
+        "(every task seed + j: one seed placed the target alike in every task, the protocol before "
+        "2026-12-25); "
+        "default: the work folder's record (shared for a folder recorded before the field)",
     )
     p.add_argument(
         "--curve",
@@ -474,6 +484,7 @@ def main() -> None:
     n_tasks = len(EvalConfig(tasks=tasks).task_specs())
     per_task = args.eval_episodes or -(-MIN_EVAL_EPISODES // n_tasks)
     seed0 = folder_eval_seed(out, args.eval_seed)  # drawn once per work folder, recorded
+    task_seeds = args.task_seeds or folder_task_seeds(out)
     if args.curve == 1 or args.curve < 0:
         p.error(f"--curve {args.curve}: give 0 (final checkpoint only) or a count >= 2")
     ensure_backbone(out / "tiny-backbone", tiny)
@@ -491,7 +502,8 @@ def main() -> None:
         overrides += [f"checkpoint.every={every}", f"checkpoint.keep_last={args.curve + 1}"]
     ckpt, wall = train(c_train, out / "train", out / "tiny-backbone", n_steps, overrides, vqa, probe_s)
     ol = {name: open_loop(ckpt, c_held, c_train, h) for name, h in heads(scales).items()}
-    cl = {p: closed_loop(ckpt, target, per_task, args.execute, p, args.num_envs, scales, seed0)
+    cl = {p: closed_loop(ckpt, target, per_task, args.execute, p, args.num_envs, scales, seed0,
+                         task_seeds=task_seeds)
           for p in target.evals}  # fmt: skip
     if args.axes:
         from ervla.envs.tabletop.perturb import AXES
@@ -499,7 +511,7 @@ def main() -> None:
         for axis in AXES:
             cl[f"{axis}={AXIS_STRENGTH:g}"] = closed_loop(
                 ckpt, target, per_task, args.execute, f"{axis}={AXIS_STRENGTH:g}", args.num_envs, (),
-                seed0, references=True, only=("choice head",))  # fmt: skip
+                seed0, references=True, only=("choice head",), task_seeds=task_seeds)  # fmt: skip
     curve = {}
     if args.curve:
         from ervla.train.checkpoint import list_checkpoints
@@ -507,11 +519,13 @@ def main() -> None:
         for c in list_checkpoints(out / "train")[:-1]:  # the last one is the final checkpoint above
             curve[c.name] = closed_loop(c, target, per_task, args.execute, target.evals[0], args.num_envs,
                                         (0.0,), seed0, references=False,
-                                        only=("choice head", "flow, noise 0"))  # fmt: skip
+                                        only=("choice head", "flow, noise 0"),
+                                        task_seeds=task_seeds)  # fmt: skip
     report = {"target": args.target, **asdict(target), "demonstrations": n_demo,
               "steps": n_steps, "train_wall_min": wall / 60, "probe_min": probe_s / 60, "cores": cores,
               "checkpoint": str(ckpt), "tiny": args.tiny,
-              "overrides": overrides, "eval_seed": seed0, "eval_episodes_per_task": per_task,
+              "overrides": overrides, "eval_seed": seed0, "task_seeds": task_seeds,
+              "eval_episodes_per_task": per_task,
               "closed_loop": cl, "curve": curve, "open_loop": ol}  # fmt: skip
     from ervla.eval.protocol import protocol_line
     from ervla.io_utils import atomic_write_json
@@ -527,7 +541,7 @@ def main() -> None:
         )
         + f"; DART {target.action_noise * 1000:g} mm, "
         f"start jitter {target.init_jitter:g}; eval seeds from {seed0} ({per_task} per task x {n_tasks} "
-        f"task(s)), execute {args.execute}, "
+        f"task(s), {task_seeds} across tasks), execute {args.execute}, "
         f"{args.num_envs} envs in lockstep"
         + (f"; scene VQA {target.vqa_scenes}, weight {target.vqa_weight:g}" if target.vqa_scenes else "")
         + (f"; overrides {' '.join(overrides)}" if overrides else "")

@@ -10,10 +10,17 @@ from pathlib import Path
 
 
 def add_rollout_args(p: argparse.ArgumentParser) -> None:
-    """--checkpoint, --episodes, --seed, --head, --noise-scale, --execute, --out."""
+    """--checkpoint, --episodes, --seed, --task-seeds, --head, --noise-scale, --execute, --out."""
     p.add_argument("--checkpoint", type=Path, required=True, help="a policy or training checkpoint folder")
     p.add_argument("--episodes", type=int, default=6, help="episodes per task")
     p.add_argument("--seed", type=int, default=None, help="first episode seed (default: drawn, recorded)")
+    p.add_argument(
+        "--task-seeds",
+        choices=("distinct", "shared"),
+        default="distinct",
+        help="distinct: task k runs seeds seed + k * episodes + j (layouts of its own); shared: every task "
+        "seed + j (the protocol before 2026-12-25: one seed placed the target alike in every task)",
+    )
     p.add_argument("--head", choices=("flow", "choice"), default="flow")
     p.add_argument("--noise-scale", type=float, default=0.0)
     p.add_argument("--execute", type=int, default=4, help="actions executed per chunk")

@@ -86,24 +86,32 @@ class Settings:
     num_envs: int  # episodes in lockstep
     noise_scale: float  # the DiT's flow noise
     eval_seed: int | None  # first episode seed (the --out folder's); None = the studies' former fixed 100,000
+    task_seeds: str = "distinct"  # how the tasks share the seeds out (`EvalConfig.task_seeds`; the folder's)
 
 
 def settings(
-    family: str, execute: int, num_envs: int, noise: float, eval_seed: int | None = None
+    family: str,
+    execute: int,
+    num_envs: int,
+    noise: float,
+    eval_seed: int | None = None,
+    task_seeds: str = "distinct",
 ) -> dict[str, tuple[Settings, str]]:
     """Setting name -> (what to evaluate, instructions "own" / "shuffled"); every setting starts its episodes
-    at `eval_seed`, so all of them, and every row and arm, share one drawn range."""
+    at `eval_seed` and shares them out across tasks by `task_seeds`, so all of them, and every row and arm,
+    share one drawn range."""
     trained = f"{family}/basic,{family}/distractors"
     semantic = f"{family}/semantic"
+
+    def at(tasks: str, perturbations: str = "") -> Settings:
+        return Settings(tasks, 1.0, execute, perturbations, num_envs, noise, eval_seed, task_seeds)
+
     return {
-        "trained": (Settings(trained, 1.0, execute, "", num_envs, noise, eval_seed), "own"),
-        "paraphrased": (Settings(trained, 1.0, execute, "language=1", num_envs, noise, eval_seed), "own"),
-        "semantic": (Settings(semantic, 1.0, execute, "", num_envs, noise, eval_seed), "own"),
-        "long horizon": (
-            Settings(f"{family}/long_horizon", 1.0, execute, "", num_envs, noise, eval_seed),
-            "own",
-        ),
-        "semantic, shuffled": (Settings(semantic, 1.0, execute, "", num_envs, noise, eval_seed), "shuffled"),
+        "trained": (at(trained), "own"),
+        "paraphrased": (at(trained, "language=1"), "own"),
+        "semantic": (at(semantic), "own"),
+        "long horizon": (at(f"{family}/long_horizon"), "own"),
+        "semantic, shuffled": (at(semantic), "shuffled"),
     }
 
 
@@ -211,7 +219,7 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     from ervla.eval.cache import cache_key
     from ervla.eval.metrics import wilson
-    from ervla.eval.seeds import folder_eval_seed
+    from ervla.eval.seeds import folder_eval_seed, folder_task_seeds
     from ervla.experiments.stages import build_sim_corpus, evaluate_checkpoint
     from ervla.io_utils import atomic_write_json
     from ervla.train.config import ABLATIONS
@@ -263,7 +271,8 @@ def main() -> None:
     tiers = f"{args.family}/basic,{args.family}/distractors"
     corpus = build_sim_corpus(args.out / "train_data", tiers, 1.0, demos, 0, None, workers=1)
     seed0 = folder_eval_seed(args.out, args.eval_seed, legacy_if_evaluated=True)
-    every = settings(args.family, args.execute, args.num_envs, args.noise_scale, seed0)
+    task_seeds = folder_task_seeds(args.out)  # a folder evaluated before the field keeps "shared"
+    every = settings(args.family, args.execute, args.num_envs, args.noise_scale, seed0, task_seeds)
     evals = {name: every[name] for name in chosen}
     # (row, arm, setting) -> per seed, per episode: success, and "the target was picked up at some step"
     # (every pick subtask of the task reached: a policy that goes for the named object, whether or not it
@@ -326,10 +335,11 @@ def main() -> None:
     report: dict = {"vlm": str(args.vlm), "family": args.family, "steps": steps, "demos": demos,
                     "episodes_per_task": episodes, "head": args.head, "noise_scale": args.noise_scale,
                     "readout": args.readout, "seeds": seeds, "modes": modes, "eval_seed": seed0,
+                    "task_seeds": task_seeds,
                     "overrides": list(args.set), "vqa_weight": args.vqa_weight, "arms": list(backbones),
                     "rows": {}}  # fmt: skip
     print(f"\nOn unseen seeds after {steps} learn-cpu steps on {tiers} ({demos} demos), {args.head} head, "
-          f"seeds {seeds}, episodes from seed {seed0:,}:")  # fmt: skip
+          f"seeds {seeds}, episodes from seed {seed0:,} ({task_seeds} across tasks):")  # fmt: skip
     for title, metric, key in (("SR", runs, "success_rate"), ("target picked up", picks, "target_picked")):
         print(f"  {title}:\n  {'row':<20} {'backbone':<10} " + " ".join(f"{s:>20}" for s in columns))
         for row in rows:

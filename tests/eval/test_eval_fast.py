@@ -175,8 +175,9 @@ def test_references_share_tasks_seeds_and_budget():
     refs = evaluate_references(cfg)
     assert set(refs) == {"expert", "random"}
     for res in refs.values():
+        # each task its own seed range (task_seeds "distinct"): task k runs 5 + 2k, 6 + 2k
         assert [(r.task_id, r.seed, r.budget) for r in res.records] == [
-            (t, s, 60) for t in TWO.split(",") for s in (5, 6)
+            (t, s + 2 * k, 60) for k, t in enumerate(TWO.split(",")) for s in (5, 6)
         ]
     assert refs["random"].summary()["overall"]["success_rate"] == 0.0
     a, b = evaluate(RandomPolicy, refs["random"].config), evaluate(RandomPolicy, refs["random"].config)

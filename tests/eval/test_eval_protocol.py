@@ -22,7 +22,12 @@ def test_the_standard_has_no_deviations_and_each_departure_is_named():
     cfg = EvalConfig(tasks="all", episodes=10, seed=0, layout_spread=1.0)
     rec = protocol_record(cfg, PAPER, None)
     assert rec["standard"] and rec["deviations"] == [] and rec["task_count"] == 40
-    assert rec["tiers"] == ["basic", "distractors", "semantic", "long_horizon"] and rec["seeds"] == "0-9"
+    assert rec["tiers"] == ["basic", "distractors", "semantic", "long_horizon"]
+    assert rec["seeds"] == "0-399 (10 per task)" and rec["task_seeds"] == "distinct"
+    shared = protocol_record(replace(cfg, task_seeds="shared"), PAPER, None)
+    assert shared["seeds"] == "0-9" and shared["deviations"] == [
+        "shared episode seeds across tasks (standard distinct: a range per task)"
+    ]
     assert rec["post_processing"] == "the paper's: neither snapping nor clipping"
     assert protocol_line(rec).startswith("protocol: standard (tabletop: 40 tasks, 10 episodes per task")
     dev = TabletopProtocol(

@@ -36,7 +36,8 @@ def test_expert_succeeds(expert_result):
     assert [r.task_id for r in recs] == TASKS.split(",")
     assert all(r.success and r.progress == 1.0 for r in recs)
     assert [r.family for r in recs] == ["drawer", "clearing"] and {r.tier for r in recs} == {"basic"}
-    assert all(r.seed == 3 and r.perturbations == "none" and r.steps > 0 for r in recs)
+    # a seed range per task: task k's episode 0 is seed 3 + k
+    assert [r.seed for r in recs] == [3, 4] and all(r.perturbations == "none" and r.steps > 0 for r in recs)
     s = expert_result.summary()["overall"]
     assert s["success_rate"] == 1.0 and s["progress_score"] == 1.0
 

@@ -42,7 +42,10 @@ class EvalArgs:
     # --perturbations "none;camera=1"; the total is logged first; None = 10 on the tabletop, 50 on LIBERO,
     # 1 on LIBERO-Plus (each benchmark's standard)
     episodes: int | None = None
-    seed: int = 0  # episode j uses seed + j
+    seed: int = 0  # first episode seed
+    # tabletop: "distinct" = task k runs seeds seed + k * episodes + j (a layout range per task); "shared" =
+    # every task seed + j, the protocol before 2026-12-25 (one seed placed the target alike in every task)
+    task_seeds: Literal["distinct", "shared"] = "distinct"
     perturbations: str = ""  # e.g. "camera=0.5,lighting=1"; sweep settings joined by ";" ("none;camera=1")
     max_steps: str = ""  # "" = the env's budget; "400"; or per tier "basic=300,long_horizon=900"
     # broker/async/rtc: actions per chunk; ensemble: query period; None: the default (the whole chunk on the

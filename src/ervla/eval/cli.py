@@ -78,6 +78,7 @@ def _run_eval(args: EvalArgs) -> int:
         tasks=args.tasks,
         episodes=args.episodes,
         seed=args.seed,
+        task_seeds=args.task_seeds,
         perturbations=args.perturbations,
         max_steps=max_steps,
         execute_steps=args.execute_steps,

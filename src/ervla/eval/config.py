@@ -13,6 +13,7 @@ from typing import Any
 from ervla.policy.protocol import PolicyLike
 from ervla_client.executor import EXEC_MODES  # the chunk execution modes, defined once with them
 
+TASK_SEED_MODES = ("distinct", "shared")  # `EvalConfig.task_seeds`: a seed range per task, or one for all
 INSTRUCTION_MODES = ("own", "shuffled")  # `EvalConfig.instructions`: the task's own, or the shuffled control
 STOP_REASONS = ("success", "budget", "stalled")  # `EpisodeRecord.stop`: why an episode ended
 
@@ -57,7 +58,12 @@ class EvalConfig:
 
     tasks: str = "all"  # "all", a family, "<family>/<tier>", a task id, or several joined by ","
     episodes: int = 1  # episodes per task (and per perturbation setting)
-    seed: int = 0  # episode j uses episode seed `seed + j`
+    seed: int = 0  # first episode seed (`task_seeds` says how the tasks share them out)
+    # "distinct": task k of the evaluated set (in report order) runs episode seeds seed + k * episodes + j,
+    # so each task has layouts of its own. "shared" (the protocol before 2026-12-25): every task runs
+    # seed + j; an episode seed places the target at the same spot and heading in every task (the layout is
+    # drawn from the seed alone), so 5 tasks x 6 seeds were 6 layouts and intervals over tasks too narrow
+    task_seeds: str = "distinct"
     perturbations: str = ""  # "" = none; "camera=0.5,lighting=1"; settings joined by ";" sweep them
     max_steps: int | Mapping[str, int] | None = None  # None = the env's budget; or {tier: steps}
     execute_steps: int | None = None  # actions executed per chunk before re-querying; None = whole chunk
@@ -103,6 +109,10 @@ class EvalConfig:
             raise ValueError(f"--latency-ms {self.latency_ms}: use a delay in ms from 0 to 60000 (0 = none)")
         if self.num_envs < 1:
             raise ValueError(f"num_envs={self.num_envs}; run at least 1 environment")
+        if self.task_seeds not in TASK_SEED_MODES:
+            raise ValueError(
+                f"task_seeds={self.task_seeds!r} unknown; choose from {', '.join(TASK_SEED_MODES)}"
+            )
         if self.instructions not in INSTRUCTION_MODES:
             raise ValueError(
                 f"instructions={self.instructions!r} unknown; choose from {', '.join(INSTRUCTION_MODES)}"
@@ -150,13 +160,18 @@ class EvalConfig:
             raise ValueError(f"tasks={self.tasks!r} selects no tasks")
         return tuple(seen.values())
 
+    def episode_seed(self, task_index: int, j: int) -> int:
+        """The episode seed of episode j of the task_index-th evaluated task (`task_seeds`); every
+        perturbation setting runs the same seeds, so settings stay paired."""
+        return task_episode_seed(self.seed, self.episodes, self.task_seeds, task_index, j)
+
     def jobs(self) -> list[tuple[str, Any, int]]:
         """Every episode in report order: (perturbation setting text, task spec, episode seed)."""
         specs = self.task_specs()
         return [
-            (s, spec, self.seed + j)
+            (s, spec, self.episode_seed(k, j))
             for s in parse_perturbation_settings(self.perturbations)
-            for spec in specs
+            for k, spec in enumerate(specs)
             for j in range(self.episodes)
         ]
 
@@ -167,6 +182,15 @@ class EvalConfig:
         d["image_size"] = list(self.image_size)
         d["cameras"] = list(self.cameras) if self.cameras is not None else None
         return d
+
+
+def task_episode_seed(seed: int, episodes: int, task_seeds: str, task_index: int, j: int) -> int:
+    """Episode j of the task_index-th task of an evaluation from `seed` with `episodes` per task:
+    seed + task_index * episodes + j ("distinct": consecutive blocks, never overlapping), or seed + j for
+    every task ("shared")."""
+    if task_seeds not in TASK_SEED_MODES:
+        raise ValueError(f"task_seeds={task_seeds!r} unknown; choose from {', '.join(TASK_SEED_MODES)}")
+    return seed + j + (task_index * episodes if task_seeds == "distinct" else 0)
 
 
 COT_KEPT, COT_CHARS = 8, 500  # an episode record keeps this many distinct CoT texts, each cut to this length

@@ -39,7 +39,10 @@ class TabletopProtocol:
 
     tasks: str = "all"  # task selector; the standard: every task (2 families x 4 tiers x 5 tasks)
     episodes: int = 10  # episodes per task and perturbation setting
-    seed: int = 0  # first episode seed: episode j of every task uses seed + j
+    seed: int = 0  # first episode seed
+    # how the tasks share the seeds out (`EvalConfig.task_seeds`): "distinct" blocks of `episodes` per task;
+    # "shared" = every task seed + j (one layout per seed for all tasks; records before the field)
+    task_seeds: str = "distinct"
     perturbations: str = ""  # "" = none; settings of a sweep joined by ";"
     layout_spread: float = 1.0  # object placement: 1 randomized layouts, 0 one fixed layout per task
     max_steps: Any = None  # step budget: None = the env's own per episode; an int or {tier: steps}
@@ -66,6 +69,10 @@ class TabletopProtocol:
             out.append(f"{self.episodes} episodes per task (standard {s.episodes})")
         if self.seed != s.seed:
             out.append(f"episode seeds from {self.seed} (standard from {s.seed})")
+        if self.task_seeds != s.task_seeds:
+            out.append(
+                f"{self.task_seeds} episode seeds across tasks (standard {s.task_seeds}: a range per task)"
+            )
         if self.perturbations:
             out.append(f"perturbations {self.perturbations} (standard: none)")
         if self.layout_spread != s.layout_spread:
@@ -226,6 +233,7 @@ def protocol_record(cfg: Any, acting: Mapping[str, Any] | None, checkpoint: Mapp
     policy = dict(acting) if acting is not None else dict.fromkeys(_POLICY_FIELDS)
     proto = TabletopProtocol(
         tasks=cfg.tasks, episodes=cfg.episodes, seed=cfg.seed, perturbations=cfg.perturbations,
+        task_seeds=getattr(cfg, "task_seeds", "shared"),
         layout_spread=float(cfg.layout_spread), max_steps=cfg.max_steps, stall_steps=cfg.stall_steps,
         image_size=tuple(cfg.image_size), execute_steps=cfg.execute_steps, executor=cfg.executor,
         latency_ms=float(cfg.latency_ms), instructions=cfg.instructions,
@@ -240,13 +248,20 @@ def protocol_record(cfg: Any, acting: Mapping[str, Any] | None, checkpoint: Mapp
         "model_type": policy.get("model_type"),
         "task_count": len(specs),
         "tiers": [t for t in TIERS if any(s.tier == t for s in specs.values())],
-        "seeds": f"{cfg.seed}-{cfg.seed + cfg.episodes - 1}",
+        "seeds": seed_range(cfg.seed, cfg.episodes, getattr(cfg, "task_seeds", "shared"), len(specs)),
         "checkpoint": ck.get("checkpoint"),
         "fingerprint": ck.get("fingerprint"),
         "post_processing": post_processing_source(acting, ck.get("saved")),
         "standard": not dev,
         "deviations": dev,
     }
+
+
+def seed_range(seed: int, episodes: int, task_seeds: str, tasks: int) -> str:
+    """The episode seeds an evaluation ran, in words: '100-109' (shared by every task) or '100-149'
+    (distinct: a block of `episodes` per task)."""
+    last = seed + episodes * (tasks if task_seeds == "distinct" else 1) - 1
+    return f"{seed}-{last}" + (f" ({episodes} per task)" if task_seeds == "distinct" and tasks > 1 else "")
 
 
 _POLICY_FIELDS = ("head", "mode", "noise_scale", "euler_steps", "snap_binary", "clip_actions")

@@ -31,9 +31,10 @@ loop; the references (expert, random) always act undelayed with the broker.
 Cameras: `cameras` names the views the policy receives; only those are rendered, unless videos are asked
 for (then every camera is rendered for the video and the policy still sees only its own).
 
-Determinism: episode j of every task and every perturbation setting uses episode seed `cfg.seed + j`, so the
-same config gives the same records (for a deterministic policy), and settings are paired: a perturbed
-episode shows the same objects and layout as its unperturbed twin (perturbation streams are independent).
+Determinism: episode j of task k uses episode seed `cfg.episode_seed(k, j)` (`EvalConfig.task_seeds`: a
+range of its own per task by default) in every perturbation setting, so the same config gives the same
+records (for a deterministic policy), and settings are paired: a perturbed episode shows the same objects and
+layout as its unperturbed twin (perturbation streams are independent).
 """
 
 from __future__ import annotations

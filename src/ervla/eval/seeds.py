@@ -5,6 +5,10 @@ A recipe tuned on one fixed range of evaluation seeds overstates its rate: one c
 --out, a benchmark's run folder) draws the first episode seed of its closed-loop evaluations from the OS's
 entropy at its first evaluation and records it in `<folder>/eval_seed.json`; every row, arm and seed of that
 folder then shares those episodes (comparisons between them stay paired), and a rerun reads the same range.
+
+The record also says how the folder's tasks share those seeds out (`EvalConfig.task_seeds`): a folder recorded
+from 2026-12-25 on runs "distinct" seeds per task; one recorded before keeps "shared", the protocol its
+cached evaluations were made with (`folder_task_seeds`).
 """
 
 from __future__ import annotations
@@ -48,15 +52,33 @@ def folder_eval_seed(folder: Path, given: int | None = None, legacy_if_evaluated
         return seed
     if legacy_if_evaluated and has_cached_evaluations(folder):
         seed, how = LEGACY_EVAL_SEED, {"legacy": "evaluated before seeds were drawn per folder"}
+        how["task_seeds"] = "shared"  # as those evaluations ran
     else:
         lo, hi = EVAL_SEED_RANGE
         seed, how = (
             int.from_bytes(os.urandom(8), "little") % (hi - lo) + lo,
-            {"drawn_from": list(EVAL_SEED_RANGE)},
+            {"drawn_from": list(EVAL_SEED_RANGE), "task_seeds": "distinct"},
         )
     Path(folder).mkdir(parents=True, exist_ok=True)
     atomic_write_json(rec, {"seed": seed, **how}, indent=None)
     return seed
+
+
+def folder_task_seeds(folder: Path) -> str:
+    """How `folder`'s evaluations share their seeds out across tasks (`EvalConfig.task_seeds`): its record's
+    "task_seeds"; "shared" for a record written before the field (its evaluations ran that way); "distinct"
+    for a folder with no record yet (a new one)."""
+    rec = Path(folder) / RECORD
+    if not rec.is_file():
+        return "distinct"
+    from ervla.eval.config import TASK_SEED_MODES
+
+    mode = json.loads(rec.read_text()).get("task_seeds", "shared")
+    if mode not in TASK_SEED_MODES:
+        raise ValueError(
+            f"{rec}: task_seeds {mode!r} is not one of {TASK_SEED_MODES}; fix or delete the record"
+        )
+    return mode
 
 
 def has_cached_evaluations(folder: Path) -> bool:

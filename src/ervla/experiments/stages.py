@@ -33,6 +33,12 @@ class EvalSettings(Protocol):
     eval_seed: int | None
 
 
+def task_seeds_of(args: EvalSettings) -> str:
+    """A study evaluation's `EvalConfig.task_seeds`: the settings' own `task_seeds` (semantic.py's, from its
+    folder record), else "shared", the protocol every study used before the field (their caches still hit)."""
+    return getattr(args, "task_seeds", "shared")
+
+
 def build_sim_corpus(
     out: Path,
     tasks: str,
@@ -106,6 +112,8 @@ def evaluate_checkpoint(
         setting["head"] = head
     if instructions != "own":
         setting["instructions"] = instructions
+    if task_seeds_of(args) != "shared":
+        setting["task_seeds"] = task_seeds_of(args)
     if post != {"snap_binary": True, "clip_actions": True}:  # what every study evaluation used to act with
         setting["post_processing"] = post
     cache = cache_path(ckpt.parent.parent, mode, setting)
@@ -163,7 +171,7 @@ def study_eval_config(
                       layout_spread=args.layout_spread, max_steps=max_steps,
                       execute_steps=execute_steps_of(args), perturbations=args.perturbations,
                       num_envs=args.num_envs, cameras=cameras, progress=False,
-                      instructions=instructions)  # fmt: skip
+                      instructions=instructions, task_seeds=task_seeds_of(args))  # fmt: skip
 
 
 def _saved_post_processing(ckpt: Path) -> dict:
