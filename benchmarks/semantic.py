@@ -279,6 +279,10 @@ def main() -> None:
     # then places it; a wrong object picked does not count)
     runs: dict[tuple[str, str, str], list[list[bool]]] = {}
     picks: dict[tuple[str, str, str], list[list[bool]]] = {}
+    # (row, arm, setting) -> per seed, per episode: its episode seed, the layout's label. Under shared task
+    # seeds (a folder evaluated before 2026-12-25) one seed is one layout for every task: the differences
+    # resample those clusters together (`sr_difference`)
+    layouts: dict[tuple[str, str, str], list[list[int]]] = {}
     named: dict[tuple[str, str, str], list[bool]] = {}  # (row, arm, cot column) -> "the CoT names the target"
     wrote: dict[tuple[str, str, str], list[int]] = {}  # (row, arm, cot column) -> [episodes with a CoT, all]
     kept: dict[tuple[str, str], list[dict]] = {}  # (row, arm) -> per seed, knowledge() after action training
@@ -314,6 +318,7 @@ def main() -> None:
                             continue
                         col = column(name, mode)
                         runs.setdefault((row, arm, col), []).append([bool(r["success"]) for r in recs])
+                        layouts.setdefault((row, arm, col), []).append([int(r["seed"]) for r in recs])
                         picks.setdefault((row, arm, col), []).append([target_picked(r) for r in recs])
                         said = [x for x in map(cot_names_target, recs) if x is not None]
                         if mode != "no_cot":
@@ -321,7 +326,7 @@ def main() -> None:
                             n_wrote = sum(bool(r.get("cot")) for r in recs)  # an empty CoT acts /no_cot
                             w = wrote.setdefault((row, arm, col), [0, 0])
                             w[0], w[1] = w[0] + n_wrote, w[1] + len(recs)
-    versus: tuple[dict, dict, dict] = ({}, {}, {})
+    versus: tuple[dict, dict, dict, dict] = ({}, {}, {}, {})
     if args.versus_set is not None:
         base_set = [o for o in args.versus_set if o != "none"]
         folders = {
@@ -340,6 +345,9 @@ def main() -> None:
                     "rows": {}}  # fmt: skip
     print(f"\nOn unseen seeds after {steps} learn-cpu steps on {tiers} ({demos} demos), {args.head} head, "
           f"seeds {seeds}, episodes from seed {seed0:,} ({task_seeds} across tasks):")  # fmt: skip
+    if task_seeds == "shared":  # the intervals below: Wilson per cell counts episodes; differences do not
+        print(f"  (shared task seeds: a setting's {episodes} episodes per task are {episodes} layouts; the "
+              "cells' Wilson intervals count every episode, the differences resample layouts)")  # fmt: skip
     for title, metric, key in (("SR", runs, "success_rate"), ("target picked up", picks, "target_picked")):
         print(f"  {title}:\n  {'row':<20} {'backbone':<10} " + " ".join(f"{s:>20}" for s in columns))
         for row in rows:
@@ -381,21 +389,21 @@ def main() -> None:
                     for name, field in pairs:
                         show_difference(f"{label}: {name}, knowledge - random", metric,
                                         (row, "knowledge", name), (row, "random", name), cell,
-                                        f"{row}/knowledge", f"{field}_{key}{tag}")  # fmt: skip
+                                        f"{row}/knowledge", f"{field}_{key}{tag}", layouts)  # fmt: skip
                 for arm in backbones:
                     show_difference(f"{label}: {arm}, {sem} - shuffled control", metric, (row, arm, sem),
                                     (row, arm, column("semantic, shuffled", mode)), cell, f"{row}/{arm}",
-                                    f"semantic_vs_shuffled_{key}{tag}")  # fmt: skip
+                                    f"semantic_vs_shuffled_{key}{tag}", layouts)  # fmt: skip
             if "cot" in modes and "no_cot" in modes:  # the paper's CoT claim on the same checkpoints
                 for arm in backbones:
                     for name in ("semantic", "long horizon", "trained"):
                         show_difference(f"{label}: {arm}, {name}, cot - no_cot", metric,
                                         (row, arm, column(name, "cot")), (row, arm, name), cell,
-                                        f"{row}/{arm}", f"cot_vs_no_cot_{name}_{key}")  # fmt: skip
-    print_row_differences(rows, list(backbones), runs, kept, report, columns)
+                                        f"{row}/{arm}", f"cot_vs_no_cot_{name}_{key}", layouts)  # fmt: skip
+    print_row_differences(rows, list(backbones), runs, kept, report, columns, layouts)
     if args.versus_set is not None:
         cols = [(column(name, mode), name) for name in chosen for mode in modes]
-        print_versus(rows, list(backbones), runs, kept, *versus, args.versus_set, report, cols)
+        print_versus(rows, list(backbones), runs, kept, *versus, args.versus_set, report, cols, layouts)
     report["cost"] = print_cost(trained)
     name = "semantic" + extra + ("" if len(backbones) == 2 else f"-{arms[0]}")
     atomic_write_json(args.out / f"{name}.json", report)
@@ -481,16 +489,35 @@ def print_retention(
             }
 
 
-def show_difference(label: str, metric: dict, a: tuple, b: tuple, rows: dict, row: str, field: str) -> None:
+def show_difference(
+    label: str,
+    metric: dict,
+    a: tuple,
+    b: tuple,
+    rows: dict,
+    row: str,
+    field: str,
+    layouts: dict | None = None,
+) -> None:
     """Print metric[a] - metric[b] with its two-stage bootstrap interval and keep it in rows[row][field];
-    nothing where a side was not evaluated (--cached-only)."""
-    from ervla.eval.metrics import sr_difference
-
+    nothing where a side was not evaluated (--cached-only). layouts: `difference`'s."""
     if a not in metric or b not in metric:
         return
-    d = sr_difference(metric[a], metric[b])
+    d = difference(metric, a, metric, b, layouts or {})
     print(f"{label}: {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")
     rows.setdefault(row, {})[field] = list(d)
+
+
+def difference(
+    metric_a: dict, a: tuple, metric_b: dict, b: tuple, layouts_a: dict, layouts_b: dict | None = None
+) -> tuple[float, float, float]:
+    """metric_a[a] - metric_b[b] (per seed, per episode) with `sr_difference`'s interval, each side's episodes
+    clustered by their layout label where `layouts_a` / `layouts_b` (default: layouts_a) hold one for the
+    key: episodes of one episode seed are one cluster (distinct task seeds make every episode its own)."""
+    from ervla.eval.metrics import sr_difference
+
+    layouts_b = layouts_a if layouts_b is None else layouts_b
+    return sr_difference(metric_a[a], metric_b[b], clusters_a=layouts_a.get(a), clusters_b=layouts_b.get(b))
 
 
 def check_cot_trained(ckpt: Path) -> None:
@@ -536,16 +563,18 @@ def run_overrides(row_switches: tuple[str, ...], readout: bool, seed: int, sets:
 def load_versus(
     folders: dict, table: dict, backbones: dict, base_set: list[str], args, corpus, steps: int, evals: dict,
     episodes: int, max_steps: int | None
-) -> tuple[dict, dict, dict]:  # fmt: skip
+) -> tuple[dict, dict, dict, dict]:  # fmt: skip
     """The --versus-set table's cached runs: per (row, arm, setting) and seed, the no_cot episodes' success;
     per (row, arm) and seed, the retention after training; per row, whether this table trained with CoT and
-    that one without. folders: (row, arm, seed) -> [this run folder, the baseline's]. Nothing is trained
-    or evaluated: a seed or setting the baseline never made is left out."""
+    that one without; per (row, arm, setting) and seed, the episodes' seeds (their layouts, `difference`).
+    folders: (row, arm, seed) -> [this run folder, the baseline's]. Nothing is trained or evaluated: a seed
+    or setting the baseline never made is left out."""
     from ervla.experiments.stages import evaluate_checkpoint
     from ervla.vlm.retention import knowledge
     from learning import train
 
     runs: dict[tuple[str, str, str], list[list[bool]]] = {}
+    layouts: dict[tuple[str, str, str], list[list[int]]] = {}
     kept: dict[tuple[str, str], list[dict]] = {}
     cot: dict[str, bool] = {}
     for (row, arm, seed), (mine, base) in folders.items():
@@ -561,7 +590,8 @@ def load_versus(
             recs = evaluate_checkpoint(st, ckpt, "no_cot", episodes, max_steps, args.head, instr, True)
             if recs is not None:
                 runs.setdefault((row, arm, name), []).append([bool(r["success"]) for r in recs])
-    return runs, kept, cot
+                layouts.setdefault((row, arm, name), []).append([int(r["seed"]) for r in recs])
+    return runs, kept, cot, layouts
 
 
 def trained_with_cot(train_dir: Path) -> bool:
@@ -580,9 +610,11 @@ def print_versus(
     versus: dict[tuple[str, str, str], list[list[bool]]],
     versus_kept: dict[tuple[str, str], list[dict]],
     versus_cot: dict[str, bool],
+    versus_layouts: dict[tuple[str, str, str], list[list[int]]],
     versus_set: list[str],
     report: dict,
     cols: list[tuple[str, str]],
+    layouts: dict[tuple[str, str, str], list[list[int]]] | None = None,
 ) -> None:
     """This table's row - the same row of the --versus-set table (its no_cot mode), per column of this table
     (cols: (column, its setting); a [cot] column is this table's test-time CoT against the baseline acting
@@ -600,7 +632,9 @@ def print_versus(
             cells = []
             for col, name in cols:
                 if (row, arm, col) in runs and (row, arm, name) in versus:
-                    d = sr_difference(runs[(row, arm, col)], versus[(row, arm, name)])
+                    d = difference(
+                        runs, (row, arm, col), versus, (row, arm, name), layouts or {}, versus_layouts
+                    )
                     out[col] = list(d)
                     cells.append(f"{col} {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")
             if (row, arm) in kept and (row, arm) in versus_kept:
@@ -635,6 +669,7 @@ def print_row_differences(
     kept: dict[tuple[str, str], list[dict]],
     report: dict,
     columns: tuple[str, ...] | list[str] = SETTINGS,
+    layouts: dict[tuple[str, str, str], list[list[int]]] | None = None,
 ) -> None:
     """For each of ROW_PAIRS whose rows both ran: SR(a) - SR(b) per setting and held-out VQA accuracy after
     action training (a - b) per split, each with a two-stage bootstrap interval (training seeds, then
@@ -656,7 +691,7 @@ def print_row_differences(
             for name in columns:
                 if (a, arm, name) not in runs or (b, arm, name) not in runs:  # --cached-only: not evaluated
                     continue
-                d = sr_difference(runs[(a, arm, name)], runs[(b, arm, name)])
+                d = difference(runs, (a, arm, name), runs, (b, arm, name), layouts or {})
                 out[name] = list(d)
                 cells.append(f"{name} {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")
             if (a, arm) in kept and (b, arm) in kept:

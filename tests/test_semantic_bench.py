@@ -194,7 +194,7 @@ def test_this_table_against_a_baseline_table_per_column_with_the_papers_no_cot_d
     report: dict = {}
     cols = [("semantic", "semantic"), ("semantic [cot]", "semantic"), ("trained", "trained")]
     semantic.print_versus(
-        ["full"], ["knowledge"], runs, {}, versus, {}, {"full": True}, ["none"], report, cols
+        ["full"], ["knowledge"], runs, {}, versus, {}, {"full": True}, {}, ["none"], report, cols
     )
     out = capsys.readouterr().out
     paper = semantic.paper_delta("full", "no-cot")
@@ -234,3 +234,27 @@ def test_vqa_co_training_needs_the_pretraining_split(tmp_path, monkeypatch, caps
     assert exc.value.code == 2
     assert "corpora/train holds no vqa.json" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_row_differences_resample_shared_layouts_together(capsys):
+    """Episodes of a shared-seed evaluation (one seed = one layout for every task) are clustered by seed: the
+    same successes give a wider interval than when each episode is its own layout."""
+    win = [[j % 2 == 0 for j in range(6) for _ in range(5)]]  # 30 episodes: 5 tasks on 6 layouts
+    runs = {("full", "knowledge", "semantic"): win, ("no-cot", "knowledge", "semantic"): [[False] * 30]}
+    shared = {k: [[j for j in range(6) for _ in range(5)]] for k in runs}
+    own = {k: [list(range(30))] for k in runs}
+    widths = []
+    for layouts in (own, shared):
+        report: dict = {}
+        semantic.print_row_differences(
+            ["full", "no-cot"], ["knowledge"], {}, {}, report, ["semantic"], layouts
+        )
+        assert report == {}  # no runs given: nothing printed or kept
+        semantic.print_row_differences(
+            ["full", "no-cot"], ["knowledge"], runs, {}, report, ["semantic"], layouts
+        )
+        d = report["row_differences"]["full-no-cot/knowledge"]["semantic"]
+        assert d[0] == pytest.approx(0.5)
+        widths.append(d[2] - d[1])
+    assert widths[1] > 1.8 * widths[0]
+    capsys.readouterr()

@@ -274,6 +274,24 @@ def test_sr_difference_widens_with_seed_to_seed_variation():
         sr_difference([], base)
 
 
+def test_sr_difference_resamples_clustered_episodes_together():
+    """Episodes that share a layout (shared episode seeds: 5 tasks on 6 layouts) are resampled as clusters:
+    the interval widens to what 6 independent layouts can say; one label per episode is the plain bootstrap,
+    to the digit."""
+    from ervla.eval.metrics import sr_difference
+
+    layouts = [[j for j in range(6) for _ in range(5)]]  # 30 episodes, 5 per layout
+    a = [[j % 2 == 0 for j in range(6) for _ in range(5)]]  # the layout decides: 3 of 6 layouts succeed
+    b = [[False] * 30]
+    plain = sr_difference(a, b)
+    clustered = sr_difference(a, b, clusters_a=layouts, clusters_b=layouts)
+    assert plain[0] == clustered[0] == pytest.approx(0.5)
+    assert clustered[2] - clustered[1] > 1.8 * (plain[2] - plain[1])  # ~sqrt(5) wider
+    assert sr_difference(a, b, clusters_a=[list(range(30))], clusters_b=[list(range(30))]) == plain
+    with pytest.raises(ValueError, match="clusters_a must give one label per episode"):
+        sr_difference(a, b, clusters_a=[[0] * 29])
+
+
 def test_rows_are_ranked_in_one_mode_not_each_in_its_best():
     """A row evaluated in more modes gets no extra chances: ranks read every row in no_cot."""
 

@@ -17,33 +17,57 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 
 def sr_difference(
-    a: list[list[bool]], b: list[list[bool]], n_boot: int = 4000, seed: int = 0
+    a: list[list[bool]],
+    b: list[list[bool]],
+    n_boot: int = 4000,
+    seed: int = 0,
+    clusters_a: list[list] | None = None,
+    clusters_b: list[list] | None = None,
 ) -> tuple[float, float, float]:
     """SR(a) - SR(b) with a 95% two-stage bootstrap interval: training seeds are resampled, then episodes
     within each seed, so seed-to-seed variation (runs of one recipe differ by more than their episodes'
     interval) widens the interval instead of hiding in pooled episodes. `a`, `b`: one list of episode
-    successes per training seed. -> (difference, low, high)."""
+    successes per training seed. clusters_a / clusters_b (same shape, any hashable label): episodes that
+    share a label are resampled together (a cluster bootstrap), e.g. the episode seed of an evaluation whose
+    tasks shared seeds (`EvalConfig.task_seeds="shared"`: one seed, one layout for every task), so
+    correlated episodes are not counted as independent. -> (difference, low, high)."""
     import numpy as np
 
-    for name, runs in (("a", a), ("b", b)):
+    for name, runs, clusters in (("a", a, clusters_a), ("b", b, clusters_b)):
         if not runs or any(len(r) == 0 for r in runs):
             raise ValueError(f"sr_difference: {name} needs >= 1 seed, each with >= 1 episode")
+        if clusters is not None and [len(c) for c in clusters] != [len(r) for r in runs]:
+            raise ValueError(
+                f"sr_difference: clusters_{name} must give one label per episode of {name} (per seed "
+                f"{[len(r) for r in runs]}, got {[len(c) for c in clusters]})"
+            )
     rng = np.random.default_rng(seed)
 
-    def boot(runs: list[list[bool]]) -> np.ndarray:
-        arrs = [np.asarray(r, float) for r in runs]
-        picks = rng.integers(0, len(arrs), (n_boot, len(arrs)))
+    def groups(run: list[bool], labels: list | None) -> tuple[np.ndarray, np.ndarray]:
+        """(successes, episodes) per cluster; without labels every episode is its own cluster."""
+        if labels is None:
+            return np.asarray(run, float), np.ones(len(run))
+        sums: dict = {}
+        for ok, lab in zip(run, labels, strict=True):
+            s = sums.setdefault(lab, [0.0, 0.0])
+            s[0], s[1] = s[0] + float(ok), s[1] + 1.0
+        return np.array([v[0] for v in sums.values()]), np.array([v[1] for v in sums.values()])
+
+    def boot(runs: list[list[bool]], clusters: list[list] | None) -> np.ndarray:
+        per_seed = [groups(r, None if clusters is None else clusters[j]) for j, r in enumerate(runs)]
+        picks = rng.integers(0, len(per_seed), (n_boot, len(per_seed)))
         out = np.zeros(n_boot)
-        for j, arr in enumerate(arrs):  # the episodes of seed j, resampled once per bootstrap draw
-            means = arr[rng.integers(0, len(arr), (n_boot, len(arr)))].mean(1)
+        for j, (ok, n) in enumerate(per_seed):  # the clusters of seed j, resampled once per bootstrap draw
+            idx = rng.integers(0, len(ok), (n_boot, len(ok)))
+            means = ok[idx].sum(1) / n[idx].sum(1)
             out += (picks == j).sum(1) * means
-        return out / len(arrs)
+        return out / len(per_seed)
 
     def mean(runs: list[list[bool]]) -> float:
         return float(np.mean([np.mean(r) for r in runs]))
 
     d = mean(a) - mean(b)
-    diffs = boot(a) - boot(b)
+    diffs = boot(a, clusters_a) - boot(b, clusters_b)
     return d, float(np.quantile(diffs, 0.025)), float(np.quantile(diffs, 0.975))
 
 
