@@ -165,6 +165,12 @@ def ensure_backbone(backbone: Path, tiny) -> None:
     atomic_write_json(record, want)
 
 
+# a run checkpoints every RESUME_EVERY steps, and a stopped one (a session's end, a crash) continues from its
+# last checkpoint: the trainer's exact resume gives the weights of one uninterrupted run (bitwise on CPU,
+# tests/train), so a run longer than a session is not lost
+RESUME_EVERY = 1000
+
+
 def _config(corpus: str, out: Path, backbone: Path, steps: int, overrides: list[str],
             vqa: tuple[str, float] | None):  # fmt: skip
     from ervla.train.config import CorpusEntry, get_train_preset
@@ -172,7 +178,8 @@ def _config(corpus: str, out: Path, backbone: Path, steps: int, overrides: list[
     cfg = get_train_preset(
         "learn-cpu",
         [f"model.backbone.model_id={backbone}", f"output_dir={out}", f"steps={steps}",
-         f"checkpoint.every={steps}", "val.every=0", "log.progress=false", *overrides],
+         f"checkpoint.every={min(steps, RESUME_EVERY)}", "checkpoint.keep_last=2", "val.every=0",
+         "log.progress=false", *overrides],
     )  # fmt: skip
     corpora = (CorpusEntry("learn", corpus, 1.0),)
     if vqa is not None:
@@ -227,7 +234,7 @@ def train(
     import torch
 
     from ervla.io_utils import atomic_write_json
-    from ervla.train.checkpoint import resolve_checkpoint
+    from ervla.train.checkpoint import CHECKPOINTS_DIR, LATEST_FILE, resolve_checkpoint
     from ervla.train.loader import training_threads
     from ervla.train.trainer import Trainer
 
@@ -238,12 +245,25 @@ def train(
     # the trainer runs on `training_threads` beside its loader workers (cores of their own) and restores
     # the count after, so evaluation has every core again
     threads = min(torch.get_num_threads(), training_threads(cfg.data.num_workers))
+    partial = out / "train_wall_partial.json"  # the wall time of the stopped processes before this one
+    before = json.loads(partial.read_text())["wall_s"] if partial.exists() else 0.0
+    resume = "latest" if (out / CHECKPOINTS_DIR / LATEST_FILE).is_file() else None
+    if resume:
+        log.info("%s: continuing from its last checkpoint (%s)", out, resolve_checkpoint("latest", out).name)
     t0 = time.perf_counter()
-    Trainer(cfg).fit()
-    wall = time.perf_counter() - t0
+
+    def clock(step, m, batch):  # the wall time so far, for a process stopped before the end
+        if m == 0 and step % cfg.checkpoint.every == 0:
+            atomic_write_json(partial, {"wall_s": before + time.perf_counter() - t0, "step": step})
+        return batch
+
+    Trainer(cfg, resume=resume, batch_hook=clock).fit()
+    wall = before + time.perf_counter() - t0
     # the stage's cache marker (a rerun trusts it, and --minutes reads its steps): written whole or not at all
     atomic_write_json(done, {"wall_s": wall, "steps": steps, "threads": threads, "probe_s": probe_s,
-                             "loader_workers": cfg.data.num_workers})  # fmt: skip
+                             "loader_workers": cfg.data.num_workers,
+                             "resumed": resume is not None})  # fmt: skip
+    partial.unlink(missing_ok=True)
     return resolve_checkpoint("latest", out), wall
 
 
