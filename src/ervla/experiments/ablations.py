@@ -37,7 +37,7 @@ from typing import Annotated, Literal
 import tyro
 
 from ervla.eval.metrics import sr_difference
-from ervla.eval.seeds import folder_eval_seed
+from ervla.eval.seeds import folder_eval_seed, folder_task_seeds
 from ervla.experiments.stages import (
     BASE_OVERRIDES,
     build_sim_corpus,
@@ -112,6 +112,10 @@ class StudyArgs:
     # recorded in <out>/eval_seed.json, so rows and seeds share episodes and no fixed range can be tuned on (a
     # folder evaluated before the record keeps 100,000, the former fixed range, so its caches still hit)
     eval_seed: int | None = None
+    # how the tasks share those seeds out (`EvalConfig.task_seeds`): "distinct" = a range per task, "shared"
+    # = every task seed + j (one layout per seed for all tasks); None = the --out folder's record (a folder
+    # recorded before the field keeps "shared", the protocol of its cached evaluations)
+    task_seeds: Literal["distinct", "shared"] | None = None
     # evaluation perturbations, e.g. "robot_init=0.03": with one layout and an unjittered start a
     # deterministic head (the choice branch) repeats one rollout in every episode
     perturbations: str = ""
@@ -311,6 +315,7 @@ def run_study(args: StudyArgs) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     args = replace(args, eval_seed=folder_eval_seed(out, args.eval_seed, legacy_if_evaluated=True))
+    args = replace(args, task_seeds=args.task_seeds or folder_task_seeds(out))
     corpus = str(args.corpus) if args.corpus is not None else build_sim_corpus(
         out / "data", args.tasks, args.layout_spread, demos, expert_seed=args.expert_seed, image_size=size
     )  # fmt: skip

@@ -203,7 +203,7 @@ def run_backbone_study(args: Any) -> dict:
     """Train + evaluate every backbone of `args.families`; writes out/study.json and out/table.md."""
     import numpy as np
 
-    from ervla.eval.seeds import folder_eval_seed
+    from ervla.eval.seeds import folder_eval_seed, folder_task_seeds
     from ervla.experiments.stages import (
         build_sim_corpus,
         check_benchmark,
@@ -223,6 +223,7 @@ def run_backbone_study(args: Any) -> dict:
     out = BACKBONES_OUT if Path(args.out) == ABLATIONS_OUT else Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     args = replace(args, eval_seed=folder_eval_seed(out, args.eval_seed, legacy_if_evaluated=True))
+    args = replace(args, task_seeds=args.task_seeds or folder_task_seeds(out))
     corpus = str(args.corpus) if args.corpus is not None else build_sim_corpus(
         out / "data", args.tasks, args.layout_spread, demos, expert_seed=args.expert_seed, image_size=size
     )  # fmt: skip

@@ -36,7 +36,7 @@ class EvalSettings(Protocol):
 def task_seeds_of(args: EvalSettings) -> str:
     """A study evaluation's `EvalConfig.task_seeds`: the settings' own `task_seeds` (semantic.py's, from its
     folder record), else "shared", the protocol every study used before the field (their caches still hit)."""
-    return getattr(args, "task_seeds", "shared")
+    return getattr(args, "task_seeds", None) or "shared"
 
 
 def build_sim_corpus(
