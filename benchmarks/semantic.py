@@ -520,6 +520,21 @@ def difference(
     return sr_difference(metric_a[a], metric_b[b], clusters_a=layouts_a.get(a), clusters_b=layouts_b.get(b))
 
 
+def retention_difference(a: list[dict], b: list[dict], split: str) -> tuple[float, float, float]:
+    """Held-out VQA accuracy after training, side a - side b (per seed: `knowledge()`'s records), with
+    `sr_difference`'s interval; the questions of one held-out scene (ids "<scene>/<n>", about ten each) are
+    resampled together, as they share one image."""
+    from ervla.eval.metrics import sr_difference
+
+    def sides(kept: list[dict]) -> tuple[list[list[bool]], list[list[str]]]:
+        correct = [[bool(c) for c in k[split]["correct"]] for k in kept]
+        scenes = [[str(q).split("/", 1)[0] for q in k[split]["questions"]] for k in kept]
+        return correct, scenes
+
+    (ca, sa), (cb, sb) = sides(a), sides(b)
+    return sr_difference(ca, cb, clusters_a=sa, clusters_b=sb)
+
+
 def check_cot_trained(ckpt: Path) -> None:
     """`--modes cot` judges a policy that writes its CoT first: refuse a checkpoint trained without CoT text
     (its VLM never learned to write one, and `cot` mode would decode noise before acting)."""
@@ -620,7 +635,6 @@ def print_versus(
     (cols: (column, its setting); a [cot] column is this table's test-time CoT against the baseline acting
     directly) and retained split, with two-stage bootstrap intervals; where this table trained with CoT and
     that one without, the paper's ERVLA - No CoT (LIBERO-Plus) beside it."""
-    from ervla.eval.metrics import sr_difference
     from ervla.vlm.retention import SPLITS
 
     print(f"\nthis table - the table of --versus-set {' '.join(versus_set)} (same rows, seeds and episodes):")
@@ -639,10 +653,7 @@ def print_versus(
                     cells.append(f"{col} {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")
             if (row, arm) in kept and (row, arm) in versus_kept:
                 for split in SPLITS:
-                    sides = (kept[(row, arm)], versus_kept[(row, arm)])
-                    d = sr_difference(
-                        *[[[bool(c) for c in k[split]["correct"]] for k in side] for side in sides]
-                    )
+                    d = retention_difference(kept[(row, arm)], versus_kept[(row, arm)], split)
                     out[f"retention_{split}"] = list(d)
                     cells.append(f"retained {split} {d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]")
             if not cells:
@@ -675,7 +686,6 @@ def print_row_differences(
     action training (a - b) per split, each with a two-stage bootstrap interval (training seeds, then
     episodes / questions), beside the paper's LIBERO-Plus difference of the same rows (the paper measures
     no retention: its claim there is a direction, not a number)."""
-    from ervla.eval.metrics import sr_difference
     from ervla.vlm.retention import SPLITS
 
     pairs = [(a, b) for a, b in ROW_PAIRS if a in rows and b in rows]
@@ -696,10 +706,7 @@ def print_row_differences(
                 cells.append(f"{name} {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")
             if (a, arm) in kept and (b, arm) in kept:
                 for split in SPLITS:
-                    per_seed = [
-                        [[bool(c) for c in k[split]["correct"]] for k in kept[(r, arm)]] for r in (a, b)
-                    ]
-                    d = sr_difference(*per_seed)
+                    d = retention_difference(kept[(a, arm)], kept[(b, arm)], split)
                     out[f"retention_{split}"] = list(d)
                     cells.append(f"retained {split} {d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]")
             if not cells:  # --cached-only: neither a setting nor retention on both sides

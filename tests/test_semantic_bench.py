@@ -52,8 +52,9 @@ def test_row_differences_name_the_better_row_and_the_retention_gap(capsys):
     for name in semantic.SETTINGS:
         runs[("full", "knowledge", name)] = ok
         runs[("no-choice", "knowledge", name)] = bad
-    answers = {s: {"correct": [1] * 20} for s in ("scenes", "compositions")}
-    forgot = {s: {"correct": [0] * 15 + [1] * 5} for s in ("scenes", "compositions")}
+    asked = [f"scenes{i // 4:06d}/{i}" for i in range(20)]  # knowledge()'s ids: "<scene>/<n>"
+    answers = {s: {"correct": [1] * 20, "questions": asked} for s in ("scenes", "compositions")}
+    forgot = {s: {"correct": [0] * 15 + [1] * 5, "questions": asked} for s in ("scenes", "compositions")}
     kept = {("full", "knowledge"): [answers, answers], ("no-choice", "knowledge"): [forgot, forgot]}
     report: dict = {}
     semantic.print_row_differences(["full", "no-choice"], ["knowledge"], runs, kept, report)
@@ -258,3 +259,20 @@ def test_row_differences_resample_shared_layouts_together(capsys):
         widths.append(d[2] - d[1])
     assert widths[1] > 1.8 * widths[0]
     capsys.readouterr()
+
+
+def test_retention_differences_resample_the_questions_of_one_scene_together():
+    """Ten questions on one held-out image are not ten independent draws: the scene is the cluster, so an
+    after-accuracy decided scene by scene gets a wider interval than the same answers spread over scenes."""
+    n = 60
+    by_scene = [f"scenes{i // 10:06d}/{i}" for i in range(n)]  # 6 scenes, 10 questions each
+    spread = [f"scenes{i:06d}/{i}" for i in range(n)]  # every question its own scene
+    right = [int(i // 10 % 2 == 0) for i in range(n)]  # the scene decides: 3 of 6 scenes answered
+    widths = []
+    for ids in (spread, by_scene):
+        a = [{"scenes": {"correct": right, "questions": ids}}]
+        b = [{"scenes": {"correct": [0] * n, "questions": ids}}]
+        d, lo, hi = semantic.retention_difference(a, b, "scenes")
+        assert d == pytest.approx(0.5)
+        widths.append(hi - lo)
+    assert widths[1] > 1.8 * widths[0]
