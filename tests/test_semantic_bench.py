@@ -107,21 +107,31 @@ def test_a_difference_with_a_side_not_evaluated_is_left_out(capsys):
     assert rows["full/knowledge"]["f"][0] == 0.5 and capsys.readouterr().out.startswith("x: +0.50")
 
 
-def test_an_unknown_setting_is_refused_by_name(tmp_path, monkeypatch, capsys):
-    # the check runs before any backbone, corpus or training is touched
-    (tmp_path / "backbone").mkdir()
-    (tmp_path / "backbone" / "config.json").write_text("{}")
-    (tmp_path / "base").mkdir()
-    (tmp_path / "base" / "config.json").write_text("{}")
-    argv = ["semantic.py", "--vlm", str(tmp_path), "--settings", "semantic,shuffled", "--out", str(tmp_path)]
-    assert [semantic.setting_key(n) for n in semantic.SETTINGS] == [
-        "trained", "paraphrased", "semantic", "long-horizon", "semantic-shuffled"
-    ]  # fmt: skip
+def _vlm_folder(path: Path) -> Path:
+    """An `ervla vlm pretrain` folder as far as semantic.py's argument checks look: both backbones' config."""
+    for name in ("backbone", "base"):
+        (path / name).mkdir(parents=True)
+        (path / name / "config.json").write_text("{}")
+    return path
+
+
+def _refused(monkeypatch, capsys, argv: list[str]) -> str:
+    """semantic.py's main on argv must exit 2 (a usage error): its stderr."""
     monkeypatch.setattr(sys, "argv", argv)
     with pytest.raises(SystemExit) as exc:
         semantic.main()
     assert exc.value.code == 2
-    err = capsys.readouterr().err
+    return capsys.readouterr().err
+
+
+def test_an_unknown_setting_is_refused_by_name(tmp_path, monkeypatch, capsys):
+    # the check runs before any backbone, corpus or training is touched
+    _vlm_folder(tmp_path)
+    argv = ["semantic.py", "--vlm", str(tmp_path), "--settings", "semantic,shuffled", "--out", str(tmp_path)]
+    assert [semantic.setting_key(n) for n in semantic.SETTINGS] == [
+        "trained", "paraphrased", "semantic", "long-horizon", "semantic-shuffled"
+    ]  # fmt: skip
+    err = _refused(monkeypatch, capsys, argv)
     assert "--settings 'semantic,shuffled'" in err and "semantic-shuffled" in err
     assert not (tmp_path / "train_data").exists()
 
@@ -171,11 +181,8 @@ def test_a_set_that_overrides_a_rows_own_switch_is_refused(tmp_path, monkeypatch
     """--rows no-cot --set model.cot=true would train the no-cot row with CoT: refused by name."""
     argv = ["semantic.py", "--vlm", str(tmp_path), "--rows", "full,no-cot", "--set", "model.cot=true",
             "--out", str(tmp_path)]  # fmt: skip
-    monkeypatch.setattr(sys, "argv", argv)
-    with pytest.raises(SystemExit) as exc:
-        semantic.main()
-    assert exc.value.code == 2
-    assert "overrides row 'no-cot''s own switch ('model.cot=false',)" in capsys.readouterr().err
+    err = _refused(monkeypatch, capsys, argv)
+    assert "overrides row 'no-cot''s own switch ('model.cot=false',)" in err
     assert not (tmp_path / "train_data").exists()
 
 
@@ -225,15 +232,16 @@ def test_vqa_co_training_gets_a_folder_of_its_own_and_leaves_the_old_ones_named_
 
 def test_vqa_co_training_needs_the_pretraining_split(tmp_path, monkeypatch, capsys):
     """--vqa-weight with a --vlm folder that has no corpora/train/vqa.json is refused before any work."""
-    for name in ("backbone", "base"):
-        (tmp_path / name).mkdir()
-        (tmp_path / name / "config.json").write_text("{}")
-    argv = ["semantic.py", "--vlm", str(tmp_path), "--vqa-weight", "0.3", "--out", str(tmp_path / "out")]
-    monkeypatch.setattr(sys, "argv", argv)
-    with pytest.raises(SystemExit) as exc:
-        semantic.main()
-    assert exc.value.code == 2
-    assert "corpora/train holds no vqa.json" in capsys.readouterr().err
+    argv = [
+        "semantic.py",
+        "--vlm",
+        str(_vlm_folder(tmp_path)),
+        "--vqa-weight",
+        "0.3",
+        "--out",
+        str(tmp_path / "out"),
+    ]
+    assert "corpora/train holds no vqa.json" in _refused(monkeypatch, capsys, argv)
     assert not (tmp_path / "out").exists()
 
 
