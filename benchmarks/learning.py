@@ -387,6 +387,52 @@ def open_loop(ckpt: Path, held_out: str, train_corpus: str, head: dict) -> dict:
             "ground_truth_change": groups(gt_diff), "samples": len(err)}  # fmt: skip
 
 
+# what two learning.json must share to have run the same episodes (a report before the field task_seeds ran
+# "shared" seeds)
+SAME_EPISODES = ("tasks", "layout_spread", "eval_seed", "task_seeds", "eval_episodes_per_task")
+
+
+def versus(out: Path, other: Path) -> dict:
+    """Print and return SR(out) - SR(other) for every (closed-loop setting, head) both reports judged, with
+    `sr_difference`'s bootstrap interval. Both must have run the same episodes (SAME_EPISODES): then, with a
+    seed range per task, every episode is a layout of its own and resampling episodes is right. Under
+    shared task seeds (one layout for every task of a seed) the interval counts correlated episodes as
+    independent; the printout says so."""
+    from ervla.eval.metrics import sr_difference
+
+    reports = []
+    for folder in (out, other):
+        rep = folder / "learning.json"
+        if not rep.exists():
+            raise SystemExit(f"--versus: {rep} does not exist; run the benchmark with --out {folder} first")
+        reports.append(json.loads(rep.read_text()))
+    a, b = ({**r, "task_seeds": r.get("task_seeds", "shared")} for r in reports)
+    differ = [f"{k} {a.get(k)!r} vs {b.get(k)!r}" for k in SAME_EPISODES if a.get(k) != b.get(k)]
+    if differ:
+        fix = "evaluate both on one protocol (--eval-seed, --task-seeds, --eval-episodes) first"
+        raise SystemExit(f"--versus: {out} and {other} ran other episodes ({'; '.join(differ)}); {fix}")
+    print(f"\n{out} - {other}: the same {a['tasks']} episodes ({a['eval_episodes_per_task']} per task from "
+          f"seed {a['eval_seed']}, {a['task_seeds']} across tasks); bootstrap over episodes:")  # fmt: skip
+    if a["task_seeds"] == "shared":
+        print(
+            "  (shared task seeds: the episodes of one seed share a layout; these intervals are too narrow)"
+        )
+    result: dict = {}
+    for setting, heads_a in a["closed_loop"].items():
+        heads_b = b["closed_loop"].get(setting, {})
+        for head, ra in heads_a.items():
+            rb = heads_b.get(head)
+            if rb is None or head in ("expert", "random"):
+                continue
+            runs = [[[True] * round(r["success_rate"] * r["episodes"]) + [False] * (r["episodes"] - round(
+                r["success_rate"] * r["episodes"]))] for r in (ra, rb)]  # fmt: skip
+            d = sr_difference(*runs)
+            result[f"{setting or 'start as demonstrated'} / {head}"] = list(d)
+            print(f"  {setting or 'start as demonstrated'}, {head}: {ra['success_rate']:.2f} vs "
+                  f"{rb['success_rate']:.2f}: {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")  # fmt: skip
+    return result
+
+
 def draw(out: Path) -> Path:
     """<out>/learning.png from <out>/learning.json: SR with its 95% interval per family/tier and head beside
     the expert and random, and the choice head per perturbation axis when the run judged them."""
@@ -454,9 +500,19 @@ def main() -> None:
         action="store_true",
         help="only redraw <out>/learning.png from <out>/learning.json (no training, no evaluation)",
     )
+    p.add_argument(
+        "--versus",
+        type=Path,
+        help="only compare <out>/learning.json with this work folder's (no training, no evaluation): each "
+        "head's SR difference per closed-loop setting with a bootstrap interval; refused unless both ran "
+        "the same episodes (tasks, layout spread, eval seed, task seeds, episodes per task)",
+    )
     args = p.parse_args()
     if args.plot_only:
         print(f"  picture: {draw(args.out or Path('runs/learning') / args.target)}")
+        return
+    if args.versus is not None:
+        versus(args.out or Path("runs/learning") / args.target, args.versus)
         return
     try:
         scales = tuple(float(x) for x in args.flow_noise_scales.split(",") if x.strip())

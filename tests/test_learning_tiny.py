@@ -62,3 +62,30 @@ def test_ensure_backbone_builds_the_asked_sizes_and_refuses_other_ones(tmp_path)
     learning.ensure_backbone(coarse, learning.tiny_config([]))
     with pytest.raises(SystemExit, match="the defaults"):
         learning.ensure_backbone(coarse, learning.tiny_config(["patch_size=8"]))
+
+
+def _report(folder: Path, choice_k: int, **protocol) -> Path:
+    """A learning.json with one setting: the choice head at choice_k of 60 and the expert at 60 of 60."""
+    folder.mkdir(parents=True)
+    base = {"tasks": "drawer/basic", "layout_spread": 1.0, "eval_seed": 5, "task_seeds": "distinct",
+            "eval_episodes_per_task": 12}  # fmt: skip
+    heads = {"choice head": {"success_rate": choice_k / 60, "episodes": 60},
+             "expert": {"success_rate": 1.0, "episodes": 60}}  # fmt: skip
+    report = {k: v for k, v in {**base, **protocol}.items() if v is not None}
+    (folder / "learning.json").write_text(json.dumps({**report, "closed_loop": {"": heads}}))
+    return folder
+
+
+def test_versus_compares_heads_on_the_same_episodes_and_refuses_other_ones(tmp_path, capsys):
+    a, b = _report(tmp_path / "a", 30), _report(tmp_path / "b", 6)
+    out = learning.versus(a, b)
+    assert list(out) == ["start as demonstrated / choice head"]  # the references are not compared
+    d, lo, hi = out["start as demonstrated / choice head"]
+    assert d == pytest.approx(0.4) and lo > 0.2 and hi < 0.6
+    assert "+0.40" in capsys.readouterr().out
+    old = _report(tmp_path / "old", 6, task_seeds=None)  # a report from before the field: shared seeds
+    with pytest.raises(SystemExit, match="task_seeds 'distinct' vs 'shared'"):
+        learning.versus(a, old)
+    other = _report(tmp_path / "other", 6, eval_seed=6)
+    with pytest.raises(SystemExit, match="eval_seed 5 vs 6"):
+        learning.versus(a, other)
