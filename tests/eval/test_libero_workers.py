@@ -236,3 +236,25 @@ def test_workers_flags_that_cannot_apply_are_refused(tmp_path, env, ray, caplog,
 
     assert main(_argv(tmp_path / "x", "--expert", *extra)) == 2
     assert named in caplog.text and ray["calls"] == []
+
+
+def test_a_checkpoint_that_deploys_its_choice_head_is_evaluated_on_libero_with_it(
+    libero_policy_dir, tmp_path, env, ray
+):
+    """A learn-cpu checkpoint records `head: choice` (trained_for.json) and `ervla eval` fills --head from
+    it: LIBERO used to refuse that head as a flag that "does not apply" (benchmarks/libero_post.py stopped
+    there); it acts with it, and the report's protocol names it as a deviation."""
+    import shutil
+
+    from ervla.cli import main
+    from ervla.integrity import write_manifest
+    from ervla.train.trained_for import TRAINED_FOR_FILE, TRAINED_FOR_FORMAT
+
+    ckpt = tmp_path / "policy"
+    shutil.copytree(libero_policy_dir, ckpt)
+    (ckpt / TRAINED_FOR_FILE).write_text(json.dumps({"format": TRAINED_FOR_FORMAT, "head": "choice"}))
+    write_manifest(ckpt)
+    assert main(_argv(tmp_path / "out", "--checkpoint", str(ckpt))) == 0
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert rep["policy"]["head"] == "choice" and len(rep["records"]) == 6
+    assert any("choice head" in d for d in rep["protocol"]["deviations"])

@@ -50,11 +50,12 @@ def run_libero_eval(args) -> int:
         raise ValueError("give exactly one of --checkpoint PATH or --expert")
     if args.expert and args.embodiment is not None:
         raise ValueError(f"--embodiment {args.embodiment} applies to a checkpoint; drop it with --expert")
+    # the action head applies here as on the tabletop (the protocol record names a choice head as a
+    # deviation): a CPU recipe's checkpoint deploys its choice head (trained_for.json) on LIBERO too
     for flag, value, default in (
         ("--perturbations", args.perturbations, ""),
         ("--executor", args.executor, "broker"),
         ("--latency-ms", args.latency_ms, 0.0),  # the tabletop loop simulates it
-        ("--head", args.head or "flow", "flow"),
     ):
         if value != default:
             raise ValueError(
