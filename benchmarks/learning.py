@@ -445,6 +445,7 @@ def draw(out: Path) -> Path:
 
 
 def main() -> None:
+    from ervla.eval.config import TASK_SEED_MODES
     from ervla.eval.seeds import EVAL_SEED_RANGE, folder_eval_seed, folder_task_seeds
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -465,7 +466,7 @@ def main() -> None:
     )
     p.add_argument(
         "--task-seeds",
-        choices=("distinct", "shared"),
+        choices=TASK_SEED_MODES,
         help="how the tasks share the seeds out: distinct (a range per task, its own layouts) or shared "
         "(every task seed + j: one seed placed the target alike in every task, the protocol before "
         "2026-12-25); "

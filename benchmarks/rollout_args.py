@@ -14,9 +14,11 @@ def add_rollout_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", type=Path, required=True, help="a policy or training checkpoint folder")
     p.add_argument("--episodes", type=int, default=6, help="episodes per task")
     p.add_argument("--seed", type=int, default=None, help="first episode seed (default: drawn, recorded)")
+    from ervla.eval.config import TASK_SEED_MODES
+
     p.add_argument(
         "--task-seeds",
-        choices=("distinct", "shared"),
+        choices=TASK_SEED_MODES,
         default="distinct",
         help="distinct: task k runs seeds seed + k * episodes + j (layouts of its own); shared: every task "
         "seed + j (the protocol before 2026-12-25: one seed placed the target alike in every task)",

@@ -217,7 +217,6 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path("runs/semantic"))
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    from ervla.eval.cache import cache_key
     from ervla.eval.metrics import wilson
     from ervla.eval.seeds import folder_eval_seed, folder_task_seeds
     from ervla.experiments.stages import build_sim_corpus, evaluate_checkpoint
@@ -293,7 +292,7 @@ def main() -> None:
         if args.questions
     }
     # extra --set overrides name their runs (a hash), so they never reuse a run trained without them
-    extra = f"-{cache_key(sorted(folder_key(args.set, args.vqa_weight)))[:8]}" if args.set or vqa else ""
+    extra = folder_suffix(args.set, args.vqa_weight)
     for row in rows:
         for arm, backbone in backbones.items():
             for seed in seeds:
@@ -522,8 +521,8 @@ def difference(
 
 def retention_difference(a: list[dict], b: list[dict], split: str) -> tuple[float, float, float]:
     """Held-out VQA accuracy after training, side a - side b (per seed: `knowledge()`'s records), with
-    `sr_difference`'s interval; the questions of one held-out scene (ids "<scene>/<n>", about ten each) are
-    resampled together, as they share one image."""
+    `sr_difference`'s interval; the questions of one held-out scene (ids "<scene>/<n>"; 600 questions fell
+    on 135-147 scenes in runs/vlm-aux) are resampled together, as they share one image."""
     from ervla.eval.metrics import sr_difference
 
     def sides(kept: list[dict]) -> tuple[list[list[bool]], list[list[str]]]:
@@ -550,10 +549,14 @@ def check_cot_trained(ckpt: Path) -> None:
         )
 
 
-def folder_key(sets: list[str], vqa_weight: float = 0.0) -> list[str]:
-    """What names a run beyond its row, arm and seed: the --set overrides, and the VQA co-training weight
-    when there is one (a pseudo-override, so a run without VQA keeps the folder it always had)."""
-    return [*sets, f"vqa_weight={vqa_weight:g}"] if vqa_weight > 0 else list(sets)
+def folder_suffix(sets: list[str], vqa_weight: float = 0.0) -> str:
+    """What names a run (and its table's files) beyond its row, arm and seed: "-" and a hash of the --set
+    overrides and of the VQA co-training weight when there is one (a pseudo-override, so a run without VQA
+    keeps the folder it always had); "" for neither."""
+    from ervla.eval.cache import cache_key
+
+    key = [*sets, f"vqa_weight={vqa_weight:g}"] if vqa_weight > 0 else list(sets)
+    return f"-{cache_key(sorted(key))[:8]}" if key else ""
 
 
 def run_folder(
@@ -561,11 +564,7 @@ def run_folder(
 ) -> Path:
     """One training run's folder under --out: row, readout, backbone, seed, and a hash of the --set
     overrides and VQA co-training (so runs trained with other overrides never share a folder)."""
-    from ervla.eval.cache import cache_key
-
-    key = folder_key(sets, vqa_weight)
-    extra = f"-{cache_key(sorted(key))[:8]}" if key else ""
-    return out / f"{row}{'-readout' if readout else ''}-{arm}-s{seed}{extra}"
+    return out / f"{row}{'-readout' if readout else ''}-{arm}-s{seed}{folder_suffix(sets, vqa_weight)}"
 
 
 def run_overrides(row_switches: tuple[str, ...], readout: bool, seed: int, sets: list[str]) -> list[str]:

@@ -136,27 +136,21 @@ def test_a_folder_records_how_its_tasks_share_seeds_and_an_older_record_stays_sh
         folder_task_seeds(old)
 
 
-def test_study_evaluations_key_task_seeds_only_off_the_former_protocol(tmp_path, monkeypatch):
-    """A study's settings without the field evaluate "shared" under the cache key they always had; a
-    "distinct" one is another evaluation."""
+def test_study_evaluations_key_task_seeds_only_off_the_former_protocol():
+    """A study's settings without the field evaluate "shared" under the cache key they always had (the
+    fields a key held before task_seeds existed); a "distinct" one is another evaluation."""
     from types import SimpleNamespace
 
     from ervla.experiments import stages
 
-    keys = []
-    monkeypatch.setattr(
-        stages, "_saved_post_processing", lambda ckpt: {"snap_binary": True, "clip_actions": True}
-    )
-    monkeypatch.setattr(
-        stages, "cache_path", lambda run, mode, setting: keys.append(setting) or tmp_path / "none"
-    )
     base = dict(tasks="clearing/basic", layout_spread=1.0, execute_steps=4, perturbations="", num_envs=1,
                 noise_scale=0.0, eval_seed=7)  # fmt: skip
-    ckpt = tmp_path / "run" / "checkpoints" / "step-1"
-    for extra in ({}, {"task_seeds": "shared"}, {"task_seeds": "distinct"}):
-        assert stages.evaluate_checkpoint(SimpleNamespace(**base, **extra), ckpt, "no_cot", 2, None,
-                                          cached_only=True) is None  # fmt: skip
-    assert keys[0] == keys[1] and "task_seeds" not in keys[0]
-    assert keys[2] == {**keys[0], "task_seeds": "distinct"}
+    keys = [stages.evaluation_key(SimpleNamespace(**base, **extra), "no_cot", 2, None)
+            for extra in ({}, {"task_seeds": "shared"}, {"task_seeds": "distinct"})]  # fmt: skip
+    former = {"mode": "no_cot", "episodes": 2, "seed": 7, "tasks": "clearing/basic", "layout_spread": 1.0,
+              "max_steps": None, "execute_steps": 4, "perturbations": "", "num_envs": 1,
+              "noise_scale": 0.0}  # fmt: skip
+    assert keys[0] == keys[1] == former
+    assert keys[2] == {**former, "task_seeds": "distinct"}
     cfg = stages.study_eval_config(SimpleNamespace(**base), 2, None)
     assert cfg.task_seeds == "shared"

@@ -100,22 +100,7 @@ def evaluate_checkpoint(
 
     post = _saved_post_processing(ckpt)
     bench = benchmark_of(args)
-    setting = {"mode": mode, "episodes": episodes, "seed": eval_seed_of(args), "tasks": args.tasks,
-               "layout_spread": args.layout_spread, "max_steps": max_steps,
-               "execute_steps": execute_steps_of(args), "perturbations": args.perturbations,
-               "num_envs": args.num_envs}  # fmt: skip
-    if bench != "tabletop":  # keyed only off the default, as the fields below
-        setting["benchmark"] = bench
-    if args.noise_scale != 1.0:  # keyed only off its default, so caches written before the field still hit
-        setting["noise_scale"] = args.noise_scale
-    if head != "flow":  # the same: keyed only off the defaults
-        setting["head"] = head
-    if instructions != "own":
-        setting["instructions"] = instructions
-    if task_seeds_of(args) != "shared":
-        setting["task_seeds"] = task_seeds_of(args)
-    if post != {"snap_binary": True, "clip_actions": True}:  # what every study evaluation used to act with
-        setting["post_processing"] = post
+    setting = evaluation_key(args, mode, episodes, max_steps, head, instructions, post)
     cache = cache_path(ckpt.parent.parent, mode, setting)
     if cached_only and not cache.exists():
         return None
@@ -137,6 +122,38 @@ def evaluate_checkpoint(
         return {"setting": setting, "checkpoint": str(ckpt), "records": records, "wall_s": wall}
 
     return cached(cache, run)["records"]
+
+
+def evaluation_key(
+    args: EvalSettings,
+    mode: str,
+    episodes: int,
+    max_steps: int | None,
+    head: str = "flow",
+    instructions: str = "own",
+    post: dict | None = None,
+) -> dict:
+    """What a study evaluation's cache is keyed by (`evaluate_checkpoint`): every setting that changes its
+    records. A field added later is keyed only off its former value, so caches written before it still hit.
+    post: the checkpoint's saved snapping / clipping (None = both on, what every study evaluation used to
+    act with)."""
+    setting = {"mode": mode, "episodes": episodes, "seed": eval_seed_of(args), "tasks": args.tasks,
+               "layout_spread": args.layout_spread, "max_steps": max_steps,
+               "execute_steps": execute_steps_of(args), "perturbations": args.perturbations,
+               "num_envs": args.num_envs}  # fmt: skip
+    if benchmark_of(args) != "tabletop":
+        setting["benchmark"] = benchmark_of(args)
+    if args.noise_scale != 1.0:
+        setting["noise_scale"] = args.noise_scale
+    if head != "flow":
+        setting["head"] = head
+    if instructions != "own":
+        setting["instructions"] = instructions
+    if task_seeds_of(args) != "shared":
+        setting["task_seeds"] = task_seeds_of(args)
+    if post is not None and post != {"snap_binary": True, "clip_actions": True}:
+        setting["post_processing"] = post
+    return setting
 
 
 def evaluation_wall_s(run: Path) -> tuple[float, int, int]:
