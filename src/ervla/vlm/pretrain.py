@@ -361,7 +361,7 @@ def box_centre_error(pred: str, truth: str) -> float | None:
     return float(np.hypot((p[0] + p[2] - g[0] - g[2]) / 2, (p[1] + p[3] - g[1] - g[3]) / 2))
 
 
-def _questions(corpus: Any, limit: int, boxes: int, seed: int) -> tuple[list[tuple], list[tuple]]:
+def question_subset(corpus: Any, limit: int, boxes: int, seed: int) -> tuple[list[tuple], list[tuple]]:
     """Flatten a corpus into single-turn questions (record, qa index, type, options), split into short and
     box questions, each subsampled deterministically to its limit (0 = all / none)."""
     short, box = [], []
@@ -389,7 +389,7 @@ def evaluate(
     of `prior`, the training boxes' mean centre per view, when given); see the module docstring."""
     was_training = vlm.model.training
     vlm.model.eval()
-    short, box = _questions(corpus, cfg.eval_questions, cfg.eval_boxes, cfg.seed)
+    short, box = question_subset(corpus, cfg.eval_questions, cfg.eval_boxes, cfg.seed)
     cache: dict[int, dict] = {}
 
     def rec(r: int) -> dict:

@@ -1,0 +1,178 @@
+"""Knowledge in the policy's own prompt: held-out VQA asked the way VQA co-training asks it.
+
+`ervla.vlm.retention.knowledge` asks a backbone its held-out questions in the pre-training's chat format
+(images, the question, the answer as the assistant's turn). Action training that mixes VQA in
+(`ervla.data.vqa.build_vqa_sample`) teaches the answers in another format: ERVLA's prompt, with the
+question where the instruction goes, `/cot`, and the answer in the `<cot>...</cot>` span. A backbone can
+lose the first format while it keeps (or learns) the second, and the chat-format metric would read that as
+forgetting. `prompt_knowledge` asks the same questions (the same deterministic subset, so results pair
+with `knowledge`'s question for question) in the ERVLA format and scores them the same way: a short answer
+counts when every token of its `<cot>` span (the closing `</cot>` included) is the teacher-forced argmax,
+which is what greedy decoding of the span would write. The state is zeros and no action is read: a VQA
+sample carries none in training either.
+
+`checkpoint_knowledge` probes a saved ERVLA checkpoint; `initial_knowledge` probes the model that
+checkpoint started from (its config with the pre-trained backbone it names, fresh heads and fresh
+special-token embeddings), the "before" of the comparison.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections import defaultdict
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+logger = logging.getLogger(__name__)
+
+
+@torch.no_grad()
+def prompt_knowledge(
+    model: Any, processor: Any, corpus: Any, questions: int, majority: dict[str, str], seed: int = 0,
+    batch_size: int = 16,
+) -> dict[str, Any]:  # fmt: skip
+    """ERVLA model + its processor + a `VqaCorpus` split -> the short-answer part of
+    `ervla.vlm.pretrain.evaluate`'s dict ("types", "short_accuracy", "short_n", "answer_nll", "correct",
+    "questions"), every question single-turn in the ERVLA /cot prompt. questions: how many short
+    questions (the subset `evaluate` draws with the same count and seed)."""
+    from ervla.vlm.corpus import typed_record
+    from ervla.vlm.pretrain import normalise, question_subset
+
+    was_training = model.training
+    model.eval()
+    short, _ = question_subset(corpus, questions, 0, seed)
+    per: dict[str, dict[str, float]] = defaultdict(
+        lambda: {"n": 0, "correct": 0, "chance": 0.0, "majority": 0}
+    )
+    correct: list[int] = []
+    nll_sum, nll_tokens = 0.0, 0
+    records: dict[int, dict] = {}
+    for i in range(0, len(short), batch_size):
+        chunk = short[i : i + batch_size]
+        samples = []
+        for r, k, _, _ in chunk:
+            if r not in records:
+                if len(records) > 256:  # questions come record by record: a small cache bounds the memory
+                    records.clear()
+                records[r] = typed_record(corpus, r)
+            rec = records[r]
+            q, a = rec["qa"][k]
+            samples.append({
+                "images": rec["images"], "views": tuple(rec["views"]), "instruction": q, "cot_text": a,
+                "force_cot": True,
+            })  # fmt: skip
+        batch = processor(samples, train=False)
+        state = torch.zeros(len(samples), model.cfg.backbone.state_dim)
+        out = model.backbone(batch, state, compute_lm_loss=False)
+        target = batch["labels"][:, 1:]  # token t+1 is predicted at position t
+        sel = target != -100
+        logits = model.backbone.logits(out.hidden[:, :-1][sel])  # (M, V): the LM head on the span only
+        ce = F.cross_entropy(logits, target[sel], reduction="none")
+        hit = logits.argmax(-1) == target[sel]
+        owner = torch.arange(len(samples))[:, None].expand_as(target)[sel]
+        wrong = torch.zeros(len(samples), dtype=torch.long).index_add(0, owner, (~hit).long())
+        nll_sum, nll_tokens = nll_sum + float(ce.sum()), nll_tokens + int(sel.sum())
+        for (r, k, t, o), w in zip(chunk, wrong.tolist(), strict=True):
+            good = w == 0
+            correct.append(int(good))
+            s = per[t]
+            s["n"] += 1
+            s["correct"] += good
+            s["chance"] += 1.0 / o if o > 0 else 0.0
+            s["majority"] += normalise(records[r]["qa"][k][1]) == majority.get(t)
+    model.train(was_training)
+    n_short = sum(int(s["n"]) for s in per.values())
+    return {
+        "types": {
+            t: {
+                "n": s["n"],
+                "accuracy": s["correct"] / s["n"],
+                "chance": s["chance"] / s["n"],
+                "majority": s["majority"] / s["n"],
+            }
+            for t, s in sorted(per.items())
+        },
+        "short_accuracy": sum(s["correct"] for s in per.values()) / max(1, n_short),
+        "short_n": n_short,
+        "answer_nll": nll_sum / max(1, nll_tokens),  # per token of the <cot> span, </cot> included
+        "correct": correct,
+        "questions": [f"{corpus.record(r, images=False)['id']}/{k}" for r, k, _, _ in short],
+        "format": "ervla /cot prompt",
+    }
+
+
+def _probe_splits(model: Any, processor: Any, vlm_dir: Path, questions: int, cache: Path | None) -> dict:
+    from ervla.data.vqa import VqaCorpus
+    from ervla.io_utils import atomic_write_json
+    from ervla.vlm.pretrain import majority_answers
+    from ervla.vlm.retention import SPLITS
+
+    majority = majority_answers(VqaCorpus(vlm_dir / "corpora" / "train"))
+    out = {s: prompt_knowledge(model, processor, VqaCorpus(vlm_dir / "corpora" / s), questions, majority)
+           for s in SPLITS}  # fmt: skip
+    if cache is not None:
+        atomic_write_json(cache, out, indent=None)
+    return out
+
+
+def _check_vlm_dir(vlm_dir: Path) -> None:
+    from ervla.vlm.retention import SPLITS
+
+    for split in ("train", *SPLITS):
+        if not (vlm_dir / "corpora" / split).is_dir():
+            raise FileNotFoundError(
+                f"{vlm_dir} has no corpora/{split}; give the folder `ervla vlm pretrain --out` wrote"
+            )
+
+
+def checkpoint_knowledge(checkpoint: Path, vlm_dir: Path, questions: int, cache: Path | None = None) -> dict:
+    """A saved ERVLA checkpoint (a folder with ervla_config.json and backbone/) -> {split: prompt_knowledge
+    dict} on `vlm_dir`'s held-out splits; read from / written to `cache` (JSON) when given."""
+    from ervla.model.ervla.model import ERVLA
+    from ervla.model.vlm.processor import ErvlaProcessor
+
+    if cache is not None and cache.is_file():
+        return json.loads(cache.read_text())
+    checkpoint, vlm_dir = Path(checkpoint), Path(vlm_dir)
+    _check_vlm_dir(vlm_dir)
+    if not (checkpoint / "ervla_config.json").is_file():
+        raise FileNotFoundError(
+            f"{checkpoint} has no ervla_config.json; give an ERVLA checkpoint folder (train/checkpoints/"
+            "step-N); the AR CoT+FAST baseline is asked in the chat format only (ervla.vlm.retention)"
+        )
+    model = ERVLA.from_pretrained(checkpoint, torch_dtype="float32")
+    processor = ErvlaProcessor.from_pretrained(checkpoint / "backbone", action_horizon=model.cfg.horizon)
+    return _probe_splits(model, processor, vlm_dir, questions, cache)
+
+
+def initial_knowledge(
+    checkpoint: Path, vlm_dir: Path, questions: int, cache: Path | None = None, seed: int = 0
+) -> dict:
+    """The model `checkpoint` started from: its config with the backbone it names (model_id, the
+    pre-trained VLM), fresh heads, and the special-token embeddings drawn under `seed` -> {split:
+    prompt_knowledge dict}; cached like `checkpoint_knowledge`."""
+    from ervla.model.config import ERVLAConfig
+    from ervla.model.ervla.model import ERVLA
+    from ervla.model.vlm.processor import ErvlaProcessor
+
+    if cache is not None and cache.is_file():
+        return json.loads(cache.read_text())
+    checkpoint, vlm_dir = Path(checkpoint), Path(vlm_dir)
+    _check_vlm_dir(vlm_dir)
+    cfg = ERVLAConfig.load(checkpoint / "ervla_config.json")
+    cfg = replace(cfg, backbone=replace(cfg.backbone, torch_dtype="float32"))
+    if not Path(cfg.backbone.model_id).is_dir():
+        raise FileNotFoundError(
+            f"{checkpoint}'s backbone.model_id {cfg.backbone.model_id} is not a folder here; the starting "
+            "model is rebuilt from it (pre-train it again, or probe the checkpoint alone)"
+        )
+    torch.manual_seed(seed)  # the special-token embeddings and the fresh heads
+    model = ERVLA.from_config(cfg)
+    processor = ErvlaProcessor.for_backbone(model.backbone, cfg.processor)
+    logger.info("probing the starting model of %s (backbone %s)", checkpoint, cfg.backbone.model_id)
+    return _probe_splits(model, processor, vlm_dir, questions, cache)
