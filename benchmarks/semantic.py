@@ -27,7 +27,9 @@ the object the instruction means, whether or not it then placed it), each with a
 intervals (seeds, then episodes): knowledge - random on semantic, and semantic - shuffled per backbone.
 Beside them, each run's knowledge retention (item 2): the held-out VQA accuracy of its backbone before and
 after action training (`ervla.vlm.retention`, the same questions as benchmarks/retention.py), so a row is
-judged on what it kept as well as on what it does.
+judged on what it kept as well as on what it does. With `--vqa-weight` the same questions are also asked in
+the policy's own /cot prompt (`ervla.vlm.prompt_probe`), the format co-training teaches them in (a second
+retention block: chat before -> prompt after).
 `--settings` picks (and orders) the settings evaluated, e.g. `--settings semantic,long-horizon` for a CoT
 row's first look. The table is also drawn (<out>/semantic-<hash>.png: a panel per row, a bar per backbone
 and mode), and its cost is printed: the training runs' wall time and that of the evaluations cached under
@@ -222,6 +224,7 @@ def main() -> None:
     from ervla.experiments.stages import build_sim_corpus, evaluate_checkpoint
     from ervla.io_utils import atomic_write_json
     from ervla.train.config import ABLATIONS
+    from ervla.vlm.prompt_probe import checkpoint_knowledge
     from ervla.vlm.retention import knowledge
     from learning import train
 
@@ -285,6 +288,9 @@ def main() -> None:
     named: dict[tuple[str, str, str], list[bool]] = {}  # (row, arm, cot column) -> "the CoT names the target"
     wrote: dict[tuple[str, str, str], list[int]] = {}  # (row, arm, cot column) -> [episodes with a CoT, all]
     kept: dict[tuple[str, str], list[dict]] = {}  # (row, arm) -> per seed, knowledge() after action training
+    # (row, arm) -> per seed, the same questions asked in the policy's /cot prompt (rows co-trained on VQA
+    # learn the answers in that format: `ervla.vlm.prompt_probe`; rows without VQA answer nothing there)
+    kept_prompt: dict[tuple[str, str], list[dict]] = {}
     trained: list[Path] = []  # the training run folders of the table (for its cost)
     before = {
         arm: knowledge(folder, args.vlm, args.questions, args.out / f"knowledge_before-{arm}.json")
@@ -308,6 +314,11 @@ def main() -> None:
                 if args.questions and not (args.cached_only and not after_file.exists()):
                     after = knowledge(ckpt / "backbone", args.vlm, args.questions, after_file)
                     kept.setdefault((row, arm), []).append(after)
+                prompt_file = run / "knowledge_after_prompt.json"
+                wanted = args.questions and args.vqa_weight > 0
+                if wanted and not (args.cached_only and not prompt_file.exists()):
+                    after = checkpoint_knowledge(ckpt, args.vlm, args.questions, prompt_file)
+                    kept_prompt.setdefault((row, arm), []).append(after)
                 for name, (st, instr) in evals.items():
                     for mode in modes:
                         recs = evaluate_checkpoint(
@@ -377,6 +388,8 @@ def main() -> None:
             cell["cot_names_target"], cell["episodes_with_cot"] = [sum(said), len(said)], [n_wrote, total]
     if kept:
         print_retention(rows, list(backbones), before, kept, report)
+    if kept_prompt:
+        print_retention(rows, list(backbones), before, kept_prompt, report, prompt=True)
     print("\ndifferences (two-stage bootstrap over seeds, then episodes):")
     for title, metric, key in (("SR", runs, "success"), ("target picked", picks, "picked")):
         for row in rows:
@@ -465,12 +478,18 @@ def print_retention(
     before: dict[str, dict],
     kept: dict[tuple[str, str], list[dict]],
     report: dict,
+    prompt: bool = False,
 ) -> None:
     """Each row's held-out VQA accuracy before / after action training (mean over seeds), the paired change
-    with its 95% interval (questions of every seed pooled), into `report` too."""
+    with its 95% interval (questions of every seed pooled), into `report` too. prompt: `kept` was asked in
+    the policy's /cot prompt (`ervla.vlm.prompt_probe`); before stays the pre-trained VLM in its chat
+    format (a fresh model has never seen the prompt: it answers nothing there)."""
     from ervla.vlm.retention import SPLITS, retention
 
-    print("\n  knowledge retention (held-out VQA, short answers):")
+    if prompt:
+        print("\n  knowledge retention asked in the policy's /cot prompt (chat before -> prompt after):")
+    else:
+        print("\n  knowledge retention (held-out VQA, short answers):")
     print(f"  {'row':<20} {'backbone':<10} " + " ".join(f"{s:>34}" for s in SPLITS))
     for row in rows:
         for arm in arms:
@@ -483,7 +502,8 @@ def print_retention(
                 for s in SPLITS
             ]
             print(f"  {row:<20} {arm:<10} " + " ".join(f"{c:>34}" for c in cells))
-            report["rows"].setdefault(f"{row}/{arm}", {})["retention"] = {s: dict(r[s]) for s in SPLITS} | {
+            key = "retention_prompt" if prompt else "retention"
+            report["rows"].setdefault(f"{row}/{arm}", {})[key] = {s: dict(r[s]) for s in SPLITS} | {
                 "after_by_seed": {s: [a[s]["short_accuracy"] for a in kept[(row, arm)]] for s in SPLITS}
             }
 

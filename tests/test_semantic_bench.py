@@ -284,3 +284,26 @@ def test_retention_differences_resample_the_questions_of_one_scene_together():
         assert d == pytest.approx(0.5)
         widths.append(hi - lo)
     assert widths[1] > 1.8 * widths[0]
+
+
+def test_retention_asked_in_the_prompt_is_a_block_and_a_report_key_of_its_own(capsys):
+    """--vqa-weight rows get a second retention block: the chat-format before against the prompt-format
+    after, paired question for question, kept apart from the chat-format retention in the report."""
+    ids = [f"scenes{i // 4:06d}/{i}" for i in range(8)]
+    before = {"knowledge": {s: {"correct": [1] * 8, "questions": ids, "short_accuracy": 1.0,
+                                "answer_nll": 0.2} for s in ("scenes", "compositions")}}  # fmt: skip
+    chat = {s: {"correct": [0] * 8, "questions": ids, "short_accuracy": 0.0, "answer_nll": 3.0}
+            for s in ("scenes", "compositions")}  # fmt: skip
+    prompt = {s: {"correct": [1] * 6 + [0] * 2, "questions": ids, "short_accuracy": 0.75, "answer_nll": 0.4}
+              for s in ("scenes", "compositions")}  # fmt: skip
+    report = {"rows": {}}
+    semantic.print_retention(["full"], ["knowledge"], before, {("full", "knowledge"): [chat]}, report)
+    semantic.print_retention(
+        ["full"], ["knowledge"], before, {("full", "knowledge"): [prompt]}, report, prompt=True
+    )
+    out = capsys.readouterr().out
+    assert "asked in the policy's /cot prompt" in out
+    cell = report["rows"]["full/knowledge"]
+    assert cell["retention"]["scenes"]["after"] == 0.0
+    assert cell["retention_prompt"]["scenes"]["after"] == 0.75
+    assert cell["retention_prompt"]["scenes"]["delta"] == pytest.approx(-0.25)
