@@ -14,9 +14,10 @@ question) in both formats (`ervla.vlm.prompt_probe`):
     and fresh special-token embeddings), after = the run's checkpoint.
 Every run folder is a `semantic.py` / `retention.py` run (train/checkpoints/latest) or a checkpoint folder.
 Printed per run and held-out split: the four accuracies (teacher-forced exact match of short answers),
-the mean answer NLL, and the differences with 95% intervals that resample the questions of one held-out
-scene together: prompt after - chat before (is the knowledge there, in the format it was trained in), and
-prompt after - chat after (how much the format hides); then every run against the first (--runs order):
+the mean answer NLL, and the differences with 95% intervals, paired question for question, that resample
+held-out scenes with all their questions (`ervla.vlm.retention.paired_scene_ci`): prompt after - chat
+before (is the knowledge there, in the format it was trained in), and prompt after - chat after (how much
+the format hides); then every run against the first (--runs order):
 prompt after and chat after, run - first. Per question type, prompt after beside chance. Results go to
 <out>/prompt_retention.json; every evaluation is cached under --out.
 """
@@ -28,8 +29,6 @@ import json
 import logging
 import sys
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 log = logging.getLogger("prompt_retention")
 
@@ -76,8 +75,15 @@ def main(argv: list[str] | None = None) -> int:
 
     from ervla.io_utils import atomic_write_json, read_json_object
     from ervla.vlm.prompt_probe import checkpoint_knowledge, initial_knowledge
-    from ervla.vlm.retention import SPLITS, knowledge
-    from semantic import retention_difference as scene_difference  # the studies' scene-clustered interval
+    from ervla.vlm.retention import SPLITS, knowledge, paired_scene_ci
+
+    def scene_difference(a: dict, b: dict, split: str) -> tuple[float, float, float]:
+        """a - b on the same questions, paired, scenes resampled (`paired_scene_ci`)."""
+        if a[split]["questions"] != b[split]["questions"]:
+            raise SystemExit(
+                f"split {split}: two evaluations asked other questions; rerun with one --questions"
+            )
+        return paired_scene_ci(b[split]["correct"], a[split]["correct"], a[split]["questions"])
 
     if args.questions <= 0:
         raise SystemExit(f"--questions {args.questions}: ask at least one question per split")
@@ -119,15 +125,15 @@ def main(argv: list[str] | None = None) -> int:
                 + "".join(f"{a:15.3f}" for a in acc)
                 + f"   {nll[0]:.2f} / {nll[1]:.2f}"
             )
-            d_kept = scene_difference([row["prompt after"]], [row["chat before"]], s)
-            d_hidden = scene_difference([row["prompt after"]], [row["chat after"]], s)
+            d_kept = scene_difference(row["prompt after"], row["chat before"], s)
+            d_hidden = scene_difference(row["prompt after"], row["chat after"], s)
             rep[s] = {c: row[c][s]["short_accuracy"] for c in cols} | {
                 "nll_chat_after": nll[0], "nll_prompt_after": nll[1],
                 "prompt_after_minus_chat_before": list(d_kept),
                 "prompt_after_minus_chat_after": list(d_hidden),
                 "types_prompt_after": row["prompt after"][s]["types"],
             }  # fmt: skip
-    print("\n  differences (95% intervals, the questions of one held-out scene resampled together):")
+    print("\n  differences (paired on the same questions; 95% intervals resampling held-out scenes):")
     for label in rows:
         for s in SPLITS:
             d = report["runs"][label][s]
@@ -139,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         for s in SPLITS:
             cells = []
             for c in ("prompt after", "chat after"):
-                d = scene_difference([rows[label][c]], [rows[first][c]], s)
+                d = scene_difference(rows[label][c], rows[first][c], s)
                 report["runs"][label][s][f"{c} - {first}"] = list(d)
                 cells.append(f"{c} {d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]")
             print(f"  {label} - {first}, {s}: " + "   ".join(cells))

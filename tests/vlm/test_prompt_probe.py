@@ -158,3 +158,24 @@ def test_prompt_retention_benchmark_prints_and_caches_both_formats(tiny_backbone
     assert json.loads((tmp_path / "out" / "prompt_retention.json").read_text()) == report
     with pytest.raises(SystemExit, match="no ERVLA checkpoint"):
         bench.main(["--vlm", str(vlm), "--runs", str(tmp_path / "nothing"), "--out", str(tmp_path / "o2")])
+
+
+def test_paired_scene_interval_resamples_scenes_and_pairs_questions():
+    """Same answers, two layouts: every question its own scene gives the per-question paired interval
+    (within bootstrap noise); ten questions decided together per scene give a wider one. A pairing of
+    other lengths is refused."""
+    from ervla.vlm.retention import paired_ci, paired_scene_ci
+
+    n = 120
+    before = [1] * n
+    after = [int(i // 10 % 2 == 0) for i in range(n)]  # the scene decides: half the scenes forgotten
+    own = [f"s{i}/0" for i in range(n)]
+    grouped = [f"s{i // 10}/{i % 10}" for i in range(n)]
+    d, lo, hi = paired_scene_ci(before, after, own)
+    d0, lo0, hi0 = paired_ci(before, after)
+    assert d == d0 == pytest.approx(-0.5)
+    assert abs((hi - lo) - (hi0 - lo0)) < 0.03
+    _, glo, ghi = paired_scene_ci(before, after, grouped)
+    assert ghi - glo > 2 * (hi - lo)
+    with pytest.raises(ValueError, match="paired answers"):
+        paired_scene_ci(before, after[:-1], own)

@@ -31,6 +31,27 @@ def paired_ci(
     return float(x.mean()), float(np.quantile(boots, 0.025)), float(np.quantile(boots, 0.975))
 
 
+def paired_scene_ci(
+    before: Sequence[int], after: Sequence[int], questions: Sequence[str], n_boot: int = 4000, seed: int = 0
+) -> tuple[float, float, float]:
+    """mean(after) - mean(before) over paired questions, with a 95% interval that resamples held-out scenes
+    (question ids "<scene>/<n>"), each with all its questions: the questions of one scene share an image, so
+    they are not independent draws. -> (difference, 95% low, 95% high)."""
+    if not len(after) == len(before) == len(questions) or not questions:
+        raise ValueError(
+            f"paired_scene_ci: {len(before)} / {len(after)} paired answers for {len(questions)} question "
+            "ids; give one answer before and one after per question"
+        )
+    x = np.asarray(after, float) - np.asarray(before, float)
+    _, scene = np.unique([str(q).split("/", 1)[0] for q in questions], return_inverse=True)
+    sums = np.bincount(scene, weights=x)
+    counts = np.bincount(scene).astype(float)
+    rng = np.random.default_rng(seed)
+    pick = rng.integers(0, len(sums), (n_boot, len(sums)))
+    boots = sums[pick].sum(1) / counts[pick].sum(1)
+    return float(x.mean()), float(np.quantile(boots, 0.025)), float(np.quantile(boots, 0.975))
+
+
 def knowledge(backbone: Path, vlm_dir: Path, questions: int, cache: Path | None = None) -> dict[str, Any]:
     """Held-out knowledge of the VLM in `backbone` on `vlm_dir`'s held-out splits -> {split: evaluate()'s
     dict, with per-question `correct` and `questions`}; read from / written to `cache` (JSON) when given.
