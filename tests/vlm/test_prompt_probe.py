@@ -156,6 +156,18 @@ def test_prompt_retention_benchmark_prints_and_caches_both_formats(tiny_backbone
         assert "run" in printed and split in printed
     assert bench.main(argv) == 0
     assert json.loads((tmp_path / "out" / "prompt_retention.json").read_text()) == report
+
+    # the same probe as a command: `ervla vlm eval --prompt policy` on the checkpoint, the same accuracy
+    from ervla.cli import main
+
+    ckpt = run / "train" / "checkpoints" / "step-00000001"
+    common = ["vlm", "eval", "--out", str(vlm), "--eval-questions", "4"]
+    assert main([*common, "--backbone", str(ckpt), "--prompt", "policy"]) == 0
+    table = capsys.readouterr().out
+    acc = row["scenes"]["prompt after"]
+    assert f"short answers overall: {acc:.3f} on 4" in table
+    assert main([*common, "--backbone", str(vlm), "--prompt", "policy"]) == 2
+    assert "--prompt policy" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="no ERVLA checkpoint"):
         bench.main(["--vlm", str(vlm), "--runs", str(tmp_path / "nothing"), "--out", str(tmp_path / "o2")])
 

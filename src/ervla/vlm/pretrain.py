@@ -34,7 +34,7 @@ from collections import Counter, defaultdict
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -849,10 +849,15 @@ class VlmEvalArgs:
     eval_boxes: int = 100  # box questions decoded per corpus
     seed: int = 0  # evaluation subsets
     threads: int | None = None  # torch threads
+    # "chat": the pre-training's format; "policy": an ERVLA checkpoint's own /cot prompt, the answer in the
+    # CoT span (the format VQA co-training teaches: `ervla.vlm.prompt_probe`; short answers only)
+    prompt: Literal["chat", "policy"] = "chat"
 
     def run(self) -> dict[str, Any]:
         from ervla.data.vqa import VqaCorpus
 
+        if self.prompt == "policy":
+            return self._run_policy()
         folder = self.backbone
         if (folder / "backbone" / "config.json").is_file():  # an ERVLA checkpoint: the VLM it trained
             folder = folder / "backbone"
@@ -871,6 +876,24 @@ class VlmEvalArgs:
         )
         vlm = Vlm.load(folder)
         return {Path(c).name: evaluate(vlm, VqaCorpus(c), cfg, majority, prior) for c in corpora_}
+
+    def _run_policy(self) -> dict[str, Any]:
+        from ervla.data.vqa import VqaCorpus
+        from ervla.vlm.prompt_probe import load_checkpoint, prompt_knowledge
+
+        if not (self.backbone / "ervla_config.json").is_file():
+            raise FileNotFoundError(
+                f"--prompt policy asks an ERVLA checkpoint in its own prompt, but {self.backbone} has no "
+                "ervla_config.json; give a checkpoint folder (train/checkpoints/step-N) or use --prompt chat"
+            )
+        if self.threads:
+            torch.set_num_threads(self.threads)
+        corpora_ = self.corpus or tuple(str(self.out / "corpora" / s) for s in ("scenes", "compositions"))
+        majority = majority_answers(VqaCorpus(self.train_corpus or self.out / "corpora" / "train"))
+        model, processor = load_checkpoint(self.backbone)
+        n, seed = self.eval_questions, self.seed
+        probe = {c: prompt_knowledge(model, processor, VqaCorpus(c), n, majority, seed) for c in corpora_}
+        return {Path(c).name: r for c, r in probe.items()}
 
 
 def run_eval(args: VlmEvalArgs) -> int:

@@ -103,6 +103,14 @@ def prompt_knowledge(
         "correct": correct,
         "questions": [f"{corpus.record(r, images=False)['id']}/{k}" for r, k, _, _ in short],
         "format": "ervla /cot prompt",
+        # boxes are not asked in this format (their decoded error is the chat probe's); kept for the report
+        "box": {
+            "n": 0,
+            "unparsed": 0,
+            "centre_error_mean": None,
+            "centre_error_median": None,
+            "baseline_error_mean": None,
+        },
     }
 
 
@@ -130,24 +138,29 @@ def _check_vlm_dir(vlm_dir: Path) -> None:
             )
 
 
-def checkpoint_knowledge(checkpoint: Path, vlm_dir: Path, questions: int, cache: Path | None = None) -> dict:
-    """A saved ERVLA checkpoint (a folder with ervla_config.json and backbone/) -> {split: prompt_knowledge
-    dict} on `vlm_dir`'s held-out splits; read from / written to `cache` (JSON) when given."""
+def load_checkpoint(checkpoint: Path) -> tuple[Any, Any]:
+    """An ERVLA checkpoint folder (ervla_config.json, backbone/) -> (model in float32, its processor)."""
     from ervla.model.ervla.model import ERVLA
     from ervla.model.vlm.processor import ErvlaProcessor
 
-    if cache is not None and cache.is_file():
-        return json.loads(cache.read_text())
-    checkpoint, vlm_dir = Path(checkpoint), Path(vlm_dir)
-    _check_vlm_dir(vlm_dir)
+    checkpoint = Path(checkpoint)
     if not (checkpoint / "ervla_config.json").is_file():
         raise FileNotFoundError(
             f"{checkpoint} has no ervla_config.json; give an ERVLA checkpoint folder (train/checkpoints/"
             "step-N); the AR CoT+FAST baseline is asked in the chat format only (ervla.vlm.retention)"
         )
     model = ERVLA.from_pretrained(checkpoint, torch_dtype="float32")
-    processor = ErvlaProcessor.from_pretrained(checkpoint / "backbone", action_horizon=model.cfg.horizon)
-    return _probe_splits(model, processor, vlm_dir, questions, cache)
+    return model, ErvlaProcessor.from_pretrained(checkpoint / "backbone", action_horizon=model.cfg.horizon)
+
+
+def checkpoint_knowledge(checkpoint: Path, vlm_dir: Path, questions: int, cache: Path | None = None) -> dict:
+    """A saved ERVLA checkpoint (a folder with ervla_config.json and backbone/) -> {split: prompt_knowledge
+    dict} on `vlm_dir`'s held-out splits; read from / written to `cache` (JSON) when given."""
+    if cache is not None and cache.is_file():
+        return json.loads(cache.read_text())
+    _check_vlm_dir(Path(vlm_dir))
+    model, processor = load_checkpoint(checkpoint)
+    return _probe_splits(model, processor, Path(vlm_dir), questions, cache)
 
 
 def initial_knowledge(
