@@ -44,6 +44,7 @@ def prompt_knowledge(
     from ervla.vlm.pretrain import normalise, question_subset
 
     was_training = model.training
+    device = next(model.parameters()).device
     model.eval()
     short, _ = question_subset(corpus, questions, 0, seed)
     per: dict[str, dict[str, float]] = defaultdict(
@@ -54,7 +55,7 @@ def prompt_knowledge(
     records: dict[int, dict] = {}
     for i in range(0, len(short), batch_size):
         chunk = short[i : i + batch_size]
-        samples = []
+        samples, answers = [], []
         for r, k, _, _ in chunk:
             if r not in records:
                 if len(records) > 256:  # questions come record by record: a small cache bounds the memory
@@ -62,29 +63,30 @@ def prompt_knowledge(
                 records[r] = typed_record(corpus, r)
             rec = records[r]
             q, a = rec["qa"][k]
+            answers.append(a)
             samples.append({
                 "images": rec["images"], "views": tuple(rec["views"]), "instruction": q, "cot_text": a,
                 "force_cot": True,
             })  # fmt: skip
-        batch = processor(samples, train=False)
-        state = torch.zeros(len(samples), model.cfg.backbone.state_dim)
+        batch = {k: v.to(device) for k, v in processor(samples, train=False).items()}
+        state = torch.zeros(len(samples), model.cfg.backbone.state_dim, device=device)
         out = model.backbone(batch, state, compute_lm_loss=False)
         target = batch["labels"][:, 1:]  # token t+1 is predicted at position t
         sel = target != -100
         logits = model.backbone.logits(out.hidden[:, :-1][sel])  # (M, V): the LM head on the span only
         ce = F.cross_entropy(logits, target[sel], reduction="none")
         hit = logits.argmax(-1) == target[sel]
-        owner = torch.arange(len(samples))[:, None].expand_as(target)[sel]
-        wrong = torch.zeros(len(samples), dtype=torch.long).index_add(0, owner, (~hit).long())
+        owner = torch.arange(len(samples), device=device)[:, None].expand_as(target)[sel]
+        wrong = torch.zeros(len(samples), dtype=torch.long, device=device).index_add(0, owner, (~hit).long())
         nll_sum, nll_tokens = nll_sum + float(ce.sum()), nll_tokens + int(sel.sum())
-        for (r, k, t, o), w in zip(chunk, wrong.tolist(), strict=True):
+        for (_, _, t, o), a, w in zip(chunk, answers, wrong.tolist(), strict=True):
             good = w == 0
             correct.append(int(good))
             s = per[t]
             s["n"] += 1
             s["correct"] += good
             s["chance"] += 1.0 / o if o > 0 else 0.0
-            s["majority"] += normalise(records[r]["qa"][k][1]) == majority.get(t)
+            s["majority"] += normalise(a) == majority.get(t)
     model.train(was_training)
     n_short = sum(int(s["n"]) for s in per.values())
     return {
