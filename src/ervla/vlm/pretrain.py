@@ -856,8 +856,11 @@ class VlmEvalArgs:
     def run(self) -> dict[str, Any]:
         from ervla.data.vqa import VqaCorpus
 
-        if self.prompt == "policy":
-            return self._run_policy()
+        if self.prompt == "policy" and not (self.backbone / "ervla_config.json").is_file():
+            raise FileNotFoundError(
+                f"--prompt policy asks an ERVLA checkpoint in its own prompt, but {self.backbone} has no "
+                "ervla_config.json; give a checkpoint folder (train/checkpoints/step-N) or use --prompt chat"
+            )
         folder = self.backbone
         if (folder / "backbone" / "config.json").is_file():  # an ERVLA checkpoint: the VLM it trained
             folder = folder / "backbone"
@@ -870,30 +873,19 @@ class VlmEvalArgs:
             torch.set_num_threads(self.threads)
         corpora_ = self.corpus or tuple(str(self.out / "corpora" / s) for s in ("scenes", "compositions"))
         train = VqaCorpus(self.train_corpus or self.out / "corpora" / "train")
-        majority, prior = majority_answers(train), box_prior(train)
+        majority = majority_answers(train)
+        if self.prompt == "policy":
+            from ervla.vlm.prompt_probe import load_checkpoint, prompt_knowledge
+
+            model, processor = load_checkpoint(self.backbone)
+            n, seed = self.eval_questions, self.seed
+            probe = {c: prompt_knowledge(model, processor, VqaCorpus(c), n, majority, seed) for c in corpora_}
+            return {Path(c).name: r for c, r in probe.items()}
         cfg = PretrainConfig(
             out=str(self.out), eval_questions=self.eval_questions, eval_boxes=self.eval_boxes, seed=self.seed
         )
-        vlm = Vlm.load(folder)
+        vlm, prior = Vlm.load(folder), box_prior(train)
         return {Path(c).name: evaluate(vlm, VqaCorpus(c), cfg, majority, prior) for c in corpora_}
-
-    def _run_policy(self) -> dict[str, Any]:
-        from ervla.data.vqa import VqaCorpus
-        from ervla.vlm.prompt_probe import load_checkpoint, prompt_knowledge
-
-        if not (self.backbone / "ervla_config.json").is_file():
-            raise FileNotFoundError(
-                f"--prompt policy asks an ERVLA checkpoint in its own prompt, but {self.backbone} has no "
-                "ervla_config.json; give a checkpoint folder (train/checkpoints/step-N) or use --prompt chat"
-            )
-        if self.threads:
-            torch.set_num_threads(self.threads)
-        corpora_ = self.corpus or tuple(str(self.out / "corpora" / s) for s in ("scenes", "compositions"))
-        majority = majority_answers(VqaCorpus(self.train_corpus or self.out / "corpora" / "train"))
-        model, processor = load_checkpoint(self.backbone)
-        n, seed = self.eval_questions, self.seed
-        probe = {c: prompt_knowledge(model, processor, VqaCorpus(c), n, majority, seed) for c in corpora_}
-        return {Path(c).name: r for c, r in probe.items()}
 
 
 def run_eval(args: VlmEvalArgs) -> int:
