@@ -1,0 +1,183 @@
+"""Can the policy's backbone resolve a semantic instruction on the robot's own frames? (issue 24, item 3)
+
+    python benchmarks/reference_probe.py --checkpoints CKPT [CKPT ...] --family clearing --episodes 12
+
+The semantic tier names its target by a property ("the item that should be thrown away"). Pre-training
+asks exactly such referring questions about its own scenes ("Which object on the table should be thrown
+away?", type `reference`). This asks them about the semantic episodes' first frames (the robot's cameras
+at reset, before any action), so the knowledge is measured where the policy needs it, separately from
+whether the policy uses it:
+  - reference, prompt: the referring question in the policy's /cot prompt (the format VQA co-training
+    teaches: `ervla.vlm.prompt_probe`), the greedy answer against the episode's target;
+  - reference, chat: the same question in the pre-training's chat format (`ervla.vlm.pretrain.generate`);
+  - CoT names target (checkpoints trained with CoT): the policy's own first CoT for the episode's
+    instruction (greedy, as `--mode cot` writes it), whether it names the target.
+Tasks without a pre-training template for their reference (a spatial or a contrastive one: "the can on
+the left", "the drink container that is not a can") are listed and skipped. Episode seeds: task k's
+episode j starts at --seed + k * episodes + j (`ervla.eval.config.task_episode_seed`, distinct). Printed per
+checkpoint and task: the rates with 95% Wilson intervals beside chance (naming one of the scene's objects
+at random: the mean of 1 / objects), and each checkpoint's pooled rates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+log = logging.getLogger("reference_probe")
+
+# semantic task -> the pre-training's referring question for its target (`ervla.vlm.scenes`: PROPERTIES'
+# phrases, "Which object is not ...", COLOUR_FACTS); a task absent here has no such template
+REFERENCE = {
+    "clearing/semantic/thrown_away": "Which object on the table should be thrown away?",
+    "clearing/semantic/messy": "Which object on the table should be thrown away?",
+    "clearing/semantic/aluminium": "Which object on the table is made of aluminium?",
+    "drawer/semantic/not_fruit": "Which object is not a fruit?",
+    "drawer/semantic/toy_lower": "Which object on the table is a toy?",
+    "drawer/semantic/toy_above_lower": "Which object on the table is a toy?",
+    "drawer/semantic/banana_coloured_car": "Which toy car has the colour of a banana?",
+    "drawer/semantic/edible_lower": "Which object on the table can you eat?",
+}
+
+
+def first_frames(family: str, episodes: int, seed: int) -> list[dict]:
+    """Every semantic task's episodes at reset -> [{"task", "seed", "instruction", "target", "images"}]."""
+    from ervla.envs import tabletop
+    from ervla.eval.config import task_episode_seed
+
+    out = []
+    for k, spec in enumerate(tabletop.resolve_tasks(f"{family}/semantic")):
+        env = tabletop.make(spec.task_id, cameras=("front", "wrist"))
+        for j in range(episodes):
+            s = task_episode_seed(seed, episodes, "distinct", k, j)
+            obs, info = env.reset(seed=s)
+            picks = [n for n in info["subtasks"] if n.startswith("pick up the ")]
+            out.append({
+                "task": spec.task_id, "seed": s, "instruction": info["instruction"],
+                "target": picks[0].removeprefix("pick up the ").strip().lower() if picks else None,
+                "objects": len(env.setup.layout.objects),  # naming one of them at random: 1 / objects
+                "images": dict(obs["images"]),
+            })  # fmt: skip
+        env.close()
+    return out
+
+
+def probe(ckpt: Path, frames: list[dict], batch: int = 12) -> list[dict]:
+    """One checkpoint on every frame -> per frame {"prompt", "chat", "cot"} answers (None where not asked)."""
+    from transformers import AutoImageProcessor
+
+    from ervla.io_utils import read_json_object
+    from ervla.vlm.pretrain import Vlm, generate
+    from ervla.vlm.prompt_probe import load_checkpoint
+
+    model, proc = load_checkpoint(ckpt)
+    model.eval()
+    vlm = Vlm.from_backbone(model.backbone, AutoImageProcessor.from_pretrained(ckpt / "backbone"))
+    saved = read_json_object(ckpt / "ervla_config.json")
+    with_cot = bool(saved.get("cot")) and float((saved.get("processor") or {}).get("p_cot", 0)) > 0
+    views = ("front", "wrist")
+    answers: list[dict] = [{} for _ in frames]
+    asked = [i for i, f in enumerate(frames) if f["task"] in REFERENCE and f["target"]]
+    for lo in range(0, len(frames), batch):
+        idx = list(range(lo, min(lo + batch, len(frames))))
+        ref = [i for i in idx if i in asked]
+        if ref:
+            prompts = [{"images": frames[i]["images"], "views": views,
+                        "instruction": REFERENCE[frames[i]["task"]]} for i in ref]  # fmt: skip
+            new = model.backbone.generate_cot(proc.generation_prompt(prompts), max_new_tokens=24)
+            for i, row in zip(ref, new, strict=True):
+                answers[i]["prompt"] = proc.decode_cot(row).strip().lower()
+            recs = [{"images": frames[i]["images"], "views": list(views),
+                     "qa": [(REFERENCE[frames[i]["task"]], "")]} for i in ref]  # fmt: skip
+            for i, text in zip(ref, generate(vlm, recs, proc.cfg.max_image_pixels, 24), strict=True):
+                answers[i]["chat"] = text.strip().lower()
+        if with_cot:  # the policy's own reasoning for the instruction it is given
+            prompts = [{"images": frames[i]["images"], "instruction": frames[i]["instruction"]} for i in idx]
+            new = model.backbone.generate_cot(proc.generation_prompt(prompts), max_new_tokens=48)
+            for i, row in zip(idx, new, strict=True):
+                answers[i]["cot"] = proc.decode_cot(row).strip().lower()
+    return answers
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoints", type=Path, nargs="+", required=True, help="ERVLA checkpoint folders")
+    p.add_argument("--family", choices=("clearing", "drawer"), default="clearing", help="task family")
+    p.add_argument("--episodes", type=int, default=12, help="episodes (first frames) per semantic task")
+    p.add_argument("--seed", type=int, default=100_000, help="first episode seed")
+    p.add_argument("--out", type=Path, default=None, help="write the per-frame answers here (JSON)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+
+    import torch
+
+    from ervla.eval.metrics import wilson
+    from ervla.io_utils import atomic_write_json
+
+    if args.episodes < 1:
+        raise SystemExit(f"--episodes {args.episodes}: probe at least one episode per task")
+    torch.manual_seed(0)
+    frames = first_frames(args.family, args.episodes, args.seed)
+    skipped = sorted({f["task"] for f in frames if f["task"] not in REFERENCE})
+    tasks = sorted({f["task"] for f in frames})
+    print(f"\nsemantic first frames of {args.family}: {len(tasks)} tasks x {args.episodes} episodes from "
+          f"seed {args.seed} (distinct per task); no pre-training template, skipped: "
+          f"{', '.join(skipped) or '-'}")  # fmt: skip
+    report: dict = {"family": args.family, "episodes": args.episodes, "seed": args.seed, "checkpoints": {}}
+
+    def cell(hits: list[bool]) -> str:
+        if not hits:
+            return f"{'-':>22}"
+        lo, hi = wilson(sum(hits), len(hits))
+        return f"{sum(hits):>3}/{len(hits):<3} [{lo:.2f}, {hi:.2f}]".rjust(22)
+
+    for ckpt in args.checkpoints:
+        answers = probe(ckpt.resolve(), frames)
+        name = ckpt.resolve().parents[2].name if ckpt.resolve().parent.name == "checkpoints" else ckpt.name
+        print(f"\n  {name} ({ckpt}):")
+        print(f"  {'task':<38}{'reference, prompt':>22}{'reference, chat':>22}{'CoT names target':>22}"
+              f"{'chance':>8}")  # fmt: skip
+        pooled: dict[str, list[bool]] = {"prompt": [], "chat": [], "cot": []}
+        rows = {}
+        for task in tasks:
+            mine = [(f, a) for f, a in zip(frames, answers, strict=True) if f["task"] == task]
+            hits = {
+                "prompt": [a["prompt"] == f["target"] for f, a in mine if "prompt" in a],
+                "chat": [a["chat"] == f["target"] for f, a in mine if "chat" in a],
+                "cot": [f["target"] in a["cot"] for f, a in mine if "cot" in a and f["target"]],
+            }
+            for k, v in hits.items():
+                pooled[k] += v
+            chance = sum(1 / f["objects"] for f, _ in mine) / len(mine)
+            rows[task] = {k: [sum(v), len(v)] for k, v in hits.items()} | {"chance": chance}
+            print(
+                f"  {task:<38}"
+                + "".join(cell(hits[k]) for k in ("prompt", "chat", "cot"))
+                + f"{chance:>8.2f}"
+            )
+        asked = [f for f in frames if f["task"] in REFERENCE]
+        chance_ref = sum(1 / f["objects"] for f in asked) / max(1, len(asked))
+        chance_all = sum(1 / f["objects"] for f in frames) / len(frames)
+        print(f"  {'all':<38}" + "".join(cell(pooled[k]) for k in ("prompt", "chat", "cot"))
+              + f"{chance_ref:>8.2f} (references) / {chance_all:.2f} (all)")  # fmt: skip
+        examples = [(f["task"], f["target"], a) for f, a in zip(frames, answers, strict=True)][
+            :: max(1, args.episodes)
+        ]
+        for task, target, a in examples:
+            print(f"    e.g. {task}: target {target!r}; " + "; ".join(f"{k} {v!r}" for k, v in a.items()))
+        report["checkpoints"][str(ckpt)] = {
+            "tasks": rows, "pooled": {k: [sum(v), len(v)] for k, v in pooled.items()},
+            "chance": {"references": chance_ref, "all": chance_all},
+            "answers": [{"task": f["task"], "seed": f["seed"], "target": f["target"], **a}
+                        for f, a in zip(frames, answers, strict=True)],
+        }  # fmt: skip
+    if args.out is not None:
+        atomic_write_json(args.out, report)
+        print(f"\n  answers: {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
