@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import re
 import sys
 from pathlib import Path
 
@@ -64,14 +65,34 @@ def first_frames(family: str, episodes: int, seed: int) -> list[dict]:
     return out
 
 
+def probe_vlm(folder: Path, frames: list[dict], batch: int = 12) -> list[dict]:
+    """A plain VLM folder (e.g. the pre-trained backbone, before any action training) on every frame ->
+    per frame {"chat": answer} where a reference is asked (it has no policy prompt)."""
+    from ervla.vlm.pretrain import Vlm, generate
+
+    vlm = Vlm.load(folder)
+    answers: list[dict] = [{} for _ in frames]
+    asked = [i for i, f in enumerate(frames) if f["task"] in REFERENCE and f["target"]]
+    for lo in range(0, len(asked), batch):
+        ref = asked[lo : lo + batch]
+        recs = [{"images": frames[i]["images"], "views": ["front", "wrist"],
+                 "qa": [(REFERENCE[frames[i]["task"]], "")]} for i in ref]  # fmt: skip
+        for i, text in zip(ref, generate(vlm, recs, 128 * 128, 24), strict=True):
+            answers[i]["chat"] = text.strip().lower()
+    return answers
+
+
 def probe(ckpt: Path, frames: list[dict], batch: int = 12) -> list[dict]:
-    """One checkpoint on every frame -> per frame {"prompt", "chat", "cot"} answers (None where not asked)."""
+    """One checkpoint on every frame -> per frame {"prompt", "chat", "cot"} answers (None where not asked);
+    a folder that is no ERVLA checkpoint is asked as a plain VLM (`probe_vlm`)."""
     from transformers import AutoImageProcessor
 
     from ervla.io_utils import read_json_object
     from ervla.vlm.pretrain import Vlm, generate
     from ervla.vlm.prompt_probe import load_checkpoint
 
+    if not (ckpt / "ervla_config.json").is_file():
+        return probe_vlm(ckpt, frames, batch)
     model, proc = load_checkpoint(ckpt)
     model.eval()
     vlm = Vlm.from_backbone(model.backbone, AutoImageProcessor.from_pretrained(ckpt / "backbone"))
@@ -101,9 +122,43 @@ def probe(ckpt: Path, frames: list[dict], batch: int = 12) -> list[dict]:
     return answers
 
 
+def group_of(name: str) -> str:
+    """A run's name without its training seed ("full-readout-knowledge-s1-30ed5d6f" ->
+    "full-readout-knowledge-30ed5d6f"): the runs of one recipe pool as seeds."""
+    return re.sub(r"-s\d+-", "-", name)
+
+
+def print_groups(hits_of: dict[str, dict[str, list[bool]]], report: dict) -> None:
+    """Every recipe (runs grouped by `group_of`, seeds pooled by a two-stage bootstrap) against the first
+    checkpoint given, in its chat format (the reference: e.g. the pre-trained VLM before action training)."""
+    from ervla.eval.metrics import sr_difference
+
+    names = list(hits_of)
+    if len(names) < 2 or not hits_of[names[0]].get("chat"):
+        return
+    base = hits_of[names[0]]["chat"]
+    groups: dict[str, list[str]] = {}
+    for n in names[1:]:
+        groups.setdefault(group_of(n), []).append(n)
+    print(f"\n  references resolved, each recipe - {names[0]} (chat; seeds pooled, two-stage bootstrap):")
+    report["versus_first"] = {}
+    for g, members in groups.items():
+        for fmt in ("prompt", "chat"):
+            runs = [hits_of[m][fmt] for m in members if hits_of[m].get(fmt)]
+            if not runs:
+                continue
+            d = sr_difference(runs, [base])
+            rate = sum(map(sum, runs)) / sum(map(len, runs))
+            print(
+                f"  {g:<44} {fmt:<7} {len(runs)} seed(s), {rate:.2f}: {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]"
+            )
+            report["versus_first"][f"{g}/{fmt}"] = {"seeds": len(runs), "rate": rate, "difference": list(d)}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoints", type=Path, nargs="+", required=True, help="ERVLA checkpoint folders")
+    p.add_argument("--checkpoints", type=Path, nargs="+", required=True,
+                   help="ERVLA checkpoint folders, or plain VLM folders (asked in chat format)")  # fmt: skip
     p.add_argument("--family", choices=("clearing", "drawer"), default="clearing", help="task family")
     p.add_argument("--episodes", type=int, default=12, help="episodes (first frames) per semantic task")
     p.add_argument("--seed", type=int, default=100_000, help="first episode seed")
@@ -133,9 +188,13 @@ def main(argv: list[str] | None = None) -> int:
         lo, hi = wilson(sum(hits), len(hits))
         return f"{sum(hits):>3}/{len(hits):<3} [{lo:.2f}, {hi:.2f}]".rjust(22)
 
+    hits_of: dict[str, dict[str, list[bool]]] = {}  # run name -> format -> per asked frame, right or not
     for ckpt in args.checkpoints:
         answers = probe(ckpt.resolve(), frames)
-        name = ckpt.resolve().parents[2].name if ckpt.resolve().parent.name == "checkpoints" else ckpt.name
+        full = ckpt.resolve()
+        name = (
+            full.parents[2].name if full.parent.name == "checkpoints" else f"{full.parent.name}/{full.name}"
+        )
         print(f"\n  {name} ({ckpt}):")
         print(f"  {'task':<38}{'reference, prompt':>22}{'reference, chat':>22}{'CoT names target':>22}"
               f"{'chance':>8}")  # fmt: skip
@@ -167,12 +226,14 @@ def main(argv: list[str] | None = None) -> int:
         ]
         for task, target, a in examples:
             print(f"    e.g. {task}: target {target!r}; " + "; ".join(f"{k} {v!r}" for k, v in a.items()))
+        hits_of[name] = {k: v for k, v in pooled.items() if k != "cot"}
         report["checkpoints"][str(ckpt)] = {
             "tasks": rows, "pooled": {k: [sum(v), len(v)] for k, v in pooled.items()},
             "chance": {"references": chance_ref, "all": chance_all},
             "answers": [{"task": f["task"], "seed": f["seed"], "target": f["target"], **a}
                         for f, a in zip(frames, answers, strict=True)],
         }  # fmt: skip
+    print_groups(hits_of, report)
     if args.out is not None:
         atomic_write_json(args.out, report)
         print(f"\n  answers: {args.out}")

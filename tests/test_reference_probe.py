@@ -47,3 +47,18 @@ def test_first_frames_carry_the_episodes_target_and_both_views():
     waste = next(f for f in frames if f["task"] == "clearing/semantic/thrown_away")
     kind = next(k for k in CATALOG.values() if k.name == waste["target"])
     assert "waste" in kind.tags, (waste["target"], kind.tags)
+
+
+def test_runs_of_one_recipe_pool_as_seeds_against_the_first(capsys):
+    assert probe.group_of("full-readout-knowledge-s1-30ed5d6f") == "full-readout-knowledge-30ed5d6f"
+    hits = {
+        "vlm-aux/backbone": {"chat": [True] * 9 + [False] * 3},
+        "full-readout-knowledge-s0-30ed5d6f": {"chat": [True] * 4 + [False] * 8, "prompt": [False] * 12},
+        "full-readout-knowledge-s1-30ed5d6f": {"chat": [True] * 4 + [False] * 8, "prompt": [False] * 12},
+    }
+    report: dict = {}
+    probe.print_groups(hits, report)
+    got = report["versus_first"]["full-readout-knowledge-30ed5d6f/chat"]
+    assert got["seeds"] == 2 and abs(got["difference"][0] - (4 / 12 - 9 / 12)) < 1e-9
+    assert got["difference"][2] < 0  # 8 of 24 against 9 of 12: resolved below
+    assert "2 seed(s)" in capsys.readouterr().out
