@@ -392,44 +392,70 @@ def open_loop(ckpt: Path, held_out: str, train_corpus: str, head: dict) -> dict:
 SAME_EPISODES = ("tasks", "layout_spread", "eval_seed", "task_seeds", "eval_episodes_per_task")
 
 
-def versus(out: Path, other: Path) -> dict:
-    """Print and return SR(out) - SR(other) for every (closed-loop setting, head) both reports judged, with
-    `sr_difference`'s bootstrap interval. Both must have run the same episodes (SAME_EPISODES): then, with a
-    seed range per task, every episode is a layout of its own and resampling episodes is right. Under
-    shared task seeds (one layout for every task of a seed) the interval counts correlated episodes as
-    independent; the printout says so."""
+def versus(out: Path | list[Path], other: Path | list[Path]) -> dict:
+    """Print and return SR(out) - SR(other) for every (closed-loop setting, head) both sides judged, with
+    `sr_difference`'s bootstrap interval. A side may be several work folders of one recipe (its training
+    seeds): the interval is then two-stage, seeds resampled, then episodes. Every folder must have run the
+    same episodes (SAME_EPISODES): then, with a seed range per task, every episode is a layout of its own
+    and resampling episodes is right. Under shared task seeds (one layout for every task of a seed) the
+    interval counts correlated episodes as independent; the printout says so."""
     from ervla.eval.metrics import sr_difference
 
-    reports = []
-    for folder in (out, other):
-        rep = folder / "learning.json"
-        if not rep.exists():
-            raise SystemExit(f"--versus: {rep} does not exist; run the benchmark with --out {folder} first")
-        reports.append(json.loads(rep.read_text()))
-    a, b = ({**r, "task_seeds": r.get("task_seeds", "shared")} for r in reports)
-    differ = [f"{k} {a.get(k)!r} vs {b.get(k)!r}" for k in SAME_EPISODES if a.get(k) != b.get(k)]
-    if differ:
-        fix = "evaluate both on one protocol (--eval-seed, --task-seeds, --eval-episodes) first"
-        raise SystemExit(f"--versus: {out} and {other} ran other episodes ({'; '.join(differ)}); {fix}")
-    print(f"\n{out} - {other}: the same {a['tasks']} episodes ({a['eval_episodes_per_task']} per task from "
-          f"seed {a['eval_seed']}, {a['task_seeds']} across tasks); bootstrap over episodes:")  # fmt: skip
+    sides = [
+        [out] if isinstance(out, Path) else list(out),
+        [other] if isinstance(other, Path) else list(other),
+    ]
+    reports: list[list[dict]] = []
+    for folders in sides:
+        reps = []
+        for folder in folders:
+            rep = folder / "learning.json"
+            if not rep.exists():
+                raise SystemExit(
+                    f"--versus: {rep} does not exist; run the benchmark with --out {folder} first"
+                )
+            r = json.loads(rep.read_text())
+            reps.append({**r, "task_seeds": r.get("task_seeds", "shared")})
+        reports.append(reps)
+    first, first_dir = reports[0][0], sides[0][0]
+    for reps, folders in zip(reports, sides, strict=True):
+        for r, folder in zip(reps, folders, strict=True):
+            differ = [
+                f"{k} {first.get(k)!r} vs {r.get(k)!r}" for k in SAME_EPISODES if first.get(k) != r.get(k)
+            ]
+            if differ:
+                fix = "evaluate both on one protocol (--eval-seed, --task-seeds, --eval-episodes) first"
+                raise SystemExit(
+                    f"--versus: {first_dir} and {folder} ran other episodes ({'; '.join(differ)}); {fix}"
+                )
+    a = first
+    names = [", ".join(str(f) for f in folders) for folders in sides]
+    print(f"\n{names[0]} - {names[1]}: the same {a['tasks']} episodes ({a['eval_episodes_per_task']} per "
+          f"task from seed {a['eval_seed']}, {a['task_seeds']} across tasks); bootstrap over "
+          + ("training seeds, then episodes:" if max(map(len, sides)) > 1 else "episodes:"))  # fmt: skip
     if a["task_seeds"] == "shared":
         print(
             "  (shared task seeds: the episodes of one seed share a layout; these intervals are too narrow)"
         )
+
+    def successes(r: dict) -> list[bool]:
+        k = round(r["success_rate"] * r["episodes"])
+        return [True] * k + [False] * (r["episodes"] - k)
+
     result: dict = {}
     for setting, heads_a in a["closed_loop"].items():
-        heads_b = b["closed_loop"].get(setting, {})
-        for head, ra in heads_a.items():
-            rb = heads_b.get(head)
-            if rb is None or head in ("expert", "random"):
+        for head in heads_a:
+            if head in ("expert", "random"):
                 continue
-            runs = [[[True] * round(r["success_rate"] * r["episodes"]) + [False] * (r["episodes"] - round(
-                r["success_rate"] * r["episodes"]))] for r in (ra, rb)]  # fmt: skip
+            cells = [[r["closed_loop"].get(setting, {}).get(head) for r in reps] for reps in reports]
+            if any(c is None for side in cells for c in side):
+                continue
+            runs = [[successes(c) for c in side] for side in cells]
             d = sr_difference(*runs)
             result[f"{setting or 'start as demonstrated'} / {head}"] = list(d)
-            print(f"  {setting or 'start as demonstrated'}, {head}: {ra['success_rate']:.2f} vs "
-                  f"{rb['success_rate']:.2f}: {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")  # fmt: skip
+            rates = [" / ".join(f"{c['success_rate']:.2f}" for c in side) for side in cells]
+            print(f"  {setting or 'start as demonstrated'}, {head}: {rates[0]} vs "
+                  f"{rates[1]}: {d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]")  # fmt: skip
     return result
 
 
@@ -503,17 +529,25 @@ def main() -> None:
     )
     p.add_argument(
         "--versus",
-        type=Path,
         help="only compare <out>/learning.json with this work folder's (no training, no evaluation): each "
         "head's SR difference per closed-loop setting with a bootstrap interval; refused unless both ran "
-        "the same episodes (tasks, layout spread, eval seed, task seeds, episodes per task)",
+        "the same episodes (tasks, layout spread, eval seed, task seeds, episodes per task). Folders joined "
+        "by ',' are one recipe's training seeds, pooled (a two-stage bootstrap); --pool adds --out's",
+    )
+    p.add_argument(
+        "--pool",
+        default="",
+        help="with --versus: more work folders of --out's recipe (its other training seeds), joined by ','",
     )
     args = p.parse_args()
     if args.plot_only:
         print(f"  picture: {draw(args.out or Path('runs/learning') / args.target)}")
         return
     if args.versus is not None:
-        versus(args.out or Path("runs/learning") / args.target, args.versus)
+        mine = [args.out or Path("runs/learning") / args.target] + [
+            Path(x) for x in args.pool.split(",") if x
+        ]
+        versus(mine, [Path(x) for x in args.versus.split(",") if x])
         return
     try:
         scales = tuple(float(x) for x in args.flow_noise_scales.split(",") if x.strip())

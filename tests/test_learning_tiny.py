@@ -89,3 +89,17 @@ def test_versus_compares_heads_on_the_same_episodes_and_refuses_other_ones(tmp_p
     other = _report(tmp_path / "other", 6, eval_seed=6)
     with pytest.raises(SystemExit, match="eval_seed 5 vs 6"):
         learning.versus(a, other)
+
+
+def test_versus_pools_training_seeds_with_a_two_stage_interval(tmp_path, capsys):
+    """Two seeds a side: the difference is the pooled one, and seeds that disagree widen the interval
+    beyond the one-seed-a-side comparison of the same mean (seed-to-seed spread counts)."""
+    a1, a2 = _report(tmp_path / "a1", 40), _report(tmp_path / "a2", 20)
+    b1, b2 = _report(tmp_path / "b1", 6), _report(tmp_path / "b2", 6)
+    d, lo, hi = learning.versus([a1, a2], [b1, b2])["start as demonstrated / choice head"]
+    assert d == pytest.approx(0.4)
+    assert "0.67 / 0.33 vs 0.10 / 0.10" in capsys.readouterr().out
+    one = learning.versus(_report(tmp_path / "mean", 30), b1)["start as demonstrated / choice head"]
+    assert one[0] == pytest.approx(d) and hi - lo > (one[2] - one[1])
+    with pytest.raises(SystemExit, match="eval_seed 5 vs 6"):
+        learning.versus([a1, _report(tmp_path / "a3", 6, eval_seed=6)], [b1])
