@@ -67,6 +67,12 @@ def _run_vlm(args: VlmArgs) -> int:
     from ervla.vlm.pretrain import run_eval as run_vlm_eval
 
     if isinstance(args.command, VlmEvalArgs):
+        if args.command.prompt == "policy":  # an ERVLA checkpoint asked in its own /cot prompt
+            from ervla.vlm.pretrain import format_report
+            from ervla.vlm.prompt_probe import policy_eval
+
+            print(format_report({"after": policy_eval(args.command)}))
+            return 0
         return run_vlm_eval(args.command)
     return run_vlm_pretrain(args.command)
 

@@ -853,7 +853,9 @@ class VlmEvalArgs:
     # CoT span (the format VQA co-training teaches: `ervla.vlm.prompt_probe`; short answers only)
     prompt: Literal["chat", "policy"] = "chat"
 
-    def run(self) -> dict[str, Any]:
+    def inputs(self) -> tuple[Path, tuple[str, ...], Any]:
+        """The checked inputs of either prompt: (the VLM folder, the held-out corpora, the training corpus
+        the majority answers come from); sets the torch threads."""
         from ervla.data.vqa import VqaCorpus
 
         if self.prompt == "policy" and not (self.backbone / "ervla_config.json").is_file():
@@ -872,19 +874,21 @@ class VlmEvalArgs:
         if self.threads:
             torch.set_num_threads(self.threads)
         corpora_ = self.corpus or tuple(str(self.out / "corpora" / s) for s in ("scenes", "compositions"))
-        train = VqaCorpus(self.train_corpus or self.out / "corpora" / "train")
-        majority = majority_answers(train)
-        if self.prompt == "policy":
-            from ervla.vlm.prompt_probe import load_checkpoint, prompt_knowledge
+        return folder, corpora_, VqaCorpus(self.train_corpus or self.out / "corpora" / "train")
 
-            model, processor = load_checkpoint(self.backbone)
-            n, seed = self.eval_questions, self.seed
-            probe = {c: prompt_knowledge(model, processor, VqaCorpus(c), n, majority, seed) for c in corpora_}
-            return {Path(c).name: r for c, r in probe.items()}
+    def run(self) -> dict[str, Any]:
+        """{split name: `evaluate`'s dict} in the chat format; the policy prompt is asked by
+        `ervla.vlm.prompt_probe.policy_eval` (it reads ERVLA checkpoints, a layer above this module)."""
+        from ervla.data.vqa import VqaCorpus
+
+        if self.prompt == "policy":
+            raise ValueError("VlmEvalArgs.run asks the chat format; use ervla.vlm.prompt_probe.policy_eval")
+        folder, corpora_, train = self.inputs()
         cfg = PretrainConfig(
             out=str(self.out), eval_questions=self.eval_questions, eval_boxes=self.eval_boxes, seed=self.seed
         )
-        vlm, prior = Vlm.load(folder), box_prior(train)
+        majority, prior = majority_answers(train), box_prior(train)
+        vlm = Vlm.load(folder)
         return {Path(c).name: evaluate(vlm, VqaCorpus(c), cfg, majority, prior) for c in corpora_}
 
 

@@ -191,3 +191,17 @@ def initial_knowledge(
     processor = ErvlaProcessor.for_backbone(model.backbone, cfg.processor)
     logger.info("probing the starting model of %s (backbone %s)", checkpoint, cfg.backbone.model_id)
     return _probe_splits(model, processor, vlm_dir, questions, cache)
+
+
+def policy_eval(args: Any) -> dict[str, Any]:
+    """`ervla vlm eval --prompt policy`: a `VlmEvalArgs` -> {split name: prompt_knowledge dict} of the
+    ERVLA checkpoint `args.backbone` on its held-out corpora (checked by `args.inputs()`)."""
+    from ervla.data.vqa import VqaCorpus
+    from ervla.vlm.pretrain import majority_answers
+
+    _, corpora, train = args.inputs()
+    majority = majority_answers(train)
+    model, processor = load_checkpoint(args.backbone)
+    n, seed = args.eval_questions, args.seed
+    probe = {c: prompt_knowledge(model, processor, VqaCorpus(c), n, majority, seed) for c in corpora}
+    return {Path(c).name: r for c, r in probe.items()}
