@@ -226,6 +226,13 @@ def main(argv: list[str] | None = None) -> int:
         ]
         for task, target, a in examples:
             print(f"    e.g. {task}: target {target!r}; " + "; ".join(f"{k} {v!r}" for k, v in a.items()))
+        cots = [a["cot"] for a in answers if "cot" in a]
+        if cots:  # what the span holds: the training's subtask, a VQA-style answer, or nothing
+            n = len(cots)
+            sub, yes_no = sum(c.startswith("subtask:") for c in cots), sum(c in ("yes", "no") for c in cots)
+            empty = sum(not c for c in cots)
+            print(f"    first CoT: {sub}/{n} in the subtask format ('subtask: ...'), {yes_no}/{n} a yes/no "
+                  f"answer, {empty}/{n} empty")  # fmt: skip
         hits_of[name] = {k: v for k, v in pooled.items() if k != "cot"}
         report["checkpoints"][str(ckpt)] = {
             "tasks": rows, "pooled": {k: [sum(v), len(v)] for k, v in pooled.items()},
