@@ -149,12 +149,13 @@ def main(argv: list[str] | None = None) -> int:
                 report["runs"][label][s][f"{c} - {first}"] = list(d)
                 cells.append(f"{c} {d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]")
             print(f"  {label} - {first}, {s}: " + "   ".join(cells))
-    print("\n  per question type, prompt after (accuracy / chance, n):")
-    for label, row in rows.items():
-        for s in SPLITS:
-            types = row["prompt after"][s]["types"]
-            cells = [f"{t} {v['accuracy']:.2f}/{v['chance']:.2f} ({v['n']})" for t, v in types.items()]
-            print(f"  {label:44s} {s:13s} " + ", ".join(cells))
+    for col in ("prompt after", "chat after", "chat before"):
+        print(f"\n  per question type, {col} (accuracy / chance, n):")
+        for label, row in rows.items():
+            for s in SPLITS:
+                types = row[col][s]["types"]
+                cells = [f"{t} {v['accuracy']:.2f}/{v['chance']:.2f} ({v['n']})" for t, v in types.items()]
+                print(f"  {label:44s} {s:13s} " + ", ".join(cells))
     atomic_write_json(args.out / "prompt_retention.json", report)
     print(f"\n  report: {args.out / 'prompt_retention.json'}")
     return 0
