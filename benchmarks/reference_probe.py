@@ -26,9 +26,11 @@ import logging
 import re
 import sys
 from pathlib import Path
+from typing import Any
 
 log = logging.getLogger("reference_probe")
 
+VIEWS = ("front", "wrist")  # the cameras the policy and the knowledge scenes both use
 # semantic task -> the pre-training's referring question for its target (`ervla.vlm.scenes`: PROPERTIES'
 # phrases, "Which object is not ...", COLOUR_FACTS); a task absent here has no such template
 REFERENCE = {
@@ -50,7 +52,7 @@ def first_frames(family: str, episodes: int, seed: int) -> list[dict]:
 
     out = []
     for k, spec in enumerate(tabletop.resolve_tasks(f"{family}/semantic")):
-        env = tabletop.make(spec.task_id, cameras=("front", "wrist"))
+        env = tabletop.make(spec.task_id, cameras=VIEWS)
         for j in range(episodes):
             s = task_episode_seed(seed, episodes, "distinct", k, j)
             obs, info = env.reset(seed=s)
@@ -65,56 +67,58 @@ def first_frames(family: str, episodes: int, seed: int) -> list[dict]:
     return out
 
 
-def probe_vlm(folder: Path, frames: list[dict], batch: int = 12) -> list[dict]:
-    """A plain VLM folder (e.g. the pre-trained backbone, before any action training) on every frame ->
-    per frame {"chat": answer} where a reference is asked (it has no policy prompt)."""
-    from ervla.vlm.pretrain import Vlm, generate
+def asked(frames: list[dict]) -> list[int]:
+    """The frames whose task has a pre-training reference (and a target to score it against)."""
+    return [i for i, f in enumerate(frames) if f["task"] in REFERENCE and f["target"]]
 
-    vlm = Vlm.load(folder)
-    answers: list[dict] = [{} for _ in frames]
-    asked = [i for i, f in enumerate(frames) if f["task"] in REFERENCE and f["target"]]
-    for lo in range(0, len(asked), batch):
-        ref = asked[lo : lo + batch]
-        recs = [{"images": frames[i]["images"], "views": ["front", "wrist"],
+
+def ask_chat(
+    vlm: Any, frames: list[dict], idx: list[int], max_pixels: int, batch: int = 12
+) -> dict[int, str]:
+    """The reference of each frame in `idx`, asked in the pre-training's chat format -> {frame: answer}."""
+    from ervla.vlm.pretrain import generate
+
+    out = {}
+    for lo in range(0, len(idx), batch):
+        ref = idx[lo : lo + batch]
+        recs = [{"images": frames[i]["images"], "views": list(VIEWS),
                  "qa": [(REFERENCE[frames[i]["task"]], "")]} for i in ref]  # fmt: skip
-        for i, text in zip(ref, generate(vlm, recs, 128 * 128, 24), strict=True):
-            answers[i]["chat"] = text.strip().lower()
-    return answers
+        out.update(
+            {i: t.strip().lower() for i, t in zip(ref, generate(vlm, recs, max_pixels, 24), strict=True)}
+        )
+    return out
 
 
 def probe(ckpt: Path, frames: list[dict], batch: int = 12) -> list[dict]:
-    """One checkpoint on every frame -> per frame {"prompt", "chat", "cot"} answers (None where not asked);
-    a folder that is no ERVLA checkpoint is asked as a plain VLM (`probe_vlm`)."""
+    """One checkpoint on every frame -> per frame {"prompt", "chat", "cot"} answers (a key is absent where
+    not asked). A folder that is no ERVLA checkpoint is a plain VLM (e.g. the pre-trained backbone, before
+    any action training): asked in the chat format only, at `vlm eval`'s image cap."""
     from transformers import AutoImageProcessor
 
-    from ervla.io_utils import read_json_object
-    from ervla.vlm.pretrain import Vlm, generate
+    from ervla.vlm.pretrain import PretrainConfig, Vlm
     from ervla.vlm.prompt_probe import load_checkpoint
 
+    answers: list[dict] = [{} for _ in frames]
     if not (ckpt / "ervla_config.json").is_file():
-        return probe_vlm(ckpt, frames, batch)
+        for i, text in ask_chat(Vlm.load(ckpt), frames, asked(frames), PretrainConfig().max_pixels).items():
+            answers[i]["chat"] = text
+        return answers
     model, proc = load_checkpoint(ckpt)
     model.eval()
     vlm = Vlm.from_backbone(model.backbone, AutoImageProcessor.from_pretrained(ckpt / "backbone"))
-    saved = read_json_object(ckpt / "ervla_config.json")
-    with_cot = bool(saved.get("cot")) and float((saved.get("processor") or {}).get("p_cot", 0)) > 0
-    views = ("front", "wrist")
-    answers: list[dict] = [{} for _ in frames]
-    asked = [i for i, f in enumerate(frames) if f["task"] in REFERENCE and f["target"]]
+    for i, text in ask_chat(vlm, frames, asked(frames), proc.cfg.max_image_pixels, batch).items():
+        answers[i]["chat"] = text
+    ref_all = asked(frames)
     for lo in range(0, len(frames), batch):
         idx = list(range(lo, min(lo + batch, len(frames))))
-        ref = [i for i in idx if i in asked]
-        if ref:
-            prompts = [{"images": frames[i]["images"], "views": views,
+        ref = [i for i in idx if i in ref_all]
+        if ref:  # the reference in the policy's /cot prompt
+            prompts = [{"images": frames[i]["images"], "views": VIEWS,
                         "instruction": REFERENCE[frames[i]["task"]]} for i in ref]  # fmt: skip
             new = model.backbone.generate_cot(proc.generation_prompt(prompts), max_new_tokens=24)
             for i, row in zip(ref, new, strict=True):
                 answers[i]["prompt"] = proc.decode_cot(row).strip().lower()
-            recs = [{"images": frames[i]["images"], "views": list(views),
-                     "qa": [(REFERENCE[frames[i]["task"]], "")]} for i in ref]  # fmt: skip
-            for i, text in zip(ref, generate(vlm, recs, proc.cfg.max_image_pixels, 24), strict=True):
-                answers[i]["chat"] = text.strip().lower()
-        if with_cot:  # the policy's own reasoning for the instruction it is given
+        if model.cfg.cot and model.cfg.processor.p_cot > 0:  # the policy's own reasoning for its instruction
             prompts = [{"images": frames[i]["images"], "instruction": frames[i]["instruction"]} for i in idx]
             new = model.backbone.generate_cot(proc.generation_prompt(prompts), max_new_tokens=48)
             for i, row in zip(idx, new, strict=True):

@@ -377,6 +377,37 @@ def question_subset(corpus: Any, limit: int, boxes: int, seed: int) -> tuple[lis
     return short, box
 
 
+def short_report(
+    corpus: Any, short: list[tuple], correct: list[int], answers: list[str], majority: dict[str, str],
+    nll_sum: float, nll_tokens: int,
+) -> dict[str, Any]:  # fmt: skip
+    """Per short question (`question_subset`'s (record, qa index, type, options), in its order): right or
+    not and its true answer -> accuracy per type beside chance and the majority answer, the overall
+    accuracy, the mean answer NLL per token, and the per-question record for paired comparisons."""
+    per: dict[str, dict[str, float]] = defaultdict(
+        lambda: {"n": 0, "correct": 0, "chance": 0.0, "majority": 0}
+    )
+    for (_, _, t, o), good, answer in zip(short, correct, answers, strict=True):
+        s = per[t]
+        s["n"] += 1
+        s["correct"] += bool(good)
+        s["chance"] += 1.0 / o if o > 0 else 0.0
+        s["majority"] += normalise(answer) == majority.get(t)
+    types = {t: {"n": s["n"], "accuracy": s["correct"] / s["n"], "chance": s["chance"] / s["n"],
+                 "majority": s["majority"] / s["n"]} for t, s in sorted(per.items())}  # fmt: skip
+    n_short = sum(int(s["n"]) for s in per.values())
+    return {
+        "types": types,
+        "short_accuracy": sum(s["correct"] for s in per.values()) / max(1, n_short),
+        "short_n": n_short,
+        # mean negative log-likelihood per answer token: a continuous retention signal (accuracy moves in
+        # steps of one question; this moves with any change of the answers' probabilities)
+        "answer_nll": nll_sum / max(1, nll_tokens),
+        "correct": list(correct),
+        "questions": [f"{corpus.record(r, images=False)['id']}/{k}" for r, k, _, _ in short],
+    }
+
+
 @torch.no_grad()
 def evaluate(
     vlm: Vlm,
@@ -399,11 +430,11 @@ def evaluate(
             cache[r] = typed_record(corpus, r)
         return cache[r]
 
-    per: dict[str, dict[str, float]] = defaultdict(
-        lambda: {"n": 0, "correct": 0, "chance": 0.0, "majority": 0}
-    )
     nll_sum, nll_tokens = 0.0, 0
-    correct: list[int] = []  # per short question, in `_questions` order: paired comparisons across models
+    correct: list[
+        int
+    ] = []  # per short question, in `question_subset` order: paired comparisons across models
+    answers: list[str] = []  # its true answer (the majority baseline)
     for i in range(0, len(short), cfg.eval_batch):
         chunk = short[i : i + cfg.eval_batch]
         recs = []
@@ -417,13 +448,8 @@ def evaluate(
         ok = ((pred == target) | (target == -100)).all(-1)
         nll = F.cross_entropy(logits.flatten(0, 1), target.flatten(), ignore_index=-100, reduction="sum")
         nll_sum, nll_tokens = nll_sum + float(nll), nll_tokens + int((target != -100).sum())
-        for (r, k, t, o), good in zip(chunk, ok.tolist(), strict=True):
-            correct.append(int(good))
-            s = per[t]
-            s["n"] += 1
-            s["correct"] += bool(good)
-            s["chance"] += 1.0 / o if o > 0 else 0.0
-            s["majority"] += normalise(rec(r)["qa"][k][1]) == majority.get(t)
+        correct += [int(good) for good in ok.tolist()]
+        answers += [rec(r)["qa"][k][1] for r, k, _, _ in chunk]
     errors, unparsed, baseline = [], 0, []
     for i in range(0, len(box), cfg.eval_batch):
         chunk = box[i : i + cfg.eval_batch]
@@ -440,25 +466,8 @@ def evaluate(
             e = box_centre_error(text, truth)
             unparsed += e is None
             errors.append(1000.0 * math.sqrt(2) if e is None else e)  # an unparsed box is the worst error
-    types = {}
-    for t, s in sorted(per.items()):
-        n = s["n"]
-        types[t] = {
-            "n": n,
-            "accuracy": s["correct"] / n,
-            "chance": s["chance"] / n,
-            "majority": s["majority"] / n,
-        }
-    n_short = sum(s["n"] for s in per.values())
     out = {
-        "types": types,
-        "short_accuracy": sum(s["correct"] for s in per.values()) / max(1, n_short),
-        "short_n": n_short,
-        # mean negative log-likelihood per answer token: a continuous retention signal (accuracy moves in
-        # steps of one question; this moves with any change of the answers' probabilities)
-        "answer_nll": nll_sum / max(1, nll_tokens),
-        "correct": correct,
-        "questions": [f"{corpus.record(r, images=False)['id']}/{k}" for r, k, _, _ in short],
+        **short_report(corpus, short, correct, answers, majority, nll_sum, nll_tokens),
         "box": {
             "n": len(errors),
             "unparsed": unparsed,
@@ -750,8 +759,8 @@ def format_report(report: dict[str, Any]) -> str:
                 b = prior.get(t, {}).get("accuracy", float("nan"))
                 row += f"{f'({b:.3f})':>9} "
             lines.append(row + f"{s['chance']:>7.3f} {s['majority']:>9.3f}")
-        bx = res["box"]
-        if bx["n"]:
+        bx = res.get("box") or {}  # a probe that asks no boxes (`ervla.vlm.prompt_probe`) has none
+        if bx.get("n"):
             lines.append(
                 f"  {'box':<10} {bx['n']:>5} centre error mean {bx['centre_error_mean']:.1f} / median "
                 f"{bx['centre_error_median']:.1f} (0-1000 grid), {bx['unparsed']} unparsed"

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import logging
-from collections import defaultdict
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -41,21 +40,19 @@ def prompt_knowledge(
     "questions"), every question single-turn in the ERVLA /cot prompt. questions: how many short
     questions (the subset `evaluate` draws with the same count and seed)."""
     from ervla.vlm.corpus import typed_record
-    from ervla.vlm.pretrain import normalise, question_subset
+    from ervla.vlm.pretrain import question_subset, short_report
 
     was_training = model.training
     device = next(model.parameters()).device
     model.eval()
     short, _ = question_subset(corpus, questions, 0, seed)
-    per: dict[str, dict[str, float]] = defaultdict(
-        lambda: {"n": 0, "correct": 0, "chance": 0.0, "majority": 0}
-    )
     correct: list[int] = []
+    answers: list[str] = []
     nll_sum, nll_tokens = 0.0, 0
     records: dict[int, dict] = {}
     for i in range(0, len(short), batch_size):
         chunk = short[i : i + batch_size]
-        samples, answers = [], []
+        samples = []
         for r, k, _, _ in chunk:
             if r not in records:
                 if len(records) > 256:  # questions come record by record: a small cache bounds the memory
@@ -79,40 +76,11 @@ def prompt_knowledge(
         owner = torch.arange(len(samples), device=device)[:, None].expand_as(target)[sel]
         wrong = torch.zeros(len(samples), dtype=torch.long, device=device).index_add(0, owner, (~hit).long())
         nll_sum, nll_tokens = nll_sum + float(ce.sum()), nll_tokens + int(sel.sum())
-        for (_, _, t, o), a, w in zip(chunk, answers, wrong.tolist(), strict=True):
-            good = w == 0
-            correct.append(int(good))
-            s = per[t]
-            s["n"] += 1
-            s["correct"] += good
-            s["chance"] += 1.0 / o if o > 0 else 0.0
-            s["majority"] += normalise(a) == majority.get(t)
+        correct += [int(w == 0) for w in wrong.tolist()]
     model.train(was_training)
-    n_short = sum(int(s["n"]) for s in per.values())
-    return {
-        "types": {
-            t: {
-                "n": s["n"],
-                "accuracy": s["correct"] / s["n"],
-                "chance": s["chance"] / s["n"],
-                "majority": s["majority"] / s["n"],
-            }
-            for t, s in sorted(per.items())
-        },
-        "short_accuracy": sum(s["correct"] for s in per.values()) / max(1, n_short),
-        "short_n": n_short,
-        "answer_nll": nll_sum / max(1, nll_tokens),  # per token of the <cot> span, </cot> included
-        "correct": correct,
-        "questions": [f"{corpus.record(r, images=False)['id']}/{k}" for r, k, _, _ in short],
-        "format": "ervla /cot prompt",
-        # boxes are not asked in this format (their decoded error is the chat probe's); kept for the report
-        "box": {
-            "n": 0,
-            "unparsed": 0,
-            "centre_error_mean": None,
-            "centre_error_median": None,
-            "baseline_error_mean": None,
-        },
+    # answer_nll: per token of the <cot> span, </cot> included
+    return short_report(corpus, short, correct, answers, majority, nll_sum, nll_tokens) | {
+        "format": "ervla /cot prompt"
     }
 
 
@@ -128,16 +96,6 @@ def _probe_splits(model: Any, processor: Any, vlm_dir: Path, questions: int, cac
     if cache is not None:
         atomic_write_json(cache, out, indent=None)
     return out
-
-
-def _check_vlm_dir(vlm_dir: Path) -> None:
-    from ervla.vlm.retention import SPLITS
-
-    for split in ("train", *SPLITS):
-        if not (vlm_dir / "corpora" / split).is_dir():
-            raise FileNotFoundError(
-                f"{vlm_dir} has no corpora/{split}; give the folder `ervla vlm pretrain --out` wrote"
-            )
 
 
 def load_checkpoint(checkpoint: Path) -> tuple[Any, Any]:
@@ -158,9 +116,11 @@ def load_checkpoint(checkpoint: Path) -> tuple[Any, Any]:
 def checkpoint_knowledge(checkpoint: Path, vlm_dir: Path, questions: int, cache: Path | None = None) -> dict:
     """A saved ERVLA checkpoint (a folder with ervla_config.json and backbone/) -> {split: prompt_knowledge
     dict} on `vlm_dir`'s held-out splits; read from / written to `cache` (JSON) when given."""
+    from ervla.vlm.retention import check_vlm_dir
+
     if cache is not None and cache.is_file():
         return json.loads(cache.read_text())
-    _check_vlm_dir(Path(vlm_dir))
+    check_vlm_dir(Path(vlm_dir))
     model, processor = load_checkpoint(checkpoint)
     return _probe_splits(model, processor, Path(vlm_dir), questions, cache)
 
@@ -174,11 +134,12 @@ def initial_knowledge(
     from ervla.model.config import ERVLAConfig
     from ervla.model.ervla.model import ERVLA
     from ervla.model.vlm.processor import ErvlaProcessor
+    from ervla.vlm.retention import check_vlm_dir
 
     if cache is not None and cache.is_file():
         return json.loads(cache.read_text())
     checkpoint, vlm_dir = Path(checkpoint), Path(vlm_dir)
-    _check_vlm_dir(vlm_dir)
+    check_vlm_dir(vlm_dir)
     cfg = ERVLAConfig.load(checkpoint / "ervla_config.json")
     cfg = replace(cfg, backbone=replace(cfg.backbone, torch_dtype="float32"))
     if not Path(cfg.backbone.model_id).is_dir():
@@ -186,8 +147,9 @@ def initial_knowledge(
             f"{checkpoint}'s backbone.model_id {cfg.backbone.model_id} is not a folder here; the starting "
             "model is rebuilt from it (pre-train it again, or probe the checkpoint alone)"
         )
-    torch.manual_seed(seed)  # the special-token embeddings and the fresh heads
-    model = ERVLA.from_config(cfg)
+    with torch.random.fork_rng():  # the caller's global generator is left as it was
+        torch.manual_seed(seed)  # the special-token embeddings and the fresh heads
+        model = ERVLA.from_config(cfg)
     processor = ErvlaProcessor.for_backbone(model.backbone, cfg.processor)
     logger.info("probing the starting model of %s (backbone %s)", checkpoint, cfg.backbone.model_id)
     return _probe_splits(model, processor, vlm_dir, questions, cache)

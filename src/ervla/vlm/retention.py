@@ -52,6 +52,16 @@ def paired_scene_ci(
     return float(x.mean()), float(np.quantile(boots, 0.025)), float(np.quantile(boots, 0.975))
 
 
+def check_vlm_dir(vlm_dir: Path) -> None:
+    """Refuse a folder without the corpora a retention probe reads (train for the majority answers, and
+    the held-out splits), naming the one missing."""
+    for split in ("train", *SPLITS):
+        if not (Path(vlm_dir) / "corpora" / split).is_dir():
+            raise FileNotFoundError(
+                f"{vlm_dir} has no corpora/{split}; give the folder `ervla vlm pretrain --out` wrote"
+            )
+
+
 def knowledge(backbone: Path, vlm_dir: Path, questions: int, cache: Path | None = None) -> dict[str, Any]:
     """Held-out knowledge of the VLM in `backbone` on `vlm_dir`'s held-out splits -> {split: evaluate()'s
     dict, with per-question `correct` and `questions`}; read from / written to `cache` (JSON) when given.
@@ -63,11 +73,7 @@ def knowledge(backbone: Path, vlm_dir: Path, questions: int, cache: Path | None 
     if cache is not None and cache.is_file():
         return json.loads(cache.read_text())
     vlm_dir = Path(vlm_dir)
-    for split in ("train", *SPLITS):
-        if not (vlm_dir / "corpora" / split).is_dir():
-            raise FileNotFoundError(
-                f"{vlm_dir} has no corpora/{split}; give the folder `ervla vlm pretrain --out` wrote"
-            )
+    check_vlm_dir(vlm_dir)
     majority = majority_answers(VqaCorpus(vlm_dir / "corpora" / "train"))
     cfg = PretrainConfig(eval_questions=questions, eval_boxes=0, seed=0)
     vlm = Vlm.load(backbone)
