@@ -267,19 +267,27 @@ def train(
     return resolve_checkpoint("latest", out), wall
 
 
-def heads(noise_scales: tuple[float, ...]) -> dict[str, dict]:
+def heads(noise_scales: tuple[float, ...], episode_scales: tuple[float, ...] = ()) -> dict[str, dict]:
     """Report name -> PolicyConfig fields: the choice branch's best-scored candidate, then the DiT's flow
-    samples at each noise scale (1 = a sample of the learned distribution, 0 = the ODE from zero noise)."""
+    samples at each noise scale (1 = a sample of the learned distribution, 0 = the ODE from zero noise),
+    then at each of episode_scales with one noise draw per episode (`PolicyConfig.noise_draw`; closed loop
+    only: an open-loop chunk is one draw either way)."""
     out: dict[str, dict] = {"choice head": {"head": "choice"}}
     for s in noise_scales:
         out["flow (DiT)" if s == 1 else f"flow, noise {s:g}"] = {"head": "flow", "noise_scale": s}
+    for s in episode_scales:
+        out[f"flow, noise {s:g}, one draw per episode"] = {
+            "head": "flow",
+            "noise_scale": s,
+            "noise_draw": "episode",
+        }
     return out
 
 
 def closed_loop(
     ckpt: Path, target: Target, episodes: int, execute: int, perturbations: str, envs: int,
     noise_scales: tuple[float, ...], seed: int, references: bool = True, only: tuple[str, ...] = (),
-    task_seeds: str = "distinct",
+    task_seeds: str = "distinct", episode_scales: tuple[float, ...] = (),
 ) -> dict:  # fmt: skip
     """Every head of `heads`, the scripted expert and a random policy, on the same unseen seeds, step
     budget and stop rule; task_seeds: `EvalConfig.task_seeds`."""
@@ -315,7 +323,7 @@ def closed_loop(
     # keyed without task_seeds when it is "shared", so caches written before the field (all shared) still hit
     setting = {k: v for k, v in asdict(cfg).items() if k != "progress" and (k, v) != ("task_seeds", "shared")}
     out = {}
-    table = heads(noise_scales)
+    table = heads(noise_scales, episode_scales)
     if target.shuffled_control:
         table["choice head, shuffled instructions"] = {"head": "choice", "instructions": "shuffled"}
     for name, h in table.items():
@@ -514,6 +522,12 @@ def main() -> None:
     p.add_argument("--flow-noise-scales", default="1,0",
                    help="noise scales (temperatures) the flow head is judged at (1 = a sample, 0 = the "
                         "deterministic ODE from zero noise)")  # fmt: skip
+    p.add_argument(
+        "--episode-noise-scales",
+        default="",
+        help="also judge the flow head closed loop at these noise scales with one noise draw per episode "
+        "instead of one per chunk (PolicyConfig.noise_draw='episode'), e.g. 1",
+    )
     p.add_argument("--set", action="append", default=[], help="extra learn-cpu overrides (dotted=value)")
     p.add_argument("--vqa-scenes", type=int, help="simulator scenes of object-box VQA mixed into training")
     p.add_argument("--vqa-weight", type=float, help="mixture weight of that VQA corpus (demonstrations: 1)")
@@ -555,6 +569,12 @@ def main() -> None:
         p.error(f"--flow-noise-scales {args.flow_noise_scales!r}: use numbers >= 0 joined by ',' (1,0)")
     if not scales or min(scales) < 0:
         p.error(f"--flow-noise-scales {args.flow_noise_scales!r}: use numbers >= 0 joined by ',' (1,0)")
+    try:
+        episode_scales = tuple(float(x) for x in args.episode_noise_scales.split(",") if x.strip())
+    except ValueError:
+        p.error(f"--episode-noise-scales {args.episode_noise_scales!r}: use numbers >= 0 joined by ',' (1)")
+    if episode_scales and min(episode_scales) < 0:
+        p.error(f"--episode-noise-scales {args.episode_noise_scales!r}: use numbers >= 0 joined by ',' (1)")
     tiny = tiny_config(args.tiny)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     import torch
@@ -614,7 +634,7 @@ def main() -> None:
     ckpt, wall = train(c_train, out / "train", out / "tiny-backbone", n_steps, overrides, vqa, probe_s)
     ol = {name: open_loop(ckpt, c_held, c_train, h) for name, h in heads(scales).items()}
     cl = {p: closed_loop(ckpt, target, per_task, args.execute, p, args.num_envs, scales, seed0,
-                         task_seeds=task_seeds)
+                         task_seeds=task_seeds, episode_scales=episode_scales)
           for p in target.evals}  # fmt: skip
     if args.axes:
         from ervla.envs.tabletop.perturb import AXES

@@ -103,3 +103,23 @@ def test_versus_pools_training_seeds_with_a_two_stage_interval(tmp_path, capsys)
     assert one[0] == pytest.approx(d) and hi - lo > (one[2] - one[1])
     with pytest.raises(SystemExit, match="eval_seed 5 vs 6"):
         learning.versus([a1, _report(tmp_path / "a3", 6, eval_seed=6)], [b1])
+
+
+def test_episode_noise_heads_are_extra_heads_and_leave_the_old_keys_alone():
+    """--episode-noise-scales adds flow heads that draw their noise once per episode; the heads that were
+    there keep their fields exactly (their cached evaluations are keyed by them), and every head is a
+    valid PolicyConfig override."""
+    from dataclasses import replace
+
+    from ervla.policy import PolicyConfig
+
+    plain = learning.heads((1.0, 0.0))
+    both = learning.heads((1.0, 0.0), (1.0,))
+    assert {k: both[k] for k in plain} == plain
+    assert plain["flow (DiT)"] == {"head": "flow", "noise_scale": 1.0}
+    extra = set(both) - set(plain)
+    assert extra == {"flow, noise 1, one draw per episode"}
+    assert both["flow, noise 1, one draw per episode"]["noise_draw"] == "episode"
+    for h in both.values():
+        cfg = replace(PolicyConfig(), **h)
+        assert cfg.noise_draw == h.get("noise_draw", "chunk")

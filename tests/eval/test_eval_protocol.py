@@ -32,8 +32,8 @@ def test_the_standard_has_no_deviations_and_each_departure_is_named():
     assert protocol_line(rec).startswith("protocol: standard (tabletop: 40 tasks, 10 episodes per task")
     dev = TabletopProtocol(
         tasks="clearing/basic", episodes=3, seed=100_000, perturbations="robot_init=0.03", layout_spread=0.0,
-        execute_steps=4, head="choice", mode="cot", noise_scale=0.0, euler_steps=5, snap_binary=True,
-        clip_actions=True,
+        execute_steps=4, head="choice", mode="cot", noise_scale=0.0, noise_draw="episode", euler_steps=5,
+        snap_binary=True, clip_actions=True,
     ).deviations()  # fmt: skip
     assert dev == [
         "tasks clearing/basic (5 of the 40 tasks; standard: all)",
@@ -45,6 +45,7 @@ def test_the_standard_has_no_deviations_and_each_departure_is_named():
         "choice head (standard: the DiT flow head)",
         "mode cot (standard no_cot)",
         "noise scale 0 (standard 1)",
+        "flow noise drawn once per episode (standard: a fresh draw per chunk)",
         "5 Euler steps (standard 10)",
         "gripper snapping on (standard off: the paper and openpi do neither)",
         "action clipping on (standard off: the paper and openpi do neither)",
@@ -74,8 +75,12 @@ def test_eval_reports_record_the_protocol_and_print_its_line(tiny_policy_dir, tm
     """report.json of a checkpoint run holds the protocol (settings, checkpoint fingerprint, where snapping
     came from, the deviations) and the printed report says whether it is the standard protocol."""
     base = ["eval", "--checkpoint", str(tiny_policy_dir), "--tasks", CAN, *QUICK, "--references", ""]
-    assert main([*base, "--out", str(tmp_path / "a"), "--snap-binary", "False"]) == 0
+    assert (
+        main([*base, "--out", str(tmp_path / "a"), "--snap-binary", "False", "--noise-draw", "episode"]) == 0
+    )
     proto = load_report(tmp_path / "a")["protocol"]
+    assert proto["noise_draw"] == "episode"
+    assert "flow noise drawn once per episode (standard: a fresh draw per chunk)" in proto["deviations"]
     assert proto["benchmark"] == "tabletop" and proto["standard"] is False
     assert proto["checkpoint"] == str(tiny_policy_dir) and len(proto["fingerprint"]) == 64
     assert proto["head"] == "flow" and proto["mode"] == "no_cot" and proto["euler_steps"] == 10

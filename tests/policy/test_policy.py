@@ -161,6 +161,44 @@ def test_noise_scale_scales_the_flow_noise_and_zero_is_deterministic(policy):
     np.testing.assert_allclose(batched["actions"], zero, rtol=1e-5, atol=1e-5)
 
 
+def test_episode_noise_draw_reuses_the_first_draw_until_reset(policy):
+    """noise_draw "episode": every call of an episode starts the flow from the episode's first draw (the
+    same chunk for the same observation), "chunk" draws anew per call; a reset draws the next episode's
+    noise, and the per-episode draw is the chunk mode's first one (the same sample of the distribution)."""
+    norm, batch, state, dims = by_hand_inputs(policy)
+    seeded = torch.randn(1, 4, 60, generator=torch.Generator().manual_seed(3))
+    first = policy.model.sample_actions(batch, state, dim_mask=dims, noise=seeded)
+    first = norm.unnormalize("action", first[0, :, :ACTION_DIM].numpy())
+
+    def episode(draw, calls=3):
+        policy.cfg = dataclasses.replace(policy.cfg, clip_actions=False, noise_draw=draw, seed=3)
+        policy.reset()
+        return [policy.infer(obs())["actions"] for _ in range(calls)]
+
+    per_episode, per_chunk = episode("episode"), episode("chunk")
+    for chunk in per_episode:
+        np.testing.assert_allclose(chunk, first, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(per_chunk[0], first, rtol=1e-5, atol=1e-5)
+    assert not np.allclose(per_chunk[1], per_chunk[0], atol=1e-4)  # a fresh draw per call
+    policy.cfg = dataclasses.replace(policy.cfg, noise_draw="episode")
+    policy.reset(episode_seed=11)  # another episode: another draw, kept for its calls
+    a, b = policy.infer(obs())["actions"], policy.infer(obs())["actions"]
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, first, atol=1e-4)
+    # batched inference keeps each episode's own draw
+    eps = [policy.episode_state(5), policy.episode_state(6)]
+    one = [r["actions"] for r in policy.infer_batch([obs(), obs()], eps)]
+    two = [r["actions"] for r in policy.infer_batch([obs(), obs()], eps)]
+    np.testing.assert_allclose(one[0], two[0], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(one[1], two[1], rtol=1e-5, atol=1e-5)
+    assert not np.allclose(one[0], one[1], atol=1e-4)
+
+
+def test_noise_draw_is_validated():
+    with pytest.raises(ValueError, match=r"policy\.noise_draw='call'.*'chunk'.*'episode'"):
+        PolicyConfig(noise_draw="call")
+
+
 @pytest.mark.parametrize("scale", [-0.1, float("nan"), float("inf")])
 def test_noise_scale_is_validated(scale):
     with pytest.raises(ValueError, match=r"policy\.noise_scale"):

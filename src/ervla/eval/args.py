@@ -80,6 +80,8 @@ class EvalArgs:
     device: str = "cpu"  # torch device for the checkpoint policy
     mode: str | None = None  # checkpoint policy mode override: "no_cot", "cot", "refresh=k"
     noise_scale: float | None = None  # flow noise temperature (PolicyConfig.noise_scale; None = saved, 1)
+    # when the flow noise is drawn (PolicyConfig.noise_draw): "chunk" per call, "episode" once; None = saved
+    noise_draw: Literal["chunk", "episode"] | None = None
     # torch.compile the DiT's Euler steps (PolicyConfig.compile; eager, with one warning, if it fails)
     compile: bool = False
     # snap two-valued action dims (a gripper's open / close) to the nearer value; None = as the checkpoint
@@ -177,6 +179,8 @@ def check_args(args: EvalArgs) -> None:
         raise ValueError(f"--head {args.head} applies to a checkpoint; drop it with --expert")
     if args.expert and args.noise_scale is not None:
         raise ValueError(f"--noise-scale {args.noise_scale} applies to a checkpoint; drop it with --expert")
+    if args.expert and args.noise_draw is not None:
+        raise ValueError(f"--noise-draw {args.noise_draw} applies to a checkpoint; drop it with --expert")
     if (err := task_error(args.tasks)) is not None:
         raise ValueError(err)
     for flag, v, lo in (("--episodes", args.episodes, 1), ("--num-envs", args.num_envs, 1),
@@ -343,6 +347,7 @@ def policy_settings(policy) -> dict:
         "head": cfg.head,
         "mode": cfg.mode,
         "noise_scale": cfg.noise_scale,
+        "noise_draw": cfg.noise_draw,
         "snap_binary": cfg.snap_binary,
         "clip_actions": cfg.clip_actions,
     }

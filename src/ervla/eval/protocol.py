@@ -55,6 +55,7 @@ class TabletopProtocol:
     head: str | None = "flow"  # the action head: the DiT's flow chunk (the paper's ERVLA acts with it)
     mode: str | None = "no_cot"  # reasoning mode: the paper reports /no_cot
     noise_scale: float | None = 1.0  # flow sampling noise: 1 = a sample of the learned distribution
+    noise_draw: str | None = "chunk"  # when the flow noise is drawn: "chunk" a fresh draw per query (pi0's)
     euler_steps: int | None = 10  # Euler steps of the flow sampler (pi0 / openpi: 10)
     snap_binary: bool | None = False  # gripper snapping: not in the paper nor openpi
     clip_actions: bool | None = False  # action clipping to the training limits: not in the paper nor openpi
@@ -111,6 +112,7 @@ def policy_deviations(acting: Mapping[str, Any]) -> list[str]:
         ("head", "{} head (standard: the DiT flow head)"),
         ("mode", "mode {} (standard no_cot)"),
         ("noise_scale", "noise scale {:g} (standard 1)"),
+        ("noise_draw", "flow noise drawn once per {} (standard: a fresh draw per chunk)"),
         ("euler_steps", "{} Euler steps (standard 10)"),
     )
     for name, text in checks:
@@ -156,6 +158,7 @@ def acting_settings(policy: Any) -> dict | None:
     flow = getattr(model_cfg, "flow", None)
     return settings_of(
         {"mode": cfg.mode, "noise_scale": cfg.noise_scale, "num_steps": cfg.num_steps,
+         "noise_draw": getattr(cfg, "noise_draw", "chunk"),
          "snap_binary": cfg.snap_binary, "clip_actions": cfg.clip_actions},
         head=_head(cfg), model_type=model_type, model_steps=getattr(flow, "num_steps", None),
     )  # fmt: skip
@@ -174,6 +177,7 @@ def settings_of(
         "head": "fast tokens" if ar else head,
         "mode": policy.get("mode", "no_cot"),
         "noise_scale": float(policy.get("noise_scale", 1.0)) if flow else None,
+        "noise_draw": str(policy.get("noise_draw", "chunk")) if flow else None,
         "euler_steps": int(steps) if flow and steps else None,
         "snap_binary": bool(policy.get("snap_binary")),
         "clip_actions": bool(policy.get("clip_actions")),
@@ -231,6 +235,8 @@ def protocol_record(cfg: Any, acting: Mapping[str, Any] | None, checkpoint: Mapp
     from ervla.envs.tabletop.tasks import TIERS, resolve_tasks
 
     policy = dict(acting) if acting is not None else dict.fromkeys(_POLICY_FIELDS)
+    if "noise_draw" not in policy:  # settings written before the field: a draw per chunk was the only one
+        policy["noise_draw"] = "chunk" if policy.get("noise_scale") is not None else None
     proto = TabletopProtocol(
         tasks=cfg.tasks, episodes=cfg.episodes, seed=cfg.seed, perturbations=cfg.perturbations,
         task_seeds=getattr(cfg, "task_seeds", "shared"),
@@ -264,7 +270,7 @@ def seed_range(seed: int, episodes: int, task_seeds: str, tasks: int) -> str:
     return f"{seed}-{last}" + (f" ({episodes} per task)" if task_seeds == "distinct" and tasks > 1 else "")
 
 
-_POLICY_FIELDS = ("head", "mode", "noise_scale", "euler_steps", "snap_binary", "clip_actions")
+_POLICY_FIELDS = ("head", "mode", "noise_scale", "noise_draw", "euler_steps", "snap_binary", "clip_actions")
 
 
 def with_policy(

@@ -21,6 +21,7 @@ HEADS = (
     "flow",
     "choice",
 )  # the DiT's flow chunk, or the choice branch's best-scored candidate (model.choice)
+NOISE_DRAWS = ("chunk", "episode")  # PolicyConfig.noise_draw: a fresh flow noise per call, or one per episode
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,11 @@ class PolicyConfig:
     # distribution (pi0's); 0 = the deterministic ODE from the noise mean, which drops the sample's spread
     # (measured on the randomized CPU target: open-loop 8.4 -> 4.9 mm/step, see docs/results/learning.md)
     noise_scale: float = 1.0
+    # when the flow's initial noise is drawn: "chunk" = a fresh draw at every call (pi0's / openpi's);
+    # "episode" = one draw per episode, reused by every call, so each chunk is still a sample of the
+    # learned distribution but consecutive chunks follow one hypothesis instead of a random walk of
+    # independent ones (a closed loop pays for every independent draw: docs/results/learning.md)
+    noise_draw: Literal["chunk", "episode"] = "chunk"
     max_cot_tokens: int = 512  # generation cap for the CoT text
     min_cot_tokens: int = 0  # force at least this many CoT tokens (benchmarks at the paper's lengths)
     seed: int | None = 0  # noise seed of the policy's generator; None = a random seed
@@ -59,6 +65,13 @@ class PolicyConfig:
                 f"policy.noise_scale={self.noise_scale}; use a finite value >= 0 "
                 "(1 = a sample, 0 = deterministic)"
             )
+        if self.noise_draw not in NOISE_DRAWS:
+            shown = (
+                repr(self.noise_draw)
+                if len(repr(self.noise_draw)) <= 40
+                else repr(self.noise_draw)[:37] + "..."
+            )
+            raise ValueError(f"policy.noise_draw={shown}; use 'chunk' (a draw per call) or 'episode'")
         if not 0 <= self.min_cot_tokens <= self.max_cot_tokens:
             raise ValueError(
                 f"policy.min_cot_tokens={self.min_cot_tokens} must be in [0, max_cot_tokens="
@@ -100,7 +113,16 @@ class PolicyConfig:
 
 # the PolicyConfig fields a command's flags of the same name set (`ervla eval` / `serve`, the studies, the
 # benchmarks): the policy's noise `seed` is not one of them (EvalArgs.seed seeds the episodes)
-FLAG_FIELDS = ("mode", "num_steps", "noise_scale", "head", "snap_binary", "clip_actions", "compile")
+FLAG_FIELDS = (
+    "mode",
+    "num_steps",
+    "noise_scale",
+    "noise_draw",
+    "head",
+    "snap_binary",
+    "clip_actions",
+    "compile",
+)
 
 
 def with_flags(saved: PolicyConfig, flags: object) -> PolicyConfig:

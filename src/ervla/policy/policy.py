@@ -88,16 +88,19 @@ class EpisodeState:
     def reset(self) -> None:
         self.calls = 0  # infer calls since the reset
         self.cot: str | None = None  # the CoT reused between refreshes
+        self.noise: torch.Tensor | None = None  # the episode's one flow noise (PolicyConfig.noise_draw)
         seed = self.seed if self.seed is not None else int(torch.randint(0, 2**62, (1,)))
         self.generator = torch.Generator().manual_seed(seed)
 
-    def snapshot(self) -> tuple[int, str | None, torch.Tensor]:
-        """What `restore` needs to undo calls made since: counter, cached CoT, generator state."""
-        return self.calls, self.cot, self.generator.get_state()
+    def snapshot(self) -> tuple[int, str | None, torch.Tensor, torch.Tensor | None]:
+        """What `restore` needs to undo calls made since: counter, cached CoT, generator state, the noise
+        of a one-draw episode."""
+        return self.calls, self.cot, self.generator.get_state(), self.noise
 
-    def restore(self, snap: tuple[int, str | None, torch.Tensor]) -> None:
+    def restore(self, snap: tuple[int, str | None, torch.Tensor, torch.Tensor | None]) -> None:
         self.calls, self.cot = snap[0], snap[1]
         self.generator.set_state(snap[2])
+        self.noise = snap[3]
 
 
 class PolicySession:
@@ -393,9 +396,15 @@ class ErvlaPolicy:
 
     def _noise(self, ep: EpisodeState) -> torch.Tensor:
         """The flow's initial noise (1, T, action_dim) from the episode's generator, times noise_scale
-        (drawn even at scale 0, so a scale never shifts the generator's stream for later calls)."""
+        (drawn even at scale 0, so a scale never shifts the generator's stream for later calls). With
+        noise_draw "episode" the first call's draw is kept and every later call of the episode reuses it."""
+        if self.cfg.noise_draw == "episode" and ep.noise is not None:
+            return ep.noise * self.cfg.noise_scale
         shape = (1, self.model.cfg.horizon, self.model.cfg.action_dim)
-        return torch.randn(*shape, generator=ep.generator) * self.cfg.noise_scale
+        draw = torch.randn(*shape, generator=ep.generator)
+        if self.cfg.noise_draw == "episode":
+            ep.noise = draw
+        return draw * self.cfg.noise_scale
 
     def input_transforms(self) -> Compose:
         """raw state (S,) -> normalized, padded (60,), checked finite in every dtype it passes."""

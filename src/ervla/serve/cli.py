@@ -17,6 +17,7 @@ import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +38,9 @@ class ServeArgs:
     mode: str | None = None  # policy mode override: "no_cot", "cot", "refresh=k" (None = the saved one)
     num_steps: int | None = None  # Euler steps override (None = the checkpoint's)
     noise_scale: float | None = None  # flow noise temperature (PolicyConfig.noise_scale; None = saved, 1)
+    # when the flow noise is drawn (PolicyConfig.noise_draw): "chunk" per call, "episode" once per client
+    # episode (a client's reset starts a new one); None = the saved one
+    noise_draw: Literal["chunk", "episode"] | None = None
     # torch.compile the DiT's Euler steps (PolicyConfig.compile; eager, with one warning, if it fails)
     compile: bool = False
     device: str = "cpu"  # torch device of the policy, e.g. "cuda"
