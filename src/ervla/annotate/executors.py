@@ -90,14 +90,43 @@ class PoolExecutor:
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 
+def gpu_devices(cfg: Any) -> dict[str, str]:
+    """The annotator's model devices that are GPUs: {config field: device} of the local planner VLM (plan
+    backend "transformers") and the detector (ground backend "detector") where their device is CUDA."""
+    used = {}
+    if cfg.plan.backend == "transformers":
+        used["plan.transformers.device"] = cfg.plan.transformers.device
+    if cfg.ground.backend == "detector":
+        used["ground.detector.device"] = cfg.ground.detector.device
+    return {k: v for k, v in used.items() if str(v).startswith("cuda")}
+
+
+def ray_gpus_per_task(cfg: Any) -> float:
+    """GPUs each Ray task must request for `cfg`'s models: 1 where a planner or detector runs on CUDA, else 0.
+
+    Why: Ray hides every GPU from a task that requests none (CUDA_VISIBLE_DEVICES=""), so a task that
+    loads the planner on "cuda" would fail; a task that requests one sees its GPU as index 0, so a device
+    naming another index would address a GPU the task cannot see, and is refused here by its field."""
+    gpus = gpu_devices(cfg)
+    for name, device in gpus.items():
+        if device not in ("cuda", "cuda:0"):
+            raise ValueError(
+                f"{name}={device!r} with --executor ray: Ray gives each task its own GPU, visible to it as "
+                f"cuda:0; use {name}=cuda (Ray places the tasks on the GPUs)"
+            )
+    return 1.0 if gpus else 0.0
+
+
 class RayExecutor:
     """Ray tasks: a local Ray (address=None) or an existing cluster ("auto", "ray://host:10001").
 
     Workers read the dataset and write the planner cache themselves, so on a multi-node cluster the
     dataset (and the cache folder) must be on a filesystem every node can see; the driver writes outputs.
+    gpus_per_task: GPUs each task requests (`ray_gpus_per_task`); tasks in flight are then bounded by the
+    cluster's GPUs too, and a cluster without that many GPUs is refused instead of waiting forever.
     """
 
-    def __init__(self, address: str | None, num_cpus: int | None):
+    def __init__(self, address: str | None, num_cpus: int | None, gpus_per_task: float = 0.0):
         try:
             import ray
         except ImportError as e:
@@ -114,10 +143,21 @@ class RayExecutor:
                 kw["num_cpus"] = num_cpus
                 kw["include_dashboard"] = False
             ray.init(**kw)
+        self.gpus_per_task = float(gpus_per_task)
         self.slots = 2 * max(1, int(ray.available_resources().get("CPU", num_cpus or 1)))
+        if self.gpus_per_task > 0:
+            have = float(ray.cluster_resources().get("GPU", 0.0))
+            if have < self.gpus_per_task:
+                self.close()
+                raise ValueError(
+                    f"--executor ray: the annotator's models run on CUDA ({self.gpus_per_task:g} GPU per "
+                    f"task) but the Ray cluster has {have:g} GPU(s); start Ray on GPU nodes, or set the "
+                    "planner / detector device to cpu (plan.transformers.device, ground.detector.device)"
+                )
+            self.slots = min(self.slots, 2 * max(1, int(have // self.gpus_per_task)))
 
     def map_unordered(self, fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[Any]:
-        remote = self.ray.remote(num_cpus=1)(fn)
+        remote = self.ray.remote(num_cpus=1, num_gpus=self.gpus_per_task)(fn)
         it = iter(tasks)
         pending: list[Any] = []
         try:
@@ -140,10 +180,10 @@ class RayExecutor:
             self.ray.shutdown()
 
 
-def make_executor(kind: str, workers: int | None, address: str | None = None):
-    """'local' -> inline (workers=1) or a process pool; 'ray' -> RayExecutor."""
+def make_executor(kind: str, workers: int | None, address: str | None = None, gpus_per_task: float = 0.0):
+    """'local' -> inline (workers=1) or a process pool; 'ray' -> RayExecutor (gpus_per_task: its tasks')."""
     if kind == "ray":
-        return RayExecutor(address, workers)
+        return RayExecutor(address, workers, gpus_per_task)
     if kind != "local":
         raise ValueError(f"executor is {kind!r}; use 'local' (process pool) or 'ray'")
     if address:

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from ervla.annotate.config import AnnotateConfig, AxisWords
-from ervla.annotate.executors import make_executor
+from ervla.annotate.executors import make_executor, ray_gpus_per_task
 from ervla.annotate.pipeline import (
     RETRY_STATUSES,
     Task,
@@ -108,6 +108,7 @@ def annotate_dataset(
     """
     t0 = time.perf_counter()
     cfg = cfg or AnnotateConfig()
+    gpus = ray_gpus_per_task(cfg) if executor == "ray" else 0.0  # a bad device fails before any work
     dataset = str(Path(dataset))
     src = source_for(dataset, spec, fresh=True)  # the driver re-reads the dataset's metadata every run
     n = len(src)
@@ -146,7 +147,7 @@ def annotate_dataset(
     if resumed:
         logger.info("resuming %s: %d of %d episodes already annotated", out, resumed, len(positions))
     tasks = (Task(dataset, spec, p, indices[p], cfg, words, cache) for p in todo)
-    ex = make_executor(executor, workers, address) if todo else None
+    ex = make_executor(executor, workers, address, gpus) if todo else None
     calls = hits = fallbacks = annotated = failed_now = 0
     manifest = out / "manifest.jsonl"
     try:
