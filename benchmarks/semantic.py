@@ -503,7 +503,13 @@ def print_retention(
             ]
             print(f"  {row:<20} {arm:<10} " + " ".join(f"{c:>34}" for c in cells))
             key = "retention_prompt" if prompt else "retention"
-            report["rows"].setdefault(f"{row}/{arm}", {})[key] = {s: dict(r[s]) for s in SPLITS} | {
+            cell = {s: dict(r[s]) for s in SPLITS}
+            if prompt:  # an NLL change would subtract a chat-format NLL from a prompt-format one
+                for s in SPLITS:
+                    del cell[s]["nll_delta"]
+                    nll = [a[s]["answer_nll"] for a in kept[(row, arm)]]
+                    cell[s]["answer_nll_after"] = sum(nll) / len(nll)
+            report["rows"].setdefault(f"{row}/{arm}", {})[key] = cell | {
                 "after_by_seed": {s: [a[s]["short_accuracy"] for a in kept[(row, arm)]] for s in SPLITS}
             }
 

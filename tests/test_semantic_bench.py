@@ -307,3 +307,7 @@ def test_retention_asked_in_the_prompt_is_a_block_and_a_report_key_of_its_own(ca
     assert cell["retention"]["scenes"]["after"] == 0.0
     assert cell["retention_prompt"]["scenes"]["after"] == 0.75
     assert cell["retention_prompt"]["scenes"]["delta"] == pytest.approx(-0.25)
+    # the answers' NLL is kept per format: no change is computed across the two formats
+    assert cell["retention"]["scenes"]["nll_delta"] == pytest.approx(2.8)
+    assert "nll_delta" not in cell["retention_prompt"]["scenes"]
+    assert cell["retention_prompt"]["scenes"]["answer_nll_after"] == pytest.approx(0.4)
