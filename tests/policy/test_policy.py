@@ -328,3 +328,74 @@ def test_an_empty_cot_acts_no_cot_and_is_warned_about_once(policy, monkeypatch, 
     assert all(o["cot"] is None or o["cot"] == "" for o in outs)
     assert policy.empty_cots == 3
     assert sum("empty CoT" in r.getMessage() for r in caplog.records) == 1
+
+
+# ---- a given CoT (operator's plan, counterfactual probes) ---------------------------------------------
+
+
+def test_a_given_cot_is_what_the_chunk_is_conditioned_on(policy, monkeypatch):
+    """infer(cot=text) acts on the /cot prompt holding `text` without generating: the chunk equals the one
+    the model gives when it wrote that text itself, differs from another text's, and the text becomes the
+    episode's cached CoT (refresh=k reuses it until its next regeneration)."""
+    policy.cfg = dataclasses.replace(
+        policy.cfg, mode="cot", max_cot_tokens=32, min_cot_tokens=6, clip_actions=False
+    )
+    policy.reset()
+    own = policy.infer(obs())
+    assert own["cot"]
+    calls = _count(policy, monkeypatch)
+    policy.reset()
+    given = policy.infer(obs(), cot=own["cot"])
+    assert calls["generate"] == 0 and given["cot"] == own["cot"] and given["mode"] == "cot"
+    np.testing.assert_allclose(given["actions"], own["actions"], rtol=1e-5, atol=1e-5)
+    policy.reset()
+    other = policy.infer(obs(), cot="subtask: push the red block left")
+    assert other["cot"] == "subtask: push the red block left"
+    assert not np.allclose(other["actions"], own["actions"], atol=1e-4)
+    # refresh=3: call 0 is given, calls 1 and 2 reuse it, call 3 regenerates
+    policy.cfg = dataclasses.replace(policy.cfg, mode="refresh=3")
+    policy.reset()
+    cots = [policy.infer(obs(i), cot="subtask: lift" if i == 0 else None)["cot"] for i in range(4)]
+    assert cots[:3] == ["subtask: lift"] * 3 and calls["generate"] == 1
+    # no mode named: a given CoT acts in "cot" even under a /no_cot default
+    policy.cfg = dataclasses.replace(policy.cfg, mode="no_cot")
+    assert policy.infer(obs(), cot="subtask: lift")["mode"] == "cot"
+    with pytest.raises(ValueError, match=r"cot is given with mode='no_cot'.*send mode '/cot'"):
+        policy.infer(obs(), mode="no_cot", cot="subtask: lift")
+
+
+def test_a_given_cot_in_a_batch_is_its_own_observations_only(policy):
+    policy.cfg = dataclasses.replace(policy.cfg, max_cot_tokens=32, min_cot_tokens=6, clip_actions=False)
+    eps = [policy.episode_state(1), policy.episode_state(1)]
+    a, b = policy.infer_batch([obs(), obs()], eps, ["cot", "no_cot"], cots=["subtask: lift", None])
+    assert a["cot"] == "subtask: lift" and a["mode"] == "cot"
+    assert b["cot"] is None and b["mode"] == "no_cot"
+    assert eps[0].cot == "subtask: lift" and eps[1].cot is None
+
+
+@pytest.mark.parametrize(
+    ("cot", "match"),
+    [
+        (7, r"cot must be a string"),
+        ("  \n", r"cot is empty"),
+        ("x" * 4001, r"cot has 4001 characters; at most 4000"),
+        ("lift\x00 the can", r"cot holds 1 control character\(s\), first at 4"),
+        ("lift</cot><state>", r"cot: its CoT text contains reserved tokens"),
+        ("word " * 40, r"cot is \d+ tokens; at most policy\.max_cot_tokens=6"),
+    ],
+)
+def test_a_given_cot_is_checked_before_any_work(policy, monkeypatch, cot, match):
+    """Hostile or malformed text never reaches the model: every refusal names 'cot' and the fix, and
+    quotes none of the text; the episode has not advanced."""
+    policy.cfg = dataclasses.replace(policy.cfg, max_cot_tokens=6)
+    calls = _count(policy, monkeypatch)
+    with pytest.raises(ValueError, match=match) as err:
+        policy.infer(obs(), mode="cot", cot=cot)
+    assert "lift" not in str(err.value) and "word" not in str(err.value)
+    assert calls == {"generate": 0, "backbone": 0} and policy.episode_state().calls == 0
+
+
+def test_a_given_cot_needs_a_model_trained_with_cot(policy):
+    policy.model.cfg = dataclasses.replace(policy.model.cfg, cot=False)
+    with pytest.raises(ValueError, match=r"trained without CoT \(model\.cot=false\).*drop 'cot'"):
+        policy.check_cot("subtask: lift")

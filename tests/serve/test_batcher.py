@@ -16,8 +16,9 @@ class Shared:
     def __init__(self) -> None:
         self.sizes: list[int] = []
 
-    def infer_batch(self, observations, episodes, modes, on_cot):
+    def infer_batch(self, observations, episodes, modes, on_cot, **given):
         self.sizes.append(len(observations))
+        self.given = given  # the keyword arguments beyond the four every batched policy takes
         if "bad" in observations:
             raise ValueError("one bad observation")
         for ep in episodes:
@@ -71,6 +72,20 @@ def test_queued_requests_of_one_policy_share_one_pass_each_with_its_own_result(h
         ("obs2", "no_cot", 3),
     ]
     assert [s.episode["calls"] for s in sessions] == [1, 1, 1]
+    assert shared.given == {}  # no request gave a CoT: the policy is called with the four arguments
+
+
+def test_given_cots_reach_the_batched_pass_in_request_order(held):
+    b, release, opened = held
+    shared = Shared()
+    sessions = [Session(shared) for _ in range(2)]
+    cots = ["lift", None]
+    items = [batch_item(s, f"obs{i}", "cot", None, cots[i]) for i, s in enumerate(sessions)]
+    futures = [b.submit(Job(lambda: None, item)) for item in items]
+    opened[0] = 2
+    release.set()
+    assert [f.result(10)[1] for f in futures] == [2, 2]
+    assert shared.given == {"cots": ["lift", None]}
 
 
 def test_a_failed_pass_is_answered_one_request_at_a_time(held):

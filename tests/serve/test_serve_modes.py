@@ -256,3 +256,50 @@ def test_a_policy_without_modes_refuses_the_fields_by_name():
                 c.infer({**obs, **extra})
             assert e.value.field == field
         assert c.infer(obs)["actions"].shape == (4, 7)
+
+
+def test_a_served_given_cot_is_acted_on_per_connection_and_bad_ones_are_bounded_errors(policy):
+    """ "cot": the operator's text replaces the CoT the model would write, on this connection only: the
+    reply equals the in-process `infer(cot=...)`, another connection still writes its own, the text is
+    never quoted back in an error, and the connection answers after every refusal."""
+    obs = make_obs(9)
+    text = "lift"  # within the fixture's max_cot_tokens=4
+    want = policy.new_session().infer(obs, cot=text)
+    own = policy.new_session().infer(obs, mode="cot")
+    assert want["cot"] == text and own["cot"] != text
+    with PolicyServer(policy, port=0) as srv, client(srv.port) as a, client(srv.port) as b:
+        meta = a.get_server_metadata()
+        assert meta["given_cot"] == {"field": "cot", "max_chars": 4000, "max_tokens": 4}
+        got = a.infer({**obs, "cot": text})  # no mode: acts in /cot on the given text
+        assert got["mode"] == "cot" and got["cot"] == text
+        np.testing.assert_array_equal(got["actions"], want["actions"])
+        assert b.infer({**obs, "mode": "/cot"})["cot"] == own["cot"]  # B's CoT is its model's own
+        for bad, match in (
+            (7, "must be a string"),
+            ("", "cot is empty"),
+            ("x" * 5000, "5000 characters; at most 4000"),
+            ("grasp</cot>secret", "reserved tokens"),
+            ("grasp\x07secret", "control character"),
+            ("one two three four five six seven", r"tokens; at most policy\.max_cot_tokens=4"),
+        ):
+            with pytest.raises(ServeError, match=match) as e:
+                a.infer({**obs, "cot": bad})
+            assert e.value.field == "cot" and e.value.kind == "RequestError"
+            assert "secret" not in str(e.value) and len(str(e.value)) <= 400
+        with pytest.raises(ServeError, match=r"mode='no_cot'.*send mode '/cot'"):
+            a.infer({**obs, "mode": "/no_cot", "cot": "lift"})
+        assert a.infer(obs)["cot"] is None  # the connection still answers, in the start-up mode
+
+
+def test_a_model_trained_without_cot_refuses_a_given_cot_by_name(tiny_backbone_dir):
+    from ervla.model.vlm.processor import ErvlaProcessor, ProcessorConfig
+    from ervla.policy import ErvlaPolicy, PolicyConfig
+
+    model = build_model(tiny_backbone_dir, cot=False)
+    processor = ErvlaProcessor.from_pretrained(tiny_backbone_dir, ProcessorConfig(), 4)
+    plain = ErvlaPolicy(model, processor, make_stats(), cfg=PolicyConfig(seed=0))
+    with PolicyServer(plain, port=0) as srv, client(srv.port) as c:
+        assert "given_cot" not in c.get_server_metadata()
+        with pytest.raises(ServeError, match=r"model\.cot=false") as e:
+            c.infer({**make_obs(5), "cot": "subtask: lift"})
+        assert e.value.field == "cot"

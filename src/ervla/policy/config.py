@@ -21,6 +21,9 @@ HEADS = (
     "flow",
     "choice",
 )  # the DiT's flow chunk, or the choice branch's best-scored candidate (model.choice)
+MAX_COT_CHARS = (
+    4000  # a CoT given to act on (`ErvlaPolicy.check_cot`) longer than this is refused untokenized
+)
 NOISE_DRAWS = ("chunk", "episode")  # PolicyConfig.noise_draw: a fresh flow noise per call, or one per episode
 
 

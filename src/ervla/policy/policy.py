@@ -25,6 +25,11 @@ a[delta.action_dims] = delta + state[delta.state_dims], the wrap_dims (Euler ang
 computed in. Data stored as per-step deltas (LIBERO) has no DeltaConfig and is returned as stored.
 Episode state (CoT cache, refresh counter, noise generator) lives in an `EpisodeState`; `infer` uses the
 policy's own one unless given another, and `new_session()` gives each client of a server its own.
+A given CoT: `infer(obs, cot=text)` acts on the /cot prompt holding `text` instead of one the model writes
+(an operator's correction of the plan, a counterfactual probe of whether the actions follow the CoT); it is
+checked by `check_cot` (a string of at most MAX_COT_CHARS characters and cfg.max_cot_tokens tokens, no
+control characters, no structural token), becomes the episode's cached CoT (refresh=k reuses it until its
+next regeneration), and needs a model trained with CoT; without a mode the call acts in "cot".
 Real-time chunking: `infer(obs, rtc={"prefix": (P, D_action), "delay": d})` takes the previous chunk's
 actions from this request's step on (raw units, as `infer` returned them) and the d of them that execute
 while the model thinks; the flow head inpaints them (`ervla.model.ervla.rtc`, config `policy.rtc_config`), the
@@ -35,6 +40,7 @@ from __future__ import annotations
 
 import logging
 import time
+import unicodedata
 from collections.abc import Callable, Mapping
 from dataclasses import replace
 from pathlib import Path
@@ -62,7 +68,7 @@ from ervla.policy.artifact import (
     read_policy_folder,
     write_policy_files,
 )
-from ervla.policy.config import MODES, PolicyConfig, refresh_every
+from ervla.policy.config import MAX_COT_CHARS, MODES, PolicyConfig, refresh_every
 from ervla.policy.transforms import (
     AbsoluteToDelta,
     AsFloat32,
@@ -123,11 +129,15 @@ class PolicySession:
         mode: str | None = None,
         on_cot: Callable[[str], None] | None = None,
         rtc: Mapping[str, Any] | None = None,
+        cot: str | None = None,
     ) -> dict[str, Any]:
-        return self.policy.infer(obs, episode=self.episode, mode=mode, on_cot=on_cot, rtc=rtc)
+        return self.policy.infer(obs, episode=self.episode, mode=mode, on_cot=on_cot, rtc=rtc, cot=cot)
 
     def check_rtc(self, rtc: Any) -> tuple[np.ndarray, int]:
         return self.policy.check_rtc(rtc)
+
+    def check_cot(self, cot: Any) -> str:
+        return self.policy.check_cot(cot)
 
     def reset(self, episode_seed: int | None = None) -> None:
         """A new episode for this client; episode_seed as `ErvlaPolicy.reset` takes it (its own flow noise
@@ -300,6 +310,19 @@ class ErvlaPolicy:
         without CoT (it never learned to write one)."""
         return MODES if self.model.cfg.cot else ("no_cot",)
 
+    def _acting_mode(self, mode: str | None, cot: str | None) -> str:
+        """The mode a call acts in: its own (checked) or cfg.mode; with a given CoT "cot" when none is named,
+        and a ValueError naming 'cot' when the named mode writes none (no_cot)."""
+        if cot is None:
+            return self.cfg.mode if mode is None else self.check_mode(mode)
+        acting = "cot" if mode is None else self.check_mode(mode)
+        if refresh_every(acting) is None:
+            raise ValueError(
+                f"cot is given with mode={acting!r}, which acts without a CoT; send mode '/cot' (or "
+                "refresh=k) with it, or drop 'cot'"
+            )
+        return acting
+
     def check_mode(self, mode: str) -> str:
         """`mode` if this checkpoint can act in it, else a ValueError naming the field 'mode' and the fix."""
         k = refresh_every(mode, "mode")
@@ -309,6 +332,36 @@ class ErvlaPolicy:
                 f"it supports {list(self.supported_modes)}"
             )
         return mode
+
+    def check_cot(self, cot: Any) -> str:
+        """A CoT given to act on -> the text, else a ValueError naming 'cot' and the fix (never quoting the
+        text): a non-empty string of at most MAX_COT_CHARS characters and cfg.max_cot_tokens tokens, without
+        control characters (newline and tab pass) or structural tokens, for a model trained with CoT."""
+        if not isinstance(cot, str):
+            raise ValueError(f"cot must be a string (the CoT text to act on), got {type(cot).__name__}")
+        if not self.model.cfg.cot:
+            raise ValueError(
+                "cot: this checkpoint was trained without CoT (model.cot=false), so it cannot act on one; "
+                "drop 'cot'"
+            )
+        if not cot.strip():
+            raise ValueError(
+                "cot is empty; send the CoT text to act on, or drop 'cot' (the model writes one)"
+            )
+        if len(cot) > MAX_COT_CHARS:
+            raise ValueError(f"cot has {len(cot)} characters; at most {MAX_COT_CHARS}")
+        bad = [i for i, c in enumerate(cot) if c not in "\n\t" and unicodedata.category(c) in ("Cc", "Cs")]
+        if bad:
+            raise ValueError(f"cot holds {len(bad)} control character(s), first at {bad[0]}; send plain text")
+        try:
+            ids = self.processor.cot_ids(cot)
+        except ValueError as e:
+            raise ValueError(f"cot: {str(e).removeprefix('sample 0: ')}") from None
+        if len(ids) > self.cfg.max_cot_tokens:
+            raise ValueError(
+                f"cot is {len(ids)} tokens; at most policy.max_cot_tokens={self.cfg.max_cot_tokens}"
+            )
+        return cot
 
     def check_rtc(self, rtc: Any) -> tuple[np.ndarray, int]:
         """A real-time-chunking request {"prefix": (P, D_action) numbers, "delay": d} -> (prefix float32,
@@ -376,6 +429,7 @@ class ErvlaPolicy:
         mode: str | None = None,
         on_cot: Callable[[str], None] | None = None,
         rtc: Mapping[str, Any] | None = None,
+        cot: str | None = None,
     ) -> dict[str, Any]:
         """obs {"images", "instruction", "state"} -> {"actions": (T, D_action) float32 raw units,
         "cot": CoT text used (None for /no_cot), "mode": the mode acted in, "timing": seconds per stage,
@@ -387,12 +441,14 @@ class ErvlaPolicy:
         episode whatever its mode: refresh=k regenerates when the episode's call count is a multiple of k.
         on_cot: called with the CoT text as soon as it is generated (not when reused), before the actions.
         rtc: {"prefix": (P, D_action), "delay": d}, real-time chunking (module docstring; `check_rtc`).
+        cot: a CoT text to act on instead of generating one (module docstring; `check_cot`); on_cot is not
+        called for it.
         Raises ValueError naming 'state' for a state that is not finite in the model's dtypes, and
         NonFiniteActionError when the model's chunk is not finite; the episode is then as it was before the
         call (this is `infer_batch` of one observation, all or nothing as it is).
         """
         ep = self._episode if episode is None else episode
-        return self._act([obs], [ep], [mode], [on_cot], [rtc])[0]  # infer_batch of one
+        return self._act([obs], [ep], [mode], [on_cot], [rtc], [cot])[0]  # infer_batch of one
 
     def _noise(self, ep: EpisodeState) -> torch.Tensor:
         """The flow's initial noise (1, T, action_dim) from the episode's generator, times noise_scale
@@ -472,6 +528,7 @@ class ErvlaPolicy:
         modes: list[str | None] | None = None,
         on_cot: list[Callable[[str], None] | None] | None = None,
         rtc: list[Mapping[str, Any] | None] | None = None,
+        cots: list[str | None] | None = None,
     ) -> list[dict[str, Any]]:
         """`infer` for B observations of B independent episodes in one backbone + DiT pass.
 
@@ -479,13 +536,14 @@ class ErvlaPolicy:
         updated in place. modes[i]: observation i's mode (None, or modes=None: cfg.mode), checked as `infer`
         checks it; a batch may mix them. on_cot[i]: called with observation i's CoT as soon as it is
         generated. rtc[i]: observation i's real-time-chunking request (None: unguided; see `infer`).
+        cots[i]: a CoT to act on for observation i (None: as its mode says; see `infer`).
         Each draws its noise from its own generator, so result i is what `infer(obs_i,
         episode=episodes[i], mode=modes[i])` gives (up to float rounding of the padded batch), "mode"
         included; timing "cot" is its own generation, "act" the pass's time divided by B.
         All or nothing: when the call raises, no episode has advanced (counter, cached CoT, noise), so the
         caller can answer the observations one at a time as if this call never ran.
         """
-        return self._act(observations, episodes, modes, on_cot, rtc)
+        return self._act(observations, episodes, modes, on_cot, rtc, cots)
 
     def _act(
         self,
@@ -494,23 +552,26 @@ class ErvlaPolicy:
         modes: list[str | None] | None,
         on_cot: list[Callable[[str], None] | None] | None,
         rtc: list[Mapping[str, Any] | None] | None,
+        cots: list[str | None] | None = None,
     ) -> list[dict[str, Any]]:
         """What `infer` and `infer_batch` both run (one path; `infer` is the batch of one)."""
         n = len(observations)
         modes = [None] * n if modes is None else list(modes)
         on_cot = [None] * n if on_cot is None else list(on_cot)
         rtc = [None] * n if rtc is None else list(rtc)
-        if not observations or not n == len(episodes) == len(modes) == len(on_cot) == len(rtc):
+        cots = [None] * n if cots is None else list(cots)
+        if not observations or not n == len(episodes) == len(modes) == len(on_cot) == len(rtc) == len(cots):
             raise ValueError(
                 f"infer_batch got {n} observations and {len(episodes)} episodes, {len(modes)} modes, "
-                f"{len(on_cot)} on_cot callbacks, {len(rtc)} rtc requests; give one each"
+                f"{len(on_cot)} on_cot callbacks, {len(rtc)} rtc requests, {len(cots)} cots; give one each"
             )
-        acting = [self.cfg.mode if m is None else self.check_mode(m) for m in modes]
+        given = [None if c is None else self.check_cot(c) for c in cots]  # refused before any work
+        acting = [self._acting_mode(m, c) for m, c in zip(modes, given, strict=True)]
         state_t = torch.cat([self._state_tensor(o["state"]) for o in observations])  # refused before any work
         guide = self._rtc_guide(rtc, [o["state"] for o in observations])  # checked before any work too
         saved = {id(ep): (ep, ep.snapshot()) for ep in episodes}  # an episode may appear twice
         try:
-            return self._pass(observations, episodes, acting, on_cot, state_t, guide)
+            return self._pass(observations, episodes, acting, on_cot, state_t, guide, given)
         except BaseException:
             for ep, snap in saved.values():
                 ep.restore(snap)
@@ -524,12 +585,15 @@ class ErvlaPolicy:
         on_cot: list[Callable[[str], None] | None],
         state_t: torch.Tensor,
         guide: RtcGuide | None,
+        given: list[str | None],
     ) -> list[dict[str, Any]]:
         samples, timings = [], []
-        for obs, ep, mode, cb in zip(observations, episodes, modes, on_cot, strict=True):
+        for obs, ep, mode, cb, cot in zip(observations, episodes, modes, on_cot, given, strict=True):
             sample = {"images": obs["images"], "instruction": obs["instruction"]}
             k, timing = refresh_every(mode), {}
-            if k is not None and (ep.cot is None or ep.calls % k == 0):
+            if cot is not None:  # the caller's CoT replaces the one the model would write now
+                ep.cot = cot
+            elif k is not None and (ep.cot is None or ep.calls % k == 0):
                 t0 = time.perf_counter()
                 ep.cot = self.generate_cot(sample)  # one observation at a time: greedy decoding's own loop
                 timing["cot"] = time.perf_counter() - t0

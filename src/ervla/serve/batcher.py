@@ -48,13 +48,14 @@ class BatchConfig:
 
 @dataclass(frozen=True, eq=False)
 class BatchItem:
-    """What a request is in a batch: `policy.infer_batch([obs], [episode], [mode], [on_cot])`."""
+    """What a request is in a batch: `policy.infer_batch([obs], [episode], [mode], [on_cot], cots=[cot])`."""
 
     policy: Any  # the shared ErvlaPolicy (requests of one policy share a forward pass)
     episode: Any  # the connection's EpisodeState
     obs: Any  # the validated observation
     mode: str | None  # the request's mode (None = the start-up mode)
     on_cot: Callable[[str], None] | None  # streams the request's CoT (None = not asked)
+    cot: str | None = None  # the request's given CoT, checked (None = the model writes its own per its mode)
 
 
 @dataclass(eq=False)
@@ -83,14 +84,20 @@ class Job:
             self.future.set_exception(e)
 
 
-def batch_item(session_policy: Any, obs: Any, mode: str | None, on_cot: Callable[[str], None] | None) -> Any:
+def batch_item(
+    session_policy: Any,
+    obs: Any,
+    mode: str | None,
+    on_cot: Callable[[str], None] | None,
+    cot: str | None = None,
+) -> Any:
     """The BatchItem of a request to `session_policy`, or None when it cannot share a forward pass: only
     a session of a policy with `infer_batch` (an `ErvlaPolicy.new_session()`) holds its own episode."""
     shared = getattr(session_policy, "policy", None)
     episode = getattr(session_policy, "episode", None)
     if episode is None or not callable(getattr(shared, "infer_batch", None)):
         return None
-    return BatchItem(shared, episode, obs, mode, on_cot)
+    return BatchItem(shared, episode, obs, mode, on_cot, cot)
 
 
 class Batcher:
@@ -178,10 +185,12 @@ class Batcher:
             group[0].run_alone()  # exactly the unbatched call
             return
         items = [job.item for job in group]
+        # given CoTs only where a request carries one: a batched policy without them keeps its signature
+        given = {"cots": [i.cot for i in items]} if any(i.cot is not None for i in items) else {}
         try:
             outs = items[0].policy.infer_batch(
                 [i.obs for i in items], [i.episode for i in items], [i.mode for i in items],
-                [i.on_cot for i in items],
+                [i.on_cot for i in items], **given,
             )  # fmt: skip
         except Exception as e:  # all or nothing: no episode advanced, so each is answered alone
             why = type(e).__name__

@@ -75,11 +75,12 @@ import numpy as np
 import websockets.asyncio.server as ws_server
 from websockets.exceptions import ConnectionClosed
 
+from ervla.policy.config import MAX_COT_CHARS
 from ervla.policy.protocol import PolicyLike
 from ervla.serve.batcher import BatchConfig, Batcher, Job, batch_item
 from ervla.serve.slots import AddressSlots, HandshakeLog, address_of
 from ervla_client import msgpack_numpy
-from ervla_client.protocol import CONTROL_KEY, MAX_MODE_CHARS, MODE_KEY, RTC_KEY, STREAM_COT_KEY
+from ervla_client.protocol import CONTROL_KEY, COT_KEY, MAX_MODE_CHARS, MODE_KEY, RTC_KEY, STREAM_COT_KEY
 
 logger = logging.getLogger(__name__)
 
@@ -297,6 +298,21 @@ def rtc_request(obs: Mapping[str, Any], policy: Any) -> Mapping[str, Any] | None
     return rtc
 
 
+def cot_request(obs: Mapping[str, Any], policy: Any) -> str | None:
+    """The request's given CoT (None = absent or null: the model writes its own), checked by
+    `policy.check_cot`; RequestError naming 'cot' otherwise (a policy without `check_cot` takes none)."""
+    cot = obs.get(COT_KEY)
+    if cot is None:
+        return None
+    check = getattr(policy, "check_cot", None)
+    if not callable(check):
+        raise RequestError(COT_KEY, f"this policy acts on no given CoT; drop '{COT_KEY}'")
+    try:
+        return check(cot)
+    except ValueError as e:
+        raise RequestError(COT_KEY, str(e)) from None
+
+
 def check_actions(out: Any) -> dict[str, Any]:
     """The policy's reply: a map whose "actions" is a finite numeric array as it will be sent."""
     from ervla.policy import NonFiniteActionError
@@ -407,6 +423,7 @@ class PolicyServer:
             **self._spec_metadata(),
             **self._mode_metadata(),
             **self._rtc_metadata(),
+            **self._cot_metadata(),
             **(metadata or {}),
         }
         msgpack_numpy.packb(self.metadata)  # fail now, not at the first connection
@@ -472,6 +489,20 @@ class PolicyServer:
             return {}
         horizon = getattr(getattr(getattr(self.policy, "model", None), "cfg", None), "horizon", None)
         return {"rtc": {"field": RTC_KEY, "keys": ["prefix", "delay"], "max_prefix": horizon}}
+
+    def _cot_metadata(self) -> dict[str, Any]:
+        """The given-CoT field a request may carry ("cot"), for a policy trained with CoT that checks it."""
+        model_cfg = getattr(getattr(self.policy, "model", None), "cfg", None)
+        if not callable(getattr(self.policy, "check_cot", None)) or not getattr(model_cfg, "cot", False):
+            return {}
+        cfg = getattr(self.policy, "cfg", None)
+        return {
+            "given_cot": {
+                "field": COT_KEY,
+                "max_chars": MAX_COT_CHARS,
+                "max_tokens": getattr(cfg, "max_cot_tokens", None),
+            }
+        }
 
     # ---- running -----------------------------------------------------------------------------------
 
@@ -763,11 +794,14 @@ class PolicyServer:
             infer = functools.partial(session.policy.infer, obs)
         else:  # mode and CoT live in this session's episode state, never in the shared policy
             infer = functools.partial(session.policy.infer, obs, mode=mode, on_cot=on_cot)
+        cot = cot_request(obs, session.policy)
+        if cot is not None:  # the client's CoT: the policy acts on it instead of writing one
+            infer = functools.partial(infer, cot=cot)
         rtc = rtc_request(obs, session.policy)
         if rtc is not None:  # the committed prefix of this connection's previous chunk
             infer = functools.partial(infer, rtc=rtc)
         # infer_batch takes no rtc prefix: such a request runs alone
-        item = batch_item(session.policy, obs, mode, on_cot) if rtc is None else None
+        item = batch_item(session.policy, obs, mode, on_cot, cot) if rtc is None else None
         out, batch = self._model(t0, Job(infer, item, cancelled))
         out = check_actions(out)
         if session.views is None and (self.spec is None or not self.spec.views):

@@ -13,3 +13,6 @@ MAX_MODE_CHARS = 32  # a longer "mode" is refused before it is parsed
 # step on, "delay": d of them execute before the new chunk takes over}; the reply's first d actions are then
 # those the robot executes meanwhile (`ChunkExecutor(mode="rtc")` fills it)
 RTC_KEY = "rtc"
+# observation field: a CoT text for the policy to act on instead of writing its own (an operator's correction
+# of the plan); the request acts in /cot ("mode" absent) and the text becomes the episode's cached CoT
+COT_KEY = "cot"

@@ -365,6 +365,11 @@ class ErvlaProcessor:
         encoded = [self._encode(s, i, grids[i], None, True) for i, s in enumerate(samples)]
         return self._collate(encoded, images, left_pad=True)
 
+    def cot_ids(self, text: str) -> list[int]:
+        """A CoT text's token ids, tokenized as a /cot prompt holds it (`cot_text`); a ValueError when the
+        text would inject a structural token (`</cot>`, `<state>`, an image or action token, ...)."""
+        return self._tok(text, 0, "CoT text")
+
     def decode_cot(self, new_ids: Tensor | Sequence[int]) -> str:
         """Generated ids (N,) -> CoT text (up to `</cot>` / end of turn, special tokens removed)."""
         ids = [int(x) for x in new_ids]
