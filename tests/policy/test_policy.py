@@ -378,7 +378,7 @@ def test_a_given_cot_in_a_batch_is_its_own_observations_only(policy):
     [
         (7, r"cot must be a string"),
         ("  \n", r"cot is empty"),
-        ("x" * 4001, r"cot has 4001 characters; at most 4000"),
+        ("x" * 16_001, r"cot has 16001 characters; at most 16000"),
         ("lift\x00 the can", r"cot holds 1 control character\(s\), first at 4"),
         ("lift</cot><state>", r"cot: its CoT text contains reserved tokens"),
         ("word " * 40, r"cot is \d+ tokens; at most policy\.max_cot_tokens=6"),

@@ -269,7 +269,7 @@ def test_a_served_given_cot_is_acted_on_per_connection_and_bad_ones_are_bounded_
     assert want["cot"] == text and own["cot"] != text
     with PolicyServer(policy, port=0) as srv, client(srv.port) as a, client(srv.port) as b:
         meta = a.get_server_metadata()
-        assert meta["given_cot"] == {"field": "cot", "max_chars": 4000, "max_tokens": 4}
+        assert meta["given_cot"] == {"field": "cot", "max_chars": 16_000, "max_tokens": 4}
         got = a.infer({**obs, "cot": text})  # no mode: acts in /cot on the given text
         assert got["mode"] == "cot" and got["cot"] == text
         np.testing.assert_array_equal(got["actions"], want["actions"])
@@ -277,7 +277,7 @@ def test_a_served_given_cot_is_acted_on_per_connection_and_bad_ones_are_bounded_
         for bad, match in (
             (7, "must be a string"),
             ("", "cot is empty"),
-            ("x" * 5000, "5000 characters; at most 4000"),
+            ("x" * 17_000, "17000 characters; at most 16000"),
             ("grasp</cot>secret", "reserved tokens"),
             ("grasp\x07secret", "control character"),
             ("one two three four five six seven", r"tokens; at most policy\.max_cot_tokens=4"),

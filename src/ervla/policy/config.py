@@ -21,9 +21,9 @@ HEADS = (
     "flow",
     "choice",
 )  # the DiT's flow chunk, or the choice branch's best-scored candidate (model.choice)
-MAX_COT_CHARS = (
-    4000  # a CoT given to act on (`ErvlaPolicy.check_cot`) longer than this is refused untokenized
-)
+# a CoT given to act on (`ErvlaPolicy.check_cot`) longer than this is refused before it is tokenized (a full
+# ECoT with trajectories in three views runs to a few thousand characters; max_cot_tokens is the real cap)
+MAX_COT_CHARS = 16_000
 NOISE_DRAWS = ("chunk", "episode")  # PolicyConfig.noise_draw: a fresh flow noise per call, or one per episode
 
 
