@@ -371,6 +371,8 @@ def test_a_given_cot_in_a_batch_is_its_own_observations_only(policy):
     assert a["cot"] == "subtask: lift" and a["mode"] == "cot"
     assert b["cot"] is None and b["mode"] == "no_cot"
     assert eps[0].cot == "subtask: lift" and eps[1].cot is None
+    with pytest.raises(ValueError, match=r"1 cots, 2 rtc requests; give one each"):
+        policy.infer_batch([obs(), obs()], eps, cots=["subtask: lift"])
 
 
 @pytest.mark.parametrize(

@@ -563,7 +563,7 @@ class ErvlaPolicy:
         if not observations or not n == len(episodes) == len(modes) == len(on_cot) == len(rtc) == len(cots):
             raise ValueError(
                 f"infer_batch got {n} observations and {len(episodes)} episodes, {len(modes)} modes, "
-                f"{len(on_cot)} on_cot callbacks, {len(rtc)} rtc requests, {len(cots)} cots; give one each"
+                f"{len(on_cot)} on_cot callbacks, {len(cots)} cots, {len(rtc)} rtc requests; give one each"
             )
         given = [None if c is None else self.check_cot(c) for c in cots]  # refused before any work
         acting = [self._acting_mode(m, c) for m, c in zip(modes, given, strict=True)]
