@@ -51,8 +51,12 @@ def bootstrap(x: list[float], n: int = 2000, seed: int = 0) -> tuple[float, floa
     return float(a.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
-def follow(checkpoint: Path, corpus: Path, frames: int, steps: int, seed: int, min_gap_mm: float) -> dict:
-    """The swap measurements of one checkpoint on `frames` frames of `corpus` (module docstring)."""
+def follow(
+    checkpoint: Path, corpus: Path, frames: int, steps: int, seed: int, min_gap_mm: float, head: str = "flow"
+) -> dict:
+    """The swap measurements of one checkpoint on `frames` frames of `corpus` (module docstring); head: the
+    ERVLA head whose chunk is compared ("flow": the DiT at noise 0, or the AR model's FAST chunk; "choice":
+    the choice branch's best-scored candidate)."""
     from ervla.data.shards import Corpus
     from ervla.model.vlm.processor import serialize_cot
     from ervla.policy import ErvlaPolicy, read_saved_config
@@ -61,7 +65,7 @@ def follow(checkpoint: Path, corpus: Path, frames: int, steps: int, seed: int, m
     ckpt = resolve_checkpoint("latest", checkpoint) if (checkpoint / "checkpoints").is_dir() else checkpoint
     saved = read_saved_config(ckpt)
     # the flow head (the AR model's FAST chunk) at noise 0: the chunk changes only with what is swapped
-    cfg = replace(saved, mode="cot", head="flow", noise_scale=0.0, clip_actions=False, max_cot_tokens=4096)
+    cfg = replace(saved, mode="cot", head=head, noise_scale=0.0, clip_actions=False, max_cot_tokens=4096)
     policy = ErvlaPolicy.load(ckpt, cfg=cfg)
     if not policy.model.cfg.cot:
         raise SystemExit(f"{ckpt}: trained without CoT (model.cot=false); nothing to swap")
@@ -119,15 +123,26 @@ def follow(checkpoint: Path, corpus: Path, frames: int, steps: int, seed: int, m
             )
         if len(rows) >= frames:
             break
+    # knowledge truncation (ERVLA only): on, the DiT reads the prompt's prefix, never the CoT after it
+    ervla = policy.model.cfg.model_type == "ervla"
+    truncation = bool(policy.model.cfg.knowledge_truncation) if ervla else None
     if not rows:
         raise SystemExit(f"{corpus}: no frame pair with two different annotated CoTs ({skipped})")
     out = {"checkpoint": str(ckpt), "cot_fields": list(fields), "model_type": policy.model.cfg.model_type,
+           "head": head, "knowledge_truncation": truncation,
            "pairs": len(rows), "skipped": skipped, "steps": steps, "rows": rows}  # fmt: skip
     for key in ("follow_text", "follow_images"):
         out[key] = bootstrap([r[key] for r in rows])
     for key in ("text_change_mm", "image_change_mm", "gap_mm", "own_error_mm"):
         out[key] = float(np.mean([r[key] for r in rows]))
     return out
+
+
+def kt(result: dict) -> str:
+    """', KT on' / ', KT off' for an ERVLA result (knowledge truncation: the DiT reads the prompt, not the
+    CoT), '' for a model without the switch."""
+    on = result.get("knowledge_truncation")
+    return "" if on is None else f", KT {'on' if on else 'off'}"
 
 
 def main() -> None:
@@ -149,13 +164,17 @@ def main() -> None:
         default=1.0,
         help="skip pairs whose ground-truth chunks differ less than this (mm per step)",
     )
+    p.add_argument("--head", choices=("flow", "choice"), default="flow",
+                   help="the chunk compared: the DiT's flow at noise 0 (AR: its FAST chunk), or the choice "
+                        "branch's best-scored candidate")  # fmt: skip
     p.add_argument("--out", type=Path, help="write every measurement here (JSON)")
     args = p.parse_args()
     if args.frames < 2 or args.steps < 1:
         p.error("--frames must be >= 2 and --steps >= 1")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     results = [
-        follow(c, args.corpus, args.frames, args.steps, args.seed, args.min_gap_mm) for c in args.checkpoint
+        follow(c, args.corpus, args.frames, args.steps, args.seed, args.min_gap_mm, args.head)
+        for c in args.checkpoint
     ]
     print(
         f"\nCoT following: {args.corpus}, {args.frames} frame pairs per checkpoint (another phase of "
@@ -169,7 +188,7 @@ def main() -> None:
               f"{ft[0]:+.2f} [{ft[1]:+.2f}, {ft[2]:+.2f}]".rjust(24) + " "
               + f"{fi[0]:+.2f} [{fi[1]:+.2f}, {fi[2]:+.2f}]".rjust(24)
               + f"  {r['text_change_mm']:.2f} / {r['image_change_mm']:.2f} / {r['gap_mm']:.2f}"
-              + f"  ({r['pairs']} pairs)")  # fmt: skip
+              + f"  ({r['pairs']} pairs; {r['model_type']}, {r['head']} head{kt(r)})")  # fmt: skip
     if args.out is not None:
         from ervla.io_utils import atomic_write_json
 

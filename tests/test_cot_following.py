@@ -48,7 +48,9 @@ class Stub:
         from ervla.data.shards import Corpus
 
         self.c, self.reads = Corpus(corpus), reads
-        self.model = SimpleNamespace(cfg=SimpleNamespace(cot=True, model_type="ervla"))
+        self.model = SimpleNamespace(
+            cfg=SimpleNamespace(cot=True, model_type="ervla", knowledge_truncation=False)
+        )
         self.processor = SimpleNamespace(cfg=SimpleNamespace(cot_fields=("movement",)))
         self.observation = SimpleNamespace(views=None)
         self.gt = {}
@@ -81,6 +83,7 @@ def test_the_swaps_read_what_the_chunk_follows(corpus, monkeypatch, reads, text,
     monkeypatch.setattr(ckpt_mod, "resolve_checkpoint", lambda resume, run: run)
     out = cot_following.follow(Path("ckpt"), Path(corpus), frames=10, steps=STEPS, seed=0, min_gap_mm=0.0)
     assert out["pairs"] == 10 and out["cot_fields"] == ["movement"]
+    assert out["head"] == "flow" and out["knowledge_truncation"] is False
     assert out["follow_text"][0] == pytest.approx(text, abs=1e-5)
     assert out["follow_images"][0] == pytest.approx(images, abs=1e-5)
     assert all(r["u"] != r["t"] for r in out["rows"])
