@@ -282,35 +282,36 @@ def request_options(obs: Mapping[str, Any], policy: Any) -> tuple[str | None, bo
         raise RequestError(MODE_KEY, str(e)) from None
 
 
+def checked_field(obs: Mapping[str, Any], policy: Any, key: str, method: str, none_taken: str) -> Any:
+    """The request field `key` as `policy.<method>` checks it (None = absent or null); RequestError naming
+    `key` with the check's message, or `none_taken` for a policy without that check."""
+    value = obs.get(key)
+    if value is None:
+        return None
+    check = getattr(policy, method, None)
+    if not callable(check):
+        raise RequestError(key, none_taken)
+    try:
+        return check(value)
+    except ValueError as e:
+        raise RequestError(key, str(e)) from None
+
+
 def rtc_request(obs: Mapping[str, Any], policy: Any) -> Mapping[str, Any] | None:
     """The request's real-time-chunking field (None = absent or null), checked by `policy.check_rtc`;
     RequestError naming 'rtc' otherwise (a policy without `check_rtc` takes none)."""
-    rtc = obs.get(RTC_KEY)
-    if rtc is None:
+    refusal = f"this policy takes no real-time chunking prefix; drop '{RTC_KEY}'"
+    if checked_field(obs, policy, RTC_KEY, "check_rtc", refusal) is None:
         return None
-    check = getattr(policy, "check_rtc", None)
-    if not callable(check):
-        raise RequestError(RTC_KEY, f"this policy takes no real-time chunking prefix; drop '{RTC_KEY}'")
-    try:
-        check(rtc)
-    except ValueError as e:
-        raise RequestError(RTC_KEY, str(e)) from None
-    return rtc
+    return obs[RTC_KEY]  # `infer` takes the request as sent; the check only refused what it cannot use
 
 
 def cot_request(obs: Mapping[str, Any], policy: Any) -> str | None:
     """The request's given CoT (None = absent or null: the model writes its own), checked by
     `policy.check_cot`; RequestError naming 'cot' otherwise (a policy without `check_cot` takes none)."""
-    cot = obs.get(COT_KEY)
-    if cot is None:
-        return None
-    check = getattr(policy, "check_cot", None)
-    if not callable(check):
-        raise RequestError(COT_KEY, f"this policy acts on no given CoT; drop '{COT_KEY}'")
-    try:
-        return check(cot)
-    except ValueError as e:
-        raise RequestError(COT_KEY, str(e)) from None
+    return checked_field(
+        obs, policy, COT_KEY, "check_cot", f"this policy acts on no given CoT; drop '{COT_KEY}'"
+    )
 
 
 def check_actions(out: Any) -> dict[str, Any]:
