@@ -356,7 +356,7 @@ class ErvlaPolicy:
         try:
             ids = self.processor.cot_ids(cot)
         except ValueError as e:
-            raise ValueError(f"cot: {str(e).removeprefix('sample 0: ')}") from None
+            raise ValueError(f"cot: {e}") from None
         if len(ids) > self.cfg.max_cot_tokens:
             raise ValueError(
                 f"cot is {len(ids)} tokens; at most policy.max_cot_tokens={self.cfg.max_cot_tokens}"

@@ -368,7 +368,7 @@ class ErvlaProcessor:
     def cot_ids(self, text: str) -> list[int]:
         """A CoT text's token ids, tokenized as a /cot prompt holds it (`cot_text`); a ValueError when the
         text would inject a structural token (`</cot>`, `<state>`, an image or action token, ...)."""
-        return self._tok(text, 0, "CoT text")
+        return self._tok(text, None, "CoT text")
 
     def decode_cot(self, new_ids: Tensor | Sequence[int]) -> str:
         """Generated ids (N,) -> CoT text (up to `</cot>` / end of turn, special tokens removed)."""
@@ -448,7 +448,7 @@ class ErvlaProcessor:
             return sample.get("cot_text") is not None and bool(cot_text)
         return bool(cot_text) and draw < self.cfg.p_cot
 
-    def _tok(self, text: str, i: int, what: str) -> list[int]:
+    def _tok(self, text: str, i: int | None, what: str) -> list[int]:
         # view names and instructions repeat in every sample: the adapter's cache; CoT texts rarely do
         if what == "CoT text" or self.adapter.tokenizer is not self.tokenizer:
             ids = self.tokenizer(text, add_special_tokens=False)["input_ids"]
@@ -457,7 +457,8 @@ class ErvlaProcessor:
         bad = self._reserved.intersection(ids)
         if bad:
             names = sorted(self.tokenizer.convert_ids_to_tokens(sorted(bad)))
-            raise ValueError(f"sample {i}: its {what} contains reserved tokens {names}; remove them")
+            where = "" if i is None else f"sample {i}: "  # None: one text, not a sample of a batch
+            raise ValueError(f"{where}its {what} contains reserved tokens {names}; remove them")
         return ids
 
     def _encode(
