@@ -123,7 +123,8 @@ def follow(
             )
         if len(rows) >= frames:
             break
-    # knowledge truncation (ERVLA only): on, the DiT reads the prompt's prefix, never the CoT after it
+    # knowledge truncation (ERVLA only): on or off, the DiT reads the CoT (the semantic prefix holds it);
+    # off, it reads the control-query turn after it too
     ervla = policy.model.cfg.model_type == "ervla"
     truncation = bool(policy.model.cfg.knowledge_truncation) if ervla else None
     if not rows:

@@ -156,6 +156,11 @@ def test_study_caches_runs_and_evaluations_and_refuses_a_changed_recipe(tmp_path
     monkeypatch.setattr(runner, "evaluate", no_eval)
     assert main(argv) == 0
     assert json.loads((out / "study.json").read_text())["rows"] == first["rows"]
+    # a later command on fewer rows keeps the folder's finished rows in its table, read from their caches
+    assert main(argv[:-1]) == 0  # --rows "No CoT" alone
+    assert json.loads((out / "study.json").read_text())["rows"] == first["rows"]
+    assert "join the table from their caches: No Choice (E2E)" in caplog.text
+    assert "| No Choice (E2E) | no_cot |" in (out / "table.md").read_text()
     assert main([*argv, "--set", "optim.lr=0.01"]) == EXIT_USAGE
     assert "trained with another recipe" in caplog.text and "--out" in caplog.text
     assert main([*argv, "--noise-scale", "-1"]) == EXIT_USAGE
@@ -172,6 +177,9 @@ def test_study_caches_runs_and_evaluations_and_refuses_a_changed_recipe(tmp_path
         return load(cls, ckpt, cfg=cfg)
 
     monkeypatch.setattr(policy_mod.ErvlaPolicy, "load", classmethod(spy))
+    # a row evaluated at another noise only does not join a noise-0 table: its evaluation is another one
+    assert main([*argv[:-1], "--noise-scale", "0"]) == 0
+    assert scales == [0.0] and list(json.loads((out / "study.json").read_text())["rows"]) == ["No CoT"]
     assert main([*argv, "--noise-scale", "0"]) == 0
     assert scales == [0.0, 0.0]
     zero = sorted((out / "runs").rglob("eval/no-cot-*.json"))

@@ -80,6 +80,28 @@ def test_knowledge_truncation_hides_the_control_query_turn(
         assert (moved - base).abs().max() > 1e-4, "without truncation the DiT must see the control turn"
 
 
+@pytest.mark.parametrize("truncation", [True, False])
+def test_the_dit_reads_the_cot_with_or_without_truncation(
+    tiny_backbone, tiny_backbone_cfg, tiny_processor, make_sample, truncation
+):
+    # the paper's semantic prefix is "images, instruction, and optional CoT" (its App. C): truncation cuts
+    # the control-query turn after it, not the CoT, so two CoT texts of equal token length (same positions
+    # for everything after them) must reach the DiT as two contexts
+    model = make_model(tiny_backbone, tiny_backbone_cfg, knowledge_truncation=truncation).eval()
+    words = ("left", "right", "up", "down", "back", "forward")
+    cands = [f"movement: move {w} 3 cm, keep gripper open" for w in words]
+    n = {t: len(tiny_processor.cot_ids(t)) for t in cands}
+    texts = next((a, b) for a in cands for b in cands if a < b and n[a] == n[b])
+    batches = [
+        tiny_processor([make_sample(0, cot_text=t, force_cot=True)] * B, train=False, rng=random.Random(0))
+        for t in texts
+    ]
+    assert torch.equal(batches[0]["prefix_len"], batches[1]["prefix_len"])
+    _, state, _ = data()
+    a, b = (dit_velocity(model, x, state, state) for x in batches)
+    assert (a - b).abs().max() > 1e-4, "the CoT is part of the semantic prefix the DiT reads"
+
+
 def _vlm_grads(model: ERVLA) -> dict[str, float]:
     return {
         n: 0.0 if p.grad is None else float(p.grad.abs().max())

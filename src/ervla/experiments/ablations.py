@@ -141,18 +141,24 @@ class StudyArgs:
         object.__setattr__(self, "set", flat)
 
 
+def _recipe(args: StudyArgs, row: str, seed: int, corpus: str, steps: int, run: Path) -> dict:
+    """What trains one (row, seed) run: its preset, corpus and overrides (the rerun check compares it)."""
+    ov = [*_row_overrides(row, args), f"seed={seed}", f"steps={steps}", f"output_dir={run}",
+          f"checkpoint.every={steps}", "checkpoint.keep_last=1", "val.every=0", "log.progress=false",
+          "log.tensorboard=false"]  # fmt: skip
+    if args.backbone is not None:
+        ov.append(f"model.backbone.model_id={args.backbone}")
+    return {"preset": args.preset, "corpus": corpus, "overrides": ov}
+
+
 def _train(args: StudyArgs, row: str, seed: int, corpus: str, steps: int, run: Path) -> Path:
     from ervla.train.checkpoint import resolve_checkpoint
     from ervla.train.config import CorpusEntry, get_train_preset
     from ervla.train.trainer import Trainer
 
     done = run / "study_done.json"
-    ov = [*_row_overrides(row, args), f"seed={seed}", f"steps={steps}", f"output_dir={run}",
-          f"checkpoint.every={steps}", "checkpoint.keep_last=1", "val.every=0", "log.progress=false",
-          "log.tensorboard=false"]  # fmt: skip
-    if args.backbone is not None:
-        ov.append(f"model.backbone.model_id={args.backbone}")
-    recipe = {"preset": args.preset, "corpus": corpus, "overrides": ov}
+    recipe = _recipe(args, row, seed, corpus, steps, run)
+    ov = recipe["overrides"]
     if done.exists():
         prev = json.loads(done.read_text())
         if prev.get("recipe") != recipe:
@@ -197,6 +203,42 @@ def row_modes(row: str, args: StudyArgs) -> tuple[str, ...]:
     if get_train_preset(args.preset, _row_overrides(row, args)).model.cot:
         return args.modes
     return tuple(m for m in args.modes if m == "no_cot")
+
+
+def _finished(
+    args: StudyArgs,
+    row: str,
+    seeds: tuple[int, ...],
+    corpus: str,
+    steps: int,
+    out: Path,
+    episodes: int,
+    max_steps: int | None,
+) -> bool:
+    """Whether every seed of `row` is trained with this study's recipe and evaluated in each of its modes
+    with these settings (and, with --knowledge, measured after): a table from the caches alone."""
+    from ervla.train.checkpoint import resolve_checkpoint
+
+    for seed in seeds:
+        run = out / "runs" / _slug(row) / f"seed-{seed}"
+        done = run / "study_done.json"
+        if not done.exists():
+            return False
+        if json.loads(done.read_text()).get("recipe") != _recipe(args, row, seed, corpus, steps, run):
+            return False
+        ckpt = resolve_checkpoint("latest", run)
+        for mode in row_modes(row, args):
+            if evaluate_checkpoint(args, ckpt, mode, episodes, max_steps, cached_only=True) is None:
+                return False
+        after = run / f"knowledge_after-q{args.knowledge_questions}.json"
+        if args.knowledge is not None and not after.exists():
+            return False
+    return True
+
+
+def _slug(row: str) -> str:
+    """A row's folder name ("Choice w/o KT" -> choice-w-o-kt: a "/" would nest folders)."""
+    return re.sub(r"[^a-z0-9]+", "-", row.lower().replace("+", "plus")).strip("-")
 
 
 def _run_one(job: tuple[StudyArgs, str, int, str, int, Path, int, int | None, int]) -> tuple:
@@ -306,7 +348,8 @@ def run_study(args: StudyArgs) -> dict:
     unknown = [r for r in args.rows if r not in table_rows]
     if unknown:
         raise ValueError(f"--rows {unknown} unknown; choose from {list(table_rows)}")
-    args = replace(args, rows=tuple(args.rows) or tuple(table_rows))
+    asked = tuple(args.rows) or tuple(table_rows)
+    args = replace(args, rows=asked)
     steps, seeds, episodes, max_steps = args.steps, args.seeds, args.episodes, args.max_steps
     size, demos = (128, 128), args.demos
     if args.quick:
@@ -340,14 +383,23 @@ def run_study(args: StudyArgs) -> dict:
             if not (tiny / "config.json").exists():
                 build_tiny_checkpoint(tiny)
             args = replace(args, backbone=str(tiny))
+    # rows of an earlier invocation on this folder, finished with this recipe and protocol, join the table
+    # from their caches (nothing trains or evaluates for them): the table grows run by run instead of
+    # showing only the rows of the last command
+    joined = tuple(
+        r for r in table_rows
+        if r not in asked and row_modes(r, args)
+        and _finished(args, r, tuple(seeds), corpus, steps, out, episodes, max_steps)
+    )  # fmt: skip
+    if joined:
+        log.info("rows already in %s join the table from their caches: %s", out, ", ".join(joined))
+        args = replace(args, rows=tuple(r for r in table_rows if r in asked or r in joined))
     modes = {row: row_modes(row, args) for row in args.rows}
     jobs = []
     for row in args.rows:
         if not modes[row]:
             continue  # nothing to evaluate it in: not trained either
-        # one folder name per row ("Choice w/o KT" -> choice-w-o-kt: a "/" would nest folders)
-        slug = re.sub(r"[^a-z0-9]+", "-", row.lower().replace("+", "plus")).strip("-")
-        jobs += [(row, seed, out / "runs" / slug / f"seed-{seed}") for seed in seeds]
+        jobs += [(row, seed, out / "runs" / _slug(row) / f"seed-{seed}") for seed in seeds]
     n_par = max(1, min(args.jobs, len(jobs)))
     threads = max(1, len(os.sched_getaffinity(0)) // n_par) if n_par > 1 else 0
     payload = [(args, row, seed, corpus, steps, run, episodes, max_steps, threads) for row, seed, run in jobs]

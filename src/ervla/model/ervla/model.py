@@ -4,9 +4,10 @@
     (+ l_goal L_goal where the optional grasp-goal head is on: `ervla.model.ervla.goal_head`, not the paper's)
 
 One backbone pass per step gives the CoT cross-entropy, the control-query hidden states (choice branch) and
-the per-layer cache. The DiT then reads the cache of the semantic prefix [0, m_cond) of every sample
-(knowledge truncation; with it off, every real position, the control-query turn included) -- detached first
-under knowledge insulation, otherwise the flow loss trains the VLM end to end (the paper's default). Time
+the per-layer cache. The DiT then reads the cache of the semantic prefix [0, m_cond) of every sample:
+images, instruction and the CoT when there is one, as the paper's App. C defines it (knowledge truncation;
+with it off, every real position, the control-query turn included) -- detached first under knowledge
+insulation, otherwise the flow loss trains the VLM end to end (the paper's default). Time
 convention and the sampler: `ervla.model.ervla.flow`.
 
 Action tensors are normalized and padded to `cfg.action_dim` (`ervla.data.normalize`); `action_mask`
@@ -96,7 +97,8 @@ class ERVLA(ActionModel):
         on = {True: "on", False: "off"}
         logger.info(
             "ERVLA: action DiT of %d blocks reading VLM layers %s (kv projection %s); choice head %s; "
-            "knowledge truncation (the DiT reads only the prompt's semantic prefix, not the CoT) %s; "
+            "knowledge truncation (the DiT reads the semantic prefix, images + instruction + CoT, not the "
+            "control-query turn after it) %s; "
             "knowledge insulation (the flow loss does not train the VLM) %s",
             cfg.dit.num_layers, self.dit.layer_map, on[bool(self.dit.project_kv)], on[bool(cfg.choice)],
             on[bool(cfg.knowledge_truncation)], on[bool(cfg.knowledge_insulation)],
