@@ -51,6 +51,29 @@ def bootstrap(x: list[float], n: int = 2000, seed: int = 0) -> tuple[float, floa
     return float(a.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
+def paired_differences(results: list[dict]) -> dict[str, dict]:
+    """Each later checkpoint minus the first, frame pair by frame pair ({checkpoint: {"follow_text",
+    "follow_images": (mean, lo, hi)}}), for those measured on the same pairs (one corpus and --seed give
+    the same frames to every checkpoint); pairs differ only where a checkpoint skipped some."""
+    if len(results) < 2:
+        return {}
+
+    def keys(r: dict) -> list[tuple]:
+        return [(x["episode"], x["t"], x["u"]) for x in r["rows"]]
+
+    first, out = results[0], {}
+    for r in results[1:]:
+        if keys(r) != keys(first):
+            log.warning("%s was measured on other frame pairs than %s: no paired difference",
+                        r["checkpoint"], first["checkpoint"])  # fmt: skip
+            continue
+        out[r["checkpoint"]] = {
+            k: bootstrap([b[k] - a[k] for a, b in zip(first["rows"], r["rows"], strict=True)])
+            for k in ("follow_text", "follow_images")
+        }
+    return out
+
+
 def follow(
     checkpoint: Path, corpus: Path, frames: int, steps: int, seed: int, min_gap_mm: float, head: str = "flow"
 ) -> dict:
@@ -190,10 +213,18 @@ def main() -> None:
               + f"{fi[0]:+.2f} [{fi[1]:+.2f}, {fi[2]:+.2f}]".rjust(24)
               + f"  {r['text_change_mm']:.2f} / {r['image_change_mm']:.2f} / {r['gap_mm']:.2f}"
               + f"  ({r['pairs']} pairs; {r['model_type']}, {r['head']} head{kt(r)})")  # fmt: skip
+    diffs = paired_differences(results)
+    if diffs:
+        print("  paired differences against the first checkpoint (the same frame pairs; 95% bootstrap):")
+    for name, d in diffs.items():
+        ft, fi = d["follow_text"], d["follow_images"]
+        print(f"    {name[-58:]:<58} text {ft[0]:+.2f} [{ft[1]:+.2f}, {ft[2]:+.2f}]   "
+              f"images {fi[0]:+.2f} [{fi[1]:+.2f}, {fi[2]:+.2f}]")  # fmt: skip
     if args.out is not None:
         from ervla.io_utils import atomic_write_json
 
-        atomic_write_json(args.out, {"results": results, "args": {k: str(v) for k, v in vars(args).items()}})
+        given = {k: str(v) for k, v in vars(args).items()}
+        atomic_write_json(args.out, {"results": results, "differences": diffs, "args": given})
         print(f"  wrote {args.out}")
 
 

@@ -97,3 +97,19 @@ def test_projection_and_bootstrap():
     assert mean == lo == hi == 1.0
     mean, lo, hi = cot_following.bootstrap([0.0, 1.0] * 20)
     assert mean == pytest.approx(0.5) and lo < 0.5 < hi
+
+
+def test_paired_differences_are_frame_by_frame_and_need_the_same_frames(caplog):
+    def result(name: str, text: list[float], frames: list[int]) -> dict:
+        rows = [{"episode": 0, "t": t, "u": t + 5, "follow_text": x, "follow_images": 0.5}
+                for t, x in zip(frames, text, strict=True)]  # fmt: skip
+        return {"checkpoint": name, "rows": rows}
+
+    a = result("a", [0.0, 1.0, 0.0, 1.0], [1, 2, 3, 4])
+    b = result("b", [0.5, 1.5, 0.5, 1.5], [1, 2, 3, 4])  # +0.5 on every frame: an interval of one point
+    c = result("c", [0.5, 1.5, 0.5, 1.5], [1, 2, 3, 9])  # other frames: not comparable pair by pair
+    diffs = cot_following.paired_differences([a, b, c])
+    assert list(diffs) == ["b"] and "other frame pairs" in caplog.text
+    assert diffs["b"]["follow_text"] == pytest.approx((0.5, 0.5, 0.5))
+    assert diffs["b"]["follow_images"] == pytest.approx((0.0, 0.0, 0.0))
+    assert cot_following.paired_differences([a]) == {}
