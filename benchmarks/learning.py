@@ -81,7 +81,8 @@ TARGETS = {
     # [0.17, 0.39] on 60; 10000 steps (121.7 min on one busy core) choice 0.80 on 20. With learn-cpu's
     # target clip (5 std, its default since 2026-12-24), 10000 steps (28-34 min on one idle core of the
     # current machine), 60 episodes each from a drawn range: flow at noise 0 0.73 / 0.77 / 0.92 on seeds
-    # 0 / 1 / 2, choice 0.78 / 0.42 / 0.73 (docs/results/learning.md)
+    # 0 / 1 / 2, choice 0.78 / 0.42 / 0.73; seed 0 again on new demonstrations and episodes: ODE 0.83,
+    # choice 0.80, noise 1 0.38, noise 1 drawn once per episode 0.07 (docs/results/learning.md)
     "random": Target("clearing/basic", 1.0, 120, 10000, 7, 0.004, 0.1, ("",), overrides=READOUT),
     # one policy for the basic tier of both families (issue 27 item 3): every task of clearing/basic and
     # drawer/basic, randomized as "random", twice the demonstrations; measured (seed 0, 26000 steps, 91.4
