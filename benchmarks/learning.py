@@ -105,7 +105,8 @@ TARGETS = {
     "drawer-basic": Target("drawer/basic", 1.0, 120, 13000, 7, 0.004, 0.1, ("",), overrides=READOUT),
     # then the distractors tier on top of it (targets named among look-alike objects); measured (seed 0, with
     # the grasp goal, 76.1 min on one core, 60 episodes per family and tier): flow ODE 0.10 / 0.02 on clearing
-    # basic / distractors, 0.03 / 0.05 on drawer's; the drawer opens in every episode, the pick is lost
+    # basic / distractors, 0.03 / 0.05 on drawer's; the drawer opens in every episode, the pick is lost;
+    # without the goal (same data and episodes, 101 min) flow ODE 0.11 overall, +0.06 [+0.01, +0.11]
     # (docs/results/learning.md)
     "multi-distractors": Target(
         "clearing/basic,drawer/basic,clearing/distractors,drawer/distractors",
