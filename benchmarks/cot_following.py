@@ -163,8 +163,8 @@ def follow(
 
 
 def kt(result: dict) -> str:
-    """', KT on' / ', KT off' for an ERVLA result (knowledge truncation: the DiT reads the prompt, not the
-    CoT), '' for a model without the switch."""
+    """', KT on' / ', KT off' for an ERVLA result (knowledge truncation: the DiT reads images, instruction
+    and CoT, not the control-query turn after them), '' for a model without the switch."""
     on = result.get("knowledge_truncation")
     return "" if on is None else f", KT {'on' if on else 'off'}"
 
