@@ -31,9 +31,11 @@ judged on what it kept as well as on what it does. With `--vqa-weight` the same 
 the policy's own /cot prompt (`ervla.vlm.prompt_probe`), the format co-training teaches them in (a second
 retention block: chat before -> prompt after).
 `--settings` picks (and orders) the settings evaluated, e.g. `--settings semantic,long-horizon` for a CoT
-row's first look. The table is also drawn (<out>/semantic-<hash>.png: a panel per row, a bar per backbone
-and mode), and its cost is printed: the training runs' wall time and that of the evaluations cached under
-them.
+row's first look. For /cot columns it also prints which object each episode lifted first, split by whether
+the first CoT named the target or another object (`follows_cot`): where the CoT names another object, a
+policy that follows its CoT lifts that one. The table is also drawn (<out>/semantic-<hash>.png: a panel per
+row, a bar per backbone and mode), and its cost is printed: the training runs' wall time and that of the
+evaluations cached under them.
 Every training run and evaluation is cached under --out; `--set` overrides get run folders of their own, and
 `--vqa-weight` co-trains every run on the VLM pre-training split (the paper co-trains on VLM data).
 `--arms` trains one backbone's runs only (two processes can share one --out, one arm each, once its
@@ -130,6 +132,40 @@ def cot_names_target(record: dict) -> bool | None:
         return None
     target = picks[0].split(" the ", 1)[-1].strip().lower()
     return target in cots[0].lower()
+
+
+def cot_object(record: dict) -> str | None:
+    """The scene object the first CoT of the episode names (a catalog name, the longest that occurs, so
+    "red toy car" wins over "toy car"); None without a CoT or when it names no object."""
+    from ervla.envs.tabletop.catalog import CATALOG
+
+    cots = record.get("cot") or []
+    if not cots:
+        return None
+    text = cots[0].lower()
+    names = [k.name for k in CATALOG.values() if k.name.lower() in text]
+    return max(names, key=len) if names else None
+
+
+def follows_cot(record: dict) -> tuple[str, str] | None:
+    """Did the episode act on what its first CoT said? -> (whom the CoT named: "target" / "other",
+    what was lifted first: "named" / "target" / "another" / "nothing"); None without a CoT naming an object or
+    in records from before `lifted`. The closed-loop form of the mechanism: when the CoT names another
+    object than the task's, a policy whose actions follow its CoT picks that object up, not the target."""
+    from ervla.eval.metrics import phase_of
+
+    named = cot_object(record)
+    picks = [name for name in record.get("subtasks") or {} if phase_of(name) == "pick"]
+    if named is None or not picks or "lifted" not in record:
+        return None
+    target = picks[0].split(" the ", 1)[-1].strip().lower()
+    whom = "target" if named.lower() == target else "other"
+    first = record["lifted"][0].lower() if record["lifted"] else None
+    if first is None:
+        return whom, "nothing"
+    if first == named.lower():
+        return whom, "named"
+    return whom, "target" if first == target else "another"
 
 
 def target_picked(record: dict) -> bool:
@@ -286,6 +322,8 @@ def main() -> None:
     # resample those clusters together (`sr_difference`)
     layouts: dict[tuple[str, str, str], list[list[int]]] = {}
     named: dict[tuple[str, str, str], list[bool]] = {}  # (row, arm, cot column) -> "the CoT names the target"
+    # (row, arm, cot column) -> per episode whose first CoT names an object, `follows_cot`'s pair
+    followed: dict[tuple[str, str, str], list[tuple[str, str]]] = {}
     wrote: dict[tuple[str, str, str], list[int]] = {}  # (row, arm, cot column) -> [episodes with a CoT, all]
     kept: dict[tuple[str, str], list[dict]] = {}  # (row, arm) -> per seed, knowledge() after action training
     # (row, arm) -> per seed, the same questions asked in the policy's /cot prompt (rows co-trained on VQA
@@ -333,6 +371,8 @@ def main() -> None:
                         said = [x for x in map(cot_names_target, recs) if x is not None]
                         if mode != "no_cot":
                             named.setdefault((row, arm, col), []).extend(said)
+                            acted = [x for x in map(follows_cot, recs) if x is not None]
+                            followed.setdefault((row, arm, col), []).extend(acted)
                             n_wrote = sum(bool(r.get("cot")) for r in recs)  # an empty CoT acts /no_cot
                             w = wrote.setdefault((row, arm, col), [0, 0])
                             w[0], w[1] = w[0] + n_wrote, w[1] + len(recs)
@@ -386,6 +426,8 @@ def main() -> None:
                   f"{n_wrote} of {total} episodes wrote a CoT")  # fmt: skip
             cell = report["rows"][f"{row}/{arm}"][col]
             cell["cot_names_target"], cell["episodes_with_cot"] = [sum(said), len(said)], [n_wrote, total]
+    if any(followed.values()):
+        print_following(followed, report)
     if kept:
         print_retention(rows, list(backbones), before, kept, report)
     if kept_prompt:
@@ -427,6 +469,28 @@ def main() -> None:
         title = f"semantic study ({args.family}): closed-loop success rate"
         sub = f"{steps} steps, {args.head} head, seeds {seeds}, {episodes} per task from seed {seed0:,}"
         log.info("picture: %s", draw_panels(panels, args.out / f"{name}.png", title, sub))
+
+
+def print_following(followed: dict, report: dict) -> None:
+    """Print (and put in `report`) what the first object lifted was, by whom the first CoT named: the
+    policy follows its CoT where it lifts the object named, above all where that is not the target."""
+    from ervla.eval.metrics import wilson
+
+    print("\n  the first object lifted, by whom the first CoT named (episodes whose CoT names an object):")
+    for (row, arm, col), pairs in followed.items():
+        cell = report["rows"][f"{row}/{arm}"][col]
+        out = cell.setdefault("first_lifted_by_cot", {})
+        for whom in ("target", "other"):
+            got = [what for w, what in pairs if w == whom]
+            if not got:
+                continue
+            counts = {what: got.count(what) for what in ("named", "target", "another", "nothing")}
+            k, n = counts["named"], len(got)
+            lo, hi = wilson(k, n)
+            out[whom] = {**counts, "episodes": n, "named_rate_ci95": [lo, hi]}
+            rest = ", ".join(f"{v} {what}" for what, v in counts.items() if what != "named" and v)
+            print(f"  {row:<20} {arm:<10} {col:<28} CoT names the {whom:<6}: lifts it {k}/{n} = {k / n:.2f} "
+                  f"[{lo:.2f}, {hi:.2f}]" + (f"; first lifted: {rest}" if rest else ""))  # fmt: skip
 
 
 def study_panels(report: dict, rows: list[str], arms: list[str], names: list[str], modes: list[str]) -> list:

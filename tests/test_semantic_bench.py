@@ -311,3 +311,33 @@ def test_retention_asked_in_the_prompt_is_a_block_and_a_report_key_of_its_own(ca
     assert cell["retention"]["scenes"]["nll_delta"] == pytest.approx(2.8)
     assert "nll_delta" not in cell["retention_prompt"]["scenes"]
     assert cell["retention_prompt"]["scenes"]["answer_nll_after"] == pytest.approx(0.4)
+
+
+def test_what_was_lifted_first_against_whom_the_cot_named():
+    """`follows_cot`: the first CoT's object (the longest catalog name in it) against the first object
+    lifted; `print_following` splits the counts by whether the CoT named the target."""
+    rec = {"subtasks": {"pick up the red toy car": False, "put the red toy car into the drawer": False}}
+    assert semantic.cot_object({"cot": ["subtask: approach the red toy car"]}) == "red toy car"
+    assert semantic.cot_object({"cot": ["subtask: approach the table"]}) is None
+    told_target = {**rec, "cot": ["subtask: approach the red toy car"]}
+    told_other = {**rec, "cot": ["subtask: approach the apple", "subtask: grasp the red toy car"]}
+    assert semantic.follows_cot({**told_target, "lifted": ["red toy car"]}) == ("target", "named")
+    assert semantic.follows_cot({**told_target, "lifted": []}) == ("target", "nothing")
+    assert semantic.follows_cot({**told_other, "lifted": ["apple", "red toy car"]}) == ("other", "named")
+    assert semantic.follows_cot({**told_other, "lifted": ["red toy car"]}) == ("other", "target")
+    assert semantic.follows_cot({**told_other, "lifted": ["pear"]}) == ("other", "another")
+    assert semantic.follows_cot(told_other) is None  # a record from before `lifted`
+    assert semantic.follows_cot({**rec, "lifted": []}) is None  # /no_cot: no CoT
+    pairs = [("other", "named")] * 3 + [("other", "target"), ("target", "named")]
+    report = {"rows": {"full/knowledge": {"semantic [cot]": {}}}}
+    semantic.print_following({("full", "knowledge", "semantic [cot]"): pairs}, report)
+    got = report["rows"]["full/knowledge"]["semantic [cot]"]["first_lifted_by_cot"]
+    assert got["other"]["named"] == 3 and got["other"]["target"] == 1 and got["other"]["episodes"] == 4
+    assert got["target"] == {"named": 1, "target": 0, "another": 0, "nothing": 0, "episodes": 1,
+                             "named_rate_ci95": list(semantic_wilson(1, 1))}  # fmt: skip
+
+
+def semantic_wilson(k: int, n: int) -> tuple[float, float]:
+    from ervla.eval.metrics import wilson
+
+    return wilson(k, n)

@@ -46,6 +46,8 @@ def test_the_expert_reaches_every_subtask_in_order():
     assert list(drawer.subtasks) == ["open the drawer", "pick up the blue toy car",
                                      "put the blue toy car into the drawer"]  # fmt: skip
     assert all(drawer.subtasks.values()) and all(clearing.subtasks.values())
+    for rec in (drawer, clearing):  # its own target (the object of its pick subtask), lifted once
+        assert rec.lifted == [s.removeprefix("pick up the ") for s in rec.subtasks if phase_of(s) == "pick"]
     assert [phase_of(s) for s in clearing.subtasks] == ["pick", "put"]  # a basket task opens nothing
     by = aggregate(res.records)["by_family"]
     assert by["drawer"]["phases_reached"] == {"open": 1.0, "pick": 1.0, "put": 1.0}
@@ -61,6 +63,7 @@ def test_a_stopped_episode_records_how_far_it_got(queries, reached):
     rates = aggregate([rec])["overall"]["phases_reached"]
     assert rates == {p: float(p in reached) for p in ("open", "pick", "put")}
     assert rec.max_progress == pytest.approx(len(reached) / 3)
+    assert rec.lifted == (["blue toy car"] if "pick" in reached else [])  # nothing lifted before the pick
 
 
 def test_phase_rates_average_episodes_and_skip_what_they_lack():

@@ -228,6 +228,10 @@ class EpisodeRecord:
     # at most COT_CHARS characters: what a /cot policy reasoned (did it name the object the instruction
     # means?); [] for /no_cot and in records written before the field
     cot: list[str] = field(default_factory=list)
+    # the scene's objects the gripper picked up (held above their start height) at some step, in the order
+    # first lifted, targets and distractors alike: which object the policy went for, the one its
+    # instruction or CoT meant or another; [] in records written before the field and for envs without it
+    lifted: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -155,6 +155,7 @@ class _Episode:
         self.steps = self.queries = 0
         self.best = float(self.info["progress"])
         self.reached = dict(self.info["subtasks"])
+        self.lifted = note_lifted([], self.info)
         self.queue: deque[np.ndarray] = deque()
         self.actions: list[np.ndarray] = []  # every executed action (for the seam jerk)
         self.seams: list[int] = []  # broker queue: steps at which a new chunk took effect
@@ -202,6 +203,7 @@ class _Episode:
         self.best = max(self.best, float(info["progress"]))
         for name, done in info["subtasks"].items():
             self.reached[name] = self.reached.get(name, False) or bool(done)
+        note_lifted(self.lifted, info)
         if self.frames is not None:
             self.frames.append(_frame(obs))
         if terminated:
@@ -232,7 +234,18 @@ class _Episode:
             perturbations=self.label, instruction=told[1], told_task=told[0], max_progress=self.best,
             queries=self.queries, video=video, stop=self.stop or "budget", budget=budget,
             seam_jerk=seam_jerk(self.actions, seams), subtasks=dict(self.reached), cot=list(self.cots),
+            lifted=list(self.lifted),
         )  # fmt: skip
+
+
+def note_lifted(lifted: list[str], info: Mapping[str, Any]) -> list[str]:
+    """Append to `lifted` the objects of `info["lifted"]` (held above their start height now) not yet in it:
+    the objects an episode picked up, in the order first lifted. An env without the field (LIBERO) adds
+    nothing."""
+    for name in info.get("lifted", ()):
+        if name not in lifted:
+            lifted.append(str(name))
+    return lifted
 
 
 def seam_jerk(actions: Sequence[np.ndarray], seams: Sequence[int]) -> float | None:
@@ -501,6 +514,7 @@ def run_episode(env, policy: PolicyLike, seed: int, cfg: EvalConfig, video_path:
     steps = queries = 0
     best = float(info["progress"])
     reached = dict(info["subtasks"])
+    lifted = note_lifted([], info)
     stall, stop = _StallWatch(cfg), None
     while stop is None:
         imgs = obs.get("images", {})
@@ -515,6 +529,7 @@ def run_episode(env, policy: PolicyLike, seed: int, cfg: EvalConfig, video_path:
             steps += 1
             best = max(best, float(info["progress"]))
             reached = {k: reached.get(k, False) or bool(v) for k, v in info["subtasks"].items()}
+            note_lifted(lifted, info)
             if frames is not None:
                 frames.append(_frame(obs))
             if terminated or (truncated and info["success"]):
@@ -527,7 +542,7 @@ def run_episode(env, policy: PolicyLike, seed: int, cfg: EvalConfig, video_path:
                 break
     out = episode_outcome(info, best, steps, queries, stop, int(env.max_steps), frames, video_path,
                           env.config.control.control_hz)  # fmt: skip
-    return {**out, "subtasks": reached}
+    return {**out, "subtasks": reached, "lifted": lifted}
 
 
 def episode_outcome(

@@ -97,3 +97,27 @@ def test_progress_is_partial_credit():
     _settle(w)
     ev = tracker.update(w)
     assert not ev["success"] and ev["progress"] == 0.5  # pick + place of one of two cans
+
+
+def test_lifted_names_whichever_object_is_picked_up_target_or_distractor():
+    """`lifted` (what a policy went for) counts any object held above its start, not only the task's
+    targets: the scripted expert sent for a distractor lifts it, the target's pick stays undone."""
+    from dataclasses import replace
+
+    from ervla.envs.tabletop.expert import ScriptedExpert
+    from ervla.envs.tabletop.goals import Target
+
+    setup, w, tracker = _setup("clearing/distractors/red_can_among_cans", seed=1)
+    target = setup.task.targets[0].obj
+    other = next(name for name in w.objects if name != target)
+    assert tracker.update(w)["lifted"] == ()  # nothing held at the start
+    wrong = replace(setup.task, targets=(Target(other, "basket"),))
+    expert, seen = ScriptedExpert(w, wrong, setup.seed), set()
+    for _ in range(400):
+        w.step(expert.act())
+        ev = tracker.update(w)
+        seen.update(ev["lifted"])
+        if ev["lifted"]:
+            break
+    assert ev["lifted"] == (other,) and seen == {other}
+    assert not ev["subtasks"][f"pick up the {target}"]

@@ -13,7 +13,8 @@ Observation (a dict):
 Action: (7,) float32 EE deltas [dx, dy, dz, droll, dpitch, dyaw, gripper]; units and limits in
 `ervla.envs.tabletop.world`. Reward is 1 on success, else 0; `terminated` on success, `truncated` at the
 step budget.
-info: "success", "progress", "subtasks", "instruction", "task_id", "episode_seed", "step".
+info: "success", "progress", "subtasks", "lifted" (the objects held above their start height now, any
+object of the scene), "instruction", "task_id", "episode_seed", "step".
 
 Determinism: `reset(seed=s)` starts episode s exactly (same objects, layout, perturbations, frames);
 `reset()` without a seed draws the next episode seed from the generator seeded by `make(seed=...)`. When the
@@ -223,6 +224,7 @@ class TabletopEnv(gym.Env):
             "success": ev["success"],
             "progress": ev["progress"],
             "subtasks": dict(ev["subtasks"]),
+            "lifted": tuple(ev["lifted"]),
             "instruction": self.instruction,
             "task_id": self.setup.task.spec.task_id,
             "episode_seed": self.setup.seed,

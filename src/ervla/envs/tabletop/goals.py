@@ -24,6 +24,7 @@ from ervla.envs.tabletop.tasks import TaskSpec
 
 SETTLED_SPEED = 0.08  # m/s: a target still falling or rolling faster than this does not count yet
 OPENED = 0.08  # m: a drawer pulled out this far counts as opened
+LIFTED = 0.02  # m: an object held this far above its start height counts as picked up (lifted)
 
 
 @dataclass(frozen=True)
@@ -104,15 +105,23 @@ class GoalTracker:
 
     def __init__(self, task: TaskInstance, world):
         self.task = task
-        self.start_z = {t.obj: float(world.object_pos(t.obj)[2]) for t in task.targets}
+        # every scene object's start height, targets and distractors alike: "lifted" below names whichever
+        # object a policy went for, the one its instruction (or CoT) meant or another
+        self.start_z = {name: float(world.object_pos(name)[2]) for name in world.objects}
         self.picked = {t.obj: False for t in task.targets}
         self.opened = {d: False for d in task.drawer_goals}
 
     def update(self, world) -> dict:
-        """{"success": bool, "progress": float in [0, 1], "subtasks": {name: bool}} for the current state."""
+        """{"success": bool, "progress": float in [0, 1], "subtasks": {name: bool}, "lifted": (name, ...)}
+        for the current state; "lifted" names the objects held now at least LIFTED m above their start
+        height, any object of the scene (spawn order)."""
+        lifted = tuple(
+            name for name, z0 in self.start_z.items()
+            if world.object_pos(name)[2] > z0 + LIFTED and world.is_held(name)
+        )  # fmt: skip
         for t in self.task.targets:
-            if not self.picked[t.obj] and world.object_pos(t.obj)[2] > self.start_z[t.obj] + 0.02:
-                self.picked[t.obj] = world.is_held(t.obj)
+            if not self.picked[t.obj] and t.obj in lifted:
+                self.picked[t.obj] = True
         for d in self.opened:
             drawers = DRAWERS if d == "drawer" else (d,)
             self.opened[d] |= any(world.drawer_opening(x) >= OPENED for x in drawers)
@@ -131,4 +140,4 @@ class GoalTracker:
         kept = all(where(world, k) == "table" for k in self.task.keep)
         success = bool(all_placed and kept)
         progress = 1.0 if success else float(np.mean(list(done.values())))
-        return {"success": success, "progress": progress, "subtasks": done}
+        return {"success": success, "progress": progress, "subtasks": done, "lifted": lifted}
