@@ -426,6 +426,7 @@ def main() -> None:
                   f"{n_wrote} of {total} episodes wrote a CoT")  # fmt: skip
             cell = report["rows"][f"{row}/{arm}"][col]
             cell["cot_names_target"], cell["episodes_with_cot"] = [sum(said), len(said)], [n_wrote, total]
+        print_naming_difference(named, report)
     if any(followed.values()):
         print_following(followed, report)
     if kept:
@@ -469,6 +470,24 @@ def main() -> None:
         title = f"semantic study ({args.family}): closed-loop success rate"
         sub = f"{steps} steps, {args.head} head, seeds {seeds}, {episodes} per task from seed {seed0:,}"
         log.info("picture: %s", draw_panels(panels, args.out / f"{name}.png", title, sub))
+
+
+def print_naming_difference(named: dict, report: dict) -> None:
+    """Print (and keep) how much more often the first CoT names the target when told the semantic instruction
+    than when told another task's (the shuffled control), per row, arm and mode: does the VLM resolve the
+    reference, whatever the actions then do. Episodes pooled over seeds, resampled one by one."""
+    from ervla.eval.metrics import sr_difference
+
+    for (row, arm, col), said in named.items():
+        if not col.startswith("semantic [") or not said:
+            continue
+        ctrl = named.get((row, arm, col.replace("semantic [", "semantic, shuffled [", 1)))
+        if not ctrl:
+            continue
+        d = sr_difference([said], [ctrl])
+        print(f"  {row:<20} {arm:<10} {col:<28} names the target, semantic - shuffled: {d[0]:+.2f} "
+              f"[{d[1]:+.2f}, {d[2]:+.2f}]")  # fmt: skip
+        report["rows"][f"{row}/{arm}"][col]["cot_names_target_vs_shuffled"] = list(d)
 
 
 def print_following(followed: dict, report: dict) -> None:

@@ -341,3 +341,16 @@ def semantic_wilson(k: int, n: int) -> tuple[float, float]:
     from ervla.eval.metrics import wilson
 
     return wilson(k, n)
+
+
+def test_the_cot_naming_difference_against_the_shuffled_control(capsys):
+    """The VLM resolves the reference when its first CoT names the target more often told the semantic
+    instruction than told another task's; the difference lands in the report, for /cot columns only."""
+    named = {("full", "knowledge", "semantic [cot]"): [True] * 30 + [False] * 30,
+             ("full", "knowledge", "semantic, shuffled [cot]"): [True] * 6 + [False] * 54}  # fmt: skip
+    report = {"rows": {"full/knowledge": {"semantic [cot]": {}, "semantic, shuffled [cot]": {}}}}
+    semantic.print_naming_difference(named, report)
+    d = report["rows"]["full/knowledge"]["semantic [cot]"]["cot_names_target_vs_shuffled"]
+    assert abs(d[0] - 0.4) < 1e-9 and 0.2 < d[1] < 0.4 < d[2] < 0.6
+    assert "cot_names_target_vs_shuffled" not in report["rows"]["full/knowledge"]["semantic, shuffled [cot]"]
+    assert "semantic - shuffled: +0.40" in capsys.readouterr().out
