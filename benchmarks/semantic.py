@@ -168,6 +168,20 @@ def follows_cot(record: dict) -> tuple[str, str] | None:
     return whom, "target" if first == target else "another"
 
 
+def cot_drift(record: dict) -> tuple[bool, bool] | None:
+    """How an episode's CoT moved over its queries -> (its CoTs name two or more objects, one of them
+    releases an object ("release the ...", the rule planner's last phase) in an episode that lifted
+    nothing); None without a CoT or in records from before `lifted`. A CoT regenerated at each query that
+    switches objects, or runs ahead of the robot to the release, gives the actions reading it orders the
+    scene does not support."""
+    cots = record.get("cot") or []
+    if not cots or "lifted" not in record:
+        return None
+    names = {x for x in (cot_object({"cot": [c]}) for c in cots) if x is not None}
+    ahead = any("release the" in c.lower() for c in cots) and not record["lifted"]
+    return len(names) >= 2, ahead
+
+
 def target_picked(record: dict) -> bool:
     """Whether every pick subtask of the episode's own task was reached at some step (its `subtasks`)."""
     from ervla.eval.metrics import phase_of
@@ -324,6 +338,7 @@ def main() -> None:
     named: dict[tuple[str, str, str], list[bool]] = {}  # (row, arm, cot column) -> "the CoT names the target"
     # (row, arm, cot column) -> per episode whose first CoT names an object, `follows_cot`'s pair
     followed: dict[tuple[str, str, str], list[tuple[str, str]]] = {}
+    drift: dict[tuple[str, str, str], list[tuple[bool, bool]]] = {}  # (row, arm, cot column) -> `cot_drift`
     wrote: dict[tuple[str, str, str], list[int]] = {}  # (row, arm, cot column) -> [episodes with a CoT, all]
     kept: dict[tuple[str, str], list[dict]] = {}  # (row, arm) -> per seed, knowledge() after action training
     # (row, arm) -> per seed, the same questions asked in the policy's /cot prompt (rows co-trained on VQA
@@ -373,6 +388,8 @@ def main() -> None:
                             named.setdefault((row, arm, col), []).extend(said)
                             acted = [x for x in map(follows_cot, recs) if x is not None]
                             followed.setdefault((row, arm, col), []).extend(acted)
+                            moved = [x for x in map(cot_drift, recs) if x is not None]
+                            drift.setdefault((row, arm, col), []).extend(moved)
                             n_wrote = sum(bool(r.get("cot")) for r in recs)  # an empty CoT acts /no_cot
                             w = wrote.setdefault((row, arm, col), [0, 0])
                             w[0], w[1] = w[0] + n_wrote, w[1] + len(recs)
@@ -429,6 +446,17 @@ def main() -> None:
         print_naming_difference(named, report)
     if any(followed.values()):
         print_following(followed, report)
+    if any(drift.values()):
+        print("\n  the CoT over an episode's queries (episodes with a CoT): names two or more objects; "
+              "releases an object in an episode that lifted nothing:")  # fmt: skip
+        for (row, arm, col), pairs in drift.items():
+            if not pairs:
+                continue
+            n, many, ahead = len(pairs), sum(a for a, _ in pairs), sum(b for _, b in pairs)
+            print(f"  {row:<20} {arm:<10} {col:<28} {many}/{n} = {many / n:.2f}; "
+                  f"{ahead}/{n} = {ahead / n:.2f}")  # fmt: skip
+            report["rows"][f"{row}/{arm}"][col]["cot_drift"] = {"episodes": n, "objects_2plus": many,
+                                                                 "release_without_lift": ahead}  # fmt: skip
     if kept:
         print_retention(rows, list(backbones), before, kept, report)
     if kept_prompt:

@@ -354,3 +354,18 @@ def test_the_cot_naming_difference_against_the_shuffled_control(capsys):
     assert abs(d[0] - 0.4) < 1e-9 and 0.2 < d[1] < 0.4 < d[2] < 0.6
     assert "cot_names_target_vs_shuffled" not in report["rows"]["full/knowledge"]["semantic, shuffled [cot]"]
     assert "semantic - shuffled: +0.40" in capsys.readouterr().out
+
+
+def test_the_cot_drift_of_an_episode():
+    """`cot_drift`: a CoT that switches objects across queries, and one that releases an object in an
+    episode that never lifted one (the CoT ran ahead of the robot)."""
+    steady = {"cot": ["subtask: approach the red can", "subtask: grasp the red can"], "lifted": ["red can"]}
+    assert semantic.cot_drift(steady) == (False, False)
+    switching = {"cot": ["subtask: approach the red can", "subtask: approach the blue bottle"], "lifted": []}
+    assert semantic.cot_drift(switching) == (True, False)
+    ahead = {"cot": ["subtask: approach the red can", "subtask: release the red can and retreat"]}
+    ahead["lifted"] = []
+    assert semantic.cot_drift(ahead) == (False, True)
+    assert semantic.cot_drift({**ahead, "lifted": ["red can"]}) == (False, False)  # it did lift: in order
+    assert semantic.cot_drift({"cot": [], "lifted": []}) is None
+    assert semantic.cot_drift({"cot": ["x"]}) is None  # a record from before `lifted`
