@@ -58,6 +58,17 @@ SETTINGS = ("trained", "paraphrased", "semantic", "long horizon", "semantic, shu
 MODES = ("no_cot", "cot")  # policy modes a checkpoint is judged in: act directly, or reason first (CoT rows)
 
 
+def known_mode(mode: str) -> bool:
+    """A policy mode a checkpoint can be judged in: no_cot, cot, or refresh=k (`ervla.policy.config`)."""
+    from ervla.policy.config import refresh_every
+
+    try:
+        refresh_every(mode)
+    except ValueError:
+        return False
+    return True
+
+
 def setting_key(setting: str) -> str:
     """A setting's name on the command line (--settings): "semantic, shuffled" -> "semantic-shuffled"."""
     return setting.replace(", ", "-").replace(" ", "-")
@@ -242,7 +253,8 @@ def main() -> None:
         "--modes",
         default="no_cot",
         help="policy modes every checkpoint is judged in, joined by ',': no_cot, cot (the VLM writes its CoT "
-        "first; needs a row trained with CoT, e.g. --set model.cot=true --set model.processor.p_cot=0.5)",
+        "first; needs a row trained with CoT, e.g. --set model.cot=true --set model.processor.p_cot=0.5), "
+        "refresh=k (the CoT written every k queries, reused in between)",
     )
     p.add_argument(
         "--settings",
@@ -309,8 +321,9 @@ def main() -> None:
                     f"{args.vlm}` with the tiny-knowledge base first")  # fmt: skip
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
-    if not modes or set(modes) - set(MODES):
-        p.error(f"--modes {args.modes!r}: choose from {', '.join(MODES)}")
+    if not modes or not all(known_mode(m) for m in modes):
+        p.error(f"--modes {args.modes!r}: choose from {', '.join(MODES)}, or refresh=k (the CoT written on "
+                "queries 0, k, 2k, ... and reused in between)")  # fmt: skip
     by_key = {setting_key(name): name for name in SETTINGS}
     keys = [n.strip() for n in args.settings.split(",") if n.strip()]
     if not keys or set(keys) - set(by_key):
@@ -361,7 +374,7 @@ def main() -> None:
                     continue  # never trained (or not to its end)
                 ckpt, _ = train(corpus, run / "train", backbone, steps, overrides, vqa)
                 trained.append(run / "train")
-                if "cot" in modes:
+                if any(m != "no_cot" for m in modes):
                     check_cot_trained(ckpt)
                 after_file = run / "knowledge_after.json"
                 if args.questions and not (args.cached_only and not after_file.exists()):

@@ -369,3 +369,9 @@ def test_the_cot_drift_of_an_episode():
     assert semantic.cot_drift({**ahead, "lifted": ["red can"]}) == (False, False)  # it did lift: in order
     assert semantic.cot_drift({"cot": [], "lifted": []}) is None
     assert semantic.cot_drift({"cot": ["x"]}) is None  # a record from before `lifted`
+
+
+def test_the_modes_a_checkpoint_can_be_judged_in():
+    assert all(semantic.known_mode(m) for m in ("no_cot", "cot", "refresh=8", "refresh=1000"))
+    assert not any(semantic.known_mode(m) for m in ("refresh=0", "refresh=x", "cots", ""))
+    assert semantic.column("trained", "refresh=8") == "trained [refresh=8]"
