@@ -135,14 +135,20 @@ def cot_names_target(record: dict) -> bool | None:
     its first pick subtask, "pick up the <name>"); None without a CoT (a /no_cot episode, an older record).
     For the semantic tier this is the mechanism itself: the instruction does not name the object, so a CoT
     that does resolved "the thing you can eat" to "the apple"."""
+    cots = record.get("cot") or []
+    target = first_target(record)
+    if not cots or target is None:
+        return None
+    return target in cots[0].lower()
+
+
+def first_target(record: dict) -> str | None:
+    """The object of the episode's first pick subtask ("pick up the <name>"), lower case; None without one
+    (a task that picks nothing, a record from before `subtasks`)."""
     from ervla.eval.metrics import phase_of
 
-    cots = record.get("cot") or []
     picks = [name for name in record.get("subtasks") or {} if phase_of(name) == "pick"]
-    if not cots or not picks:
-        return None
-    target = picks[0].split(" the ", 1)[-1].strip().lower()
-    return target in cots[0].lower()
+    return picks[0].split(" the ", 1)[-1].strip().lower() if picks else None
 
 
 def cot_object(record: dict) -> str | None:
@@ -163,13 +169,9 @@ def follows_cot(record: dict) -> tuple[str, str] | None:
     what was lifted first: "named" / "target" / "another" / "nothing"); None without a CoT naming an object or
     in records from before `lifted`. The closed-loop form of the mechanism: when the CoT names another
     object than the task's, a policy whose actions follow its CoT picks that object up, not the target."""
-    from ervla.eval.metrics import phase_of
-
-    named = cot_object(record)
-    picks = [name for name in record.get("subtasks") or {} if phase_of(name) == "pick"]
-    if named is None or not picks or "lifted" not in record:
+    named, target = cot_object(record), first_target(record)
+    if named is None or target is None or "lifted" not in record:
         return None
-    target = picks[0].split(" the ", 1)[-1].strip().lower()
     whom = "target" if named.lower() == target else "other"
     first = record["lifted"][0].lower() if record["lifted"] else None
     if first is None:
@@ -460,16 +462,7 @@ def main() -> None:
     if any(followed.values()):
         print_following(followed, report)
     if any(drift.values()):
-        print("\n  the CoT over an episode's queries (episodes with a CoT): names two or more objects; "
-              "releases an object in an episode that lifted nothing:")  # fmt: skip
-        for (row, arm, col), pairs in drift.items():
-            if not pairs:
-                continue
-            n, many, ahead = len(pairs), sum(a for a, _ in pairs), sum(b for _, b in pairs)
-            print(f"  {row:<20} {arm:<10} {col:<28} {many}/{n} = {many / n:.2f}; "
-                  f"{ahead}/{n} = {ahead / n:.2f}")  # fmt: skip
-            report["rows"][f"{row}/{arm}"][col]["cot_drift"] = {"episodes": n, "objects_2plus": many,
-                                                                 "release_without_lift": ahead}  # fmt: skip
+        print_drift(drift, report)
     if kept:
         print_retention(rows, list(backbones), before, kept, report)
     if kept_prompt:
@@ -519,16 +512,30 @@ def print_naming_difference(named: dict, report: dict) -> None:
     reference, whatever the actions then do. Episodes pooled over seeds, resampled one by one."""
     from ervla.eval.metrics import sr_difference
 
+    head = "semantic ["  # `column`'s "<setting> [<mode>]": the semantic tier's columns of a CoT mode
     for (row, arm, col), said in named.items():
-        if not col.startswith("semantic [") or not said:
+        if not col.startswith(head):
             continue
-        ctrl = named.get((row, arm, col.replace("semantic [", "semantic, shuffled [", 1)))
-        if not ctrl:
+        ctrl = named.get((row, arm, column("semantic, shuffled", col[len(head) : -1])))
+        if not said or not ctrl:
             continue
         d = sr_difference([said], [ctrl])
         print(f"  {row:<20} {arm:<10} {col:<28} names the target, semantic - shuffled: {d[0]:+.2f} "
               f"[{d[1]:+.2f}, {d[2]:+.2f}]")  # fmt: skip
         report["rows"][f"{row}/{arm}"][col]["cot_names_target_vs_shuffled"] = list(d)
+
+
+def print_drift(drift: dict, report: dict) -> None:
+    """Print (and keep) `cot_drift`'s counts per row, arm and /cot column."""
+    print("\n  the CoT over an episode's queries (episodes with a CoT): names two or more objects; "
+          "releases an object in an episode that lifted nothing:")  # fmt: skip
+    for (row, arm, col), pairs in drift.items():
+        if not pairs:
+            continue
+        n, many, ahead = len(pairs), sum(a for a, _ in pairs), sum(b for _, b in pairs)
+        print(f"  {row:<20} {arm:<10} {col:<28} {many}/{n} = {many / n:.2f}; {ahead}/{n} = {ahead / n:.2f}")
+        report["rows"][f"{row}/{arm}"][col]["cot_drift"] = {"episodes": n, "objects_2plus": many,
+                                                             "release_without_lift": ahead}  # fmt: skip
 
 
 def print_following(followed: dict, report: dict) -> None:
@@ -693,7 +700,7 @@ def check_cot_trained(ckpt: Path) -> None:
     cot, p_cot = bool(model.get("cot")), float((model.get("processor") or {}).get("p_cot", 0.0))
     if not cot or p_cot <= 0:
         raise SystemExit(
-            f"--modes cot: {ckpt} was trained without CoT (model.cot={cot}, "
+            f"--modes cot / refresh=k: {ckpt} was trained without CoT (model.cot={cot}, "
             f"model.processor.p_cot={p_cot:g}); train the rows with --set model.cot=true "
             "--set model.processor.p_cot=0.5, or judge them with --modes no_cot"
         )

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from ervla.eval.metrics import wilson
+
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "semantic.py"
 _spec = importlib.util.spec_from_file_location("semantic_bench", _PATH)
 semantic = importlib.util.module_from_spec(_spec)
@@ -334,13 +336,7 @@ def test_what_was_lifted_first_against_whom_the_cot_named():
     got = report["rows"]["full/knowledge"]["semantic [cot]"]["first_lifted_by_cot"]
     assert got["other"]["named"] == 3 and got["other"]["target"] == 1 and got["other"]["episodes"] == 4
     assert got["target"] == {"named": 1, "target": 0, "another": 0, "nothing": 0, "episodes": 1,
-                             "named_rate_ci95": list(semantic_wilson(1, 1))}  # fmt: skip
-
-
-def semantic_wilson(k: int, n: int) -> tuple[float, float]:
-    from ervla.eval.metrics import wilson
-
-    return wilson(k, n)
+                             "named_rate_ci95": list(wilson(1, 1))}  # fmt: skip
 
 
 def test_the_cot_naming_difference_against_the_shuffled_control(capsys):
@@ -369,6 +365,13 @@ def test_the_cot_drift_of_an_episode():
     assert semantic.cot_drift({**ahead, "lifted": ["red can"]}) == (False, False)  # it did lift: in order
     assert semantic.cot_drift({"cot": [], "lifted": []}) is None
     assert semantic.cot_drift({"cot": ["x"]}) is None  # a record from before `lifted`
+    report = {"rows": {"full/knowledge": {"trained [cot]": {}}}}
+    drift = {
+        ("full", "knowledge", "trained [cot]"): [semantic.cot_drift(r) for r in (steady, switching, ahead)]
+    }
+    semantic.print_drift(drift, report)
+    assert report["rows"]["full/knowledge"]["trained [cot]"]["cot_drift"] == {
+        "episodes": 3, "objects_2plus": 1, "release_without_lift": 1}  # fmt: skip
 
 
 def test_the_modes_a_checkpoint_can_be_judged_in():
